@@ -553,8 +553,10 @@ def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = N
     else:
         raise ConfigError(f"{name_or_path}: unknown preset and no such file "
                           f"(presets: {', '.join(preset_names())})")
-    data = _resolve(_read_toml(text, source), source)
-    data.setdefault("name", p.stem if source == str(p) else str(name_or_path))
+    own = _read_toml(text, source)
+    # The name is the file's own (or its stem), never inherited from its base preset.
+    name = own.get("name", p.stem if source == str(p) else str(name_or_path))
+    data = {**_resolve(own, source), "name": name}
     s = scenario_from_dict(data, source)
     if overrides:
         s = s.replace(**overrides)

@@ -1,0 +1,391 @@
+"""Gimbaled pinhole camera: frames, projection, inversion and noise.
+
+Implements the sensor model of J. Oh, master's thesis, 2021, eqs 10-18,
+with the errata of eqs 11 and 12 corrected (see docs/architecture.md,
+Decisions).
+
+Frames and conventions
+----------------------
+* NED (inertial, "i"): ``[north, east, down]``.
+* Body ("b"): x forward (nose), y right wing, z down; reached from NED by the
+  3-2-1 Euler sequence yaw, pitch, roll (eq 12 corrected).
+* Gimbal ("g"): x is the optical axis.  Its direction in the body frame is
+  ``[cos el cos az, cos el sin az, sin el]``: azimuth ``az`` is measured from
+  the nose, positive toward the right wing; elevation ``el`` is positive
+  toward the body's down axis (``el = pi/2`` looks straight down).  The
+  thesis' eq 11 and eq 25 use opposite elevation signs; the project uses
+  "positive down" in both (the same sign as the NED elevation of eq 18).
+  ``R_gimbal_from_body = R_y(-el) R_z(az)`` (passive), i.e. rows
+  ``[c_el c_az, c_el s_az, s_el]``, ``[-s_az, c_az, 0]``,
+  ``[-s_el c_az, -s_el s_az, c_el]``.
+* Camera ("c", eq 10): z is the optical axis (gimbal x), x = gimbal y,
+  y = gimbal z.  Pixel coordinates ``(eps_x, eps_y)`` are centred on the
+  principal point (eq 15), ``eps_x`` along camera x, ``eps_y`` along camera
+  y; the image is square, ``M = cfg.image_px`` pixels on a side, and
+  ``cfg.fov_deg`` is the full angle across a side (eq 13).
+
+Every ``Rotation`` returned here is *passive* in the sense of the thesis'
+matrices: ``R_a_from_b(...).apply(v_b)`` gives the components of the same
+vector in frame ``a`` and ``.as_matrix()`` is the thesis' ``R_b^a``.
+
+Array functions broadcast their position arguments (``(..., 3)``) and angle
+arguments (``(...)``) together under numpy rules: pass ``p_uav[:, None]``,
+``roll[:, None]``, ... and ``p_target[None]`` for a UAVs x targets table.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from cotrack.config import CameraConfig
+from cotrack.geometry import los_az_el
+
+__all__ = [
+    "R_body_from_ned",
+    "R_gimbal_from_body",
+    "R_CAM_FROM_GIMBAL",
+    "cam_from_ned_matrix",
+    "body_from_ned_matrix",
+    "focal_px",
+    "project",
+    "pixels_to_los_ned",
+    "pixels_to_az_el",
+    "noisy_los",
+    "noisy_pixels",
+    "detect",
+]
+
+LineOfSight = Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
+
+# ------------------------------------------------------------------ rotations
+
+
+def _euler_rows(*angles: ArrayLike) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+    """Broadcast angle arrays together; return their shape and an (N, k) stack."""
+    arrs = np.broadcast_arrays(*[np.asarray(a, dtype=float) for a in angles])
+    shape = arrs[0].shape
+    return shape, np.stack([a.reshape(-1) for a in arrs], axis=-1)
+
+
+def R_body_from_ned(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> Rotation:
+    """Rotation from the NED frame to the body frame (thesis, eq 12 corrected).
+
+    The 3-2-1 (yaw, pitch, roll) direction-cosine matrix; the erratum of
+    eq 12 is fixed (third row, last entry ``c_phi c_theta``).
+
+    Parameters
+    ----------
+    roll, pitch, yaw : array_like
+        Radians; broadcast together.  Scalars give a single rotation, arrays
+        a flat stack in C order of the broadcast shape.
+
+    Returns
+    -------
+    Rotation
+        ``.apply(v_ned)`` gives body components; ``.as_matrix()`` is
+        ``R_i^b``.
+    """
+    shape, ypr = _euler_rows(yaw, pitch, roll)
+    # from_euler("ZYX") is the active body-to-NED rotation; its inverse is the
+    # passive NED-to-body DCM of eq 12.
+    r = Rotation.from_euler("ZYX", ypr).inv()
+    return r[0] if shape == () else r
+
+
+def R_gimbal_from_body(az: ArrayLike, el: ArrayLike) -> Rotation:
+    """Rotation from the body frame to the gimbal frame (thesis, eq 11 corrected).
+
+    ``R_b^g = R_y(-el) R_z(az)`` (passive), chosen so that the optical axis
+    (gimbal x) lies along ``[cos el cos az, cos el sin az, sin el]`` in the
+    body frame with elevation positive toward the body's down axis.  (The
+    matrix printed as eq 11 is not a rotation; eq 25's sign convention is the
+    one kept.)
+
+    Parameters
+    ----------
+    az, el : array_like
+        Gimbal azimuth (from the nose, positive right) and elevation
+        (positive down), radians; broadcast together.
+
+    Returns
+    -------
+    Rotation
+        ``.apply(v_body)`` gives gimbal components.
+    """
+    shape, ae = _euler_rows(az, -np.asarray(el, dtype=float))
+    # Active body-to-gimbal-axes rotation: turn about body z by az, then about
+    # the new y by -el (a positive y rotation would tilt x *up*).
+    r = Rotation.from_euler("ZY", ae).inv()
+    return r[0] if shape == () else r
+
+
+#: Gimbal to camera frame, thesis eq 10: camera x = gimbal y, camera y =
+#: gimbal z, camera z = gimbal x (the optical axis).  A cyclic permutation, so
+#: a proper rotation (det +1).
+R_CAM_FROM_GIMBAL: Rotation = Rotation.from_matrix(
+    np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+)
+
+
+def body_from_ned_matrix(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> NDArray[np.float64]:
+    """``R_i^b`` (eq 12 corrected) as an array of shape ``broadcast(roll, pitch, yaw).shape + (3, 3)``."""
+    shape, ang = _euler_rows(roll, pitch, yaw)
+    if ang.shape[0] == 0:
+        return np.empty(shape + (3, 3))
+    r = R_body_from_ned(ang[:, 0], ang[:, 1], ang[:, 2])
+    return r.as_matrix().reshape(shape + (3, 3))
+
+
+def cam_from_ned_matrix(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
+                        gimbal_az: ArrayLike, gimbal_el: ArrayLike) -> NDArray[np.float64]:
+    """``R_g^c R_b^g R_i^b`` (eq 14) as an array of shape ``(..., 3, 3)``.
+
+    The leading shape is the broadcast shape of the five angles, so a table
+    of positions can share one matrix per attitude.
+    """
+    shape, ang = _euler_rows(roll, pitch, yaw, gimbal_az, gimbal_el)
+    if ang.shape[0] == 0:
+        return np.empty(shape + (3, 3))
+    r = (R_CAM_FROM_GIMBAL
+         * R_gimbal_from_body(ang[:, 3], ang[:, 4])
+         * R_body_from_ned(ang[:, 0], ang[:, 1], ang[:, 2]))
+    return r.as_matrix().reshape(shape + (3, 3))
+
+
+# ------------------------------------------------------------------ projection
+
+
+def focal_px(cfg: CameraConfig) -> float:
+    """Focal length in pixels, thesis eq 13: ``f = M / (2 tan(fov / 2))``."""
+    return cfg.image_px / (2.0 * np.tan(cfg.fov_rad / 2.0))
+
+
+def _apply(m: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``m @ v`` with broadcasting over leading axes; ``m`` (..., 3, 3), ``v`` (..., 3)."""
+    return np.einsum("...ij,...j->...i", m, v)
+
+
+def _apply_t(m: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``m.T @ v`` (the inverse of a rotation) with broadcasting."""
+    return np.einsum("...ji,...j->...i", m, v)
+
+
+def _pixels_from_cam(l_c: NDArray[np.float64], f: float) -> NDArray[np.float64]:
+    """Eq 15: ``eps = f (l_x, l_y) / l_z``; NaN where the point is not in front."""
+    lz = l_c[..., 2]
+    front = lz > 0.0
+    safe = np.where(front, lz, 1.0)
+    px = f * l_c[..., :2] / safe[..., None]
+    return np.where(front[..., None], px, np.nan)
+
+
+def project(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
+            gimbal_az: ArrayLike, gimbal_el: ArrayLike, p_target_ned: ArrayLike,
+            cfg: CameraConfig) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Pixel coordinates of targets and whether the camera sees them (eqs 14-15).
+
+    Parameters
+    ----------
+    p_uav_ned : array_like, shape (..., 3)
+        Camera positions (the camera sits at the UAV's centre of mass).
+    roll, pitch, yaw, gimbal_az, gimbal_el : array_like, shape (...)
+        Attitude and gimbal angles, radians.
+    p_target_ned : array_like, shape (..., 3)
+        Target positions.
+    cfg : CameraConfig
+        Image size, field of view and slant range.
+
+    Returns
+    -------
+    px : ndarray, shape (..., 2)
+        ``(eps_x, eps_y)`` in pixels about the principal point; NaN for
+        points not in front of the camera.
+    visible : ndarray of bool, shape (...)
+        In front (``l_z^c > 0``), inside the square image (``|eps| <= M/2``
+        on both axes) and within the slant range ``cfg.range_m``.
+        Occlusion is not considered here (see :func:`detect`).
+    """
+    m = cam_from_ned_matrix(roll, pitch, yaw, gimbal_az, gimbal_el)
+    l = np.asarray(p_target_ned, dtype=float) - np.asarray(p_uav_ned, dtype=float)
+    l_c = _apply(m, l)
+    px = _pixels_from_cam(l_c, focal_px(cfg))
+    half = cfg.image_px / 2.0
+    with np.errstate(invalid="ignore"):
+        in_image = np.all(np.abs(px) <= half, axis=-1)  # NaN compares False
+    in_range = np.linalg.norm(l, axis=-1) <= cfg.range_m
+    visible = (l_c[..., 2] > 0.0) & in_image & in_range
+    return px, visible
+
+
+def _cam_unit_from_pixels(px: ArrayLike, f: float) -> NDArray[np.float64]:
+    """Eq 16: unit vector ``(eps_x, eps_y, f) / sqrt(eps_x^2 + eps_y^2 + f^2)``."""
+    px = np.asarray(px, dtype=float)
+    v = np.concatenate([px, np.full(px.shape[:-1] + (1,), f)], axis=-1)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def pixels_to_los_ned(px: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
+                      gimbal_az: ArrayLike, gimbal_el: ArrayLike,
+                      cfg: CameraConfig) -> NDArray[np.float64]:
+    """Unit line of sight in NED from pixel coordinates (eqs 16-17).
+
+    Parameters
+    ----------
+    px : array_like, shape (..., 2)
+        Pixel coordinates about the principal point.
+    roll, pitch, yaw, gimbal_az, gimbal_el : array_like, shape (...)
+        Attitude and gimbal angles at the frame's time, radians.
+    cfg : CameraConfig
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        Unit vector from the camera toward the target, NED.
+    """
+    m = cam_from_ned_matrix(roll, pitch, yaw, gimbal_az, gimbal_el)
+    return _apply_t(m, _cam_unit_from_pixels(px, focal_px(cfg)))
+
+
+def pixels_to_az_el(px: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
+                    gimbal_az: ArrayLike, gimbal_el: ArrayLike,
+                    cfg: CameraConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Bearing measurement from pixels (eqs 16-18, sign-fixed).
+
+    ``az = atan2(l_E, l_N)``, ``el = atan2(l_D, hypot(l_N, l_E))`` positive
+    below the horizon: the :func:`cotrack.geometry.los_az_el` convention,
+    which the filter's measurement model also uses.
+    """
+    l = pixels_to_los_ned(px, roll, pitch, yaw, gimbal_az, gimbal_el, cfg)
+    return los_az_el(np.zeros(3), l)
+
+
+# ------------------------------------------------------------------ noise
+
+
+def _perpendicular_basis(l: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two unit vectors ``u1, u2`` with ``(u1, u2, l)`` a right-handed orthonormal triad."""
+    # Cross with the coordinate axis least aligned with l: never degenerate.
+    axis = np.argmin(np.abs(l), axis=-1)
+    helper = np.eye(3)[axis]
+    u1 = np.cross(l, helper)
+    u1 /= np.linalg.norm(u1, axis=-1, keepdims=True)
+    u2 = np.cross(l, u1)
+    return u1, u2
+
+
+def noisy_los(los_unit: ArrayLike, sigma: ArrayLike, rng: np.random.Generator) -> NDArray[np.float64]:
+    """Perturb unit lines of sight by two perpendicular angular errors.
+
+    The camera noise of the thesis (section 5: 5 deg): two independent
+    zero-mean Gaussian angles of standard deviation ``sigma`` about two axes
+    perpendicular to the true line of sight.  The ray is turned by the angle
+    ``sigma * hypot(a, b)`` toward ``a u1 + b u2`` (``a, b ~ N(0, 1)``), so the
+    error components along ``u1`` and ``u2`` are exactly ``sigma a`` and
+    ``sigma b`` and the result stays a unit vector.
+
+    Parameters
+    ----------
+    los_unit : array_like, shape (..., 3)
+        True unit lines of sight (any frame).
+    sigma : array_like
+        Per-axis standard deviation, radians; broadcasts with ``(...)``.
+    rng : numpy.random.Generator
+        Draws ``2 * prod(...)`` standard normals.
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        Noisy unit lines of sight.
+    """
+    l = np.asarray(los_unit, dtype=float)
+    l = l / np.linalg.norm(l, axis=-1, keepdims=True)
+    u1, u2 = _perpendicular_basis(l)
+    ab = rng.standard_normal((2,) + l.shape[:-1])
+    d = ab[0][..., None] * u1 + ab[1][..., None] * u2
+    r = np.linalg.norm(d, axis=-1, keepdims=True)
+    d = d / np.where(r > 0.0, r, 1.0)
+    theta = np.asarray(sigma, dtype=float)[..., None] * r
+    out = l * np.cos(theta) + d * np.sin(theta)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def noisy_pixels(px: ArrayLike, cfg: CameraConfig, rng: np.random.Generator,
+                 sigma: float | None = None) -> NDArray[np.float64]:
+    """Noisy pixel coordinates consistent with the camera.
+
+    The pixel's ray (eq 16) gets the perpendicular angular error of
+    :func:`noisy_los` in the camera frame (the error is isotropic about the
+    ray, so the frame does not matter) and is projected back with eq 15.
+    A noisy ray that leaves the image keeps its (out-of-image) pixel
+    coordinates; one turned to or behind the image plane (``l_z^c <= 0``,
+    only possible for rays near 90 deg off-axis) has no pixel coordinates
+    and is returned as NaN.
+
+    Parameters
+    ----------
+    px : array_like, shape (..., 2)
+        True pixel coordinates.
+    cfg : CameraConfig
+    rng : numpy.random.Generator
+    sigma : float, optional
+        Per-axis standard deviation in radians; default ``cfg.noise_rad``.
+    """
+    f = focal_px(cfg)
+    s = cfg.noise_rad if sigma is None else sigma
+    l_c = noisy_los(_cam_unit_from_pixels(px, f), s, rng)
+    return _pixels_from_cam(l_c, f)
+
+
+# ------------------------------------------------------------------ detection
+
+
+def detect(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
+           gimbal_az: ArrayLike, gimbal_el: ArrayLike, p_targets_ned: ArrayLike,
+           cfg: CameraConfig, rng: np.random.Generator,
+           line_of_sight: LineOfSight | None = None,
+           ) -> list[tuple[NDArray[np.int64], NDArray[np.float64]]]:
+    """Every target each UAV's camera sees in one frame, with noisy pixels.
+
+    Visibility is decided on the true geometry (in front, inside the image,
+    slant range <= ``cfg.range_m``, eqs 14-15, and unoccluded when
+    ``line_of_sight`` is given); only the reported pixels carry the noise
+    (:func:`noisy_pixels`, ``cfg.noise_rad``).  A detection whose noisy ray
+    has no pixel coordinates (see :func:`noisy_pixels`) is dropped.
+
+    Parameters
+    ----------
+    p_uav_ned : array_like, shape (U, 3)
+    roll, pitch, yaw, gimbal_az, gimbal_el : array_like, shape (U,)
+    p_targets_ned : array_like, shape (T, 3)
+    cfg : CameraConfig
+    rng : numpy.random.Generator
+        Noise source; draws ``2 K`` normals for the ``K`` visible pairs, in
+        UAV-major order.
+    line_of_sight : callable, optional
+        ``line_of_sight(p_from (K, 3), p_to (K, 3)) -> bool (K,)``, True
+        where nothing blocks the segment (the simulator passes
+        ``functools.partial(cotrack.world.line_of_sight, city)``).
+
+    Returns
+    -------
+    list of (ndarray of int, ndarray of float)
+        Per UAV: target indices (ascending) and their noisy pixels ``(k, 2)``.
+    """
+    p_u = np.atleast_2d(np.asarray(p_uav_ned, dtype=float))
+    p_t = np.asarray(p_targets_ned, dtype=float).reshape(-1, 3)
+    n_uav = p_u.shape[0]
+    angles = [np.broadcast_to(np.asarray(a, dtype=float), (n_uav,))[:, None]
+              for a in (roll, pitch, yaw, gimbal_az, gimbal_el)]
+    px, visible = project(p_u[:, None, :], *angles, p_t[None, :, :], cfg)
+    ui, ti = np.nonzero(visible)  # UAV-major, targets ascending
+    if line_of_sight is not None and ui.size:
+        clear = np.broadcast_to(np.asarray(line_of_sight(p_u[ui], p_t[ti]), dtype=bool), ui.shape)
+        ui, ti = ui[clear], ti[clear]
+    noisy = noisy_pixels(px[ui, ti], cfg, rng) if ui.size else np.empty((0, 2))
+    ok = np.all(np.isfinite(noisy), axis=-1)
+    ui, ti, noisy = ui[ok], ti[ok], noisy[ok]
+    return [(ti[ui == u].astype(np.int64), noisy[ui == u]) for u in range(n_uav)]

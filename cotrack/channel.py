@@ -1,0 +1,351 @@
+"""Packet-erasure radio channel and most-probable routing (thesis eqs 28-33).
+
+A link between two nodes (UAVs or the ground station) at distance ``d``
+delivers a packet with probability (thesis, eq 30, the Rayleigh-fading
+outage of eqs 28-29)::
+
+    P(d) = exp(-N gamma d^alpha / (C P_tx)) = exp(-(d / d0)^alpha)
+
+with ``d0 = ChannelConfig.reference_range_m``.  A multi-hop path succeeds
+when every hop does, independently (eq 31), so the most probable path to the
+ground station (eq 32) is the shortest path under the additive edge cost
+``-ln P = (d / d0)^alpha`` (eq 33).
+
+Two routing entry points compute the same probabilities:
+
+* :func:`best_paths` for one set of positions, with the paths themselves
+  (networkx Dijkstra; the radio calls it once per time step);
+* :func:`path_probability_batch` for many sets at once (a min-plus
+  Bellman-Ford in numpy over arbitrary leading axes; the planner's beta for
+  every candidate and horizon step).
+
+Edges whose probability underflows to 0 (cost beyond ~745) are treated as
+absent in both, so a node reached only through them is unreachable.
+Randomness only through a :class:`numpy.random.Generator` passed in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cotrack.config import ChannelConfig
+
+__all__ = [
+    "link_probability",
+    "link_matrix",
+    "best_paths",
+    "path_probability_batch",
+    "hop_probabilities",
+    "sample_delivery",
+    "sample_deliveries",
+    "plot_link_curve",
+    "DISTANCES_OF_INTEREST_M",
+]
+
+#: Distances marked on the P(d) figure: 300 m and 500 m (typical relay hops)
+#: and 775 m, the ground station at [-275, 250] to the nearest point
+#: [500, 250] of the far (north) edge of the 500 m city; 814 m reaches the
+#: far corners [500, 0] and [500, 500].
+DISTANCES_OF_INTEREST_M: tuple[float, ...] = (300.0, 500.0, 775.0, float(np.hypot(775.0, 250.0)))
+
+
+def _cost_coefficient(cfg: ChannelConfig) -> float:
+    """``k = N gamma / (C P_tx)`` of eq 30, so that ``-ln P = k d^alpha``."""
+    return cfg.noise_w * cfg.snr_threshold / (cfg.gain_c * cfg.tx_power_w)
+
+
+def _cost_from_sq_dist(d2: NDArray[np.float64], cfg: ChannelConfig) -> NDArray[np.float64]:
+    """Edge cost ``-ln P`` (eq 33) from squared distances; ``inf`` where P underflows to 0.
+
+    Working from ``d^2`` avoids a square root: ``d^alpha = (d^2)^(alpha/2)``.
+    """
+    if cfg.lossless:
+        return np.zeros_like(d2)
+    w = _cost_coefficient(cfg) * np.power(d2, 0.5 * cfg.path_loss_exponent)
+    # exp(-w) == 0 in float64 beyond w ~ 745: such an edge can never carry a
+    # packet, so it is removed (infinite cost) rather than kept as a zero-probability hop.
+    return np.where(np.exp(-w) > 0.0, w, np.inf)
+
+
+def _sq_dist_matrix(positions: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Pairwise squared distances ``(..., N, N)`` of ``(..., N, 3)`` positions."""
+    diff = positions[..., :, None, :] - positions[..., None, :, :]
+    return np.einsum("...k,...k->...", diff, diff)
+
+
+def _as_positions(positions: ArrayLike) -> NDArray[np.float64]:
+    p = np.asarray(positions, dtype=float)
+    if p.ndim < 2 or p.shape[-1] != 3:
+        raise ValueError(f"positions must have shape (..., N, 3), got {p.shape}")
+    return p
+
+
+def link_probability(d: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:
+    """Probability that one hop over distance ``d`` delivers a packet (thesis, eq 30).
+
+    Parameters
+    ----------
+    d : array_like
+        Distances in metres, ``>= 0``; any shape.
+    cfg : ChannelConfig
+        ``noise_w`` (N), ``snr_threshold`` (gamma), ``path_loss_exponent``
+        (alpha), ``gain_c`` (C), ``tx_power_w`` (P_tx), ``lossless``.
+
+    Returns
+    -------
+    ndarray
+        ``exp(-N gamma d^alpha / (C P_tx))``, same shape as ``d``; 1 at
+        ``d = 0`` and everywhere when ``cfg.lossless``.
+
+    Raises
+    ------
+    ValueError
+        If any distance is negative.
+    """
+    d = np.asarray(d, dtype=float)
+    if np.any(d < 0.0):
+        raise ValueError("distances must be >= 0")
+    if cfg.lossless:
+        return np.ones_like(d)
+    return np.exp(-_cost_coefficient(cfg) * np.power(d, cfg.path_loss_exponent))
+
+
+def link_matrix(positions: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:
+    """Pairwise single-hop probabilities (thesis, eq 30).
+
+    Parameters
+    ----------
+    positions : array_like, shape (..., N, 3)
+        Node positions, NED metres.
+    cfg : ChannelConfig
+
+    Returns
+    -------
+    ndarray, shape (..., N, N)
+        Symmetric, diagonal 1.
+    """
+    p = _as_positions(positions)
+    return np.exp(-_cost_from_sq_dist(_sq_dist_matrix(p), cfg))
+
+
+def best_paths(positions: ArrayLike, cfg: ChannelConfig,
+               gs_index: int = 0) -> tuple[NDArray[np.float64], list[list[int]]]:
+    """Most probable path from every node to the ground station (thesis, eqs 31-33).
+
+    Dijkstra (networkx) from the ground station on the complete graph with
+    edge weight ``-ln P`` (eq 33); edges with ``P = 0`` are left out.
+
+    Parameters
+    ----------
+    positions : array_like, shape (N, 3)
+        Node positions, NED metres, the ground station among them.
+    cfg : ChannelConfig
+    gs_index : int
+        Row of the ground station.
+
+    Returns
+    -------
+    prob : ndarray, shape (N,)
+        Delivery probability of the best path of each node (eq 31, the
+        product of its hops' probabilities); 1 for the ground station, 0 for
+        an unreachable node.
+    paths : list of list of int
+        ``paths[i]`` lists the node indices from ``i`` to the ground station
+        (``paths[gs_index] == [gs_index]``); ``[]`` when unreachable.
+    """
+    p = _as_positions(positions)
+    if p.ndim != 2:
+        raise ValueError(f"positions must have shape (N, 3), got {p.shape}")
+    n = p.shape[0]
+    if not 0 <= gs_index < n:
+        raise ValueError(f"gs_index {gs_index} out of range for {n} nodes")
+    w = _cost_from_sq_dist(_sq_dist_matrix(p), cfg)
+    iu, ju = np.triu_indices(n, k=1)
+    keep = np.isfinite(w[iu, ju])
+    graph = nx.Graph()
+    graph.add_nodes_from(range(n))
+    graph.add_weighted_edges_from(zip(iu[keep].tolist(), ju[keep].tolist(), w[iu, ju][keep].tolist()))
+    dist, routes = nx.single_source_dijkstra(graph, gs_index, weight="weight")
+    prob = np.zeros(n)
+    paths: list[list[int]] = [[] for _ in range(n)]
+    for node, cost in dist.items():
+        prob[node] = np.exp(-cost)
+        paths[node] = routes[node][::-1]  # Dijkstra's paths start at the ground station
+    return prob, paths
+
+
+def path_probability_batch(positions: ArrayLike, cfg: ChannelConfig, gs_index: int = 0) -> NDArray[np.float64]:
+    """Best-path delivery probabilities for many node sets at once (thesis, eqs 31-33).
+
+    Max-product closure in log space: Bellman-Ford from the ground station
+    with min-plus relaxation ``c_j <- min_k (c_k + w_kj)`` of the costs
+    ``w = -ln P``, vectorised over the leading axes, stopping as soon as a
+    round changes nothing (at most ``N - 2`` rounds after the direct links).
+    Equal to :func:`best_paths`' probabilities.
+
+    Parameters
+    ----------
+    positions : array_like, shape (..., N, 3)
+        Node positions, NED metres (e.g. ``(C, m, N, 3)``: plan candidates,
+        horizon steps, UAVs plus the ground station).
+    cfg : ChannelConfig
+    gs_index : int
+        Index of the ground station along the node axis.
+
+    Returns
+    -------
+    ndarray, shape (..., N)
+        Probability of each node's most probable path to the ground station.
+    """
+    p = _as_positions(positions)
+    n = p.shape[-2]
+    if not 0 <= gs_index < n:
+        raise ValueError(f"gs_index {gs_index} out of range for {n} nodes")
+    if cfg.lossless:
+        return np.ones(p.shape[:-1])
+    w = _cost_from_sq_dist(_sq_dist_matrix(p), cfg)
+    cost = w[..., gs_index, :].copy()  # one-hop paths
+    for _ in range(n - 2):
+        # w has a zero diagonal, so the k = j term keeps the current cost:
+        # the relaxation never increases a cost and the minimum needs no extra np.minimum.
+        new = np.min(cost[..., :, None] + w, axis=-2)
+        if np.array_equal(new, cost):
+            break
+        cost = new
+    return np.exp(-cost)
+
+
+def hop_probabilities(path: Sequence[int], positions: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:
+    """Per-hop delivery probabilities along a path (thesis, eq 30 for each hop of eq 31).
+
+    Parameters
+    ----------
+    path : sequence of int
+        Node indices, e.g. one of :func:`best_paths`' paths.
+    positions : array_like, shape (N, 3)
+    cfg : ChannelConfig
+
+    Returns
+    -------
+    ndarray, shape (len(path) - 1,)
+        Probability of hop ``path[h] -> path[h + 1]``; empty for a path of
+        fewer than two nodes.
+    """
+    p = _as_positions(positions)
+    idx = np.asarray(path, dtype=int)
+    if idx.size < 2:
+        return np.zeros(0)
+    seg = p[idx[1:]] - p[idx[:-1]]
+    return np.exp(-_cost_from_sq_dist(np.einsum("hk,hk->h", seg, seg), cfg))
+
+
+def sample_deliveries(hop_probs: ArrayLike, rng: np.random.Generator) -> NDArray[np.int64]:
+    """Simulate many packets over multi-hop paths (thesis, eq 31: independent hops).
+
+    Parameters
+    ----------
+    hop_probs : array_like, shape (K, H)
+        Per-hop success probabilities of ``K`` packets; shorter paths are
+        padded with 1 (a hop that always succeeds).
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    ndarray of int, shape (K,)
+        Index of the hop where each packet was lost, or -1 when delivered.
+    """
+    q = np.asarray(hop_probs, dtype=float)
+    if q.ndim != 2:
+        raise ValueError(f"hop_probs must have shape (K, H), got {q.shape}")
+    if np.any((q < 0.0) | (q > 1.0)):
+        raise ValueError("hop probabilities must lie in [0, 1]")
+    # One uniform per hop even after a loss keeps the draw count fixed, so a
+    # seeded run is reproducible whatever the outcomes; u in [0, 1) always
+    # passes a hop with P = 1 and never one with P = 0.
+    lost = rng.random(q.shape) >= q
+    if q.shape[1] == 0:
+        return np.full(q.shape[0], -1, dtype=np.int64)
+    first = np.argmax(lost, axis=1)
+    return np.where(lost.any(axis=1), first, -1).astype(np.int64)
+
+
+def sample_delivery(hop_probs: ArrayLike, rng: np.random.Generator) -> int:
+    """Simulate one packet over a multi-hop path (thesis, eq 31).
+
+    Parameters
+    ----------
+    hop_probs : array_like, shape (H,)
+        Success probability of each hop, in path order.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    int
+        Index of the hop where the packet was lost, or -1 when delivered.
+        Draws the same numbers as ``sample_deliveries(hop_probs[None], rng)``.
+    """
+    q = np.asarray(hop_probs, dtype=float)
+    if q.ndim != 1:
+        raise ValueError(f"hop_probs must have shape (H,), got {q.shape}")
+    return int(sample_deliveries(q[None, :], rng)[0])
+
+
+def plot_link_curve(cfg: ChannelConfig, path: str | Path,
+                    marks: Sequence[float] = DISTANCES_OF_INTEREST_M,
+                    max_distance_m: float = 1000.0) -> Path:
+    """Plot the link probability against distance (thesis, Figure 3 for eq 30) to a PNG.
+
+    Parameters
+    ----------
+    cfg : ChannelConfig
+    path : str or Path
+        Output PNG file (e.g. ``docs/channel_pd.png``).
+    marks : sequence of float
+        Distances to mark with their probability.
+    max_distance_m : float
+        Right end of the distance axis.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    # Figure + Agg canvas directly: no pyplot global state, no backend switch
+    # for whoever imported matplotlib first.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    d = np.linspace(0.0, max_distance_m, 1001)
+    prob = link_probability(d, cfg)
+    fig = Figure(figsize=(6.4, 4.0), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    label = "lossless" if cfg.lossless else (
+        rf"$\exp(-(d/{cfg.reference_range_m:.0f}\,\mathrm{{m}})^{{{cfg.path_loss_exponent:g}}})$")
+    ax.plot(d, prob, color="C0", lw=2, label=label)
+    previous = -np.inf
+    for x in sorted(marks):
+        px = float(link_probability(x, cfg))
+        ax.plot([x, x], [0.0, px], color="0.5", ls=":", lw=1)
+        ax.plot([x], [px], "o", color="C3", ms=5)
+        # a label close to the previous mark goes below the curve so the two do not overlap
+        offset = (6, -12) if x - previous < 0.1 * max_distance_m else (5, 6)
+        ax.annotate(f"{x:.0f} m: {px:.2f}", (x, px), textcoords="offset points", xytext=offset, fontsize=8)
+        previous = x
+    ax.set_xlim(0.0, max_distance_m)
+    ax.set_ylim(0.0, 1.05)
+    ax.set_xlabel("distance d [m]")
+    ax.set_ylabel("link success probability P(d)")
+    ax.set_title("Packet-erasure link (thesis eq 30)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, metadata={"Software": None})
+    return out

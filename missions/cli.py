@@ -1,0 +1,176 @@
+"""The ``cotrack`` command line.
+
+Every subcommand has ``--help``. Errors a user can fix (a bad scenario
+value, a missing file, a port in use) print one line on stderr and exit
+with code 2; nothing prints a traceback for them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from cotrack.config import ConfigError
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line, exit code 2."""
+
+
+# ------------------------------------------------------------------ helpers
+
+
+def _print_json(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, sort_keys=False, default=_json_default))
+
+
+def _json_default(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _scenario_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """Map the common run options onto dotted scenario keys."""
+    over: dict[str, Any] = {}
+    if getattr(args, "seed", None) is not None:
+        over["mission.seed"] = args.seed
+    if getattr(args, "objective", None) is not None:
+        over["planner.objective"] = args.objective
+    if getattr(args, "comm_aware", None) is not None:
+        over["planner.comm_aware"] = args.comm_aware
+    if getattr(args, "duration", None) is not None:
+        over["mission.duration_s"] = args.duration
+    return over
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
+    p.add_argument("--objective", choices=("j1", "j1+j2"), help="planner objective (default: the scenario's)")
+    p.add_argument("--comm-aware", dest="comm_aware", action=argparse.BooleanOptionalAction, default=None,
+                   help="communication awareness (beta, thesis eq 47) on or off")
+    p.add_argument("--duration", type=float, help="mission length in simulated seconds")
+
+
+# ------------------------------------------------------------------ commands
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from cotrack.config import load_scenario, preset_names
+
+    for name in preset_names():
+        s = load_scenario(name)
+        print(f"{name:12s} {s.uavs.count} UAVs, {s.targets.count} targets, "
+              f"{s.mission.duration_s:g} s  {s.description}")
+    return 0
+
+
+def cmd_scenario_show(args: argparse.Namespace) -> int:
+    from cotrack.config import config_sha256, load_scenario, scenario_to_dict
+
+    s = load_scenario(args.name)
+    data = scenario_to_dict(s)
+    if args.json:
+        _print_json({**data, "config_sha256": config_sha256(s)})
+        return 0
+    for table, values in data.items():
+        if isinstance(values, dict):
+            print(f"[{table}]")
+            for k, v in values.items():
+                print(f"{k} = {json.dumps(v)}")
+            print()
+        else:
+            print(f"{table} = {json.dumps(values)}")
+    print(f"# config_sha256 = {config_sha256(s)}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import importlib
+
+    topic = args.topic
+    mod = importlib.import_module(f"missions.benchmarks.{topic}")
+    options: dict[str, Any] = {}
+    if args.scenario:
+        options["scenario"] = args.scenario
+    if args.figures:
+        options["figures"] = args.figures
+    if args.runs is not None:
+        options["runs"] = args.runs
+    result = mod.run(**options)
+    if args.json:
+        _print_json(result)
+    else:
+        for k, v in result.items():
+            print(f"{k:24s} {json.dumps(v, default=_json_default)}")
+    return 0
+
+
+BENCH_TOPICS = ("world", "channel", "estimator", "planner")
+
+
+# ------------------------------------------------------------------ parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cotrack",
+        description="Communication-aware cooperative multi-target tracking with fixed-wing UAVs "
+                    "and gimbaled cameras (J. Oh, master's thesis, 2021), as a MAVLink SITL system.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("scenarios", help="list the embedded scenario presets",
+                       description="List the embedded scenario presets.")
+    p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("scenario", help="inspect a scenario", description="Inspect a scenario.")
+    ssub = p.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
+    q = ssub.add_parser("show", help="print the resolved configuration of a preset or TOML file",
+                        description="Print the resolved configuration (defaults filled in, validated).")
+    q.add_argument("name", help="preset name or path of a scenario .toml file")
+    q.add_argument("--json", action="store_true", help="print JSON instead of TOML-like text")
+    q.set_defaults(func=cmd_scenario_show)
+
+    p = sub.add_parser("bench", help="run a performance benchmark",
+                       description="Run a benchmark and print its figures (always with the core count).")
+    p.add_argument("topic", choices=BENCH_TOPICS, help="what to measure")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one)")
+    p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator)")
+    p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator)")
+    p.set_defaults(func=cmd_bench)
+
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except (ConfigError, UserError) as exc:
+        print(f"cotrack: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("cotrack: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # Output piped into `head` and closed: not an error of ours.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

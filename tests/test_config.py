@@ -1,0 +1,109 @@
+"""Scenario configuration: presets load, values are validated with clear errors."""
+
+import subprocess
+import sys
+
+import pytest
+
+from cotrack.config import (ConfigError, Scenario, config_sha256, load_scenario, preset_names,
+                            scenario_from_dict, scenario_to_dict)
+
+EXPECTED_PRESETS = {"ekf-static", "ekf-moving", "j2-single", "urban-2x3", "relay-2x1", "urban-5x9", "demo"}
+
+
+def test_all_required_presets_exist_and_load():
+    assert EXPECTED_PRESETS <= set(preset_names())
+    for name in preset_names():
+        s = load_scenario(name)
+        assert isinstance(s, Scenario)
+        assert s.name == name
+
+
+def test_thesis_parameters_in_presets():
+    s = load_scenario("urban-5x9")
+    assert (s.uavs.count, s.targets.count) == (5, 9)
+    assert s.uavs.speed_mps == 15.0
+    assert s.camera.rate_hz == 10.0 and s.camera.fov_deg == 50.0 and s.camera.noise_deg == 5.0
+    assert s.map.size_m == 500.0 and s.map.road_spacing_m == 100.0
+    assert s.planner.period_s == 2.0
+    r = load_scenario("relay-2x1")
+    assert r.uavs.start == [(250.0, 0.0, 90.0), (490.0, 0.0, 90.0)]
+    assert r.targets.start == [(490.0, 0.0)] and r.targets.heading_deg == [90.0]
+    assert r.ground_station.position_m == (-275.0, 250.0)
+    # Scenario I assumes a flawless radio (thesis section 5.1).
+    assert load_scenario("urban-2x3").channel.lossless
+    assert not load_scenario("urban-5x9").channel.lossless
+
+
+def test_round_trip_and_hash_is_stable():
+    s = load_scenario("urban-2x3")
+    again = scenario_from_dict(scenario_to_dict(s))
+    assert again == s
+    assert config_sha256(again) == config_sha256(s)
+    assert config_sha256(s.replace(**{"mission.seed": 5})) != config_sha256(s)
+
+
+@pytest.mark.parametrize("data, key", [
+    ({"camera": {"range_m": -5}}, "camera.range_m"),
+    ({"camera": {"rnage_m": 100}}, "camera.rnage_m"),
+    ({"planner": {"objective": "j3"}}, "planner.objective"),
+    ({"uavs": {"count": 2.5}}, "uavs.count"),
+    ({"uavs": {"count": 2, "start": [[0, 0, 0]]}}, "uavs.start"),
+    ({"map": {"building_height_m": [70, 10]}}, "map.building_height_m"),
+    ({"channel": {"lossless": "yes"}}, "channel.lossless"),
+    ({"bogus": {}}, "bogus"),
+    ({"uavs": {"altitude_m": [20.0, 90.0]}}, "uavs.altitude_m"),
+])
+def test_bad_values_name_the_key(data, key):
+    with pytest.raises(ConfigError) as exc:
+        scenario_from_dict(data, source="x.toml")
+    msg = str(exc.value)
+    assert msg.startswith("x.toml: ") and key in msg
+    assert "\n" not in msg
+
+
+def test_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[camera]\nrange_m = 'far'\n")
+    with pytest.raises(ConfigError, match=r"bad.toml: camera.range_m: expected a number"):
+        load_scenario(bad)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[camera\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scenario(broken)
+    with pytest.raises(ConfigError, match="no such scenario file"):
+        load_scenario(tmp_path / "missing.toml")
+    with pytest.raises(ConfigError, match="unknown preset"):
+        load_scenario("no-such-preset")
+
+
+def test_base_preset_inheritance(tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text('base = "urban-5x9"\n[camera]\nrange_m = 150.0\n')
+    s = load_scenario(f)
+    assert s.camera.range_m == 150.0 and s.uavs.count == 5 and s.name == "mine"
+
+
+def test_keep_in_box_covers_city_and_ground_station():
+    s = load_scenario("urban-5x9")
+    n0, n1, e0, e1 = s.keep_in_box()
+    gn, ge = s.ground_station.position_m
+    assert n0 < min(0, gn) and n1 > s.map.size_m and e0 < 0 and e1 > s.map.size_m
+    assert n0 <= gn <= n1 and e0 <= ge <= e1
+
+
+def test_cli_bad_file_exits_2_without_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[planner]\nhorizon = 0\n")
+    r = subprocess.run([sys.executable, "-m", "missions.cli", "scenario", "show", str(bad)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "planner.horizon" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_lists_presets():
+    r = subprocess.run([sys.executable, "-m", "missions.cli", "scenarios"], capture_output=True, text=True)
+    assert r.returncode == 0
+    for name in EXPECTED_PRESETS:
+        assert name in r.stdout
