@@ -19,13 +19,16 @@ Two routing entry points compute the same probabilities:
   Bellman-Ford in numpy over arbitrary leading axes; the planner's beta for
   every candidate and horizon step).
 
-Edges whose probability underflows to 0 (cost beyond ~745) are treated as
-absent in both, so a node reached only through them is unreachable.
+An edge whose probability underflows to 0 (cost beyond ~745) is left out of
+:func:`best_paths`' graph, so a node reached only through such edges is
+unreachable (probability 0, empty path); in :func:`path_probability_batch`
+any path using one costs more than 745 and also comes out with probability 0.
 Randomness only through a :class:`numpy.random.Generator` passed in.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -59,14 +62,33 @@ def _cost_coefficient(cfg: ChannelConfig) -> float:
     return cfg.noise_w * cfg.snr_threshold / (cfg.gain_c * cfg.tx_power_w)
 
 
-def _cost_from_sq_dist(d2: NDArray[np.float64], cfg: ChannelConfig) -> NDArray[np.float64]:
-    """Edge cost ``-ln P`` (eq 33) from squared distances; ``inf`` where P underflows to 0.
+def _sq_dist_to_cost_(d2: NDArray[np.float64], cfg: ChannelConfig,
+                      scratch: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """Turn squared distances into edge costs ``-ln P = k d^alpha`` (eqs 30, 33) in place.
 
-    Working from ``d^2`` avoids a square root: ``d^alpha = (d^2)^(alpha/2)``.
+    Working from ``d^2`` avoids a square root: ``d^alpha = (d^2)^(alpha/2)``;
+    the common exponents skip the slow generic ``pow``.  In place (with an
+    optional scratch array of the same shape) because the planner's arrays
+    are large enough for allocation to dominate.  Returns ``d2``.
     """
     if cfg.lossless:
-        return np.zeros_like(d2)
-    w = _cost_coefficient(cfg) * np.power(d2, 0.5 * cfg.path_loss_exponent)
+        d2.fill(0.0)
+        return d2
+    alpha = cfg.path_loss_exponent
+    if alpha == 3.0:
+        root = np.sqrt(d2, out=scratch)
+        np.multiply(d2, root, out=d2)
+    elif alpha == 4.0:
+        np.multiply(d2, d2, out=d2)
+    elif alpha != 2.0:
+        np.power(d2, 0.5 * alpha, out=d2)
+    np.multiply(d2, _cost_coefficient(cfg), out=d2)
+    return d2
+
+
+def _cost_from_sq_dist(d2: NDArray[np.float64], cfg: ChannelConfig) -> NDArray[np.float64]:
+    """Edge cost ``-ln P`` (eq 33) from squared distances; ``inf`` where P underflows to 0."""
+    w = _sq_dist_to_cost_(np.array(d2, dtype=float), cfg)
     # exp(-w) == 0 in float64 beyond w ~ 745: such an edge can never carry a
     # packet, so it is removed (infinite cost) rather than kept as a zero-probability hop.
     return np.where(np.exp(-w) > 0.0, w, np.inf)
@@ -174,7 +196,7 @@ def best_paths(positions: ArrayLike, cfg: ChannelConfig,
     prob = np.zeros(n)
     paths: list[list[int]] = [[] for _ in range(n)]
     for node, cost in dist.items():
-        prob[node] = np.exp(-cost)
+        prob[node] = math.exp(-cost)
         paths[node] = routes[node][::-1]  # Dijkstra's paths start at the ground station
     return prob, paths
 
@@ -203,21 +225,39 @@ def path_probability_batch(positions: ArrayLike, cfg: ChannelConfig, gs_index: i
         Probability of each node's most probable path to the ground station.
     """
     p = _as_positions(positions)
-    n = p.shape[-2]
+    lead, n = p.shape[:-2], p.shape[-2]
     if not 0 <= gs_index < n:
         raise ValueError(f"gs_index {gs_index} out of range for {n} nodes")
     if cfg.lossless:
-        return np.ones(p.shape[:-1])
-    w = _cost_from_sq_dist(_sq_dist_matrix(p), cfg)
-    cost = w[..., gs_index, :].copy()  # one-hop paths
+        return np.ones(lead + (n,))
+    # Batch-last layout (coordinate, node, graph): every numpy inner loop then
+    # runs over the B graphs instead of over 3 coordinates or N ~ 6 nodes,
+    # which is ~5x faster for the planner's (C, m, 6, 3) arrays.
+    q = np.ascontiguousarray(p.reshape(-1, n, 3).transpose(2, 1, 0))  # (3, N, B)
+    buf = np.empty((n, n, q.shape[-1]))
+    w = np.empty_like(buf)  # squared distances, then costs w[k, j, b]
+    np.subtract(q[0, :, None, :], q[0, None, :, :], out=w)
+    np.multiply(w, w, out=w)
+    for c in (1, 2):
+        np.subtract(q[c, :, None, :], q[c, None, :, :], out=buf)
+        np.multiply(buf, buf, out=buf)
+        np.add(w, buf, out=w)
+    # Edges with P underflowing to 0 need no special case here: any path using
+    # one costs > 745 and comes out as exp(-cost) = 0, as in best_paths.
+    _sq_dist_to_cost_(w, cfg, scratch=buf)
+    cost = w[gs_index].copy()  # (N, B): the one-hop paths
+    new = np.empty_like(cost)
     for _ in range(n - 2):
-        # w has a zero diagonal, so the k = j term keeps the current cost:
-        # the relaxation never increases a cost and the minimum needs no extra np.minimum.
-        new = np.min(cost[..., :, None] + w, axis=-2)
+        # c_j <- min_k (c_k + w_kj); w has a zero diagonal, so k = j keeps the
+        # current cost and the relaxation never increases a cost.
+        np.add(cost[:, None, :], w, out=buf)
+        np.min(buf, axis=0, out=new)
         if np.array_equal(new, cost):
             break
-        cost = new
-    return np.exp(-cost)
+        cost, new = new, cost
+    np.negative(cost, out=cost)
+    np.exp(cost, out=cost)
+    return cost.T.reshape(lead + (n,))
 
 
 def hop_probabilities(path: Sequence[int], positions: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:

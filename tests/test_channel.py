@@ -164,15 +164,27 @@ def test_unreachable_node():
     np.testing.assert_array_equal(path_probability_batch(p, CFG), prob)
 
 
-def test_batch_equals_best_paths():
+@pytest.mark.parametrize("alpha,span,rtol", [
+    (3.0, 1500.0, 1e-12),
+    (2.0, 1500.0, 1e-12),
+    (3.5, 1500.0, 1e-12),
+    # 10 km apart: many links underflow to P = 0 and the rest are tiny; the
+    # costs reach hundreds, so relative agreement of exp(-cost) is looser
+    (3.0, 10000.0, 1e-9),
+])
+def test_batch_equals_best_paths(alpha: float, span: float, rtol: float):
+    cfg = dataclasses.replace(CFG, path_loss_exponent=alpha)
     rng = np.random.default_rng(7)
     for n in (2, 3, 6, 8):
-        p = np.stack([_random_nodes(rng, n) for _ in range(60)]).reshape(4, 15, n, 3)
+        p = np.stack([_random_nodes(rng, n, span) for _ in range(60)]).reshape(4, 15, n, 3)
         for gs in {0, n - 1}:
-            batch = path_probability_batch(p, CFG, gs_index=gs)
+            batch = path_probability_batch(p, cfg, gs_index=gs)
             assert batch.shape == (4, 15, n)
-            ref = np.array([best_paths(q, CFG, gs_index=gs)[0] for q in p.reshape(-1, n, 3)]).reshape(4, 15, n)
-            np.testing.assert_allclose(batch, ref, rtol=1e-12, atol=0)
+            ref = np.array([best_paths(q, cfg, gs_index=gs)[0] for q in p.reshape(-1, n, 3)]).reshape(4, 15, n)
+            np.testing.assert_allclose(batch, ref, rtol=rtol, atol=0)
+            np.testing.assert_array_equal(batch == 0.0, ref == 0.0)
+    if span > 5000.0:
+        assert np.any(link_matrix(p, cfg) == 0.0)  # the underflow case is exercised
 
 
 def test_batch_needs_every_round():

@@ -1,0 +1,245 @@
+"""The ground-station service core: radio emulation plus station (sans-I/O).
+
+:class:`GcsCore` follows the :class:`cotrack.nodes.Core` contract: it is
+driven by decoded MAVLink messages and simulated time and returns
+:class:`~cotrack.nodes.Outgoing` messages; it never does I/O and never
+raises on bad input.
+
+What it does with each message (``handle``):
+
+=====================================  =======================================
+from                                   action
+=====================================  =======================================
+vehicle ``n`` (system id 1..N),        the truth feed: the radio's position of
+LOCAL_POSITION_NED                     UAV ``n`` (thesis eq 30's distances)
+vehicle ``n``, other telemetry         forwarded to ``ground`` unchanged
+COTRACK_TARGET_TRUTH (any source)      the station's truth (metrics only)
+agent ``n`` (system id 100 + n)        :meth:`Radio.send`: to the other agents
+                                       and the station, lossy and delayed; a
+                                       COTRACK_TARGET_ESTIMATE or COTRACK_PLAN
+                                       is also recorded by the station's
+                                       metric tap at its source
+anything else                          ignored, counted in :attr:`rejected`
+=====================================  =======================================
+
+An agent's message with a ``target_system`` field naming one node (an agent,
+a vehicle or the ground station) goes to that node only; otherwise it is
+broadcast. A relayed message keeps its sender's MAVLink header, so the
+receivers see who sent it.
+
+``tick(now)`` releases the radio's due packets (``agent:M`` outgoings, or
+:meth:`Station.deliver`), advances the station, samples the link state at
+every new truth-feed time, and sends ``ground`` (the monitor) one
+COTRACK_LINK_STATUS per UAV and the station's COTRACK_TARGET_ESTIMATE per
+target at 1 Hz, stamped with the ground station's ids.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from cotrack import nodes
+from cotrack.config import Scenario
+from cotrack.mavlink import codec
+from cotrack.nodes import Outgoing
+
+from .radio import STATION, Radio
+from .station import Station
+
+__all__ = ["GcsCore", "STATUS_PERIOD_S", "TAPPED_TYPES"]
+
+#: Period of the COTRACK_LINK_STATUS and station estimate reports to ``ground`` [s].
+STATUS_PERIOD_S = 1.0
+
+#: Agent messages the station records at their source (metrics tap) besides relaying them.
+TAPPED_TYPES = frozenset({"COTRACK_TARGET_ESTIMATE", "COTRACK_PLAN"})
+
+_ESTIMATE_FLAGS = 1 | 8  # COTRACK_ESTIMATE_FLAGS_INITIALISED | _GROUND_STATION
+
+
+class GcsCore:
+    """Radio emulation and ground station behind the :class:`cotrack.nodes.Core` contract.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    initial : cotrack.worldgen.Initial, optional
+        Default ``worldgen.initial_conditions(scenario)`` (the same in every process).
+    rng : numpy.random.Generator, optional
+        The radio's stream; default ``worldgen.rng_streams(mission.seed)["radio"]``.
+    record : bool
+        Keep the station estimator's trace.
+
+    Attributes
+    ----------
+    radio : Radio
+    station : Station
+    rejected : collections.Counter
+        Ignored input by reason: ``malformed`` (not a MAVLink message or a
+        field that cannot be read), ``bad_data``, ``unknown_source``,
+        ``unknown_uav``, ``bad_position``, ``internal`` (a bug caught so the
+        service keeps running).
+    """
+
+    def __init__(self, scenario: Scenario, initial: Any = None,
+                 rng: np.random.Generator | None = None, *, record: bool = False) -> None:
+        if initial is None or rng is None:
+            from cotrack import worldgen
+
+            if initial is None:
+                initial = worldgen.initial_conditions(scenario)
+            if rng is None:
+                rng = worldgen.rng_streams(scenario.mission.seed)["radio"]
+        self.scenario = scenario
+        self.uav_ids = tuple(int(u) for u in np.asarray(initial.uav_ids).reshape(-1))
+        self.radio = Radio(scenario, self.uav_ids, rng)
+        self.station = Station(scenario, initial, record=record)
+        self.rejected: Counter[str] = Counter()
+        self.forwarded = 0
+        self._uav_set = frozenset(self.uav_ids)
+        self._dialect = None
+        self._next_status = 0.0
+        self._last_link_sample: float | None = None
+        self._time = 0.0
+
+    # ------------------------------------------------------------- handle
+
+    def handle(self, msg: Any, now: float) -> list[Outgoing]:
+        """React to a decoded MAVLink message (see the module table); never raises."""
+        try:
+            return self._handle(msg, float(now))
+        except (TypeError, ValueError, AttributeError, KeyError, IndexError, OverflowError):
+            self.rejected["malformed"] += 1
+        except Exception:  # noqa: BLE001 - a service must survive any input
+            self.rejected["internal"] += 1
+        return []
+
+    def _handle(self, msg: Any, now: float) -> list[Outgoing]:
+        kind = msg.get_type()
+        src = int(msg.get_srcSystem())
+        if kind in ("BAD_DATA", "UNKNOWN") or kind.startswith("UNKNOWN_"):
+            self.rejected["bad_data"] += 1
+            return []
+        if kind == "COTRACK_TARGET_TRUTH":
+            if not self.station.observe(msg, now):
+                self.rejected["malformed"] += 1
+            return []
+        if 1 <= src <= codec.MAX_UAVS:
+            return self._from_vehicle(msg, kind, src, now)
+        if 101 <= src <= 100 + codec.MAX_UAVS:
+            return self._from_agent(msg, kind, src - 100, now)
+        self.rejected["unknown_source"] += 1
+        return []
+
+    def _from_vehicle(self, msg: Any, kind: str, n: int, now: float) -> list[Outgoing]:
+        if n not in self._uav_set:
+            self.rejected["unknown_uav"] += 1
+            return []
+        if kind == "LOCAL_POSITION_NED":
+            p = np.array([msg.x, msg.y, msg.z], dtype=float)
+            if not np.all(np.isfinite(p)):
+                self.rejected["bad_position"] += 1
+                return []
+            self.radio.update_positions(now, {n: p})
+            return []
+        self.forwarded += 1
+        return [Outgoing(nodes.GROUND, msg)]
+
+    def _from_agent(self, msg: Any, kind: str, n: int, now: float) -> list[Outgoing]:
+        if n not in self._uav_set:
+            self.rejected["unknown_uav"] += 1
+            return []
+        if kind in TAPPED_TYPES:
+            self.station.observe(msg, now)
+        self.radio.send(msg, now, n, recipients=self._recipients(msg, n))
+        return []
+
+    def _recipients(self, msg: Any, n: int) -> list[Any] | None:
+        """One node when the message names a ``target_system``, else ``None`` (broadcast)."""
+        target = getattr(msg, "target_system", 0)
+        try:
+            target = int(target)
+        except (TypeError, ValueError):
+            return None
+        if target == 0:
+            return None
+        if target == codec.GCS_SYSID:
+            return [STATION]
+        try:
+            m = codec.uav_number(target)
+        except ValueError:
+            return None
+        return [m] if m in self._uav_set and m != n else None
+
+    # --------------------------------------------------------------- tick
+
+    def tick(self, now: float) -> list[Outgoing]:
+        """Release due packets, advance the station, report to ``ground`` at 1 Hz; never raises."""
+        try:
+            return self._tick(float(now))
+        except Exception:  # noqa: BLE001
+            self.rejected["internal"] += 1
+            return []
+
+    def _tick(self, now: float) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        self._time = now
+        for recipient, msg in self.radio.deliveries(now):
+            if recipient == STATION:
+                self.station.deliver(msg, now)
+            else:
+                out.append(Outgoing(nodes.agent(int(recipient)), msg))
+        self.station.tick(now)
+        t_pos = self.radio.positions_time
+        if t_pos is not None and t_pos != self._last_link_sample:
+            self._last_link_sample = t_pos
+            self.station.record_links(t_pos, self.radio.link_probabilities(), self.radio.delivery_ratios())
+        if now >= self._next_status - 1e-9:
+            self._next_status = now + STATUS_PERIOD_S
+            out.extend(self._reports(now))
+        return out
+
+    def _mav(self) -> Any:
+        if self._dialect is None:
+            from cotrack.mavlink.dialect import load_dialect
+
+            self._dialect = load_dialect()
+        return self._dialect
+
+    def _reports(self, now: float) -> list[Outgoing]:
+        """COTRACK_LINK_STATUS per UAV and the station's estimate per target, for the monitor."""
+        d = self._mav()
+        usec = int(round(now * 1e6))
+        out = []
+        for u in self.uav_ids:
+            path = self.radio.path_to_station(u)[1:]
+            ids = [codec.GCS_SYSID if p == STATION else codec.VEHICLE_SYSID(int(p)) for p in path]
+            c = self.radio.station_counts(u)
+            ratio = self.radio.delivery_ratio(u)
+            msg = codec.link_status_message(
+                d, usec, codec.VEHICLE_SYSID(u), self.radio.link_probability(u),
+                math.nan if ratio is None else ratio,  # NaN: nothing sent yet
+                ids[: codec.MAX_PATH], c.sent, c.delivered, c.dropped)
+            out.append(Outgoing(nodes.GROUND, nodes.stamp(msg, codec.GCS_SYSID, codec.GCS_COMPID)))
+        try:
+            estimates = self.station.estimate(now)
+        except ValueError:  # ``now`` older than the filter's kept history (a clock jump back)
+            self.rejected["estimate_error"] += 1
+            estimates = {}
+        for tid, (x, P) in estimates.items():
+            msg = codec.estimate_message(d, usec, codec.GCS_SYSID, tid, x, P, _ESTIMATE_FLAGS)
+            out.append(Outgoing(nodes.GROUND, nodes.stamp(msg, codec.GCS_SYSID, codec.GCS_COMPID)))
+        return out
+
+    # ------------------------------------------------------------ results
+
+    def summary(self) -> dict[str, Any]:
+        """The station's mission summary plus the radio's counters and this core's rejections."""
+        s = self.station.summary()
+        s["radio"] = self.radio.counters()
+        s["gcs_rejected"] = {k: int(v) for k, v in sorted(self.rejected.items())}
+        return s

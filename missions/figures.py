@@ -1,0 +1,182 @@
+"""Mission figures (matplotlib, Agg canvas: never touches a user's backend).
+
+Each function takes plain arrays (the run's trace, see
+:mod:`missions.trace`) and writes one PNG:
+
+* :func:`plot_map`: buildings, roads, UAV and target trajectories, final
+  estimates with 3-sigma ellipses, the ground station and the relay links
+  (thesis Figures 13, 14, 17, 19, 21-23);
+* :func:`plot_uncertainty`: per-target uncertainty over time with the
+  failure threshold;
+* :func:`plot_links`: per-UAV probability of successful transmission to the
+  ground station (thesis Figure 18a, 24) and cumulative Fisher information
+  at the ground station (Figures 18b, 20, 25);
+* :func:`plot_w2`: the J2 weight of each UAV over time (Figure 15).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Ellipse, Rectangle
+
+__all__ = ["plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all"]
+
+_UAV_COLOURS = ["tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
+                "tab:olive", "tab:cyan", "tab:gray", "tab:blue"]
+
+
+def _figure(w: float = 7.0, h: float = 6.0) -> Figure:
+    fig = Figure(figsize=(w, h), dpi=110)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def _ellipse(ax: Any, centre_ne: np.ndarray, cov_ne: np.ndarray, n_sigma: float = 3.0, **kw: Any) -> None:
+    """Covariance ellipse in the (east, north) plot plane."""
+    if not (np.all(np.isfinite(cov_ne)) and np.all(np.isfinite(centre_ne))):
+        return
+    vals, vecs = np.linalg.eigh(cov_ne)
+    vals = np.clip(vals, 0.0, None)
+    # Axes of the plot are (east, north): swap the vector components.
+    major = vecs[:, 1]
+    angle = np.degrees(np.arctan2(major[0], major[1]))
+    ax.add_patch(Ellipse((centre_ne[1], centre_ne[0]), 2 * n_sigma * np.sqrt(vals[1]),
+                         2 * n_sigma * np.sqrt(vals[0]), angle=angle, fill=False, **kw))
+
+
+def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m: float,
+             uav_ne: np.ndarray, target_ne: np.ndarray, est_ne: np.ndarray | None = None,
+             est_cov: np.ndarray | None = None, ground_station_ne: np.ndarray | None = None,
+             relay_paths: list[list[int]] | None = None, title: str = "") -> Path:
+    """Top view of the mission.
+
+    Parameters
+    ----------
+    buildings : (B, 5) ``[n_min, n_max, e_min, e_max, height]``
+    uav_ne : (K, U, 2) UAV tracks
+    target_ne : (K, T, 2) true target tracks
+    est_ne, est_cov : (T, 2), (T, 2, 2) final estimates of the ground station
+    relay_paths : per UAV, node indices of its best path (0 = ground station,
+        u + 1 = UAV u) at the final time
+    """
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    hmax = max(float(buildings[:, 4].max()), 1.0) if len(buildings) else 1.0
+    for b in buildings:
+        shade = 0.85 - 0.55 * b[4] / hmax
+        ax.add_patch(Rectangle((b[2], b[0]), b[3] - b[2], b[1] - b[0], color=str(shade), zorder=0))
+    for r in np.arange(0.0, size_m + 1e-9, road_spacing_m):
+        ax.plot([0, size_m], [r, r], color="0.92", lw=1, zorder=0)
+        ax.plot([r, r], [0, size_m], color="0.92", lw=1, zorder=0)
+    for u in range(uav_ne.shape[1]):
+        c = _UAV_COLOURS[u % len(_UAV_COLOURS)]
+        ax.plot(uav_ne[:, u, 1], uav_ne[:, u, 0], color=c, lw=1.0, label=f"UAV {u + 1}")
+        ax.plot(uav_ne[0, u, 1], uav_ne[0, u, 0], "o", color=c, ms=4)
+        ax.plot(uav_ne[-1, u, 1], uav_ne[-1, u, 0], ">", color=c, ms=6)
+    for t in range(target_ne.shape[1]):
+        ax.plot(target_ne[:, t, 1], target_ne[:, t, 0], color="tab:blue", lw=1.2,
+                label="targets (truth)" if t == 0 else None)
+        ax.plot(target_ne[-1, t, 1], target_ne[-1, t, 0], "o", color="tab:blue", ms=4)
+    if est_ne is not None:
+        for t in range(est_ne.shape[0]):
+            ax.plot(est_ne[t, 1], est_ne[t, 0], "x", color="tab:cyan", ms=6,
+                    label="ground-station estimate, 3-sigma" if t == 0 else None)
+            if est_cov is not None:
+                _ellipse(ax, est_ne[t], est_cov[t], color="tab:cyan", lw=1.0)
+    if ground_station_ne is not None:
+        ax.plot(ground_station_ne[1], ground_station_ne[0], "^", color="navy", ms=10, label="ground station")
+        if relay_paths:
+            nodes = np.vstack([ground_station_ne[None, :], uav_ne[-1]])
+            for path in relay_paths:
+                if len(path) >= 2:
+                    pts = nodes[path]
+                    ax.plot(pts[:, 1], pts[:, 0], "--", color="navy", lw=0.8, alpha=0.7)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=7)
+    return _save(fig, path)
+
+
+def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, threshold_m: float,
+                     target_ids: list[int], definition: str, agents: np.ndarray | None = None) -> Path:
+    """Uncertainty of each target over time (ground station; agents dashed)."""
+    fig = _figure(7.0, 4.0)
+    ax = fig.add_subplot(1, 1, 1)
+    for k, tid in enumerate(target_ids):
+        ax.plot(t, uncertainty[:, k], lw=1.2, label=f"target {tid}")
+    if agents is not None:
+        ax.plot(t, np.nanmin(agents, axis=-1) if agents.ndim == 3 else agents, color="0.5", lw=0.8,
+                ls="--", label="agents (best)")
+    ax.axhline(threshold_m, color="tab:red", ls=":", label=f"failure threshold {threshold_m:g} m")
+    ax.set_yscale("log")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("uncertainty [m]")
+    ax.set_title(f"Uncertainty at the ground station ({definition})", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    return _save(fig, path)
+
+
+def plot_links(path: Path, t: np.ndarray, link_p: np.ndarray, uav_ids: list[int],
+               fim_t: np.ndarray | None = None, fim_cum: np.ndarray | None = None) -> Path:
+    """Probability of successful transmission to the ground station, and cumulative FIM."""
+    fig = _figure(7.0, 6.0 if fim_cum is not None else 4.0)
+    ax = fig.add_subplot(2 if fim_cum is not None else 1, 1, 1)
+    for k, u in enumerate(uav_ids):
+        ax.plot(t, link_p[:, k], lw=1.0, color=_UAV_COLOURS[k % len(_UAV_COLOURS)],
+                label=f"UAV {u} (mean {np.nanmean(link_p[:, k]):.2f})")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("P(success) to ground station")
+    ax.legend(fontsize=7)
+    if fim_cum is not None and fim_t is not None:
+        ax2 = fig.add_subplot(2, 1, 2)
+        ax2.plot(fim_t, fim_cum, color="tab:blue")
+        ax2.set_xlabel("time [s]")
+        ax2.set_ylabel("cumulative trace of FIM")
+    return _save(fig, path)
+
+
+def plot_w2(path: Path, per_uav: dict[int, tuple[np.ndarray, np.ndarray]]) -> Path:
+    """The J2 weight w2 of each UAV over time (eq 53 corrected)."""
+    fig = _figure(7.0, 3.5)
+    ax = fig.add_subplot(1, 1, 1)
+    for k, (u, (t, w2)) in enumerate(sorted(per_uav.items())):
+        ax.step(t, w2, where="post", color=_UAV_COLOURS[k % len(_UAV_COLOURS)], label=f"UAV {u}")
+    ax.set_ylim(-0.02, 1.0)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("w2")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def write_all(out_dir: Path, trace: dict[str, Any]) -> list[Path]:
+    """Write every mission figure from a run's trace dictionary; returns the paths."""
+    out_dir = Path(out_dir)
+    paths = [
+        plot_map(out_dir / "map.png", buildings=trace["buildings"], road_spacing_m=trace["road_spacing_m"],
+                 size_m=trace["size_m"], uav_ne=trace["uav_ne"], target_ne=trace["target_ne"],
+                 est_ne=trace.get("final_est_ne"), est_cov=trace.get("final_est_cov"),
+                 ground_station_ne=trace.get("ground_station_ne"), relay_paths=trace.get("relay_paths"),
+                 title=trace.get("title", "")),
+        plot_uncertainty(out_dir / "uncertainty.png", trace["t"], trace["uncertainty"],
+                         trace["threshold_m"], trace["target_ids"], trace["uncertainty_definition"]),
+        plot_links(out_dir / "links.png", trace["t"], trace["link_p"], trace["uav_ids"],
+                   trace.get("fim_t"), trace.get("fim_cum")),
+    ]
+    if trace.get("w2"):
+        paths.append(plot_w2(out_dir / "w2.png", trace["w2"]))
+    return paths

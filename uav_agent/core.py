@@ -1,0 +1,341 @@
+"""The UAV agent's sans-I/O core: one UAV's estimator, allocation and planner.
+
+It turns its vehicle's camera detections into bearings with the vehicle state
+recorded at exposure (thesis eqs 16-18), fuses its own and the bearings other
+UAVs share over the radio in an information-form EKF (eqs 34-44), and every
+control period (staggered across the team) clusters the targets, allocates
+the team (Algorithms 1-2) and plans roll and gimbal inputs over a receding
+horizon (eqs 46-52). It sends the first roll input to its vehicle
+(SET_ATTITUDE_TARGET) and keeps the gimbal on the planned target
+(GIMBAL_MANAGER_SET_PITCHYAW, earth-frame yaw lock); it broadcasts its
+bearings, its plan and its estimates to the team and the ground station.
+
+Messages it acts on (anything else is counted in :attr:`AgentCore.rejected`):
+
+==========================  =====================  ============================
+message                     from                   effect
+==========================  =====================  ============================
+HEARTBEAT                   own vehicle            vehicle mode, alive
+LOCAL_POSITION_NED          own vehicle            own position and course
+ATTITUDE                    own vehicle            own roll
+COTRACK_TARGET_DETECTION    own vehicle            bearings: fuse and share
+COTRACK_BEARING             another agent (radio)  fuse
+COTRACK_PLAN                another agent (radio)  peer table (distributed plan)
+==========================  =====================  ============================
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack import camera
+from cotrack.config import Scenario
+from cotrack.estimation import Bearing, TrackEstimator
+from cotrack.geometry import los_az_el
+from cotrack.mavlink import codec
+from cotrack.mavlink.dialect import load_dialect
+from cotrack.nodes import GCS, Outgoing, stamp, vehicle
+from cotrack.worldgen import Initial, initial_conditions
+from uav_agent.allocation import Assignment, assign_team
+from uav_agent.peers import PeerPlan, PeerTable
+from uav_agent.planner import OwnState, Plan, Planner, TargetBelief
+
+__all__ = ["AgentCore"]
+
+#: The roll command is sent again this often, so the vehicle's command
+#: time-out (failsafe) never fires while the agent is alive [s].
+ROLL_RESEND_S = 0.5
+#: Estimates are shared with the ground station this often [s].
+ESTIMATE_PERIOD_S = 1.0
+
+
+class AgentCore:
+    """One UAV's agent (system id ``100 + uav_id``), driven by messages and time.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    uav_id : int
+        UAV number ``n`` (1-based); its vehicle has system id ``n``.
+    initial : Initial, optional
+        The scenario's initial conditions (built from the scenario when not
+        given): the known city and the known initial target positions, which
+        seed the filter with the scenario's prior uncertainty.
+    """
+
+    def __init__(self, scenario: Scenario, uav_id: int, initial: Initial | None = None) -> None:
+        self.s = scenario
+        self.uav_id = int(uav_id)
+        self.d = load_dialect()
+        initial = initial if initial is not None else initial_conditions(scenario)
+        self.team_ids = [int(u) for u in initial.uav_ids]
+        if self.uav_id not in self.team_ids:
+            raise ValueError(f"UAV {uav_id} is not in the scenario (UAVs {self.team_ids})")
+        self.sysid = codec.AGENT_SYSID(self.uav_id)
+        self.compid = codec.AGENT_COMPID
+        self.vehicle_addr = vehicle(self.uav_id)
+
+        self.estimator = TrackEstimator(scenario.estimator, t0=0.0)
+        for tid, ne in zip(initial.target_ids, np.asarray(initial.targets.pos, dtype=float)):
+            self.estimator.init_from_prior(int(tid), ne, t=0.0)
+        self.sigma = scenario.camera.noise_rad
+
+        p = scenario.planner
+        self.period = p.period_s
+        self.peers = PeerTable(self.uav_id, self.team_ids, p.plan_timeout_periods * p.period_s,
+                               roll_limit=scenario.uavs.roll_limit_rad)
+        self.planner = Planner(scenario, initial.city, self.uav_id)
+        k = self.team_ids.index(self.uav_id)
+        # Staggered control periods: UAV k plans at k * period / U into each period.
+        self.next_plan_t = (k * self.period / len(self.team_ids)) if p.stagger else 0.0
+
+        self.own: OwnState | None = None
+        self._roll: float = 0.0
+        self._have_attitude = False
+        self.vehicle_mode: int | None = None
+        self.plan: Plan | None = None
+        self.plan_t: float = -math.inf
+        self.roll_cmd: float = 0.0
+        self._last_roll_sent = -math.inf
+        self._last_estimate_sent = -math.inf
+        self._last_gimbal_sent = -math.inf
+        self.assignment: Assignment = Assignment.empty(self.team_ids)
+
+        self.rejected: Counter[str] = Counter()
+        self.counts: Counter[str] = Counter()
+        self.planner_s: list[float] = []
+        #: per plan: (t, roll_cmd, w2, cluster, focus target, j1, j2)
+        self.plan_log: list[tuple[float, float, float, int, int, float, float]] = []
+
+    # ------------------------------------------------------------ messages
+
+    def handle(self, msg: Any, now: float) -> list[Outgoing]:
+        """Act on one received message; never raises (bad input is counted)."""
+        try:
+            return self._dispatch(msg, now)
+        except Exception as exc:  # a service never crashes on a packet
+            self.rejected[f"error:{type(exc).__name__}"] += 1
+            return []
+
+    def _dispatch(self, msg: Any, now: float) -> list[Outgoing]:
+        mtype = msg.get_type()
+        src = msg.get_srcSystem()
+        if src == self.uav_id:  # own vehicle, on the on-board wire
+            if mtype == "COTRACK_TARGET_DETECTION":
+                return self._on_detection(msg, now)
+            if mtype == "LOCAL_POSITION_NED":
+                self._on_position(msg)
+            elif mtype == "ATTITUDE":
+                if math.isfinite(msg.roll):
+                    self._roll = float(msg.roll)
+                    self._have_attitude = True
+            elif mtype == "HEARTBEAT":
+                self.vehicle_mode = int(msg.custom_mode)
+            else:
+                self.counts[f"ignored:{mtype}"] += 1
+            return []
+        if src in (codec.AGENT_SYSID(u) for u in self.team_ids if u != self.uav_id):
+            if mtype == "COTRACK_BEARING":
+                self._on_bearings(msg)
+            elif mtype == "COTRACK_PLAN":
+                self._on_plan(msg, now)
+            else:
+                self.counts[f"ignored:{mtype}"] += 1
+            return []
+        self.rejected["unknown_source"] += 1
+        return []
+
+    def _on_position(self, msg: Any) -> None:
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy)
+        if not all(math.isfinite(v) for v in vals):
+            self.rejected["non_finite"] += 1
+            return
+        chi = math.atan2(msg.vy, msg.vx)
+        self.own = OwnState(n=float(msg.x), e=float(msg.y), chi=chi, roll=self._roll, alt=-float(msg.z))
+
+    def _on_detection(self, msg: Any, now: float) -> list[Outgoing]:
+        state = codec.detection_state(msg)
+        rows = codec.detections_from_message(msg)
+        self.counts["frames"] += 1
+        if not np.all(np.isfinite(state)):
+            self.rejected["non_finite"] += 1
+            return []
+        if not rows:
+            return []
+        ids = np.array([r[0] for r in rows])
+        px = np.array([[r[1], r[2]] for r in rows])
+        n, e, dn, roll, pitch, yaw, gaz, gel = state
+        az, el = camera.pixels_to_az_el(px, roll, pitch, yaw, gaz, gel, self.s.camera)
+        t = msg.time_usec * 1e-6
+        p = np.array([n, e, dn])
+        ok = np.isfinite(az) & np.isfinite(el)
+        if not ok.all():
+            self.rejected["bad_pixels"] += int((~ok).sum())
+        ids, az, el = ids[ok], az[ok], el[ok]
+        bearings = [Bearing(t, self.uav_id, p, float(a), float(b), self.sigma, int(i))
+                    for i, a, b in zip(ids, az, el)]
+        self.estimator.ingest(bearings)
+        self.counts["own_bearings"] += len(bearings)
+        out = codec.bearing_messages(self.d, msg.time_usec, self.uav_id, p, self.sigma, ids, az, el)
+        return [self._to(GCS, m) for m in out]
+
+    def _on_bearings(self, msg: Any) -> None:
+        src_uav = int(msg.source_sysid)
+        if src_uav == self.uav_id or src_uav not in self.team_ids:
+            self.rejected["bearing_source"] += 1
+            return
+        t = msg.time_usec * 1e-6
+        p = np.array([msg.p_north, msg.p_east, msg.p_down])
+        bearings = [Bearing(t, src_uav, p, a, e, float(msg.sigma), i)
+                    for i, a, e in codec.bearings_from_message(msg)]
+        accepted = self.estimator.ingest(bearings)
+        self.counts["peer_bearings"] += accepted
+
+    def _on_plan(self, msg: Any, now: float) -> None:
+        d = codec.plan_from_message(msg)
+        plan = PeerPlan(uav_id=d.uav_sysid, t_start=d.time_usec * 1e-6, period_s=d.period_s,
+                        n=float(d.state[0]), e=float(d.state[1]), chi=float(d.state[2]),
+                        roll=float(d.state[3]), alt=float(d.state[4]), roll_cmds=d.roll_cmd,
+                        gimbal_targets=d.gimbal_target, cluster=d.cluster_id, w2=d.w2)
+        self.peers.update(plan, now)
+
+    # ------------------------------------------------------------ time
+
+    def tick(self, now: float) -> list[Outgoing]:
+        """Plan when a control period is due, keep commands and estimates flowing."""
+        try:
+            return self._tick(now)
+        except Exception as exc:  # never let one bad state stop the agent
+            self.rejected[f"tick_error:{type(exc).__name__}"] += 1
+            return []
+
+    def _tick(self, now: float) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        self.estimator.predict_to(now)
+        if self.own is None:
+            return out  # no telemetry yet: nothing to plan from
+        if now + 1e-9 >= self.next_plan_t:
+            out += self._plan(now)
+            while self.next_plan_t <= now + 1e-9:
+                self.next_plan_t += self.period
+        if now - self._last_roll_sent >= ROLL_RESEND_S - 1e-9:
+            out.append(self._roll_command(now))
+        if now - self._last_gimbal_sent >= 1.0 / self.s.camera.rate_hz - 1e-9:
+            g = self._gimbal_command(now)
+            if g is not None:
+                out.append(g)
+        if now - self._last_estimate_sent >= ESTIMATE_PERIOD_S - 1e-9:
+            out += self._estimates(now)
+        return out
+
+    def belief(self, now: float) -> TargetBelief:
+        ids, x, P = self.estimator.estimate_arrays(now)
+        return TargetBelief(ids=np.asarray(ids, dtype=np.int64), x=x, P=P)
+
+    def _plan(self, now: float) -> list[Outgoing]:
+        own = self.own
+        assert own is not None
+        s = self.s
+        belief = self.belief(now)
+        forecasts = self.peers.forecast(now, s.planner.horizon, self.period, s.uavs.speed_mps,
+                                        s.uavs.roll_gain, s.uavs.roll_limit_rad)
+        # Allocation over the UAVs this one hears (a silent peer leaves it, section 4.3).
+        ids = [self.uav_id] + [f.uav_id for f in forecasts]
+        ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
+        t0 = time.perf_counter()
+        self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner)
+        plan = self.planner.plan(now, own, forecasts, belief, self.assignment)
+        self.planner_s.append(time.perf_counter() - t0)
+        self.plan, self.plan_t = plan, now
+        self.roll_cmd = float(plan.roll_cmds[0])
+        self.plan_log.append((now, self.roll_cmd, float(plan.w2), int(plan.cluster),
+                              int(self.assignment.for_uav(self.uav_id)[2]), float(plan.j1), float(plan.j2)))
+        self.counts["plans"] += 1
+        state = [own.n, own.e, own.chi, own.roll, own.alt]
+        msg = codec.plan_message(self.d, int(round(now * 1e6)), self.uav_id, self.period, state,
+                                 plan.roll_cmds, plan.gimbal_targets, int(plan.cluster), float(plan.w2))
+        out = [self._to(GCS, msg), self._roll_command(now)]
+        g = self._gimbal_command(now)
+        if g is not None:
+            out.append(g)
+        return out
+
+    def _roll_command(self, now: float) -> Outgoing:
+        self._last_roll_sent = now
+        yaw = self.own.chi if self.own is not None else 0.0
+        q = _quaternion(self.roll_cmd, 0.0, yaw)
+        # Attitude only: ignore body rates (bits 0-2) and throttle (bit 6).
+        mask = 0b0100_0111
+        msg = self.d.MAVLink_set_attitude_target_message(
+            int(round(now * 1e3)) & 0xFFFFFFFF, self.uav_id, codec.VEHICLE_COMPID, mask, q, 0.0, 0.0, 0.0, 0.0)
+        return self._to(self.vehicle_addr, msg)
+
+    def gimbal_point(self, now: float) -> np.ndarray | None:
+        """Ground point ``[n, e, 0]`` the gimbal should look at now (the plan's first step)."""
+        plan = self.plan
+        if plan is None:
+            return None
+        tid = int(plan.gimbal_targets[0])
+        if tid >= 0:
+            est = self.estimator.estimate(now).get(tid)
+            if est is not None:
+                x = est[0]
+                return np.array([x[0], x[2], 0.0])
+        pt = np.asarray(plan.gimbal_points_ne[0], dtype=float)
+        if not np.all(np.isfinite(pt)):
+            return None
+        return np.array([pt[0], pt[1], 0.0])
+
+    def _gimbal_command(self, now: float) -> Outgoing | None:
+        own = self.own
+        point = self.gimbal_point(now)
+        if own is None or point is None:
+            return None
+        self._last_gimbal_sent = now
+        az, el = los_az_el(np.array([own.n, own.e, -own.alt]), point)
+        flags = self.d.GIMBAL_MANAGER_FLAGS_YAW_LOCK  # yaw in the earth frame
+        # MAVLink pitch is positive up; our elevation is positive below the horizon.
+        msg = self.d.MAVLink_gimbal_manager_set_pitchyaw_message(
+            self.uav_id, codec.VEHICLE_COMPID, flags, 0, -float(el), float(az), math.nan, math.nan)
+        return self._to(self.vehicle_addr, msg)
+
+    def _estimates(self, now: float) -> list[Outgoing]:
+        self._last_estimate_sent = now
+        usec = int(round(now * 1e6))
+        return [self._to(GCS, codec.estimate_message(self.d, usec, self.sysid, tid, x, P))
+                for tid, (x, P) in self.estimator.estimate(now).items()]
+
+    def _to(self, dest: str, msg: Any) -> Outgoing:
+        return Outgoing(dest, stamp(msg, self.sysid, self.compid))
+
+    # ------------------------------------------------------------ reporting
+
+    def stats(self) -> dict[str, Any]:
+        ms = np.array(self.planner_s) * 1e3
+        return {
+            "uav_id": self.uav_id,
+            "plans": int(self.counts["plans"]),
+            "planner_ms_median": float(np.median(ms)) if ms.size else None,
+            "planner_ms_p95": float(np.percentile(ms, 95)) if ms.size else None,
+            "rejected": dict(self.rejected),
+            "estimator_rejected": dict(self.estimator.rejected),
+            "peers_rejected": dict(self.peers.rejected),
+            "counts": dict(self.counts),
+        }
+
+
+def _quaternion(roll: float, pitch: float, yaw: float) -> list[float]:
+    """``[w, x, y, z]`` of a 3-2-1 (yaw, pitch, roll) attitude, as MAVLink carries it."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy]
