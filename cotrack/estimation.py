@@ -51,7 +51,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cotrack.config import EstimatorConfig
-from cotrack.geometry import az_el_to_unit, los_az_el, wrap_angle
+from cotrack.geometry import az_el_to_unit, los_az_el
 
 __all__ = [
     "COS_EL_MIN",
@@ -427,70 +427,121 @@ class TraceUnfuse:
 
 
 class _Fused:
-    """A bearing held in the history with its target row.
+    """A validated bearing held in the history, with its target row.
 
-    ``alive`` turns False when it is rejected; ``committed`` once the ingest
-    call that accepted it has returned (a later removal then un-counts it).
+    The measurement is unpacked to Python floats once (scalar arithmetic on
+    floats is several times faster than on numpy scalars).  ``alive`` turns
+    False when the bearing is rejected; ``committed`` once the ingest call
+    that accepted it has returned (a later removal then un-counts it);
+    ``c`` caches its information contribution at the current linearisation.
     """
-    __slots__ = ("row", "b", "alive", "committed")
+    __slots__ = ("row", "b", "t", "p", "az", "el", "sigma", "alive", "committed", "c")
 
-    def __init__(self, row: int, b: Bearing) -> None:
+    def __init__(self, row: int, b: Bearing, t: float, p: tuple[float, float, float],
+                 az: float, el: float, sigma: float) -> None:
         self.row = row
         self.b = b
+        self.t = t
+        self.p = p
+        self.az = az
+        self.el = el
+        self.sigma = sigma
         self.alive = True
         self.committed = False
+        self.c: tuple[float, float, float, float, float] | None = None
 
 
 class _Epoch:
     """One fused time stamp: prior, bearings, accumulated information, posterior."""
-    __slots__ = ("t", "x0", "P0", "fused", "acc", "x", "P", "stale", "pending")
+    __slots__ = ("t", "x0", "P0", "x", "P", "fused", "pending", "acc", "stale")
 
-    def __init__(self, t: float, x0: _F64, P0: _F64) -> None:
+    def __init__(self, t: float, x0: _F64, P0: _F64, stale: bool) -> None:
         self.t = t
         self.x0 = x0            # (T, 4) prior at t
         self.P0 = P0            # (T, 4, 4)
-        self.fused: list[_Fused] = []
-        self.acc = np.zeros((x0.shape[0], 5))  # [A_nn, A_ne, A_ee, a_n, a_e] per row
-        self.x = x0             # posterior (the prior until bearings are fused)
+        self.x = x0             # posterior; the prior itself until a bearing is fused
         self.P = P0
-        self.stale = True       # prior changed since acc was built: rebuild from all bearings
-        self.pending: list[_Fused] = []  # accepted but not yet in acc
+        self.fused: list[_Fused] = []    # in acc
+        self.pending: list[_Fused] = []  # accepted, not yet in acc
+        self.acc: dict[int, list[float]] = {}  # row -> [A_nn, A_ne, A_ee, a_n, a_e]
+        self.stale = stale      # prior must be (re)computed and acc rebuilt
 
 
-def _posterior(x0: _F64, P0: _F64, acc: _F64) -> tuple[_F64, _F64]:
-    """Information-form update of stacked targets (thesis eqs 39-41 corrected).
+def _posterior_row(x: Sequence[float], P: Sequence[Sequence[float]],
+                   acc: Sequence[float]) -> tuple[list[float], list[list[float]]]:
+    """Information-form update of one target (thesis eqs 39-41, eq 41 corrected).
 
     ``Y = P0^-1 + E^T A E`` and ``y = Y x0 + E^T a`` (``E`` picks the position
-    components), solved as ``x = P y = x0 + P0 E^T (I + A M)^-1 a`` and
-    ``P = Y^-1 = P0 - P0 E^T (I + A M)^-1 A E P0`` with ``M = E P0 E^T``
-    (matrix inversion lemma): one batched 2x2 solve instead of two 4x4
-    inversions, and exact for rows with no information (``A = 0``).
+    components ``n, e``) solved as ``x = P y = x0 + P0 E^T (I + A M)^-1 a``
+    and ``P = Y^-1 = P0 - P0 E^T (I + A M)^-1 A E P0`` with ``M = E P0 E^T``
+    (matrix inversion lemma): a closed-form 2x2 solve instead of two 4x4
+    inversions, exact when ``A = 0``.  Unrolled scalar code: ~2 us, against
+    ~30 us for the same in numpy calls on one 4x4 matrix.  Reads the upper
+    triangle of ``P`` and returns an exactly symmetric matrix.
     """
-    T = acc.shape[0]
-    A = np.empty((T, 2, 3))
-    A[:, 0, 0] = acc[:, 0]
-    A[:, 0, 1] = acc[:, 1]
-    A[:, 1, 0] = acc[:, 1]
-    A[:, 1, 1] = acc[:, 2]
-    A[:, :, 2] = acc[:, 3:5]
-    PEt = P0[:, :, ::2]                      # (T, 4, 2) = P0 E^T
-    G = A[:, :, :2] @ P0[:, ::2, ::2]        # A M
-    G[:, 0, 0] += 1.0
-    G[:, 1, 1] += 1.0
-    S = np.linalg.solve(G, A)                # [(I + AM)^-1 A, (I + AM)^-1 a]
-    K = PEt @ S                              # (T, 4, 3)
-    P = P0 - K[:, :, :2] @ PEt.transpose(0, 2, 1)
-    P = 0.5 * (P + P.transpose(0, 2, 1))
-    x = x0 + K[:, :, 2]
-    return x, P
+    Ann, Ane, Aee, an, ae = acc
+    P0r, P1r, P2r, P3r = P
+    p00, p01, p02, p03 = P0r
+    p11, p12, p13 = P1r[1], P1r[2], P1r[3]
+    p22, p23 = P2r[2], P2r[3]
+    p33 = P3r[3]
+    g00 = 1.0 + Ann * p00 + Ane * p02   # G = I + A M
+    g01 = Ann * p02 + Ane * p22
+    g10 = Ane * p00 + Aee * p02
+    g11 = 1.0 + Ane * p02 + Aee * p22
+    idet = 1.0 / (g00 * g11 - g01 * g10)
+    i00, i01, i10, i11 = g11 * idet, -g01 * idet, -g10 * idet, g00 * idet
+    s00, s01, s02 = i00 * Ann + i01 * Ane, i00 * Ane + i01 * Aee, i00 * an + i01 * ae
+    s10, s11, s12 = i10 * Ann + i11 * Ane, i10 * Ane + i11 * Aee, i10 * an + i11 * ae
+    # rows of P0 E^T = columns n, e of P0
+    u0, v0, u1, v1, u2, v2, u3, v3 = p00, p02, p01, p12, p02, p22, p03, p23
+    k00, k01 = u0 * s00 + v0 * s10, u0 * s01 + v0 * s11
+    k10, k11 = u1 * s00 + v1 * s10, u1 * s01 + v1 * s11
+    k20, k21 = u2 * s00 + v2 * s10, u2 * s01 + v2 * s11
+    k30, k31 = u3 * s00 + v3 * s10, u3 * s01 + v3 * s11
+    xn = [x[0] + u0 * s02 + v0 * s12, x[1] + u1 * s02 + v1 * s12,
+          x[2] + u2 * s02 + v2 * s12, x[3] + u3 * s02 + v3 * s12]
+    q00 = p00 - (k00 * u0 + k01 * v0)
+    q01 = p01 - (k00 * u1 + k01 * v1)
+    q02 = p02 - (k00 * u2 + k01 * v2)
+    q03 = p03 - (k00 * u3 + k01 * v3)
+    q11 = p11 - (k10 * u1 + k11 * v1)
+    q12 = p12 - (k10 * u2 + k11 * v2)
+    q13 = p13 - (k10 * u3 + k11 * v3)
+    q22 = p22 - (k20 * u2 + k21 * v2)
+    q23 = p23 - (k20 * u3 + k21 * v3)
+    q33 = p33 - (k30 * u3 + k31 * v3)
+    return xn, [[q00, q01, q02, q03], [q01, q11, q12, q13],
+                [q02, q12, q22, q23], [q03, q13, q23, q33]]
 
 
-def _is_pd(P: _F64) -> bool:
-    try:
-        np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
+def _chol_ok(P: Sequence[Sequence[float]]) -> bool:
+    """Whether a symmetric 4x4 (lower triangle read) has a Cholesky factor; False on NaN/inf.
+
+    Unrolled: ~0.6 us against ~7 us for ``numpy.linalg.cholesky`` with its
+    error handling.
+    """
+    a00, (a10, a11), (a20, a21, a22), (a30, a31, a32, a33) = P[0][0], P[1][:2], P[2][:3], P[3]
+    if not a00 > 0.0:
         return False
-    return bool(np.all(np.isfinite(P)))
+    l00 = math.sqrt(a00)
+    l10, l20, l30 = a10 / l00, a20 / l00, a30 / l00
+    d = a11 - l10 * l10
+    if not d > 0.0:
+        return False
+    l11 = math.sqrt(d)
+    l21, l31 = (a21 - l20 * l10) / l11, (a31 - l30 * l10) / l11
+    d = a22 - l20 * l20 - l21 * l21
+    if not d > 0.0:
+        return False
+    l22 = math.sqrt(d)
+    l32 = (a32 - l30 * l20 - l31 * l21) / l22
+    d = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    return 0.0 < d < math.inf
+
+
+def _sym(P: _F64) -> _F64:
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
 # ------------------------------------------------------------------ estimator
@@ -500,42 +551,46 @@ class TrackEstimator:
     """Information-form EKF for many ground targets with late-bearing re-runs (thesis ch. 3).
 
     Targets are rows of stacked arrays ``(T, 4)`` / ``(T, 4, 4)`` on one
-    common time grid, so predicting nine targets is one batched operation.
-    Every distinct bearing time is an *epoch* of the history: its prior (the
-    previous posterior predicted to it), the bearings fused there and its
-    posterior.  All bearings of one epoch are linearised at that epoch's
-    prior and fused by adding their information (eqs 39-40); the result
-    is independent of the order and of how they were split over calls.
+    common time grid, so predicting nine targets is one batched operation
+    (:func:`predict_arrays`).  Every distinct bearing time is an *epoch* of
+    the history: its prior (the previous epoch's posterior predicted to it),
+    the bearings fused there and its posterior.  All bearings of one epoch
+    are linearised at that epoch's prior and fused by adding their
+    information (eqs 39-40); the result does not depend on their order or on
+    how they were split over calls.
 
     A late bearing (older than the newest epoch by at most
     ``cfg.late_window_s``) is fused at its own time: it joins (or creates)
-    its epoch and every later epoch is re-run from there with its stored
-    bearings re-linearised, which is exactly what fusing everything in time
-    order gives.  Older bearings are dropped (``rejected['too_late']``).
-    Intermediate empty epochs do not change a result because
-    ``F(a)F(b) = F(a+b)`` and ``Q`` is additive.
+    its epoch and every later epoch is re-run from there, with its stored
+    bearings re-linearised at the new priors, which is exactly what fusing
+    everything in time order gives.  Older bearings are dropped
+    (``rejected['too_late']``).  Extra empty epochs change nothing beyond
+    rounding because ``F(a) F(b) = F(a + b)`` and ``Q`` is additive.
 
     :meth:`estimate` predicts from the history without mutating it;
-    :meth:`predict_to` moves the newest epoch forward (which also moves the
-    late window).
+    :meth:`predict_to` appends an empty epoch (mutating forward only, which
+    also moves the late window).
 
     Parameters
     ----------
     cfg : EstimatorConfig
+        ``process_noise_q``, ``late_window_s`` and the default prior stds.
     t0 : float
-        Start time; the first (empty) epoch.
+        Start time: the first (empty) epoch.
     record : bool
-        Keep :attr:`trace`, a list of :class:`TraceStart`, :class:`TraceInit`,
-        :class:`TraceBearing`, :class:`TraceUpdate` and :class:`TraceUnfuse`
-        records from which :func:`replay` rebuilds the estimates.
+        Keep :attr:`trace`, a list of :class:`TraceStart`,
+        :class:`TraceInit`, :class:`TraceBearing`, :class:`TraceUpdate` and
+        :class:`TraceUnfuse` records from which :func:`replay` rebuilds the
+        estimates.
 
     Attributes
     ----------
     rejected : collections.Counter
-        Rejected bearings by reason: ``nonfinite``, ``malformed``,
+        Rejected bearings by reason: ``malformed``, ``nonfinite``,
         ``bad_sigma``, ``unknown_target``, ``before_init``, ``too_late``,
-        ``degenerate``, ``non_pd``, ``no_ground_intersection`` (from
-        :meth:`init_from_bearing`).
+        ``degenerate`` (observer on the estimated target), ``non_pd`` (the
+        update fails the Cholesky test); :meth:`init_from_bearing` adds
+        ``duplicate_init`` and ``no_ground_intersection``.
     accepted : int
         Bearings fused so far (net of later ``non_pd`` removals).
     trace : list or None
@@ -547,14 +602,12 @@ class TrackEstimator:
         self.window = float(cfg.late_window_s)
         self.rejected: collections.Counter[str] = collections.Counter()
         self.accepted = 0
-        self.trace: list | None = [TraceStart(float(t0), cfg)] if record else None
+        self.trace: list[Any] | None = [TraceStart(float(t0), cfg)] if record else None
         self._ids: list[int] = []
         self._row: dict[int, int] = {}
-        self._birth_t = np.zeros(0)
-        self._birth_x = np.zeros((0, 4))
-        self._birth_P = np.zeros((0, 4, 4))
-        self._epochs: list[_Epoch] = [_Epoch(float(t0), np.zeros((0, 4)), np.zeros((0, 4, 4)))]
-        self._epochs[0].stale = False
+        self._birth_t: list[float] = []
+        self._birth: list[tuple[_F64, _F64]] = []
+        self._epochs: list[_Epoch] = [_Epoch(float(t0), np.zeros((0, 4)), np.zeros((0, 4, 4)), False)]
         self._times: list[float] = [float(t0)]
 
     # ------------------------------------------------------------ properties
@@ -566,7 +619,7 @@ class TrackEstimator:
 
     @property
     def time(self) -> float:
-        """Time of the newest epoch (the newest fused or predicted-to time)."""
+        """Time of the newest epoch (newest fused or predicted-to time)."""
         return self._times[-1]
 
     @property
@@ -580,55 +633,57 @@ class TrackEstimator:
         """Start tracking ``target_id`` with prior ``N(x0, P0)`` valid at ``t``.
 
         A prior older than the newest epoch is predicted to it and the target
-        is born there; a newer one first advances the estimator to ``t``.
-        Bearings older than the birth are rejected (``before_init``).
+        is born there; a newer one first advances the estimator to ``t``
+        (:meth:`predict_to`).  Bearings older than the birth are rejected
+        (``before_init``).
 
         Raises
         ------
         ValueError
-            Duplicate id, wrong shapes, non-finite values or ``P0`` not
+            Duplicate id, wrong shape, non-finite values or ``P0`` not
             positive definite (programming errors, unlike bad bearings).
         """
         x0 = np.array(x0, dtype=float).reshape(4)
-        P0 = np.array(P0, dtype=float).reshape(4, 4)
+        P0 = _sym(np.array(P0, dtype=float).reshape(4, 4))
         if target_id in self._row:
             raise ValueError(f"target {target_id} already tracked")
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(P0)) and math.isfinite(t)):
             raise ValueError("prior must be finite")
-        P0 = 0.5 * (P0 + P0.T)
-        if not _is_pd(P0):
+        if not _chol_ok(P0.tolist()):
             raise ValueError("P0 must be positive definite")
         if t > self.time + TIME_TOL_S:
             self.predict_to(t)
         elif t < self.time:
             xs, Ps = predict_arrays(x0[None], P0[None], self.time - t, self.q)
-            x0, P0 = xs[0], Ps[0]
+            x0, P0 = xs[0], _sym(Ps[0])
         t_b = self.time
-        row = len(self._ids)
+        self._row[target_id] = len(self._ids)
         self._ids.append(target_id)
-        self._row[target_id] = row
-        self._birth_t = np.append(self._birth_t, t_b)
-        self._birth_x = np.concatenate([self._birth_x, x0[None]])
-        self._birth_P = np.concatenate([self._birth_P, P0[None]])
-        # Every kept epoch gains a row; before the birth it is an inert placeholder.
-        ph_x, ph_P = np.zeros((1, 4)), np.eye(4)[None]
+        self._birth_t.append(t_b)
+        self._birth.append((x0, P0))
+        # Every kept epoch gains a row; before the birth it is an inert placeholder
+        # that the re-run overwrites at the birth epoch.
+        ph = (np.zeros((1, 4)), np.eye(4)[None])
+        last = self._epochs[-1]
         for ep in self._epochs:
-            born_here = ep is self._epochs[-1]
-            bx, bP = (x0[None], P0[None]) if born_here else (ph_x, ph_P)
+            bx, bP = (x0[None], P0[None]) if ep is last else ph
+            has_post = ep.x is not ep.x0
             ep.x0 = np.concatenate([ep.x0, bx])
             ep.P0 = np.concatenate([ep.P0, bP])
-            ep.x = np.concatenate([ep.x, bx])
-            ep.P = np.concatenate([ep.P, bP])
-            ep.acc = np.concatenate([ep.acc, np.zeros((1, 5))])
+            if has_post:
+                ep.x = np.concatenate([ep.x, bx])
+                ep.P = np.concatenate([ep.P, bP])
+            else:
+                ep.x, ep.P = ep.x0, ep.P0
         if self.trace is not None:
             self.trace.append(TraceInit(t_b, target_id, x0.copy(), P0.copy()))
 
     def init_from_prior(self, target_id: int, ne: ArrayLike, sigma_pos: float | None = None,
                         sigma_vel: float | None = None, t: float | None = None) -> None:
-        """Add a target at ``ne = [north, east]`` at rest, with independent stds.
+        """Add a target at ``ne = [north, east]``, at rest, with independent stds.
 
-        Defaults: ``cfg.init_sigma_pos_m``, ``cfg.init_sigma_vel_mps``, the
-        newest epoch's time.
+        Defaults: ``cfg.init_sigma_pos_m``, ``cfg.init_sigma_vel_mps`` and
+        the newest epoch's time.
         """
         sp = self.cfg.init_sigma_pos_m if sigma_pos is None else float(sigma_pos)
         sv = self.cfg.init_sigma_vel_mps if sigma_vel is None else float(sigma_vel)
@@ -641,27 +696,30 @@ class TrackEstimator:
                           sigma_vel: float | None = None, *, min_el: float = math.radians(1.0)) -> bool:
         """Add ``b.target_id`` where the bearing's ray meets the ground (``down = 0``).
 
-        The covariance is large along the ray's horizontal direction:
-        ``max(sigma_range, r sigma / sin(el))`` (the second term is the
-        ground-range error an elevation error ``sigma`` causes), and
-        ``r sigma`` across it; velocity at rest with ``sigma_vel``.  Defaults
-        ``cfg.init_sigma_pos_m`` and ``cfg.init_sigma_vel_mps``.  The bearing
-        itself is not fused (it placed the prior).
+        Position covariance: std ``max(sigma_range, s sigma / sin(el))``
+        along the ray's horizontal direction (``s`` the slant range; the
+        second term is the ground-range error an elevation error ``sigma``
+        causes) and ``s sigma`` across it; velocity at rest with
+        ``sigma_vel``.  Defaults ``cfg.init_sigma_pos_m`` and
+        ``cfg.init_sigma_vel_mps``.  The bearing itself is not fused: it
+        placed the prior.
 
         Returns
         -------
         bool
-            False (and counted in :attr:`rejected`) if the bearing is invalid,
-            the id is already tracked, or the ray is within ``min_el`` of the
-            horizon or does not reach the ground.
+            False, counted in :attr:`rejected`, if the bearing is invalid,
+            its id is already tracked, or its ray is within ``min_el`` of the
+            horizon or starts below the ground.
         """
-        reason = self._validate(b, need_known=False)
-        if reason is None and b.target_id in self._row:
-            reason = "duplicate_init"
-        if reason is None and not (b.el > min_el and b.p_uav_ned[2] < 0.0):
-            reason = "no_ground_intersection"
-        if reason is not None:
+        reason = self._validate(b, known=False)
+        if isinstance(reason, str):
             self.rejected[reason] += 1
+            return False
+        if b.target_id in self._row:
+            self.rejected["duplicate_init"] += 1
+            return False
+        if not (b.el > min_el and b.p_uav_ned[2] < 0.0):
+            self.rejected["no_ground_intersection"] += 1
             return False
         sr = self.cfg.init_sigma_pos_m if sigma_range is None else float(sigma_range)
         sv = self.cfg.init_sigma_vel_mps if sigma_vel is None else float(sigma_vel)
@@ -672,74 +730,76 @@ class TrackEstimator:
         s_par = max(sr, s_perp / math.sin(b.el))
         ur = np.array([math.cos(b.az), math.sin(b.az)])
         up = np.array([-ur[1], ur[0]])
-        Cpos = s_par ** 2 * np.outer(ur, ur) + s_perp ** 2 * np.outer(up, up)
         P0 = np.zeros((4, 4))
-        P0[::2, ::2] = Cpos
+        P0[::2, ::2] = s_par ** 2 * np.outer(ur, ur) + s_perp ** 2 * np.outer(up, up)
         P0[1, 1] = P0[3, 3] = sv * sv
-        self.add_target(b.target_id, [g[0], 0.0, g[1], 0.0], P0, b.t)
+        self.add_target(b.target_id, [g[0], 0.0, g[1], 0.0], P0, float(b.t))
         return True
 
     # -------------------------------------------------------------- ingest
 
-    def _validate(self, b: Any, need_known: bool = True) -> str | None:
-        """Reason to reject ``b`` before fusion, or None."""
+    def _validate(self, b: Any, known: bool = True) -> str | _Fused:
+        """A :class:`_Fused` for a valid bearing, else the reason to reject it."""
         try:
             t, az, el, sigma = float(b.t), float(b.az), float(b.el), float(b.sigma)
             p = b.p_uav_ned
             if not (isinstance(p, np.ndarray) and p.shape == (3,)):
                 return "malformed"
+            pn, pe, pd = float(p[0]), float(p[1]), float(p[2])
         except (TypeError, ValueError, AttributeError):
             return "malformed"
         if not (math.isfinite(t) and math.isfinite(az) and math.isfinite(el)
-                and math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+                and math.isfinite(pn) and math.isfinite(pe) and math.isfinite(pd)):
             return "nonfinite"
-        if not (sigma > 0.0 and math.isfinite(sigma)):
+        if not (sigma > 0.0 and sigma < math.inf):
             return "bad_sigma"
         if abs(el) > 0.5 * math.pi:
             return "malformed"
-        if need_known:
+        row = -1
+        if known:
             try:
-                row = self._row.get(b.target_id)
+                row = self._row.get(b.target_id, -1)
             except TypeError:  # unhashable id
                 return "unknown_target"
-            if row is None:
+            if row < 0:
                 return "unknown_target"
             if t < self._birth_t[row] - TIME_TOL_S:
                 return "before_init"
-        return None
+        return _Fused(row, b, t, (pn, pe, pd), az, el, sigma)
 
     def ingest(self, bearings: Iterable[Bearing]) -> int:
         """Fuse bearings, each at its own time; returns how many were accepted.
 
-        Bearings are validated (non-finite values, ``sigma <= 0``, unknown
-        target, before the target's birth, older than ``late_window_s``
-        behind the newest epoch at the start of the call), grouped by time
-        (within :data:`TIME_TOL_S`) and fused by information addition
-        (thesis eqs 39-40).  A bearing whose update would leave a covariance
-        that fails a Cholesky test is removed (``non_pd``).  Never raises on
-        bad bearings: they are counted in :attr:`rejected`.
+        Rejected (counted in :attr:`rejected`, never fused, never raised):
+        malformed or non-finite values, ``sigma <= 0``, an unknown target id,
+        a time before the target's birth, a time more than
+        ``cfg.late_window_s`` behind the newest epoch at the start of the
+        call, a degenerate geometry, and a bearing whose update fails the
+        Cholesky test of the posterior covariance.  The rest are grouped by
+        time (within :data:`TIME_TOL_S`) and fused (thesis eqs 39-41).
         """
         t_min = self.time - self.window - TIME_TOL_S
         new: list[_Fused] = []
         for b in bearings:
-            reason = self._validate(b)
-            if reason is None and b.t < t_min:
-                reason = "too_late"
-            if reason is not None:
-                self.rejected[reason] += 1
-                continue
-            new.append(_Fused(self._row[b.target_id], b))
+            f = self._validate(b)
+            if isinstance(f, str):
+                self.rejected[f] += 1
+            elif f.t < t_min:
+                self.rejected["too_late"] += 1
+            else:
+                new.append(f)
         if not new:
             return 0
         start = len(self._epochs)
         for f in new:
-            k = self._epoch_index(float(f.b.t))
+            k = self._epoch_index(f.t)
             if k is None:
                 f.alive = False
                 self.rejected["too_late"] += 1
                 continue
             self._epochs[k].pending.append(f)
-            start = min(start, k)
+            if k < start:
+                start = k
         if start < len(self._epochs):
             self._rerun(start)
         n_ok = 0
@@ -754,89 +814,101 @@ class TrackEstimator:
         return n_ok
 
     def _epoch_index(self, t: float) -> int | None:
-        """Index of the epoch at ``t`` (within TIME_TOL_S), inserting an empty one if needed.
+        """Index of the epoch at ``t`` (within TIME_TOL_S), inserting a stale one if needed.
 
         None if ``t`` precedes the oldest kept epoch (no state to re-run
         from); the late-window and birth checks make that unreachable, this
         is the last guard.
         """
         times = self._times
-        k = bisect.bisect_left(times, t - TIME_TOL_S)
-        if k < len(times) and abs(times[k] - t) <= TIME_TOL_S:
-            return k
-        if k == 0:
-            return None
+        n = len(times)
+        if t > times[-1] + TIME_TOL_S:  # the common case: a new newest epoch
+            k = n
+        else:
+            k = bisect.bisect_left(times, t - TIME_TOL_S)
+            if k < n and abs(times[k] - t) <= TIME_TOL_S:
+                return k
+            if k == 0:
+                return None
         prev = self._epochs[k - 1]
-        ep = _Epoch(t, prev.x, prev.P)  # prior filled in by _rerun (stale)
-        self._epochs.insert(k, ep)
+        self._epochs.insert(k, _Epoch(t, prev.x, prev.P, True))
         times.insert(k, t)
         return k
 
     def _rerun(self, start: int) -> None:
-        """Re-run epochs ``start..`` (predict, re-linearise, fuse) in time order."""
+        """Bring epochs ``start..`` up to date in time order (predict, re-linearise, fuse)."""
         eps = self._epochs
         for k in range(start, len(eps)):
             ep = eps[k]
             if k > start or ep.stale:
-                if k > 0:
-                    prev = eps[k - 1]
-                    ep.x0, ep.P0 = predict_arrays(prev.x, prev.P, ep.t - prev.t, self.q)
-                    born = np.abs(self._birth_t - ep.t) <= TIME_TOL_S
-                    if born.any():
-                        ep.x0[born] = self._birth_x[born]
-                        ep.P0[born] = self._birth_P[born]
-                ep.fused = [f for f in ep.fused if f.alive]
-                ep.pending = ep.fused + ep.pending
+                prev = eps[k - 1]
+                ep.x0, ep.P0 = predict_arrays(prev.x, prev.P, ep.t - prev.t, self.q)
+                for row, tb in enumerate(self._birth_t):
+                    if abs(tb - ep.t) <= TIME_TOL_S:
+                        ep.x0[row], ep.P0[row] = self._birth[row]
+                ep.pending = [f for f in ep.fused if f.alive] + ep.pending
                 ep.fused = []
-                ep.acc = np.zeros((ep.x0.shape[0], 5))
+                ep.acc = {}
+                ep.x, ep.P = ep.x0, ep.P0
                 ep.stale = False
             if ep.pending:
-                self._accumulate(ep, ep.pending)
-                ep.fused.extend(f for f in ep.pending if f.alive)
-                ep.pending = []
-            if ep.fused:
-                self._finalize(ep)
-            else:
-                ep.x, ep.P = ep.x0, ep.P0
+                self._fuse(ep)
 
-    def _accumulate(self, ep: _Epoch, items: list[_Fused]) -> None:
-        x0 = ep.x0
+    def _fuse(self, ep: _Epoch) -> None:
+        """Add the pending bearings' information and update the rows they touch."""
+        x0l: dict[int, list[float]] = {}
         acc = ep.acc
-        for f in items:
-            b = f.b
-            c = _contribution(x0[f.row, 0], x0[f.row, 2], b.p_uav_ned, b.az, b.el, b.sigma)
+        dirty: list[int] = []
+        for f in ep.pending:
+            row = f.row
+            xr = x0l.get(row)
+            if xr is None:
+                xr = x0l[row] = ep.x0[row].tolist()
+            c = _contribution(xr[0], xr[2], f.p, f.az, f.el, f.sigma)
             if c is None:
                 self._reject_fused(f, "degenerate")
                 continue
-            acc[f.row] += c
+            f.c = c
+            a = acc.get(row)
+            if a is None:
+                acc[row] = list(c)
+                dirty.append(row)
+            else:
+                for i in range(5):
+                    a[i] += c[i]
+            ep.fused.append(f)
+        ep.pending = []
+        if not dirty:
+            return
+        if ep.x is ep.x0:
+            ep.x, ep.P = ep.x0.copy(), ep.P0.copy()
+        for row in dirty:
+            P0r = ep.P0[row].tolist()
+            xn, Pn = _posterior_row(x0l[row], P0r, acc[row])
+            if not _chol_ok(Pn):
+                xn, Pn = self._rebuild_row(ep, row, x0l[row], P0r)
+            ep.x[row] = xn
+            ep.P[row] = Pn
+            if self.trace is not None:
+                self.trace.append(TraceUpdate(ep.t, self._ids[row], np.array(xn), np.array(Pn)))
 
-    def _finalize(self, ep: _Epoch) -> None:
-        """Posterior of an epoch; rows failing the Cholesky test are rebuilt bearing by bearing."""
-        x, P = _posterior(ep.x0, ep.P0, ep.acc)
-        if not _is_pd(P):
-            rows = sorted({f.row for f in ep.fused})
-            for row in rows:
-                if _is_pd(P[row]):
-                    continue
-                # Greedy in fusion order: keep a bearing only if the row stays PD with it.
-                acc_row = np.zeros((1, 5))
-                for f in [g for g in ep.fused if g.row == row]:
-                    b = f.b
-                    c = _contribution(ep.x0[row, 0], ep.x0[row, 2], b.p_uav_ned, b.az, b.el, b.sigma)
-                    trial = acc_row + np.asarray(c)
-                    xr, Pr = _posterior(ep.x0[row:row + 1], ep.P0[row:row + 1], trial)
-                    if _is_pd(Pr[0]):
-                        acc_row = trial
-                    else:
-                        self._reject_fused(f, "non_pd")
-                ep.acc[row] = acc_row[0]
-                xr, Pr = _posterior(ep.x0[row:row + 1], ep.P0[row:row + 1], acc_row)
-                x[row], P[row] = xr[0], Pr[0]
-            ep.fused = [f for f in ep.fused if f.alive]
-        ep.x, ep.P = x, P
-        if self.trace is not None:
-            for row in sorted({f.row for f in ep.fused}):
-                self.trace.append(TraceUpdate(ep.t, self._ids[row], x[row].copy(), P[row].copy()))
+    def _rebuild_row(self, ep: _Epoch, row: int, x0r: list[float],
+                     P0r: list[list[float]]) -> tuple[list[float], list[list[float]]]:
+        """Refuse, in fusion order, each bearing of ``row`` whose addition fails the Cholesky test."""
+        a = [0.0] * 5
+        xn, Pn = x0r, P0r
+        for f in ep.fused:
+            if f.row != row or not f.alive:
+                continue
+            trial = [a[i] + f.c[i] for i in range(5)]
+            xt, Pt = _posterior_row(x0r, P0r, trial)
+            if _chol_ok(Pt):
+                a, xn, Pn = trial, xt, Pt
+            else:
+                self._reject_fused(f, "non_pd")
+        ep.acc[row] = a
+        ep.fused = [f for f in ep.fused if f.alive]
+        return xn, Pn
 
     def _reject_fused(self, f: _Fused, reason: str) -> None:
         f.alive = False
@@ -848,53 +920,54 @@ class TrackEstimator:
 
     def _trim(self) -> None:
         """Drop epochs no late bearing can reach: keep those within the window plus one anchor."""
-        t_keep = self.time - self.window - TIME_TOL_S
-        k = bisect.bisect_left(self._times, t_keep)  # first epoch within the window
-        k = max(k - 1, 0)
-        if k > 0:
-            del self._epochs[:k]
-            del self._times[:k]
+        times = self._times
+        t_keep = times[-1] - self.window - TIME_TOL_S
+        if times[0] >= t_keep or (len(times) > 1 and times[1] >= t_keep):
+            return
+        k = bisect.bisect_left(times, t_keep) - 1  # the anchor: newest epoch older than the window
+        del self._epochs[:k]
+        del times[:k]
 
     # -------------------------------------------------------------- queries
 
     def predict_to(self, t: float) -> None:
-        """Move the newest epoch forward to ``t`` (an empty epoch; no-op if ``t`` is not newer).
+        """Append an empty epoch at ``t`` (no-op unless ``t`` is newer than :attr:`time`).
 
-        Mutates forward only: fused epochs are kept, and the late window now
-        ends at ``t``.
+        Mutates forward only: fused epochs are kept, and the late window
+        now ends at ``t``.
         """
-        if not math.isfinite(t) or t <= self.time + TIME_TOL_S:
+        if not (math.isfinite(t) and t > self.time + TIME_TOL_S):
             return
         last = self._epochs[-1]
         x0, P0 = predict_arrays(last.x, last.P, t - last.t, self.q)
-        ep = _Epoch(t, x0, P0)
-        ep.stale = False
-        self._epochs.append(ep)
+        self._epochs.append(_Epoch(t, x0, P0, False))
         self._times.append(t)
         self._trim()
-
-    def _state_at(self, t: float | None) -> tuple[_F64, _F64, NDArray[np.bool_]]:
-        if t is None:
-            ep = self._epochs[-1]
-            return ep.x, ep.P, self._birth_t <= ep.t + TIME_TOL_S
-        t = float(t)
-        if t < self._times[0] - TIME_TOL_S:
-            raise ValueError(f"t={t} is older than the kept history (from {self._times[0]})")
-        k = bisect.bisect_right(self._times, t + TIME_TOL_S) - 1
-        ep = self._epochs[k]
-        x, P = predict_arrays(ep.x, ep.P, max(t - ep.t, 0.0), self.q)
-        return x, P, self._birth_t <= t + TIME_TOL_S
 
     def estimate_arrays(self, t: float | None = None) -> tuple[list[int], _F64, _F64]:
         """Stacked ``(ids, x (T, 4), P (T, 4, 4))`` predicted to ``t`` (default: newest epoch).
 
         Does not mutate the history.  ``t`` may lie inside the kept history
         (the posterior of the last epoch at or before ``t``, predicted).
-        Only targets born by ``t`` are returned.
+        Only targets born by ``t`` are returned; ``P`` is symmetrised.
+
+        Raises
+        ------
+        ValueError
+            ``t`` older than :attr:`oldest_time`.
         """
-        x, P, alive = self._state_at(t)
-        idx = np.flatnonzero(alive)
-        return [self._ids[i] for i in idx], x[idx].copy(), P[idx].copy()
+        if t is None:
+            ep = self._epochs[-1]
+            t = ep.t
+            x, P = ep.x, ep.P
+        else:
+            t = float(t)
+            if not t >= self._times[0] - TIME_TOL_S:
+                raise ValueError(f"t={t} is older than the kept history (from {self._times[0]})")
+            ep = self._epochs[bisect.bisect_right(self._times, t + TIME_TOL_S) - 1]
+            x, P = predict_arrays(ep.x, ep.P, max(t - ep.t, 0.0), self.q)
+        idx = [i for i, tb in enumerate(self._birth_t) if tb <= t + TIME_TOL_S]
+        return [self._ids[i] for i in idx], x[idx], _sym(P[idx])
 
     def estimate(self, t: float | None = None) -> dict[int, tuple[_F64, _F64]]:
         """``{target_id: (x (4,), P (4, 4))}`` predicted to ``t`` without mutating the history."""
@@ -902,12 +975,11 @@ class TrackEstimator:
         return {i: (x[k], P[k]) for k, i in enumerate(ids)}
 
     def information(self, t: float | None = None) -> dict[int, _F64]:
-        """``{target_id: Y (4, 4)}``, the Fisher information ``P^-1`` predicted to ``t`` (eq 45)."""
+        """``{target_id: Y (4, 4)}``, the Fisher information ``P^-1`` at ``t`` (thesis eq 45)."""
         ids, _, P = self.estimate_arrays(t)
         if not ids:
             return {}
-        Y = np.linalg.inv(P)
-        Y = 0.5 * (Y + Y.transpose(0, 2, 1))
+        Y = _sym(np.linalg.inv(P))
         return {i: Y[k] for k, i in enumerate(ids)}
 
 

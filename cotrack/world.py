@@ -252,8 +252,8 @@ def line_of_sight(city: City, p_from_ned: ArrayLike, p_to_ned: ArrayLike, *,
     # (3, R): rays on the last axis, so that every operation below runs long
     # contiguous inner loops (numpy's per-row overhead dominates when the
     # inner axis has only 3 coordinates or 5 to 25 buildings).
-    a = np.broadcast_to(np.moveaxis(a, -1, 0), (3,) + shape).reshape(3, -1)
-    b = np.broadcast_to(np.moveaxis(b, -1, 0), (3,) + shape).reshape(3, -1)
+    a = np.moveaxis(np.broadcast_to(a, shape + (3,)), -1, 0).reshape(3, -1)
+    b = np.moveaxis(np.broadcast_to(b, shape + (3,)), -1, 0).reshape(3, -1)
     n_rays = a.shape[1]
     clear = np.ones(n_rays, dtype=bool)
     if len(city.buildings) == 0 or n_rays == 0:
@@ -343,7 +343,7 @@ def _ray_params(a: NDArray[np.float64], d: NDArray[np.float64], tol: float, ws: 
     inv = np.divide(1.0, d, out=ws.get("inv", (3, r)))
     np.clip(inv, -_BIG, _BIG, out=inv)
     aa = np.multiply(a, inv, out=ws.get("aa", (3, r)))
-    t_ground = np.multiply(inv[2], -tol, out=ws.get("tg", (r,)))
+    t_ground = np.multiply(inv[2], 0*tol, out=ws.get("tg", (r,)))
     t_ground -= aa[2]
     np.minimum(t_ground, 1.0, out=t_ground)
     return inv, aa, t_ground

@@ -116,7 +116,61 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCH_TOPICS = ("world", "channel", "estimator", "planner")
+BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission")
+
+
+def _print_summary(summary: dict[str, Any], out: str | None) -> None:
+    ok = "SUCCESS" if summary["success"] else f"FAILURE at {summary['failure_time_s']} s"
+    print(f"{summary['scenario']} seed {summary['seed']}: {ok}")
+    print(f"  max uncertainty {summary['max_uncertainty_m']:.1f} m, RMSE {summary['rmse_m']:.1f} m, "
+          f"NEES {summary['nees_mean']:.2f}" if summary["rmse_m"] is not None else "  no estimate scored")
+    lp = summary["link_probability"]
+    if lp:
+        print("  link probability to the ground station: "
+              + ", ".join(f"UAV {u} {p:.2f}" for u, p in lp.items() if p is not None))
+    print(f"  cumulative FIM trace {summary['fim_trace_cumulative']:.4g}, planner median "
+          f"{summary['planner_ms']['median'] or 0:.2f} ms, {summary['sim_s']:g} s simulated in "
+          f"{summary['wall_s']:.1f} s")
+    if out:
+        print(f"  summary, trace and figures in {out}/")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from cotrack.config import load_scenario
+    from missions.runner import run_mission
+
+    s = load_scenario(args.scenario, _scenario_overrides(args))
+    out = args.out or f"out/{s.name}"
+    summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(), figures=not args.no_figures)
+    if args.json:
+        _print_json(summary)
+    elif not args.quiet:
+        _print_summary(summary, out)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    args.scenario = "demo"
+    for k in ("seed", "objective", "comm_aware", "duration"):
+        setattr(args, k, None)
+    args.no_figures = False
+    return cmd_run(args)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from missions.replay import replay_dir
+
+    try:
+        result = replay_dir(args.dir)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    if args.json:
+        _print_json(result)
+    else:
+        verdict = "reproduced" if result["match"] else "DIFFERS"
+        print(f"{args.dir}: {result['bearings']} bearings, {result['updates']} updates {verdict} "
+              f"(max |dx| {result['max_abs_diff_x']:.2e}, max |dP| {result['max_abs_diff_P']:.2e})")
+    return 0 if result["match"] else 1
 
 
 # ------------------------------------------------------------------ parser
@@ -141,6 +195,32 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("name", help="preset name or path of a scenario .toml file")
     q.add_argument("--json", action="store_true", help="print JSON instead of TOML-like text")
     q.set_defaults(func=cmd_scenario_show)
+
+    p = sub.add_parser("demo", help="run the embedded default mission (2 UAVs, 3 targets, lossy radio)",
+                       description="Run the embedded default scenario in-process and write its summary, "
+                                   "trace and figures (default out/demo/).")
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/demo)")
+    p.add_argument("--quiet", action="store_true", help="print nothing on success")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("run", help="run one in-process mission",
+                       description="Run one mission in-process (all services over the in-memory bus) and "
+                                   "write DIR/summary.json, DIR/trace.csv, the filter record and figures.")
+    p.add_argument("scenario", help="preset name or path of a scenario .toml file")
+    _add_run_options(p)
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/<scenario>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, print nothing on success")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("replay", help="re-run the ground station's filter from a run's record",
+                       description="Re-run the ground station's filter from the bearings recorded in DIR "
+                                   "and check it reproduces the recorded estimates (exit 1 if not).")
+    p.add_argument("dir", help="output directory of `cotrack run`")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("bench", help="run a performance benchmark",
                        description="Run a benchmark and print its figures (always with the core count).")

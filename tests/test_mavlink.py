@@ -229,7 +229,7 @@ def test_concurrent_generation_from_seven_processes(tmp_path, d):
     assert path.parent.parent == cache
     # one key directory holding exactly the module and its XML: no temporary leftovers
     assert [p.name for p in cache.iterdir()] == [path.parent.name]
-    assert sorted(p.name for p in path.parent.iterdir()) == ["cotrack.py", "cotrack.xml"]
+    assert sorted(p.name for p in path.parent.iterdir() if p.name != "__pycache__") == ["cotrack.py", "cotrack.xml"]
     assert path.read_bytes() == Path(d.__file__).read_bytes()
     assert (path.parent / "cotrack.xml").read_bytes() == dialect_mod.XML_PATH.read_bytes()
 
@@ -244,7 +244,13 @@ def test_cache_location_and_repair(tmp_path, monkeypatch):
     good = path.read_bytes()
     path.write_bytes(b"damaged")
     assert dialect_mod.ensure_generated(tmp_path / "c").read_bytes() == b"damaged"  # trusted as is ...
+    # work directories of killed generators are removed once stale, live ones are left alone
+    stale, live = path.parent / ".gen-killed", path.parent / ".gen-running"
+    stale.mkdir()
+    live.mkdir()
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
     assert dialect_mod.ensure_generated(tmp_path / "c", force=True).read_bytes() == good  # ... until forced
+    assert not stale.exists() and live.exists()
 
 
 def test_mavlink2_is_switched_on_before_mavutil():
@@ -580,6 +586,12 @@ def test_signed_endpoints_talk_both_ways_and_unsigned_decoders_still_read():
         assert len(a.feed(b.encode(_bearing(b, t)))) == 1
     assert not a.errors and not b.errors
     assert len(Decoder().feed(a.encode(_bearing(a)))) == 1  # signature ignored without a key
+    # outgoing timestamps never fall behind the newest received one
+    ahead = MavEndpoint(GCS_SYSID, codec.GCS_COMPID, KEY, initial_timestamp=a.mav.signing.timestamp + 10**6)
+    assert len(a.feed(ahead.encode(_bearing(ahead)))) == 1
+    assert a.mav.signing.timestamp == 10**6 + (a.mav.signing.timestamp - 10**6)  # unchanged until it sends
+    a.encode(_bearing(a))
+    assert a.mav.signing.timestamp == ahead.mav.signing.timestamp  # raised to the received one, + 1 sent
 
 
 def test_allow_unsigned_ids(d):

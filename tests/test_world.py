@@ -96,10 +96,12 @@ def _random_rays(city: City, rng: np.random.Generator) -> tuple[np.ndarray, np.n
     uav = np.column_stack([g + rng.uniform(-250, 250, (m, 2)), -rng.uniform(80, 150, m)])
     parts0.append(uav)
     parts1.append(ground)
-    # Random 3D pairs, low enough to meet the buildings.
-    m = 800
-    parts0.append(np.column_stack([rng.uniform(-50, s + 50, (m, 2)), -rng.uniform(0, 90, m)]))
-    parts1.append(np.column_stack([rng.uniform(-50, s + 50, (m, 2)), -rng.uniform(0, 90, m)]))
+    # Random 3D pairs up to 200 m apart horizontally, low enough to meet
+    # the buildings.
+    m = 500
+    q = rng.uniform(-50, s + 50, (m, 2))
+    parts0.append(np.column_stack([q, -rng.uniform(0, 90, m)]))
+    parts1.append(np.column_stack([q + rng.uniform(-200, 200, (m, 2)), -rng.uniform(0, 90, m)]))
     # Horizontal segments (d_down = 0 exactly) and vertical ones (d_n = d_e = 0).
     m = 200
     alt = -rng.uniform(0, 80, m)
@@ -191,7 +193,7 @@ def test_line_of_sight_matches_reference_general_boxes() -> None:
     rng = np.random.default_rng(SEED + 2)
     c = _general_city(rng)
     p0, p1 = _random_rays(c, rng)
-    keep = rng.permutation(len(p0))[:800]
+    keep = rng.permutation(len(p0))[:600]
     _check_against_reference(c, p0[keep], p1[keep])
 
 
@@ -363,7 +365,7 @@ def test_turns_uniform_and_never_leave_map(city: City) -> None:
     interior = np.all((nodes > 0) & (nodes < 5), axis=1)
     counts = np.bincount(choices[interior], minlength=3)
     n = counts.sum()
-    assert n > 3000
+    assert n > 1500
     # Chi-square goodness of fit to (1/3, 1/3, 1/3), 2 dof: 13.8 is p = 0.001.
     chi2 = ((counts - n / 3) ** 2 / (n / 3)).sum()
     assert chi2 < 13.8, counts

@@ -455,7 +455,15 @@ class MavEndpoint:
         return int(self.mav.srcComponent)
 
     def encode(self, msg: Any) -> bytes:
-        """One MAVLink 2 frame of ``msg`` from this endpoint (sets its header, advances the sequence)."""
+        """One MAVLink 2 frame of ``msg`` from this endpoint (sets its header, advances the sequence).
+
+        When signing, the outgoing timestamp is first raised to the newest one
+        received (MAVLink signing spec; what pymavlink's mavfile does with its
+        single MAVLink object for both directions).
+        """
+        s = self.mav.signing
+        if s.sign_outgoing:
+            s.timestamp = max(s.timestamp, self.decoder.mav.signing.timestamp)
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1

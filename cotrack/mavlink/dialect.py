@@ -33,6 +33,7 @@ import re
 import shutil
 import sys
 import tempfile
+import time
 from pathlib import Path
 from types import ModuleType
 
@@ -200,6 +201,7 @@ def _atomic_copy(src: Path, dst: Path) -> None:
     try:
         with os.fdopen(fd, "wb") as f, open(src, "rb") as s:
             shutil.copyfileobj(s, f)
+        shutil.copymode(src, tmp)  # mkstemp creates 0600; installed files must stay readable
         os.replace(tmp, dst)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -237,7 +239,21 @@ def ensure_generated(cache_dir: Path | str | None = None, *, force: bool = False
         produced = generate_module(work)
         _atomic_copy(XML_PATH, key_dir / XML_PATH.name)
         os.replace(produced, target)
+    _remove_stale_work_dirs(key_dir)
     return target
+
+
+def _remove_stale_work_dirs(key_dir: Path, max_age_s: float = 600.0) -> None:
+    """Remove temporary directories left by generators that were killed mid-way.
+
+    Only directories older than any generation could take are removed, so a
+    concurrent generator's live directory is never touched.
+    """
+    now = time.time()
+    for leftover in key_dir.glob(".gen-*"):
+        with contextlib.suppress(OSError):
+            if now - leftover.stat().st_mtime > max_age_s:
+                shutil.rmtree(leftover, ignore_errors=True)
 
 
 def import_generated(path: Path | str, module_name: str = MODULE_NAME) -> ModuleType:
@@ -279,9 +295,8 @@ def install_dialect(target_dir: Path | str | None = None) -> Path:
     """Install the generated module and its XML where pymavlink's tools look for dialects.
 
     After ``install_dialect()``, ``mavlogdump.py --dialect cotrack`` and
-    ``mavproxy.py --dialect cotrack`` decode the cotrack messages (both need
-    MAVLink 2, which mavlogdump switches on itself; for mavproxy set
-    ``MAVLINK20=1``).
+    ``mavproxy.py --dialect cotrack`` decode the cotrack messages (both pick
+    pymavlink's MAVLink 2 dialects by default, unless run with ``--mav10``).
 
     Parameters
     ----------

@@ -1,0 +1,275 @@
+"""In-process mission runner: every core on one simulated clock, over the in-memory bus.
+
+``run_mission`` builds the scenario's initial conditions once, one
+:class:`~sim_bridge.core.SimBridgeCore`, one :class:`~uav_agent.core.AgentCore`
+per UAV and one :class:`~gcs.core.GcsCore` (radio + station), and steps them
+at the camera frame period. It writes, into ``out_dir``:
+
+* ``summary.json``: the mission figures (keys documented in
+  :data:`SUMMARY_KEYS`); the same scenario and seed give the same file byte
+  for byte apart from the wall-clock fields ``wall_s`` and ``planner_ms``;
+* ``trace.csv``: one row per frame, written as the run goes (a run killed
+  half-way leaves a readable trace): truth, ground-station estimates and
+  uncertainty, UAV states and commands, link probabilities;
+* ``bearings.csv`` and ``estimates.csv``: every bearing the ground station
+  fused and its estimate after each update, so ``cotrack replay DIR``
+  re-runs the filter and reproduces the estimates;
+* figures: ``map.png``, ``uncertainty.png``, ``links.png``, ``w2.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.config import Scenario, config_sha256
+from cotrack.worldgen import initial_conditions, rng_streams
+from gcs.core import GcsCore
+from missions.bus import InMemoryBus
+from sim_bridge.core import SimBridgeCore
+from uav_agent.core import AgentCore
+
+__all__ = ["run_mission", "SUMMARY_KEYS", "WALL_CLOCK_KEYS"]
+
+SUMMARY_KEYS = ("scenario", "seed", "success", "failure_time_s", "uncertainty_definition",
+                "max_uncertainty_m", "per_target", "rmse_m", "nees_mean", "agents", "link_probability",
+                "delivery_ratio", "fim_trace_cumulative", "planner_ms", "sim_s", "wall_s", "config_sha256")
+#: Fields that depend on the machine's speed, not on the mission.
+WALL_CLOCK_KEYS = ("wall_s", "planner_ms", "component_s")
+
+
+class Mission:
+    """The cores of one in-process mission and the bus between them."""
+
+    def __init__(self, s: Scenario, *, record: bool = True) -> None:
+        self.s = s
+        self.initial = initial_conditions(s)
+        # Agents and the station read the known initial target positions at
+        # construction; the simulator then steps its own copy of the truth.
+        self.agents = {int(u): AgentCore(s, int(u), self.initial) for u in self.initial.uav_ids}
+        self.gcs = GcsCore(s, self.initial, rng_streams(s.mission.seed)["radio"], record=record)
+        self.sim = SimBridgeCore(s, initial_conditions(s))
+        routes: dict[str, Any] = {"vehicle": self.sim, "gcs": self.gcs}
+        routes.update({f"agent:{u}": a for u, a in self.agents.items()})
+        self.bus = InMemoryBus(routes)
+        self.order = ["vehicle", *[f"agent:{u}" for u in self.agents], "gcs"]
+        self.dt = 1.0 / s.camera.rate_hz
+
+    def step(self, now: float) -> None:
+        self.bus.tick(self.order, now)
+
+
+def _component_seconds(m: Mission) -> dict[str, float]:
+    """Wall seconds by component: the simulator, the agents' estimation and planning, the radio."""
+    busy = m.bus.busy_s
+    agent_total = sum(v for k, v in busy.items() if k.startswith("agent:"))
+    planning = sum(sum(a.planner_s) for a in m.agents.values())
+    return {"sim": round(busy.get("vehicle", 0.0), 6),
+            "estimation": round(max(agent_total - planning, 0.0), 6),
+            "planning": round(planning, 6),
+            "routing": round(busy.get("gcs", 0.0), 6)}
+
+
+class _TraceWriter:
+    """``trace.csv``, one row per frame, flushed every simulated second."""
+
+    def __init__(self, path: Path, uav_ids: list[int], target_ids: list[int]) -> None:
+        self.f = path.open("w", newline="")
+        self.w = csv.writer(self.f)
+        cols = ["t"]
+        for u in uav_ids:
+            cols += [f"uav{u}_{c}" for c in ("n", "e", "alt", "chi", "roll", "roll_cmd", "failsafe", "link_p")]
+        for tid in target_ids:
+            cols += [f"target{tid}_{c}" for c in ("n", "e", "vn", "ve", "est_n", "est_e", "est_vn", "est_ve",
+                                                   "unc_m")]
+        self.w.writerow(cols)
+        self.rows = 0
+
+    def write(self, row: list[float]) -> None:
+        self.w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
+        self.rows += 1
+        if self.rows % 10 == 0:
+            self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: bool = False,
+                figures: bool = True, on_step: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Run one in-process mission and return its summary (also written to ``out_dir``).
+
+    Parameters
+    ----------
+    s : Scenario
+    out_dir : path, optional
+        Where summary, trace and figures go; nothing is written when None.
+    progress : bool
+        Show a progress bar (rich) on stderr.
+    figures : bool
+        Write the PNG figures (needs ``out_dir``).
+    on_step : callable, optional
+        Called with the simulated time after every frame (for tests).
+    """
+    wall0 = time.perf_counter()
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    m = Mission(s)
+    uav_ids = [int(u) for u in m.initial.uav_ids]
+    target_ids = [int(t) for t in m.initial.target_ids]
+    trace = _TraceWriter(out / "trace.csv", uav_ids, target_ids) if out is not None else None
+    n_steps = int(round(s.mission.duration_s / m.dt))
+    uav_track = np.zeros((n_steps + 1, len(uav_ids), 2))
+    target_track = np.zeros((n_steps + 1, len(target_ids), 2))
+
+    bar = None
+    if progress:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        bar = Progress(TextColumn(f"{s.name} seed {s.mission.seed}"), BarColumn(),
+                       TextColumn("{task.completed:.0f}/{task.total:.0f} s"), TimeRemainingColumn(),
+                       transient=True)
+        bar.start()
+        task = bar.add_task("run", total=s.mission.duration_s)
+    try:
+        for k in range(n_steps + 1):
+            now = k * m.dt
+            m.step(now)
+            snap = m.sim.truth_snapshot()
+            uav_track[k] = np.column_stack([snap["uav_n"], snap["uav_e"]])
+            target_track[k] = snap["target_truth"][:, [0, 2]]
+            if trace is not None:
+                trace.write(_trace_row(m, snap, now))
+            if on_step is not None:
+                on_step(now)
+            if bar is not None and k % 10 == 0:
+                bar.update(task, completed=now)
+    finally:
+        if bar is not None:
+            bar.stop()
+        if trace is not None:
+            trace.close()
+
+    summary = _summary(m, s, wall0)
+    if out is not None:
+        _write_json(out / "summary.json", summary)
+        _write_replay_files(m, out)
+        if figures:
+            from missions.figures import write_all
+
+            write_all(out, _figure_data(m, s, uav_track, target_track))
+    return summary
+
+
+def _trace_row(m: Mission, snap: dict[str, Any], now: float) -> list[Any]:
+    station = m.gcs.station
+    est = station.estimate(now)
+    from gcs.station import uncertainty_m
+
+    row: list[Any] = [round(now, 6)]
+    link = m.gcs.radio.link_probabilities()
+    for i, u in enumerate(int(x) for x in m.initial.uav_ids):
+        row += [float(snap["uav_n"][i]), float(snap["uav_e"][i]), float(snap["uav_alt"][i]),
+                float(snap["uav_chi"][i]), float(snap["uav_roll"][i]), float(snap["roll_cmd"][i]),
+                int(bool(snap["failsafe"][i])), float(link.get(u, math.nan))]
+    for j, tid in enumerate(int(x) for x in m.initial.target_ids):
+        x_true = snap["target_truth"][j]
+        x, P = est.get(tid, (np.full(4, np.nan), np.full((4, 4), np.nan)))
+        row += [float(v) for v in x_true] + [float(v) for v in x] + [float(uncertainty_m(P))]
+    return row
+
+
+def _summary(m: Mission, s: Scenario, wall0: float) -> dict[str, Any]:
+    st = m.gcs.station.summary()
+    ms = np.concatenate([np.asarray(a.planner_s) for a in m.agents.values()]) * 1e3 \
+        if m.agents else np.zeros(0)
+    out: dict[str, Any] = {
+        "scenario": s.name,
+        "seed": s.mission.seed,
+        "success": st["success"],
+        "failure_time_s": st["failure_time_s"],
+        "uncertainty_definition": st["uncertainty_definition"],
+        "max_uncertainty_m": st["max_uncertainty_m"],
+        "per_target": st["per_target"],
+        "rmse_m": st["rmse_m"],
+        "nees_mean": st["nees_mean"],
+        "agents": st["agents"],
+        "link_probability": st["link_probability"],
+        "delivery_ratio": st["delivery_ratio"],
+        "fim_trace_cumulative": st["fim_trace_cumulative"],
+        "planner_ms": {"median": _finite(float(np.median(ms))) if ms.size else None,
+                       "p95": _finite(float(np.percentile(ms, 95))) if ms.size else None},
+        "sim_s": s.mission.duration_s,
+        "wall_s": round(time.perf_counter() - wall0, 3),
+        "config_sha256": config_sha256(s),
+        "objective": s.planner.objective,
+        "comm_aware": s.planner.comm_aware,
+        "failsafe_entries": int(m.sim.counters().get("failsafe_entries", 0)),
+        "component_s": _component_seconds(m),
+        "rejected": {"sim": dict(m.sim.rejected), "gcs": dict(m.gcs.rejected),
+                     **{f"agent{u}": dict(a.rejected) for u, a in m.agents.items()}},
+    }
+    return out
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    tmp.replace(path)  # never a half-written summary
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def _write_replay_files(m: Mission, out: Path) -> None:
+    from missions.replay import write_estimator_trace
+
+    write_estimator_trace(m.gcs.station.estimator, out)
+
+
+def _figure_data(m: Mission, s: Scenario, uav_track: np.ndarray, target_track: np.ndarray) -> dict[str, Any]:
+    ts = m.gcs.station.time_series()
+    city = m.initial.city
+    final = m.gcs.station.estimate(s.mission.duration_s)
+    tids = [int(t) for t in m.initial.target_ids]
+    est_ne = np.array([[final[t][0][0], final[t][0][2]] if t in final else [np.nan, np.nan] for t in tids])
+    est_cov = np.array([final[t][1][np.ix_([0, 2], [0, 2])] if t in final else np.full((2, 2), np.nan)
+                        for t in tids])
+    uav_ids = [int(u) for u in m.initial.uav_ids]
+    paths = []
+    for u in uav_ids:
+        labels = m.gcs.radio.path_to_station(u)
+        paths.append([0 if lab == "station" else uav_ids.index(int(lab)) + 1 for lab in labels])
+    w2 = {u: (np.array([r[0] for r in a.plan_log]), np.array([r[2] for r in a.plan_log]))
+          for u, a in m.agents.items() if a.plan_log}
+    link_p = ts["link_probability"] if len(ts["link_probability"]) else np.full((1, len(uav_ids)), np.nan)
+    link_t = ts["link_t"] if len(ts["link_t"]) else np.zeros(1)
+    return {
+        "buildings": city.buildings, "road_spacing_m": city.road_spacing_m, "size_m": city.size_m,
+        "uav_ne": uav_track, "target_ne": target_track, "final_est_ne": est_ne, "final_est_cov": est_cov,
+        "ground_station_ne": np.array(s.ground_station.position_m), "relay_paths": paths,
+        "title": f"{s.name}, seed {s.mission.seed}, {s.planner.objective}, "
+                 f"comm-aware {'on' if s.planner.comm_aware else 'off'}",
+        "t": ts["t"], "uncertainty": ts["uncertainty_m"], "threshold_m": s.mission.failure_uncertainty_m,
+        "target_ids": tids, "uncertainty_definition": m.gcs.station.summary()["uncertainty_definition"],
+        "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
+        "w2": w2,
+    }

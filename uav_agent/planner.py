@@ -1,0 +1,749 @@
+"""Communication-aware receding-horizon roll and gimbal planner (thesis ch. 4, eqs 46-52).
+
+Every control period a UAV chooses its roll commands and gimbal pointing
+for the next ``m`` periods (thesis, eq 52) to maximise::
+
+    J = sum_k ( w1 * J1n_k + w2 * J2n_k ),   w1 = 1 - w2           (eq 49)
+
+and flies the first roll command (receding horizon).  Both terms are
+normalised so that ``w1`` and ``w2`` weigh comparable numbers (an open
+point of the thesis):
+
+* ``J1n_k = -sum_i tr(P_pos,i(k)) / sum_i tr(P_pos,i(now))`` (eq 50 as
+  corrected, A-optimality): minus the total position uncertainty of all
+  targets after step ``k`` relative to the total now.  ``-1`` means "no
+  better than now" (prediction alone makes it a little worse), ``0`` would
+  be perfect knowledge.  The step-to-step recursion is eq 46: predict with
+  the filter's model (:func:`cotrack.estimation.transition`,
+  :func:`cotrack.estimation.process_noise` over one period), then add the
+  predicted information of eq 47 from this UAV and the active peers, each
+  term multiplied by the visibility ``alpha`` and the ground-station
+  delivery probability ``beta``.
+* ``J2n_k = D_0 / max(D_k, r_turn)`` (eq 51, ``1/D`` scaled): ``D_k`` is the
+  horizontal distance from the UAV's predicted position at the end of step
+  ``k`` to the predicted position of its J2 target (the most uncertain
+  target of its cluster), ``D_0 = max(D_now, r_turn)`` the distance now, and
+  ``r_turn = V^2 / (g tan(phi_max))`` the tightest turn radius, below which a
+  fixed-wing aircraft cannot usefully close in.  ``J2n`` is 1 for "no closer
+  than now", ``> 1`` when closing in; it is scale-free, so a far target
+  pulls as hard as a near one.
+
+Discretisation of the inputs
+----------------------------
+* Roll: ``roll_levels`` values ``linspace(-phi_max, phi_max)`` per period;
+  all ``roll_levels^m`` sequences, in the fixed lexicographic order of
+  :func:`itertools.product`, so candidate 0 is the constant full left bank:
+  a UAV with no information anywhere (every score equal) takes candidate 0
+  and circles, as in the thesis (section 5.1).  Ties (within 1e-12
+  relative) go to the earliest candidate.
+* Gimbal: per period, point at one target's predicted position or at the
+  centre of one cluster of at least two targets.  The gimbal does not change
+  the path, so for each roll sequence it is chosen greedily step by step
+  (the best step-J1 given the information carried from the earlier steps);
+  ``gimbal_search="exhaustive"`` searches all ``G^m`` sequences instead
+  (for measuring what the greedy choice costs).
+
+Measurement model inside the horizon
+------------------------------------
+The camera runs at ``camera.rate_hz``; its frames are treated as a
+continuous stream.  Each period is split into ``S`` equal sub-intervals
+(``samples_per_period``, default 2) and the geometry is evaluated at their
+midpoints; each midpoint stands for ``rate_hz * period / S`` frames of the
+per-frame information :func:`cotrack.estimation.position_information`.  The
+period's information is added after the period's prediction (eq 46).
+``alpha`` at a sample is 1 when the slant range is at most
+``camera.range_m``, :func:`cotrack.world.line_of_sight` is clear, and the
+target lies inside the field of view of the chosen pointing, approximated
+by the cone of half-angle ``fov / 2`` around the optical axis (the cone
+inscribed in the square image, so conservative by up to the corners'
+extra ``atan(sqrt(2) tan(fov/2)) - fov/2``).  The gimbal is assumed to reach
+its pointing at once (its 120 deg/s slew takes well under a frame period
+to a second) and within its limits.  ``beta`` is the best relay-path
+delivery probability to the ground station of eqs 31-33
+(:func:`cotrack.channel.path_probability_batch`) over the predicted
+positions of this UAV, the active peers and the ground station, at every
+sample; 1 when ``planner.comm_aware`` is false or the channel is lossless.
+
+Keep-in: candidate paths are sub-sampled ``2 S`` times per period; any that
+leaves ``scenario.keep_in_box()`` is discarded.  If all leave, the ones
+that stay in longest are kept, and among those the ones that end least far
+outside (turning back).
+
+The planner never raises from :meth:`Planner.plan`: no targets, no usable
+estimate (NaN), every link down or a bad own state all give a valid plan
+(candidate 0 or the best keep-in candidate), with commands inside the roll
+limits.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cotrack.aircraft import G, predict_positions
+from cotrack.channel import path_probability_batch
+from cotrack.config import ChannelConfig, Scenario
+from cotrack.estimation import position_information, process_noise, transition
+from cotrack.world import City, line_of_sight
+from uav_agent.allocation import POS, Assignment
+from uav_agent.peers import PeerForecast
+
+__all__ = [
+    "OwnState",
+    "TargetBelief",
+    "Plan",
+    "CandidateScores",
+    "Planner",
+    "relay_beta",
+    "roll_candidates",
+    "EXHAUSTIVE_LIMIT",
+]
+
+log = logging.getLogger(__name__)
+
+#: Largest ``candidates * G^m * targets`` the exhaustive gimbal search takes on (memory bound);
+#: beyond it the planner falls back to the greedy search and says so in ``Plan.gimbal_search``.
+EXHAUSTIVE_LIMIT = 3_000_000
+
+_F64 = NDArray[np.float64]
+_I64 = NDArray[np.int64]
+
+# Relative tolerance of score ties (identical inputs can differ by rounding in reductions).
+_TIE_RTOL = 1e-12
+
+
+@dataclass(frozen=True)
+class OwnState:
+    """This UAV's state at planning time: ``n, e`` [m], course ``chi``, ``roll`` [rad], ``alt`` [m]."""
+
+    n: float
+    e: float
+    chi: float
+    roll: float
+    alt: float
+
+
+@dataclass(frozen=True)
+class TargetBelief:
+    """The agent's target estimates at planning time.
+
+    Attributes
+    ----------
+    ids : ndarray of int, shape (T,)
+    x : ndarray, shape (T, 4)
+        ``[n, v_n, e, v_e]``.
+    P : ndarray, shape (T, 4, 4)
+    """
+
+    ids: _I64
+    x: _F64
+    P: _F64
+
+    @staticmethod
+    def empty() -> "TargetBelief":
+        return TargetBelief(np.zeros(0, dtype=np.int64), np.zeros((0, 4)), np.zeros((0, 4, 4)))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned input sequence (thesis, eq 52) and what it was worth.
+
+    Attributes
+    ----------
+    roll_cmds : ndarray, shape (m,)
+        Roll command per period [rad], within the roll limit; fly the first.
+    gimbal_targets : ndarray of int, shape (m,)
+        Target id the gimbal points at per period; -1 for a cluster centre
+        or nothing to point at.
+    gimbal_points_ne : ndarray, shape (m, 2)
+        The predicted point it points at, at the middle of each period
+        (the UAV's own predicted position, straight down, when there is no
+        target).
+    score : float
+        ``J`` (eq 49, normalised terms).
+    j1, j2 : float
+        ``sum_k J1n_k`` and ``sum_k J2n_k`` of the chosen candidate.
+    w2 : float
+        Weight used (0 for objective ``j1``).
+    cluster : int
+        This UAV's cluster (-1: none).
+    n_candidates : int
+        Roll sequences evaluated (after keep-in).
+    elapsed_s : float
+        Wall time of the planning call.
+    focus_target : int
+        Id of the J2 target (-1: none).
+    candidate_index : int
+        Index of the chosen sequence in :attr:`Planner.candidates`.
+    n_feasible : int
+        Candidates that stay inside the keep-in box (0: none did, the
+        longest-staying were used).
+    gimbal_search : str
+        ``"greedy"``, ``"exhaustive"``, or ``"fallback"`` when the planner
+        hit an unexpected error and returned candidate 0.
+    """
+
+    roll_cmds: _F64
+    gimbal_targets: _I64
+    gimbal_points_ne: _F64
+    score: float
+    j1: float
+    j2: float
+    w2: float
+    cluster: int
+    n_candidates: int
+    elapsed_s: float
+    focus_target: int = -1
+    candidate_index: int = 0
+    n_feasible: int = 0
+    gimbal_search: str = "greedy"
+
+
+@dataclass(frozen=True)
+class CandidateScores:
+    """Scores of a set of roll sequences (the planner's inner evaluation).
+
+    Attributes
+    ----------
+    index : ndarray of int, shape (K,)
+        Rows of the evaluated sequences in the input ``roll_cmds``.
+    roll_cmds : ndarray, shape (K, m)
+    score, j1, j2 : ndarray, shape (K,)
+        ``J``, ``sum_k J1n_k``, ``sum_k J2n_k``.
+    j1_steps : ndarray, shape (K, m)
+        ``J1n_k``.
+    gimbal : ndarray of int, shape (K, m)
+        Chosen gimbal option per period (index into ``option_targets``), -1
+        without options.
+    option_targets : ndarray of int, shape (G,)
+        Target id of each gimbal option, -1 for a cluster centre.
+    option_points_ne : ndarray, shape (m, G, 2)
+        Point of each option at the middle of each period.
+    ends_ne : ndarray, shape (K, m, 2)
+        Predicted own positions at the period ends.
+    w2 : float
+    focus_target : int
+    feasible : ndarray of bool, shape (C,)
+        Keep-in status of every input sequence (kept by the keep-in rule).
+    n_inside : int
+        Input sequences that stay inside the box (0: none; the longest
+        staying were kept).
+    n_targets : int
+        Targets with a usable estimate.
+    """
+
+    index: _I64
+    roll_cmds: _F64
+    score: _F64
+    j1: _F64
+    j2: _F64
+    j1_steps: _F64
+    gimbal: _I64
+    option_targets: _I64
+    option_points_ne: _F64
+    ends_ne: _F64
+    w2: float
+    focus_target: int
+    feasible: NDArray[np.bool_]
+    n_targets: int
+    n_inside: int
+    gimbal_search: str = "greedy"
+
+
+def roll_candidates(roll_limit: float, levels: int, horizon: int) -> _F64:
+    """All roll sequences, ``(levels^horizon, horizon)``, in a fixed order.
+
+    Levels ``linspace(-roll_limit, roll_limit, levels)``; sequences in the
+    lexicographic order of :func:`itertools.product` over the level
+    indices, so row 0 is the constant full left bank (the thesis' "first
+    input": a UAV with nothing to gain circles).
+    """
+    lv = np.linspace(-roll_limit, roll_limit, int(levels))
+    idx = np.array(list(itertools.product(range(int(levels)), repeat=int(horizon))), dtype=np.int64)
+    return lv[idx.reshape(-1, int(horizon))]
+
+
+def relay_beta(own_ned: ArrayLike, peers_ned: ArrayLike, gs_ned: ArrayLike, cfg: ChannelConfig) -> _F64:
+    """Ground-station delivery probability of this UAV and of each peer (thesis, eqs 31-33, beta of eq 47).
+
+    Parameters
+    ----------
+    own_ned : array_like, shape (..., 3)
+        This UAV's (predicted) positions, e.g. ``(C, m, S, 3)``.
+    peers_ned : array_like, shape (..., P, 3)
+        The peers' positions, broadcasting against ``own_ned[..., None, :]``
+        (e.g. ``(m, S, P, 3)``); ``P`` may be 0.
+    gs_ned : array_like, shape (3,)
+        Ground station.
+    cfg : ChannelConfig
+
+    Returns
+    -------
+    ndarray, shape (..., 1 + P)
+        Best-path probability of this UAV (column 0) and of each peer, every
+        UAV free to relay (:func:`cotrack.channel.path_probability_batch`
+        with the ground station as node 0).
+    """
+    own = np.asarray(own_ned, dtype=float)
+    peers = np.asarray(peers_ned, dtype=float)
+    lead = np.broadcast_shapes(own.shape[:-1], peers.shape[:-2])
+    n_p = peers.shape[-2]
+    nodes = np.empty(lead + (2 + n_p, 3))
+    nodes[..., 0, :] = np.asarray(gs_ned, dtype=float)
+    nodes[..., 1, :] = np.broadcast_to(own, lead + (3,))
+    nodes[..., 2:, :] = np.broadcast_to(peers, lead + (n_p, 3))
+    return path_probability_batch(nodes, cfg, gs_index=0)[..., 1:]
+
+
+def _sym3(M: _F64) -> _F64:
+    """``(..., 2, 2)`` symmetric matrices as ``(..., 3)``: ``[m00, m01, m11]``."""
+    return np.stack([M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]], axis=-1)
+
+
+def _inv_trace(Y: _F64) -> _F64:
+    """``tr(Y^-1)`` of ``(..., 3)``-packed 2x2 symmetric matrices, closed form."""
+    return (Y[..., 0] + Y[..., 2]) / (Y[..., 0] * Y[..., 2] - Y[..., 1] * Y[..., 1])
+
+
+def _pos_inverse(P: _F64) -> _F64:
+    """Packed inverse of the position block of ``(..., 4, 4)`` covariances (closed form)."""
+    a, b, d = P[..., 0, 0], P[..., 0, 2], P[..., 2, 2]
+    det = a * d - b * b
+    return np.stack([d / det, -b / det, a / det], axis=-1)
+
+
+def _update(P: _F64, info: _F64) -> _F64:
+    """Posterior covariance after position information ``info`` (packed ``(..., T, 3)``).
+
+    Information form of eq 39 for a measurement on the position only:
+    ``P+ = P - P[:, pos] A P[pos, :]`` with ``A = I (Id + P_pos I)^-1``
+    (``= (P_pos + I^-1)^-1`` where ``I`` is invertible, defined also where it
+    is not); its position block is ``(P_pos^-1 + I)^-1``.  2x2 closed forms.
+    """
+    a, b, d = P[..., 0, 0], P[..., 0, 2], P[..., 2, 2]
+    i0, i1, i2 = info[..., 0], info[..., 1], info[..., 2]
+    # M = Id + P_pos I
+    m00 = 1.0 + a * i0 + b * i1
+    m01 = a * i1 + b * i2
+    m10 = b * i0 + d * i1
+    m11 = 1.0 + b * i1 + d * i2
+    det = m00 * m11 - m01 * m10
+    # A = I M^-1, symmetric in exact arithmetic; use the symmetric part
+    n00, n01, n10, n11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+    a00 = i0 * n00 + i1 * n10
+    a11 = i1 * n01 + i2 * n11
+    a01 = 0.5 * ((i0 * n01 + i1 * n11) + (i1 * n00 + i2 * n10))
+    A = np.stack([np.stack([a00, a01], -1), np.stack([a01, a11], -1)], -2)
+    Pc = P[..., :, POS]                                     # (..., 4, 2)
+    out = P - Pc @ A @ np.swapaxes(Pc, -1, -2)
+    return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def _first_best(score: _F64) -> int:
+    """Index of the best score, ties (within ``_TIE_RTOL``) to the lowest index."""
+    top = float(np.max(score))
+    tol = _TIE_RTOL * max(1.0, abs(top))
+    return int(np.flatnonzero(score >= top - tol)[0])
+
+
+@dataclass
+class _Targets:
+    """Usable targets and their predictions over the horizon."""
+
+    ids: _I64
+    x: _F64
+    P: _F64
+    samples_ne: _F64            # (m, S, T, 2)
+    mid_ne: _F64                # (m, T, 2)
+    ends_ne: _F64               # (m, T, 2)
+    clusters: list[_I64] = field(default_factory=list)  # member indices of clusters of >= 2 targets
+
+
+class Planner:
+    """Receding-horizon planner of one UAV (thesis, section 4.1-4.3, eqs 46-52).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Uses ``planner`` (period, horizon, roll levels, objective,
+        comm_aware), ``uavs`` (speed, roll limit and gain), ``camera``
+        (rate, field of view, noise, range), ``estimator.process_noise_q``,
+        ``channel``, ``ground_station`` and ``keep_in_box()``.
+    city : City
+        Buildings for the line of sight.
+    own_id : int
+        This UAV's id (its entry in the :class:`Assignment`).
+    samples_per_period : int
+        ``S``, geometry samples per period (the peers' forecasts should use
+        the same, ``PeerTable.forecast(..., samples=S)``).
+    gimbal_search : {"greedy", "exhaustive"}
+        Per-step greedy gimbal choice (default), or all ``G^m`` sequences.
+
+    Attributes
+    ----------
+    candidates : ndarray, shape (L^m, m)
+        The roll sequences, row 0 the constant full left bank.
+    """
+
+    def __init__(self, scenario: Scenario, city: City, own_id: int, *, samples_per_period: int = 2,
+                 gimbal_search: Literal["greedy", "exhaustive"] = "greedy") -> None:
+        pc = scenario.planner
+        self.scenario = scenario
+        self.city = city
+        self.own_id = int(own_id)
+        self.period = float(pc.period_s)
+        self.m = int(pc.horizon)
+        self.S = max(1, int(samples_per_period))
+        self.gimbal_search = gimbal_search
+        self.speed = float(scenario.uavs.speed_mps)
+        self.roll_limit = float(scenario.uavs.roll_limit_rad)
+        self.roll_gain = float(scenario.uavs.roll_gain)
+        self.candidates = roll_candidates(self.roll_limit, pc.roll_levels, self.m)
+        self.use_j2 = pc.objective == "j1+j2"
+        self.beta_on = bool(pc.comm_aware) and not scenario.channel.lossless
+        self.channel = scenario.channel
+        cam = scenario.camera
+        self.range_m = float(cam.range_m)
+        self.cos_half_fov = math.cos(0.5 * cam.fov_rad)
+        self.sigma = float(cam.noise_rad)
+        # each geometry sample stands for this many camera frames
+        self.frames_per_sample = float(cam.rate_hz) * self.period / self.S
+        self.F = transition(self.period)
+        self.Q = process_noise(self.period, scenario.estimator.process_noise_q)
+        k = np.arange(self.m)
+        frac = (np.arange(self.S) + 0.5) / self.S
+        self._t_samples = (k[:, None] + frac[None, :]) * self.period         # (m, S)
+        self._t_mid = (k + 0.5) * self.period
+        self._t_end = (k + 1.0) * self.period
+        self.box = scenario.keep_in_box()
+        gn, ge = scenario.ground_station.position_m
+        self.gs_ned = np.array([gn, ge, -scenario.ground_station.altitude_m], dtype=float)
+        self.r_turn = self.speed ** 2 / (G * math.tan(self.roll_limit))
+        self.failures = 0
+
+    # ------------------------------------------------------------ helpers
+
+    def _predict_targets(self, belief: TargetBelief, assignment: Assignment | None) -> _Targets:
+        """Usable targets (finite, position block positive definite) and their predicted positions."""
+        ids = np.asarray(belief.ids, dtype=np.int64).reshape(-1)
+        x = np.asarray(belief.x, dtype=float).reshape(-1, 4)
+        P = np.asarray(belief.P, dtype=float).reshape(-1, 4, 4)
+        if not (ids.size == x.shape[0] == P.shape[0]):
+            ids = ids[:0]
+            x, P = x[:0], P[:0]
+        ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
+        a, b, d = P[:, 0, 0], P[:, 0, 2], P[:, 2, 2]
+        ok &= (a > 0) & (d > 0) & (a * d - b * b > 0)
+        ids, x, P = ids[ok], x[ok], 0.5 * (P[ok] + P[ok].transpose(0, 2, 1))
+        # constant-velocity prediction (thesis eq 8) of the positions
+        pos, vel = x[:, POS], x[:, [1, 3]]
+        samples = pos + self._t_samples[:, :, None, None] * vel          # (m, S, T, 2)
+        mid = pos + self._t_mid[:, None, None] * vel
+        ends = pos + self._t_end[:, None, None] * vel
+        clusters: list[_I64] = []
+        if assignment is not None and ids.size and assignment.target_ids.size:
+            lab_of = dict(zip(assignment.target_ids.tolist(), assignment.labels.tolist()))
+            lab = np.array([lab_of.get(int(i), -1) for i in ids])
+            for c in range(assignment.n_clusters):
+                mem = np.flatnonzero(lab == c)
+                if mem.size >= 2:  # a one-target cluster's centre duplicates that target's option
+                    clusters.append(mem)
+        return _Targets(ids, x, P, samples, mid, ends, clusters)
+
+    def _keep_in(self, sub_ne: _F64) -> tuple[NDArray[np.bool_], int]:
+        """Candidates kept by the keep-in rule, and how many stay inside; ``sub_ne`` is ``(C, m * 2S, 2)``."""
+        n0, n1, e0, e1 = self.box
+        n, e = sub_ne[..., 0], sub_ne[..., 1]
+        inside = (n >= n0) & (n <= n1) & (e >= e0) & (e <= e1)
+        full = inside.all(axis=1)
+        if full.any():
+            return full, int(full.sum())
+        steps = inside.shape[1]
+        stay = np.where(inside.all(axis=1), steps, np.argmin(inside, axis=1))
+        keep = stay == stay.max()
+        # among the longest-staying, those ending least far outside (turning back)
+        out = np.hypot(np.maximum(np.maximum(n0 - n[:, -1], n[:, -1] - n1), 0.0),
+                       np.maximum(np.maximum(e0 - e[:, -1], e[:, -1] - e1), 0.0))
+        out = np.where(keep, out, np.inf)
+        return out <= out.min() + 1e-9, 0
+
+    def _peer_arrays(self, peers: Sequence[PeerForecast], tg: _Targets
+                     ) -> tuple[_F64, _F64]:
+        """Peers' sample positions ``(m, S, P, 3)`` and their per-frame information ``(m, S, P, T, 3)``.
+
+        The information already carries ``alpha`` (range, line of sight, the
+        field-of-view cone of their planned gimbal target); a peer pointing
+        at a cluster centre or at a target this UAV does not know
+        contributes none (its exact pointing is not known here).
+        """
+        m, S, T = self.m, self.S, tg.ids.size
+        ok = [p for p in peers if p.uav_id != self.own_id and np.all(np.isfinite(p.positions))]
+        n_p = len(ok)
+        pos = np.zeros((m, S, n_p, 3))
+        gt = np.full((m, S, n_p), -1, dtype=np.int64)
+        for j, p in enumerate(ok):
+            sp = np.asarray(p.sample_positions, dtype=float)
+            sg = np.asarray(p.sample_gimbal_targets, dtype=np.int64)
+            if sp.ndim != 3 or sp.shape[1] != S or sg.shape != sp.shape[:2] or not np.all(np.isfinite(sp)):
+                # other sampling: the period-end positions and mid-period gimbal targets stand in
+                sp = np.repeat(np.asarray(p.positions, dtype=float)[:, None, :], S, axis=1)
+                sg = np.repeat(np.asarray(p.gimbal_targets, dtype=np.int64)[:, None], S, axis=1)
+            # horizons differ: truncate, or hold the last step
+            idx = np.minimum(np.arange(m), sp.shape[0] - 1)
+            pos[:, :, j] = sp[idx]
+            gt[:, :, j] = sg[idx]
+        info = np.zeros((m, S, n_p, T, 3))
+        if n_p == 0 or T == 0:
+            return pos, info
+        tgt = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)    # (m, S, T, 3)
+        d = tgt[:, :, None] - pos[:, :, :, None]                                  # (m, S, P, T, 3)
+        r = np.linalg.norm(d, axis=-1)
+        u = d / np.maximum(r, 1e-9)[..., None]
+        vis = r <= self.range_m
+        # pointing: unit line of sight to the planned target, when known
+        order = np.argsort(tg.ids)
+        pos_in = np.minimum(np.searchsorted(tg.ids[order], gt), T - 1)
+        gi = np.where(tg.ids[order][pos_in] == gt, order[pos_in], -1)
+        has = gi >= 0
+        ug = np.take_along_axis(u, np.maximum(gi, 0)[..., None, None], axis=3)[..., 0, :]  # (m, S, P, 3)
+        cos = np.einsum("mspk,msptk->mspt", ug, u)
+        vis &= has[..., None] & (cos >= self.cos_half_fov)
+        if vis.any():
+            ii = np.nonzero(vis)
+            vis[ii] = line_of_sight(self.city, pos[ii[:3]], tgt[ii[0], ii[1], ii[3]])
+        I = _sym3(position_information(tg.samples_ne[:, :, None], pos[:, :, :, None], self.sigma))
+        return pos, I * vis[..., None]
+
+    # ------------------------------------------------------------ evaluation
+
+    def score_candidates(self, own: OwnState, peers: Sequence[PeerForecast], belief: TargetBelief,
+                         assignment: Assignment | None, roll_cmds: ArrayLike | None = None,
+                         gimbal: ArrayLike | None = None,
+                         gimbal_search: Literal["greedy", "exhaustive"] | None = None) -> CandidateScores:
+        """Score roll sequences with eqs 46-51 (the inner evaluation of :meth:`plan`).
+
+        Parameters
+        ----------
+        own, peers, belief, assignment
+            As in :meth:`plan`.
+        roll_cmds : array_like, shape (C, m), optional
+            Sequences to score (default :attr:`candidates`); those failing
+            the keep-in rule are dropped (see ``CandidateScores.index``).
+        gimbal : array_like of int, shape (C, m), optional
+            Fixed gimbal options per period (indices into
+            ``option_targets``) instead of the search.
+        gimbal_search : {"greedy", "exhaustive"}, optional
+            Overrides the planner's setting.
+
+        Returns
+        -------
+        CandidateScores
+        """
+        cands = self.candidates if roll_cmds is None else np.clip(
+            np.asarray(roll_cmds, dtype=float).reshape(-1, self.m), -self.roll_limit, self.roll_limit)
+        search = gimbal_search or self.gimbal_search
+        m, S = self.m, self.S
+        pred = predict_positions(own.n, own.e, own.chi, own.roll, cands, self.period, speed=self.speed,
+                                 roll_gain=self.roll_gain, roll_limit=self.roll_limit, substeps=2 * S)
+        sub = pred.sub_positions                                                   # (C, m, 2S, 2)
+        feasible, n_inside = self._keep_in(sub.reshape(cands.shape[0], m * 2 * S, 2))
+        index = np.flatnonzero(feasible)
+        cands_f, ends = cands[index], pred.positions[index]
+        C = index.size
+        own_ne = sub[index][:, :, 0::2]                                            # midpoints, (C, m, S, 2)
+        own_ned = np.concatenate([own_ne, np.full(own_ne.shape[:-1] + (1,), -own.alt)], axis=-1)
+
+        tg = self._predict_targets(belief, assignment)
+        T = tg.ids.size
+        cluster, w2, focus = (assignment.for_uav(self.own_id) if assignment is not None else (-1, 0.0, -1))
+        w2 = float(np.clip(w2, 0.0, 1.0)) if (self.use_j2 and math.isfinite(w2)) else 0.0
+        fidx = np.flatnonzero(tg.ids == focus)
+        if fidx.size == 0:
+            w2, focus = 0.0, -1
+
+        # gimbal options: every target, then the centre of every cluster of >= 2 targets
+        opt_ids = np.concatenate([tg.ids, np.full(len(tg.clusters), -1, dtype=np.int64)])
+        G = opt_ids.size
+        cen_s = (np.stack([tg.samples_ne[:, :, c].mean(axis=2) for c in tg.clusters], axis=2)
+                 if tg.clusters else np.zeros((m, S, 0, 2)))                       # (m, S, Cl, 2)
+        cen_mid = (np.stack([tg.mid_ne[:, c].mean(axis=1) for c in tg.clusters], axis=1)
+                   if tg.clusters else np.zeros((m, 0, 2)))
+        opt_points = np.concatenate([tg.mid_ne, cen_mid], axis=1)                  # (m, G, 2)
+
+        # ---- J1 (eqs 46-48, 50): information per step and gimbal option
+        j1_steps = np.zeros((C, m))
+        choice = np.full((C, m), -1, dtype=np.int64)
+        if T > 0 and C > 0:
+            tgt3 = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)  # (m, S, T, 3)
+            d = tgt3[None] - own_ned[:, :, :, None, :]                              # (C, m, S, T, 3)
+            r = np.sqrt(np.einsum("...k,...k->...", d, d))
+            u = d / np.maximum(r, 1e-9)[..., None]
+            vis = r <= self.range_m
+            if vis.any():
+                ii = np.nonzero(vis)
+                vis[ii] = line_of_sight(self.city, own_ned[ii[:3]], tgt3[ii[1], ii[2], ii[3]])
+            if tg.clusters:
+                dc = np.concatenate([cen_s, np.zeros(cen_s.shape[:-1] + (1,))], -1)[None] - own_ned[:, :, :, None]
+                uc = dc / np.maximum(np.linalg.norm(dc, axis=-1), 1e-9)[..., None]
+                uopt = np.concatenate([u, uc], axis=3)                              # (C, m, S, G, 3)
+            else:
+                uopt = u
+            cos = uopt @ np.swapaxes(u, -1, -2)                                     # (C, m, S, G, T)
+            alpha = (cos >= self.cos_half_fov) & vis[:, :, :, None, :]
+            I_own = _sym3(position_information(tg.samples_ne[None], own_ned[:, :, :, None], self.sigma))
+            peer_pos, I_peer = self._peer_arrays(peers, tg)                         # (m,S,P,3), (m,S,P,T,3)
+            if self.beta_on:
+                beta = relay_beta(own_ned, peer_pos[None], self.gs_ned, self.channel)  # (C, m, S, 1+P)
+            else:
+                beta = np.ones((C, m, S, 1 + peer_pos.shape[2]))
+            w = self.frames_per_sample
+            own_info = w * np.einsum("cmsgt,cmstq->cmgtq", alpha.astype(float),
+                                     beta[..., 0, None, None] * I_own)             # (C, m, G, T, 3)
+            peer_info = w * np.einsum("cmsp,msptq->cmtq", beta[..., 1:], I_peer)   # (C, m, T, 3)
+            norm = float(np.sum(tg.P[:, 0, 0] + tg.P[:, 2, 2]))
+            fixed = None if gimbal is None else np.asarray(gimbal, dtype=np.int64).reshape(-1, m)[index]
+            j1_steps, choice, search = self._search_gimbal(tg.P, own_info, peer_info, norm, fixed, search)
+
+        # ---- J2 (eq 51, normalised)
+        j2_steps = np.zeros((C, m))
+        if w2 > 0.0 and C > 0:
+            f = int(fidx[0])
+            d_now = math.hypot(own.n - tg.x[f, 0], own.e - tg.x[f, 2])
+            d0 = max(d_now, self.r_turn)
+            dk = np.hypot(*(ends - tg.ends_ne[None, :, f]).transpose(2, 0, 1))      # (C, m)
+            j2_steps = d0 / np.maximum(dk, self.r_turn)
+        j1, j2 = j1_steps.sum(axis=1), j2_steps.sum(axis=1)
+        score = (1.0 - w2) * j1 + w2 * j2
+        return CandidateScores(index=index, roll_cmds=cands_f, score=score, j1=j1, j2=j2, j1_steps=j1_steps,
+                               gimbal=choice, option_targets=opt_ids, option_points_ne=opt_points,
+                               ends_ne=ends, w2=w2, focus_target=int(focus), feasible=feasible,
+                               n_targets=int(T), n_inside=n_inside, gimbal_search=search)
+
+    def _search_gimbal(self, P0: _F64, own_info: _F64, peer_info: _F64, norm: float,
+                       fixed: _I64 | None, search: str) -> tuple[_F64, _I64, str]:
+        """Gimbal options per period and the resulting ``J1n_k`` (eq 46 recursion, eq 50).
+
+        ``own_info (C, m, G, T, 3)`` is this UAV's period information per
+        option, ``peer_info (C, m, T, 3)`` the peers'.  Greedy: per step the
+        option of best step-J1 given the covariance carried from the chosen
+        earlier options.  Exhaustive: every option sequence (a tree of width
+        ``G^k`` at step ``k``), the best sum.  ``fixed``: the given options.
+        """
+        C, m, G, T, _ = own_info.shape
+        if not (math.isfinite(norm) and norm > 0.0):
+            norm = 1.0
+        if search == "exhaustive" and C * G ** m * T > EXHAUSTIVE_LIMIT:
+            search = "greedy"
+        if fixed is not None:
+            search = "fixed"
+        rows = np.arange(C)
+        F, Q = self.F, self.Q
+        if search != "exhaustive":
+            P = np.broadcast_to(P0, (C,) + P0.shape)
+            j1 = np.zeros((C, m))
+            choice = np.zeros((C, m), dtype=np.int64)
+            for k in range(m):
+                P = F @ P @ F.T + Q                                         # eq 46, prediction (eq 38)
+                Y = _pos_inverse(P)[:, None] + own_info[:, k] + peer_info[:, k][:, None]  # (C, G, T, 3)
+                step = -_inv_trace(Y).sum(axis=-1) / norm                   # (C, G), eq 50 (A-optimality)
+                g = np.clip(fixed[:, k], 0, G - 1) if fixed is not None else np.argmax(step, axis=1)
+                j1[:, k] = step[rows, g]
+                choice[:, k] = g
+                if k + 1 < m:
+                    P = _update(P, own_info[rows, k, g] + peer_info[:, k])
+            return j1, choice, search
+        # exhaustive: branch on every option at every step
+        P = np.broadcast_to(P0, (C, 1) + P0.shape)
+        cum = np.zeros((C, 1))
+        steps = np.zeros((C, 1, 0))
+        for k in range(m):
+            B = P.shape[1]
+            P = F @ P @ F.T + Q
+            info = own_info[:, k][:, None] + peer_info[:, k][:, None, None]          # (C, 1, G, T, 3)
+            Y = _pos_inverse(P)[:, :, None] + info                                   # (C, B, G, T, 3)
+            step = -_inv_trace(Y).sum(axis=-1) / norm                                 # (C, B, G)
+            cum = (cum[:, :, None] + step).reshape(C, B * G)
+            steps = np.concatenate([np.repeat(steps, G, axis=1), step.reshape(C, B * G, 1)], axis=2)
+            if k + 1 < m:
+                P = _update(np.repeat(P, G, axis=1).reshape(C, B, G, T, 4, 4), np.broadcast_to(info, (C, B, G, T, 3)))
+                P = P.reshape(C, B * G, T, 4, 4)
+        best = np.argmax(cum, axis=1)
+        choice = np.array(np.unravel_index(best, (G,) * m)).T.reshape(C, m)
+        return steps[rows, best], choice.astype(np.int64), "exhaustive"
+
+    # ------------------------------------------------------------ planning
+
+    def _fallback(self, own: OwnState, t0: float, cluster: int = -1, reason: str = "fallback") -> Plan:
+        """Candidate 0 (constant full bank) with the gimbal looking down: always valid."""
+        rolls = self.candidates[0].copy()
+        pts = np.zeros((self.m, 2))
+        if all(math.isfinite(v) for v in (own.n, own.e, own.chi, own.roll)):
+            pred = predict_positions(own.n, own.e, own.chi, own.roll, rolls[None], self.period, speed=self.speed,
+                                     roll_gain=self.roll_gain, roll_limit=self.roll_limit)
+            pts = pred.positions[0]
+        else:
+            n0, n1, e0, e1 = self.box
+            pts[:] = (0.5 * (n0 + n1), 0.5 * (e0 + e1))
+        return Plan(roll_cmds=rolls, gimbal_targets=np.full(self.m, -1, dtype=np.int64), gimbal_points_ne=pts,
+                    score=0.0, j1=0.0, j2=0.0, w2=0.0, cluster=int(cluster), n_candidates=0,
+                    elapsed_s=time.perf_counter() - t0, gimbal_search=reason)
+
+    def plan(self, t: float, own: OwnState, peers: Sequence[PeerForecast], belief: TargetBelief,
+             assignment: Assignment | None) -> Plan:
+        """Plan roll and gimbal inputs over the horizon (thesis, eq 52).
+
+        Parameters
+        ----------
+        t : float
+            Planning time [s] (the belief, the peers' forecasts and ``own``
+            are at this time).
+        own : OwnState
+        peers : sequence of PeerForecast
+            Active peers (:meth:`uav_agent.peers.PeerTable.forecast`).
+        belief : TargetBelief
+            Targets with a non-finite or non-positive-definite estimate are
+            ignored.
+        assignment : Assignment or None
+            The team allocation (:func:`uav_agent.allocation.assign_team`);
+            gives this UAV's cluster, ``w2`` and J2 target.
+
+        Returns
+        -------
+        Plan
+            Never raises; commands always within the roll limit.
+        """
+        t0 = time.perf_counter()
+        try:
+            if not all(math.isfinite(float(v)) for v in (own.n, own.e, own.chi, own.roll, own.alt)):
+                return self._fallback(own, t0, reason="fallback")
+            sc = self.score_candidates(own, peers, belief, assignment)
+            cluster = assignment.for_uav(self.own_id)[0] if assignment is not None else -1
+            score = np.where(np.isfinite(sc.score), sc.score, -np.inf)
+            if sc.index.size == 0 or not np.isfinite(score).any():
+                return self._fallback(own, t0, cluster, reason="fallback")
+            b = _first_best(score)
+            g = sc.gimbal[b]
+            if sc.option_targets.size:
+                gsel = np.clip(g, 0, sc.option_targets.size - 1)
+                targets = np.where(g >= 0, sc.option_targets[gsel], -1).astype(np.int64)
+                points = sc.option_points_ne[np.arange(self.m), gsel]
+            else:
+                targets = np.full(self.m, -1, dtype=np.int64)
+                points = sc.ends_ne[b].copy()
+            return Plan(roll_cmds=sc.roll_cmds[b].copy(), gimbal_targets=targets, gimbal_points_ne=points,
+                        score=float(score[b]), j1=float(sc.j1[b]), j2=float(sc.j2[b]), w2=sc.w2,
+                        cluster=int(cluster), n_candidates=int(sc.index.size),
+                        elapsed_s=time.perf_counter() - t0, focus_target=sc.focus_target,
+                        candidate_index=int(sc.index[b]), n_feasible=sc.n_inside,
+                        gimbal_search=sc.gimbal_search)
+        except Exception:  # the agent must always get a command; the error is logged and counted
+            self.failures += 1
+            log.exception("planner failed; flying candidate 0")
+            return self._fallback(own, t0, reason="fallback")
