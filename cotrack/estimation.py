@@ -468,7 +468,7 @@ class _Epoch:
 
 
 def _posterior_row(x: Sequence[float], P: Sequence[Sequence[float]],
-                   acc: Sequence[float]) -> tuple[list[float], list[list[float]]]:
+                   acc: Sequence[float]) -> tuple[list[float], list[list[float]]] | None:
     """Information-form update of one target (thesis eqs 39-41, eq 41 corrected).
 
     ``Y = P0^-1 + E^T A E`` and ``y = Y x0 + E^T a`` (``E`` picks the position
@@ -477,7 +477,9 @@ def _posterior_row(x: Sequence[float], P: Sequence[Sequence[float]],
     (matrix inversion lemma): a closed-form 2x2 solve instead of two 4x4
     inversions, exact when ``A = 0``.  Unrolled scalar code: ~2 us, against
     ~30 us for the same in numpy calls on one 4x4 matrix.  Reads the upper
-    triangle of ``P`` and returns an exactly symmetric matrix.
+    triangle of ``P`` and returns an exactly symmetric matrix; None when
+    ``det(I + A M)`` (>= 1 in exact arithmetic) is not finite or has
+    collapsed, i.e. the information overwhelms double precision.
     """
     Ann, Ane, Aee, an, ae = acc
     P0r, P1r, P2r, P3r = P
@@ -489,7 +491,10 @@ def _posterior_row(x: Sequence[float], P: Sequence[Sequence[float]],
     g01 = Ann * p02 + Ane * p22
     g10 = Ane * p00 + Aee * p02
     g11 = 1.0 + Ane * p02 + Aee * p22
-    idet = 1.0 / (g00 * g11 - g01 * g10)
+    det = g00 * g11 - g01 * g10
+    if not 0.5 < det < math.inf:  # det(I + A M) >= 1 in exact arithmetic
+        return None
+    idet = 1.0 / det
     i00, i01, i10, i11 = g11 * idet, -g01 * idet, -g10 * idet, g00 * idet
     s00, s01, s02 = i00 * Ann + i01 * Ane, i00 * Ane + i01 * Aee, i00 * an + i01 * ae
     s10, s11, s12 = i10 * Ann + i11 * Ane, i10 * Ane + i11 * Aee, i10 * an + i11 * ae
@@ -872,10 +877,11 @@ class TrackEstimator:
             a = acc.get(row)
             if a is None:
                 acc[row] = list(c)
-                dirty.append(row)
             else:
                 for i in range(5):
                     a[i] += c[i]
+            if row not in dirty:
+                dirty.append(row)
             ep.fused.append(f)
         ep.pending = []
         if not dirty:
@@ -884,9 +890,10 @@ class TrackEstimator:
             ep.x, ep.P = ep.x0.copy(), ep.P0.copy()
         for row in dirty:
             P0r = ep.P0[row].tolist()
-            xn, Pn = _posterior_row(x0l[row], P0r, acc[row])
-            if not _chol_ok(Pn):
-                xn, Pn = self._rebuild_row(ep, row, x0l[row], P0r)
+            post = _posterior_row(x0l[row], P0r, acc[row])
+            if post is None or not _chol_ok(post[1]):
+                post = self._rebuild_row(ep, row, x0l[row], P0r)
+            xn, Pn = post
             ep.x[row] = xn
             ep.P[row] = Pn
             if self.trace is not None:
@@ -901,9 +908,9 @@ class TrackEstimator:
             if f.row != row or not f.alive:
                 continue
             trial = [a[i] + f.c[i] for i in range(5)]
-            xt, Pt = _posterior_row(x0r, P0r, trial)
-            if _chol_ok(Pt):
-                a, xn, Pn = trial, xt, Pt
+            post = _posterior_row(x0r, P0r, trial)
+            if post is not None and _chol_ok(post[1]):
+                a, (xn, Pn) = trial, post
             else:
                 self._reject_fused(f, "non_pd")
         ep.acc[row] = a

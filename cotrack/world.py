@@ -343,7 +343,7 @@ def _ray_params(a: NDArray[np.float64], d: NDArray[np.float64], tol: float, ws: 
     inv = np.divide(1.0, d, out=ws.get("inv", (3, r)))
     np.clip(inv, -_BIG, _BIG, out=inv)
     aa = np.multiply(a, inv, out=ws.get("aa", (3, r)))
-    t_ground = np.multiply(inv[2], 0*tol, out=ws.get("tg", (r,)))
+    t_ground = np.multiply(inv[2], -tol, out=ws.get("tg", (r,)))
     t_ground -= aa[2]
     np.minimum(t_ground, 1.0, out=t_ground)
     return inv, aa, t_ground
@@ -384,13 +384,15 @@ def _blocked_table(a: NDArray[np.float64], d: NDArray[np.float64], n_iv: NDArray
     inv, aa, t_ground = _ray_params(a, d, tol, ws)
     ten, txn = _slab(n_iv[:, 0] + tol, n_iv[:, 1] - tol, inv[0], aa[0], ws, "n")
     tee, txe = _slab(e_iv[:, 0] + tol, e_iv[:, 1] - tol, inv[1], aa[1], ws, "e")
-    np.maximum(ten, 0.0, out=ten)        # the segment starts at t = 0
-    np.minimum(txn, t_ground, out=txn)   # ... and leaves at the ground or at t = 1
+    # A cell's interval is (max(te_n, te_e, 0), min(tx_n, tx_e, t_ground));
+    # each extra bound needs folding into one axis only: the segment's
+    # start t = 0 into the east entries, its ground exit (<= 1) into the
+    # north exits.
     np.maximum(tee, 0.0, out=tee)
-    np.minimum(txe, t_ground, out=txe)
-    # A row (column) the segment does not cross gets entry +inf, so that it
-    # fails the pairwise test below; with both valid, a cell's interval is
-    # non-empty iff te_n < tx_e and te_e < tx_n.
+    np.minimum(txn, t_ground, out=txn)
+    # A row (column) whose own interval is empty gets entry +inf, so that it
+    # fails the pairwise test below; with both non-empty, a cell's interval
+    # is non-empty iff te_n < tx_e and te_e < tx_n.
     np.copyto(ten, np.inf, where=ten >= txn)
     np.copyto(tee, np.inf, where=tee >= txe)
     # Down coordinate where the segment leaves each row / column slab

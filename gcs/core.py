@@ -194,6 +194,7 @@ class GcsCore:
             else:
                 out.append(Outgoing(nodes.agent(int(recipient)), msg))
         self.station.tick(now)
+        self.station.update_delivery_ratios(self.radio.delivery_ratios())
         t_pos = self.radio.positions_time
         if t_pos is not None and t_pos != self._last_link_sample:
             self._last_link_sample = t_pos

@@ -159,8 +159,6 @@ class Radio:
         ids = [int(u) for u in uav_ids]
         if len(set(ids)) != len(ids):
             raise ValueError(f"duplicate UAV ids: {ids}")
-        if STATION in ids:  # pragma: no cover - ints never equal a str
-            raise ValueError("a UAV id cannot be the station label")
         self.cfg = scenario.channel
         self.rng = rng
         self.uav_ids: tuple[int, ...] = tuple(ids)
@@ -175,6 +173,7 @@ class Radio:
         self._gs_paths: list[list[int]] = [[] for _ in self.labels]
         self._graph: nx.Graph | None = None
         self._pair_paths: dict[int, dict[int, list[int]]] = {}
+        self._fanout_cache: dict[tuple[int, tuple[int, ...]], tuple[Any, Any, Any]] = {}
         #: Number of times the routes were recomputed (once per position update at most).
         self.route_computations = 0
         self.link_counts: dict[tuple[Node, Node], LinkCounter] = {}
@@ -248,6 +247,7 @@ class Radio:
             zip(known[iu[keep]].tolist(), known[ju[keep]].tolist(), np.maximum(cost, 0.0).tolist()))
         self._graph = graph
         self._pair_paths = {}  # per source, filled lazily by _path_indices
+        self._fanout_cache = {}
         self._routes_valid = True
         self.route_computations += 1
 
@@ -264,6 +264,31 @@ class Radio:
             _, routes = nx.single_source_dijkstra(self._graph, src, weight="weight")
             self._pair_paths[src] = routes
         return list(self._pair_paths[src].get(dst, []))
+
+    def _fanout(self, src: int, dests: tuple[int, ...]) -> tuple[list[list[int]], NDArray[np.int64],
+                                                                    NDArray[np.float64]]:
+        """Paths, hop counts and per-hop probabilities ``(K, H)`` (padded with 1) of one fan-out.
+
+        Cached until the positions change: every UAV broadcasts each frame
+        to the same recipients.
+        """
+        self._ensure_routes()
+        key = (src, dests)
+        hit = self._fanout_cache.get(key)
+        if hit is not None:
+            return hit
+        paths = [self._path_indices(src, d) for d in dests]
+        hops = np.array([max(len(p) - 1, 0) for p in paths], dtype=np.int64)
+        width = int(hops.max(initial=0))
+        # A hop that always succeeds pads the shorter paths.
+        q = np.ones((len(dests), max(width, 1)))
+        for k, p in enumerate(paths):
+            if len(p) >= 2:
+                q[k, : len(p) - 1] = channel.hop_probabilities(p, self._pos, self.cfg)
+        q.setflags(write=False)
+        hit = (paths, hops, q)
+        self._fanout_cache[key] = hit
+        return hit
 
     def path(self, src: Node, dst: Node) -> list[Node]:
         """Current best path between two nodes as labels, ``[]`` when there is none."""
@@ -325,40 +350,39 @@ class Radio:
             dests = list(dict.fromkeys(d for d in dests if d != src))
         if not dests:
             return 0
-        paths = [self._path_indices(src, d) for d in dests]
-        hops = np.array([max(len(p) - 1, 0) for p in paths])
-        width = int(hops.max(initial=0))
-        # Per-hop probabilities padded with 1 (a hop that always succeeds).
-        q = np.ones((len(dests), max(width, 1)))
-        for k, p in enumerate(paths):
-            if len(p) >= 2:
-                q[k, : len(p) - 1] = channel.hop_probabilities(p, self._pos, self.cfg)
-        lost_at = channel.sample_deliveries(q, self.rng)
+        paths, hops, q = self._fanout(src, tuple(dests))
+        lost = channel.sample_deliveries(q, self.rng).tolist()
         lat = truncated_normal(self.cfg.latency_s, self.cfg.jitter_s, q.shape, self.rng)
         lat[np.arange(q.shape[1])[None, :] >= hops[:, None]] = 0.0
-        arrival = now + lat.sum(axis=1)
-        src_label = self.labels[src]
+        arrival = (now + lat.sum(axis=1)).tolist()
+        n_hops = hops.tolist()
+        labels = self.labels
+        src_label = labels[src]
+        t_sent = float(now)
         put = 0
-        for k, (d, p) in enumerate(zip(dests, paths)):
-            flow = self.flow_counts.setdefault((src_label, self.labels[d]), FlowCounter())
+        # Plain Python ints from here: numpy scalars make this per-recipient loop 3x slower.
+        for k, d in enumerate(dests):
+            p = paths[k]
+            flow = self.flow_counts.setdefault((src_label, labels[d]), FlowCounter())
             flow.sent += 1
             if len(p) < 2:  # no route (an unpositioned node): lost at the source
                 flow.dropped += 1
                 continue
-            n_tx = hops[k] if lost_at[k] < 0 else lost_at[k] + 1
+            lost_at = lost[k]
+            n_tx = n_hops[k] if lost_at < 0 else lost_at + 1
             for h in range(n_tx):
-                link = self.link_counts.setdefault((self.labels[p[h]], self.labels[p[h + 1]]), LinkCounter())
+                link = self.link_counts.setdefault((labels[p[h]], labels[p[h + 1]]), LinkCounter())
                 link.sent += 1
-                if h == lost_at[k]:
+                if h == lost_at:
                     link.dropped += 1
                 else:
                     link.delivered += 1
-            if lost_at[k] >= 0:
+            if lost_at >= 0:
                 flow.dropped += 1
                 continue
             flow.in_flight += 1
             seq = next(self._seq)
-            item = Delivery(float(now), float(arrival[k]), src_label, self.labels[d], msg, int(hops[k]), seq)
+            item = Delivery(t_sent, arrival[k], src_label, labels[d], msg, n_hops[k], seq)
             heapq.heappush(self._queue, (item.t_due, seq, item))
             put += 1
         return put

@@ -389,6 +389,10 @@ class Station:
         self._link_r.append(r)
         self.delivery_ratio = {u: delivery_ratios.get(u) for u in self.uav_ids}
 
+    def update_delivery_ratios(self, delivery_ratios: Mapping[int, float | None]) -> None:
+        """Refresh the measured delivered / sent per UAV (between link samples, e.g. at the end)."""
+        self.delivery_ratio = {u: delivery_ratios.get(u) for u in self.uav_ids}
+
     def record_truth(self, t: float, rows: Iterable[tuple[int, float, float, float, float]]) -> None:
         """Record truth ``(target_id, n, e, v_n, v_e)`` at ``t`` and score the estimates there.
 

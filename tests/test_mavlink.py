@@ -587,9 +587,10 @@ def test_signed_endpoints_talk_both_ways_and_unsigned_decoders_still_read():
     assert not a.errors and not b.errors
     assert len(Decoder().feed(a.encode(_bearing(a)))) == 1  # signature ignored without a key
     # outgoing timestamps never fall behind the newest received one
-    ahead = MavEndpoint(GCS_SYSID, codec.GCS_COMPID, KEY, initial_timestamp=a.mav.signing.timestamp + 10**6)
+    before = a.mav.signing.timestamp
+    ahead = MavEndpoint(GCS_SYSID, codec.GCS_COMPID, KEY, initial_timestamp=before + 10**6)
     assert len(a.feed(ahead.encode(_bearing(ahead)))) == 1
-    assert a.mav.signing.timestamp == 10**6 + (a.mav.signing.timestamp - 10**6)  # unchanged until it sends
+    assert a.mav.signing.timestamp == before  # unchanged until it sends
     a.encode(_bearing(a))
     assert a.mav.signing.timestamp == ahead.mav.signing.timestamp  # raised to the received one, + 1 sent
 

@@ -289,7 +289,9 @@ def test_core_relays_an_agent_bearing_to_the_others_and_the_station_never_back()
     assert relayed[0].msg.get_srcSystem() == codec.AGENT_SYSID(1)  # the sender's header is kept
     assert core.station.received["COTRACK_BEARING"] == 1
     assert core.station.estimator.accepted == len(frame[3])
-    assert core.tick(1.0) == [] or all(o.msg is not msg for o in core.tick(1.0))
+    # delivered once: later ticks hand it to nobody, and never to its sender
+    assert all(o.msg is not msg for o in core.tick(1.0) + core.tick(5.0))
+    assert core.radio.flow_counts.get((1, 1)) is None
 
 
 def test_core_station_matches_direct_estimator_over_a_lossless_radio():
@@ -356,17 +358,17 @@ def test_core_counts_malformed_input_and_never_raises():
     stranger = nodes.stamp(D.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190)
     ghost_agent = nodes.stamp(D.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), codec.AGENT_SYSID(7), 191)
     nan_pos = nodes.stamp(D.MAVLink_local_position_ned_message(0, math.nan, 0, 0, 0, 0, 0), 1, 1)
+    for u in (1, 2):
+        core.handle(_position_msg(u, 0.1), 0.1)
     for m in (None, object(), "text", bad_data, no_header, stranger, ghost_agent, nan_pos):
         assert core.handle(m, 0.1) == []
-    core.handle(broken, 0.1)
-    core.tick(1.0)
-    assert core.rejected["malformed"] >= 3
-    assert core.rejected["bad_data"] == 1
-    assert core.rejected["unknown_source"] == 2
-    assert core.rejected["unknown_uav"] == 1
-    assert core.rejected["bad_position"] == 1
-    assert core.station.rejected["malformed_bearing"] + core.station.estimator.rejected["malformed"] >= 1 \
-        or core.rejected["malformed"] >= 4
+    assert core.handle(broken, 0.1) == []  # relayed as is: the radio does not read payloads
+    out = core.tick(1.0)
+    assert [o.dest for o in out if o.msg is broken] == [nodes.agent(2)]
+    assert core.rejected == Counter({"malformed": 3, "unknown_source": 2, "bad_data": 1,
+                                     "unknown_uav": 1, "bad_position": 1})
+    # the station refuses the unreadable bearing batch without fusing any of it
+    assert core.station.rejected["malformed_bearing"] == 1 and core.station.estimator.accepted == 0
     assert core.tick("not a time") == [] and core.rejected["internal"] == 1
 
 
@@ -380,6 +382,8 @@ def test_core_forwards_vehicle_telemetry_to_ground_but_not_the_truth_feed():
 
 def test_core_taps_agent_plans_and_estimates():
     s, initial, core = _core()
+    for u in (1, 2):
+        core.handle(_position_msg(u, 2.0), 2.0)
     plan = codec.plan_message(D, 2_000_000, 1, 2.0, [0, 0, 0, 0, 100], [0.1, 0.0, -0.1], [1, 1, 2], 0, 0.45)
     core.handle(nodes.stamp(plan, codec.AGENT_SYSID(1), codec.AGENT_COMPID), 2.0)
     summ = core.station.summary()

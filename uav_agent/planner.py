@@ -302,48 +302,59 @@ def relay_beta(own_ned: ArrayLike, peers_ned: ArrayLike, gs_ned: ArrayLike, cfg:
     return path_probability_batch(nodes, cfg, gs_index=0)[..., 1:]
 
 
-def _sym3(M: _F64) -> _F64:
-    """``(..., 2, 2)`` symmetric matrices as ``(..., 3)``: ``[m00, m01, m11]``."""
-    return np.stack([M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]], axis=-1)
+def _cov_first(P: _F64) -> _F64:
+    """``(..., 4, 4)`` covariances as ``(4, 4, ...)``: the hot loop runs over long trailing axes."""
+    return np.moveaxis(np.asarray(P, dtype=float), (-2, -1), (0, 1))
 
 
-def _inv_trace(Y: _F64) -> _F64:
-    """``tr(Y^-1)`` of ``(..., 3)``-packed 2x2 symmetric matrices, closed form."""
-    return (Y[..., 0] + Y[..., 2]) / (Y[..., 0] * Y[..., 2] - Y[..., 1] * Y[..., 1])
+def _predict_cov(P: _F64, F: _F64, Q: _F64) -> _F64:
+    """``F P F^T + Q`` (eq 38) of covariances stored ``(4, 4, ...)``.
+
+    Two plain ``(4, 4) @ (4, 4 N)`` products (BLAS) instead of a batch of
+    tiny matrix products: ``X = F P`` row-wise, then ``F X^T = (F P F^T)^T``.
+    """
+    lead = P.shape[2:]
+    X = F @ np.ascontiguousarray(P).reshape(4, -1)                       # (F P)[i, k, n]
+    X = np.ascontiguousarray(X.reshape((4, 4) + lead).swapaxes(0, 1)).reshape(4, -1)
+    Z = (F @ X).reshape((4, 4) + lead)                                   # Z[l, i] = (F P F^T)[i, l]
+    return Z.swapaxes(0, 1) + Q.reshape((4, 4) + (1,) * len(lead))
 
 
-def _pos_inverse(P: _F64) -> _F64:
-    """Packed inverse of the position block of ``(..., 4, 4)`` covariances (closed form)."""
-    a, b, d = P[..., 0, 0], P[..., 0, 2], P[..., 2, 2]
+def _pos_inverse(P: _F64) -> tuple[_F64, _F64, _F64]:
+    """Entries ``(nn, ne, ee)`` of the inverse of the position block of ``(4, 4, ...)`` covariances."""
+    a, b, d = P[0, 0], P[0, 2], P[2, 2]
     det = a * d - b * b
-    return np.stack([d / det, -b / det, a / det], axis=-1)
+    return d / det, -b / det, a / det
 
 
-def _update(P: _F64, info: _F64) -> _F64:
-    """Posterior covariance after position information ``info`` (packed ``(..., T, 3)``).
+def _inv_trace(y0: _F64, y1: _F64, y2: _F64) -> _F64:
+    """``tr(Y^-1)`` of symmetric 2x2 ``Y = [[y0, y1], [y1, y2]]``, closed form."""
+    return (y0 + y2) / (y0 * y2 - y1 * y1)
 
-    Information form of eq 39 for a measurement on the position only:
+
+def _update(P: _F64, i0: _F64, i1: _F64, i2: _F64) -> _F64:
+    """Posterior covariance ``(4, 4, ...)`` after position information ``[[i0, i1], [i1, i2]]``.
+
+    Information form of eq 39 for a measurement of the position only:
     ``P+ = P - P[:, pos] A P[pos, :]`` with ``A = I (Id + P_pos I)^-1``
     (``= (P_pos + I^-1)^-1`` where ``I`` is invertible, defined also where it
     is not); its position block is ``(P_pos^-1 + I)^-1``.  2x2 closed forms.
     """
-    a, b, d = P[..., 0, 0], P[..., 0, 2], P[..., 2, 2]
-    i0, i1, i2 = info[..., 0], info[..., 1], info[..., 2]
-    # M = Id + P_pos I
-    m00 = 1.0 + a * i0 + b * i1
+    a, b, d = P[0, 0], P[0, 2], P[2, 2]
+    m00 = 1.0 + a * i0 + b * i1                      # M = Id + P_pos I
     m01 = a * i1 + b * i2
     m10 = b * i0 + d * i1
     m11 = 1.0 + b * i1 + d * i2
     det = m00 * m11 - m01 * m10
-    # A = I M^-1, symmetric in exact arithmetic; use the symmetric part
     n00, n01, n10, n11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+    # A = I M^-1, symmetric in exact arithmetic: take the symmetric part
     a00 = i0 * n00 + i1 * n10
     a11 = i1 * n01 + i2 * n11
     a01 = 0.5 * ((i0 * n01 + i1 * n11) + (i1 * n00 + i2 * n10))
-    A = np.stack([np.stack([a00, a01], -1), np.stack([a01, a11], -1)], -2)
-    Pc = P[..., :, POS]                                     # (..., 4, 2)
-    out = P - Pc @ A @ np.swapaxes(Pc, -1, -2)
-    return 0.5 * (out + np.swapaxes(out, -1, -2))
+    c0, c2 = P[:, 0], P[:, 2]                        # the position columns, (4, ...)
+    k0 = c0 * a00 + c2 * a01                         # K = P[:, pos] A
+    k2 = c0 * a01 + c2 * a11
+    return P - (k0[:, None] * c0[None] + k2[:, None] * c2[None])
 
 
 def _first_best(score: _F64) -> int:
@@ -583,7 +594,7 @@ class Planner:
         if T > 0 and C > 0:
             tgt3 = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)  # (m, S, T, 3)
             d = tgt3[None] - own_ned[:, :, :, None, :]                              # (C, m, S, T, 3)
-            r = np.sqrt(np.einsum("...k,...k->...", d, d))
+            r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2)
             u = d / np.maximum(r, 1e-9)[..., None]
             vis = r <= self.range_m
             if vis.any():
@@ -604,9 +615,13 @@ class Planner:
             else:
                 beta = np.ones((C, m, S, 1 + peer_pos.shape[2]))
             w = self.frames_per_sample
-            own_info = w * np.einsum("cmsgt,cmstq->cmgtq", alpha.astype(float),
-                                     beta[..., 0, None, None] * I_own)             # (C, m, G, T, 3)
-            peer_info = w * np.einsum("cmsp,msptq->cmtq", beta[..., 1:], I_peer)   # (C, m, T, 3)
+            # sum over the samples as a batched (T, G, S) @ (T, S, 3) product: (C, m, T, G, 3)
+            own_info = np.matmul(alpha.astype(float).transpose(0, 1, 4, 3, 2),
+                                 (w * beta[..., 0, None, None] * I_own).transpose(0, 1, 3, 2, 4))
+            n_p = peer_pos.shape[2]
+            # sum over samples and peers as one (1, S P) @ (S P, 3 T) product per (candidate, step)
+            peer_info = w * np.matmul(beta[..., 1:].reshape(C, m, 1, S * n_p),
+                                      I_peer.reshape(m, S * n_p, T * 3)).reshape(C, m, T, 3)
             norm = float(np.sum(tg.P[:, 0, 0] + tg.P[:, 2, 2]))
             fixed = None if gimbal is None else np.asarray(gimbal, dtype=np.int64).reshape(-1, m)[index]
             j1_steps, choice, search = self._search_gimbal(tg.P, own_info, peer_info, norm, fixed, search)
@@ -630,13 +645,13 @@ class Planner:
                        fixed: _I64 | None, search: str) -> tuple[_F64, _I64, str]:
         """Gimbal options per period and the resulting ``J1n_k`` (eq 46 recursion, eq 50).
 
-        ``own_info (C, m, G, T, 3)`` is this UAV's period information per
+        ``own_info (C, m, T, G, 3)`` is this UAV's period information per
         option, ``peer_info (C, m, T, 3)`` the peers'.  Greedy: per step the
         option of best step-J1 given the covariance carried from the chosen
         earlier options.  Exhaustive: every option sequence (a tree of width
         ``G^k`` at step ``k``), the best sum.  ``fixed``: the given options.
         """
-        C, m, G, T, _ = own_info.shape
+        C, m, T, G, _ = own_info.shape
         if not (math.isfinite(norm) and norm > 0.0):
             norm = 1.0
         if search == "exhaustive" and C * G ** m * T > EXHAUSTIVE_LIMIT:
@@ -646,18 +661,18 @@ class Planner:
         rows = np.arange(C)
         F, Q = self.F, self.Q
         if search != "exhaustive":
-            P = np.broadcast_to(P0, (C,) + P0.shape)
+            P = P0[None]  # the first prediction is common to all candidates
             j1 = np.zeros((C, m))
             choice = np.zeros((C, m), dtype=np.int64)
             for k in range(m):
-                P = F @ P @ F.T + Q                                         # eq 46, prediction (eq 38)
-                Y = _pos_inverse(P)[:, None] + own_info[:, k] + peer_info[:, k][:, None]  # (C, G, T, 3)
-                step = -_inv_trace(Y).sum(axis=-1) / norm                   # (C, G), eq 50 (A-optimality)
+                P = _predict_cov(P, F, Q)                                   # eq 46, prediction (eq 38)
+                Y = _pos_inverse(P)[:, :, None] + own_info[:, k] + peer_info[:, k][:, :, None]  # (C, T, G, 3)
+                step = -_inv_trace(Y).sum(axis=1) / norm                    # (C, G), eq 50 (A-optimality)
                 g = np.clip(fixed[:, k], 0, G - 1) if fixed is not None else np.argmax(step, axis=1)
                 j1[:, k] = step[rows, g]
                 choice[:, k] = g
                 if k + 1 < m:
-                    P = _update(P, own_info[rows, k, g] + peer_info[:, k])
+                    P = _update(P, own_info[rows, k, :, g] + peer_info[:, k])
             return j1, choice, search
         # exhaustive: branch on every option at every step
         P = np.broadcast_to(P0, (C, 1) + P0.shape)
@@ -665,8 +680,8 @@ class Planner:
         steps = np.zeros((C, 1, 0))
         for k in range(m):
             B = P.shape[1]
-            P = F @ P @ F.T + Q
-            info = own_info[:, k][:, None] + peer_info[:, k][:, None, None]          # (C, 1, G, T, 3)
+            P = _predict_cov(P, F, Q)
+            info = (np.swapaxes(own_info[:, k], 1, 2) + peer_info[:, k][:, None])[:, None]  # (C, 1, G, T, 3)
             Y = _pos_inverse(P)[:, :, None] + info                                   # (C, B, G, T, 3)
             step = -_inv_trace(Y).sum(axis=-1) / norm                                 # (C, B, G)
             cum = (cum[:, :, None] + step).reshape(C, B * G)

@@ -1,0 +1,532 @@
+"""Tests of cotrack.estimation (thesis ch. 3, eqs 7-9, 34-48)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from cotrack import camera
+from cotrack.aircraft import gimbal_command
+from cotrack.config import CameraConfig, EstimatorConfig, GimbalConfig
+from cotrack.estimation import (
+    Bearing,
+    TrackEstimator,
+    bearing_jacobian,
+    bearing_model,
+    bearing_noise_cov,
+    latest_updates,
+    pcrlb,
+    position_information,
+    predict_arrays,
+    predicted_information,
+    process_noise,
+    propagate_information,
+    replay,
+    transition,
+)
+from cotrack.geometry import los_az_el
+
+SIGMA = math.radians(5.0)
+
+
+def _random_spd(rng: np.random.Generator, n: int = 4, scale: float = 10.0) -> np.ndarray:
+    a = rng.normal(size=(n, n))
+    return scale * (a @ a.T + n * np.eye(n))
+
+
+def _circle(t: np.ndarray, radius: float = 100.0, alt: float = 100.0, speed: float = 15.0) -> np.ndarray:
+    """UAV positions on a circle about the origin, starting at [0, radius] heading north."""
+    w = speed / radius
+    return np.stack([radius * np.sin(w * t), radius * np.cos(w * t), np.full_like(t, -alt)], axis=-1)
+
+
+def _bearing(x_true: np.ndarray, p: np.ndarray, rng: np.random.Generator, t: float,
+             uav: int = 0, tid: int = 1, sigma: float = SIGMA) -> Bearing:
+    """A bearing with the camera's noise model (two perpendicular angular errors)."""
+    los = np.array([x_true[0], x_true[2], 0.0]) - p
+    u = camera.noisy_los(los / np.linalg.norm(los), sigma, rng)
+    az, el = los_az_el(np.zeros(3), u)
+    return Bearing(t, uav, p, float(az), float(el), sigma, tid)
+
+
+def _close(a, b, tol: float = 1e-9) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return bool(np.all(np.abs(a - b) <= tol * (1.0 + np.abs(b))))
+
+
+# ------------------------------------------------------------------ motion model
+
+
+def test_process_noise_is_additive_over_substeps():
+    """Q(a + b) = F(a) Q(b) F(a)^T + Q(a): 0.1 s filter and 2 s planner steps agree (eq 7 erratum)."""
+    q = 2.5
+    a, b = 0.1, 1.9
+    lhs = process_noise(a + b, q)
+    rhs = transition(a) @ process_noise(b, q) @ transition(a).T + process_noise(a, q)
+    assert np.allclose(lhs, rhs, rtol=1e-12, atol=1e-14)
+    assert np.allclose(transition(a) @ transition(b), transition(a + b))
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(9, 4))
+    P = np.stack([_random_spd(rng) for _ in range(9)])
+    x1, P1 = x, P
+    for _ in range(20):
+        x1, P1 = predict_arrays(x1, P1, 0.1, q)
+    x2, P2 = predict_arrays(x, P, 2.0, q)
+    assert _close(x1, x2, 1e-12) and _close(P1, P2, 1e-12)
+
+
+def test_predict_arrays_equals_textbook_form():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(9, 4))
+    P = np.stack([_random_spd(rng) for _ in range(9)])
+    for dt in (0.0, 0.1, 0.37, 2.0):
+        F, Q = transition(dt), process_noise(dt, 2.5)
+        xp, Pp = predict_arrays(x, P, dt, 2.5)
+        assert _close(xp, x @ F.T, 1e-13)
+        assert _close(Pp, F @ P @ F.T + Q, 1e-13)
+
+
+# -------------------------------------------------------------- bearing model
+
+
+def _random_geometry(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    x = np.column_stack([rng.uniform(-300, 300, n), rng.normal(0, 3, n),
+                         rng.uniform(-300, 300, n), rng.normal(0, 3, n)])
+    p = np.column_stack([rng.uniform(-300, 300, n), rng.uniform(-300, 300, n), -rng.uniform(50, 200, n)])
+    return x, p
+
+
+def test_jacobian_matches_central_differences():
+    rng = np.random.default_rng(2)
+    x, p = _random_geometry(rng, 200)
+    H = bearing_jacobian(x, p)
+    assert H.shape == (200, 2, 4)
+    eps = 1e-4
+    for j in range(4):
+        d = np.zeros(4)
+        d[j] = eps
+        az1, el1 = bearing_model(x + d, p)
+        az0, el0 = bearing_model(x - d, p)
+        num = np.stack([np.angle(np.exp(1j * (az1 - az0))), el1 - el0], axis=-1) / (2 * eps)
+        scale = np.abs(H).max(axis=(-1, -2))[:, None]
+        assert np.all(np.abs(H[:, :, j] - num) <= 1e-6 * scale), j
+    assert np.all(H[..., [1, 3]] == 0.0)  # bearings carry no velocity information directly
+
+
+def test_position_information_equals_full_fisher_block():
+    rng = np.random.default_rng(3)
+    x, p = _random_geometry(rng, 300)
+    H = bearing_jacobian(x, p)
+    _, el = bearing_model(x, p)
+    R = bearing_noise_cov(SIGMA, el)
+    I4 = np.swapaxes(H, -1, -2) @ np.linalg.inv(R) @ H
+    I2 = position_information(x[:, ::2], p, SIGMA)
+    assert _close(I4[:, ::2, ::2], I2, 1e-9)
+    assert np.all(I4[:, 1::2, :] == 0.0)
+    # finite at nadir: (I - u_h u_h^T) / (sigma r)^2 with u_h = 0
+    top = position_information(np.array([10.0, 20.0]), np.array([10.0, 20.0, -100.0]), SIGMA)
+    assert np.allclose(top, np.eye(2) / (SIGMA * 100.0) ** 2)
+
+
+def test_azimuth_noise_model_matches_camera_noise():
+    """Two perpendicular errors of sigma give azimuth std sigma/cos(el) and elevation std sigma.
+
+    A first-order model: it holds while the ray stays well away from nadir
+    (measured: +3 % at 70 deg, +21 % at 80 deg for sigma = 5 deg).
+    """
+    rng = np.random.default_rng(4)
+    n = 40000
+    for el_deg in (20.0, 45.0, 70.0):
+        el0 = math.radians(el_deg)
+        u = np.array([math.cos(el0) * math.cos(0.3), math.cos(el0) * math.sin(0.3), math.sin(el0)])
+        noisy = camera.noisy_los(np.broadcast_to(u, (n, 3)), SIGMA, rng)
+        az, el = los_az_el(np.zeros(3), noisy)
+        std = np.array([np.std(np.angle(np.exp(1j * (az - 0.3)))), np.std(el - el0)])
+        model = np.sqrt(np.diag(bearing_noise_cov(SIGMA, el0)))
+        # within 5 % (sampling error ~0.4 %)
+        assert np.all(np.abs(std / model - 1.0) < 0.05), (el_deg, std, model)
+
+
+def test_bearing_model_is_camera_inverse_of_noiseless_pixels():
+    rng = np.random.default_rng(5)
+    cam, gim = CameraConfig(range_m=2000.0), GimbalConfig()
+    n = 200
+    x, p = _random_geometry(rng, n)
+    roll = rng.uniform(-0.5, 0.5, n)
+    pitch = rng.uniform(-0.1, 0.1, n)
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    aim = np.column_stack([x[:, 0], x[:, 2], np.zeros(n)]) + rng.normal(0, 10, (n, 3)) * [1, 1, 0]
+    g_az, g_el = gimbal_command(p, roll, pitch, yaw, aim, gim)
+    tgt = np.column_stack([x[:, 0], x[:, 2], np.zeros(n)])
+    px, vis = camera.project(p, roll, pitch, yaw, g_az, g_el, tgt, cam)
+    assert vis.mean() > 0.9
+    az_c, el_c = camera.pixels_to_az_el(px[vis], roll[vis], pitch[vis], yaw[vis], g_az[vis], g_el[vis], cam)
+    az_h, el_h = bearing_model(x[vis], p[vis])
+    assert np.all(np.abs(np.angle(np.exp(1j * (az_c - az_h)))) < 1e-9)
+    assert np.all(np.abs(el_c - el_h) < 1e-9)
+    assert np.all(el_h > 0)  # ground seen from above: below the horizon
+
+
+# ------------------------------------------------------------------ estimator
+
+
+def _cfg(**kw) -> EstimatorConfig:
+    return dataclasses.replace(EstimatorConfig(), **kw)
+
+
+def _cov_form_ekf(x: np.ndarray, P: np.ndarray, bearings: list[Bearing]) -> tuple[np.ndarray, np.ndarray]:
+    """Independent textbook covariance-form EKF update with the stacked bearings of one time."""
+    H = np.concatenate([bearing_jacobian(x, b.p_uav_ned) for b in bearings])
+    R = np.zeros((2 * len(bearings),) * 2)
+    nu = np.zeros(2 * len(bearings))
+    for i, b in enumerate(bearings):
+        az, el = bearing_model(x, b.p_uav_ned)
+        R[2 * i:2 * i + 2, 2 * i:2 * i + 2] = bearing_noise_cov(b.sigma, el)
+        nu[2 * i] = np.angle(np.exp(1j * (b.az - az)))
+        nu[2 * i + 1] = b.el - el
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    return x + K @ nu, P - K @ S @ K.T
+
+
+def test_same_time_fusion_is_additive_and_equals_covariance_form():
+    rng = np.random.default_rng(6)
+    x_true = np.array([0.0, 2.0, 0.0, 1.0])
+    x0 = np.array([15.0, 0.0, -10.0, 0.0])
+    P0 = np.diag([400.0, 4.0, 400.0, 4.0])
+    t = 0.5
+    bs = [_bearing(x_true + [t * 2, 0, t, 0], np.array(p), rng, t, uav=u)
+          for u, p in enumerate(([100.0, 50.0, -100.0], [-80.0, 120.0, -110.0]))]
+    results = []
+    for split in ([bs], [bs[:1], bs[1:]], [bs[::-1]]):
+        est = TrackEstimator(_cfg(), 0.0)
+        est.add_target(1, x0, P0, 0.0)
+        assert sum(est.ingest(part) for part in split) == 2
+        results.append(est.estimate()[1])
+    xp, Pp = predict_arrays(x0[None], P0[None], t, 2.5)
+    ref = _cov_form_ekf(xp[0], Pp[0], bs)
+    for x, P in results:
+        assert _close(x, ref[0], 1e-9) and _close(P, ref[1], 1e-9)
+    assert not np.allclose(results[0][0], xp[0])  # the bearings did move the estimate
+
+
+def _two_uav_stream(rng: np.random.Generator, duration: float = 4.0, rate: float = 10.0):
+    x0 = np.array([5.0, 1.5, -5.0, 1.0])
+    bs = []
+    for k in range(int(duration * rate)):
+        t = (k + 1) / rate
+        xt = transition(t) @ x0
+        bs.append(_bearing(xt, _circle(np.array(t))[()], rng, t, uav=0))
+        # the second UAV's camera is offset by 0.05 s
+        p2 = _circle(np.array(t + 0.05), radius=150.0, alt=120.0)[()]
+        bs.append(_bearing(transition(t + 0.05) @ x0, p2, rng, t + 0.05, uav=1))
+    return bs
+
+
+def _run(bs_chunks, cfg=None, record=False):
+    est = TrackEstimator(cfg or _cfg(), 0.0, record=record)
+    est.add_target(1, [0.0, 0.0, 0.0, 0.0], np.diag([900.0, 9.0, 900.0, 9.0]), 0.0)
+    n = sum(est.ingest(c) for c in bs_chunks)
+    return est, n
+
+
+def test_late_bearings_equal_time_ordered_fusion():
+    rng = np.random.default_rng(7)
+    bs = _two_uav_stream(rng)
+    ref, n_ref = _run([[b] for b in bs])
+    # UAV 1's bearings arrive 0.7 s late, in bursts; UAV 0's on time
+    arrivals = sorted(bs, key=lambda b: b.t + (0.7 if b.uav_id == 1 else 0.0))
+    late, n_late = _run([[b] for b in arrivals])
+    # and a random shuffle within 1 s
+    keys = np.array([b.t for b in bs]) + rng.uniform(0, 1.0, len(bs))
+    shuffled, n_sh = _run([[bs[i]] for i in np.argsort(keys)])
+    assert n_ref == n_late == n_sh == len(bs)
+    assert late.rejected == ref.rejected == shuffled.rejected == {}
+    for est in (late, shuffled):
+        x, P = est.estimate()[1]
+        xr, Pr = ref.estimate()[1]
+        assert _close(x, xr, 1e-9) and _close(P, Pr, 1e-9)
+        # the kept history agrees too
+        t_mid = est.time - 1.0
+        assert _close(est.estimate(t_mid)[1][0], ref.estimate(t_mid)[1][0], 1e-9)
+
+
+def test_too_late_bearing_is_dropped_and_counted():
+    rng = np.random.default_rng(8)
+    bs = _two_uav_stream(rng, duration=6.0)
+    est, n = _run([[b] for b in bs], cfg=_cfg(late_window_s=1.0))
+    before = est.estimate()[1]
+    old = dataclasses.replace(bs[0])
+    assert est.ingest([old]) == 0
+    assert est.rejected["too_late"] == 1
+    after = est.estimate()[1]
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
+    # just inside the window is still accepted
+    inside = Bearing(est.time - 0.9, 0, [100.0, 0.0, -100.0], math.pi, 0.78, SIGMA, 1)
+    assert est.ingest([inside]) == 1
+
+
+def test_bad_bearings_are_rejected_counted_and_never_raise():
+    rng = np.random.default_rng(9)
+    est, _ = _run([[b] for b in _two_uav_stream(rng, duration=1.0)])
+    ok = Bearing(est.time, 0, [100.0, 0.0, -100.0], math.pi, 0.78, SIGMA, 1)
+    bad = [
+        dataclasses.replace(ok, az=float("nan")),
+        dataclasses.replace(ok, el=float("inf")),
+        dataclasses.replace(ok, p_uav_ned=[np.inf, 0.0, -100.0]),
+        dataclasses.replace(ok, t=float("nan")),
+        dataclasses.replace(ok, target_id=99),
+        dataclasses.replace(ok, target_id=None),
+        dataclasses.replace(ok, sigma=0.0),
+        dataclasses.replace(ok, sigma=-0.1),
+        dataclasses.replace(ok, sigma=float("nan")),
+        dataclasses.replace(ok, p_uav_ned=[1.0, 2.0]),
+        dataclasses.replace(ok, el=2.0),
+        # claims 1e-100 rad precision: information beyond double precision
+        dataclasses.replace(ok, sigma=1e-100),
+        None,
+    ]
+    snap = est.estimate()[1]
+    assert est.ingest(bad) == 0
+    r = est.rejected
+    assert r["nonfinite"] == 4 and r["unknown_target"] == 2 and r["bad_sigma"] == 3
+    assert r["malformed"] == 3 and r["non_pd"] == 1
+    assert sum(r.values()) == len(bad)
+    after = est.estimate()[1]
+    assert np.array_equal(snap[0], after[0]) and np.array_equal(snap[1], after[1])
+    # a good bearing in the same call still goes through
+    assert est.ingest(bad[:3] + [ok]) == 1
+    np.linalg.cholesky(est.estimate()[1][1])
+
+
+def test_update_failing_cholesky_is_rejected():
+    """A bearing claiming 1e-12 rad: P - P H^T S^-1 H P cancels to a matrix without a Cholesky factor."""
+    est = TrackEstimator(_cfg(), 0.0)
+    est.add_target(1, [0.0, 0.0, 0.0, 0.0], np.diag([1e4, 25.0, 1e4, 25.0]), 0.0)
+    b = Bearing(0.0, 0, [100.0, 0.0, -100.0], math.pi, 0.78, 1e-12, 1)
+    good = dataclasses.replace(b, uav_id=1, sigma=SIGMA)
+    x_h, P_h = est.estimate()[1]
+    # the same update without the guard (the filter's own closed form, unchecked) is not PD
+    from cotrack.estimation import _chol_ok, _contribution, _posterior_row
+    c = _contribution(0.0, 0.0, b.p_uav_ned, b.az, b.el, b.sigma)
+    assert not _chol_ok(_posterior_row(x_h.tolist(), P_h.tolist(), c)[1])
+    assert est.ingest([b, good]) == 1  # the good bearing of the same epoch survives
+    assert est.rejected == {"non_pd": 1}
+    ref = TrackEstimator(_cfg(), 0.0)
+    ref.add_target(1, [0.0, 0.0, 0.0, 0.0], np.diag([1e4, 25.0, 1e4, 25.0]), 0.0)
+    ref.ingest([good])
+    assert _close(est.estimate()[1][1], ref.estimate()[1][1], 1e-12)
+
+
+def test_bearing_before_birth_and_at_nadir():
+    est = TrackEstimator(_cfg(), 0.0)
+    est.predict_to(1.0)
+    est.add_target(3, [0.0, 0.0, 0.0, 0.0], np.diag([100.0, 1.0, 100.0, 1.0]), 0.5)
+    assert est.ingest([Bearing(0.8, 0, [0.0, 50.0, -100.0], 0.0, 1.0, SIGMA, 3)]) == 0
+    assert est.rejected["before_init"] == 1
+    # straight overhead the update stays finite and informative in both axes
+    assert est.ingest([Bearing(1.1, 0, [0.0, 0.0, -100.0], 0.3, math.pi / 2, SIGMA, 3)]) == 1
+    x, P = est.estimate()[3]
+    assert np.all(np.isfinite(x)) and P[0, 0] < 100.0 and P[2, 2] < 100.0
+
+
+def test_azimuth_wrap_target_due_south():
+    """A target due south of the UAV: bearings flip between +pi and -pi; innovations stay small."""
+    rng = np.random.default_rng(10)
+    x_true = np.array([0.0, 0.0, 0.0, 0.0])
+    est = TrackEstimator(_cfg(process_noise_q=0.01), 0.0)
+    est.add_target(1, [5.0, 0.0, 3.0, 0.0], np.diag([100.0, 0.01, 100.0, 0.01]), 0.0)
+    xs, signs = [], []
+    for k in range(1, 101):
+        t = 0.1 * k
+        p = np.array([120.0 + 2.0 * math.sin(t), 0.0, -100.0])  # due north of the target
+        b = _bearing(x_true, p, rng, t, sigma=math.radians(1.0))
+        signs.append(np.sign(b.az))
+        az_hat, _ = bearing_model(est.estimate(t)[1][0], p)
+        assert abs(np.angle(np.exp(1j * (b.az - az_hat)))) < 0.2  # small innovation
+        est.ingest([b])
+        xs.append(est.estimate()[1][0])
+    xs = np.array(xs)
+    assert min(signs) < 0 < max(signs)  # the raw azimuth did wrap
+    assert np.max(np.abs(np.diff(xs[:, [0, 2]], axis=0))) < 5.0  # no jump
+    assert np.hypot(xs[-1, 0], xs[-1, 2]) < 5.0
+
+
+def test_estimate_does_not_mutate_and_predicts():
+    rng = np.random.default_rng(11)
+    est, _ = _run([[b] for b in _two_uav_stream(rng, duration=2.0)])
+    t = est.time
+    x, P = est.estimate()[1]
+    xf, Pf = est.estimate(t + 5.0)[1]
+    xp, Pp = predict_arrays(x[None], P[None], 5.0, est.q)
+    assert _close(xf, xp[0], 1e-12) and _close(Pf, Pp[0], 1e-12)
+    assert est.time == t and _close(est.estimate()[1][1], P, 0.0)
+    Y = est.information(t + 5.0)[1]
+    assert _close(Y @ Pf, np.eye(4), 1e-8)
+    est.predict_to(t + 5.0)
+    assert est.time == t + 5.0 and _close(est.estimate()[1][1], Pf, 1e-12)
+    with pytest.raises(ValueError):
+        est.estimate(-100.0)
+
+
+def test_many_targets_batched_equal_single():
+    rng = np.random.default_rng(12)
+    truths = [np.array([rng.uniform(-50, 50), rng.normal(), rng.uniform(-50, 50), rng.normal()]) for _ in range(9)]
+    multi = TrackEstimator(_cfg(), 0.0)
+    singles = [TrackEstimator(_cfg(), 0.0) for _ in truths]
+    for i, xt in enumerate(truths):
+        multi.add_target(i, xt + [10, 0, -10, 0], np.diag([400.0, 4.0, 400.0, 4.0]), 0.0)
+        singles[i].add_target(i, xt + [10, 0, -10, 0], np.diag([400.0, 4.0, 400.0, 4.0]), 0.0)
+    for k in range(1, 21):
+        t = 0.2 * k
+        p = _circle(np.array(t))[()]
+        bs = [_bearing(transition(t) @ xt, p, rng, t, tid=i) for i, xt in enumerate(truths) if (i + k) % 3]
+        assert multi.ingest(bs) == len(bs)
+        for b in bs:
+            singles[b.target_id].ingest([b])
+    est = multi.estimate(4.5)
+    for i, s in enumerate(singles):
+        x, P = s.estimate(4.5)[i]
+        assert _close(est[i][0], x, 1e-9) and _close(est[i][1], P, 1e-9)
+
+
+def test_init_from_bearing_hits_the_ground_point():
+    est = TrackEstimator(_cfg(), 0.0)
+    p = np.array([0.0, 100.0, -100.0])
+    tgt = np.array([40.0, 20.0, 0.0])
+    az, el = los_az_el(p, tgt)
+    assert est.init_from_bearing(Bearing(0.0, 0, p, float(az), float(el), SIGMA, 7), sigma_range=80.0)
+    x, P = est.estimate()[7]
+    assert np.allclose(x[[0, 2]], tgt[:2], atol=1e-9) and np.allclose(x[[1, 3]], 0.0)
+    u = np.array([math.cos(az), math.sin(az)])
+    w = np.linalg.eigvalsh(P[::2, ::2])
+    assert math.isclose(u @ P[::2, ::2] @ u, 80.0 ** 2, rel_tol=1e-9)  # large along the ray
+    r = np.linalg.norm(tgt - p)
+    assert math.isclose(w[0], (r * SIGMA) ** 2, rel_tol=1e-9)  # r sigma across it
+    assert not est.init_from_bearing(Bearing(0.0, 0, p, 0.0, -0.1, SIGMA, 8))  # above the horizon
+    assert not est.init_from_bearing(Bearing(0.0, 0, p, 0.0, 0.5, SIGMA, 7))  # already tracked
+    assert est.rejected["no_ground_intersection"] == 1 and est.rejected["duplicate_init"] == 1
+
+
+def test_trace_replay_reproduces_estimates():
+    rng = np.random.default_rng(13)
+    bs = _two_uav_stream(rng, duration=3.0)
+    arrivals = sorted(bs, key=lambda b: b.t + (0.4 if b.uav_id == 1 else 0.0))
+    est, _ = _run([[b] for b in arrivals], record=True)
+    est.ingest([dataclasses.replace(bs[-1], az=float("nan"))])  # rejected: not in the replay
+    est.add_target(2, [50.0, 0.0, 50.0, 0.0], np.eye(4) * 100.0, est.time - 0.5)
+    est.ingest([_bearing(np.array([50.0, 0, 50.0, 0]), np.array([0.0, 0, -100]), rng, est.time + 0.1, tid=2)])
+    rebuilt = replay(est.trace)
+    orig, new = latest_updates(est.trace), latest_updates(rebuilt.trace)
+    assert orig.keys() == new.keys() and len(orig) > 60
+    for k in orig:
+        assert _close(orig[k][0], new[k][0], 1e-9) and _close(orig[k][1], new[k][1], 1e-9)
+    for tid in (1, 2):
+        assert _close(est.estimate()[tid][1], rebuilt.estimate(est.time)[tid][1], 1e-9)
+
+
+# ------------------------------------------------------- planning information
+
+
+def test_predicted_information_sums_weighted_bearings():
+    rng = np.random.default_rng(14)
+    T, U, C = 4, 3, 5
+    xt = rng.normal(0, 100, (T, 4))
+    p = np.concatenate([rng.normal(0, 150, (C, U, 2)), -rng.uniform(80, 150, (C, U, 1))], axis=-1)
+    alpha = rng.random((C, U, T)) < 0.6
+    beta = rng.random((C, U))
+    out = predicted_information(xt, p, alpha, beta, SIGMA)
+    assert out.shape == (C, T, 2, 2)
+    ref = np.zeros((C, T, 2, 2))
+    for c in range(C):
+        for u in range(U):
+            for t in range(T):
+                ref[c, t] += alpha[c, u, t] * beta[c, u] * position_information(xt[t, ::2], p[c, u], SIGMA)
+    assert _close(out, ref, 1e-12)
+
+
+def test_propagate_information_matches_covariance_prediction():
+    rng = np.random.default_rng(15)
+    F, Q = transition(2.0), process_noise(2.0, 2.5)
+    Y = np.stack([np.linalg.inv(_random_spd(rng)) for _ in range(6)])
+    ref = np.linalg.inv(F @ np.linalg.inv(Y) @ F.T + Q)
+    assert _close(propagate_information(Y, F, Q), ref, 1e-8)
+    assert np.allclose(propagate_information(np.zeros((4, 4)), F, Q), 0.0)  # no information stays none
+
+
+# ------------------------------------------------------------------------ PCRLB
+
+
+def test_pcrlb_one_step_by_hand():
+    x = np.array([[0.0, 1.0, 0.0, 2.0], [1.0, 1.0, 2.0, 2.0]])
+    p = np.array([[100.0, 0.0, -100.0], [90.0, 40.0, -100.0]])
+    J0 = np.diag([1e-2, 1.0, 1e-2, 1.0])
+    out = pcrlb(x, p, np.array([False, True]), 1.0, 2.5, SIGMA, J0)
+    H = bearing_jacobian(x[1], p[1])
+    R = bearing_noise_cov(SIGMA, bearing_model(x[1], p[1])[1])
+    J1 = np.linalg.inv(process_noise(1.0, 2.5) + transition(1.0) @ np.linalg.inv(J0) @ transition(1.0).T)
+    J1 = J1 + H.T @ np.linalg.inv(R) @ H
+    assert _close(out[0], np.linalg.inv(J0), 1e-12)
+    assert _close(out[1], np.linalg.inv(J1), 1e-9)
+
+
+def _monte_carlo(runs: int, steps: int, dt: float, q: float, seed: int, sigma0=(20.0, 2.0)):
+    """Truth from the filter's own motion model; one UAV circling; returns errors, P, PCRLB."""
+    ss = np.random.SeedSequence(seed)
+    cfg = _cfg(process_noise_q=q)
+    P0 = np.diag([sigma0[0] ** 2, sigma0[1] ** 2] * 2)
+    L0 = np.linalg.cholesky(P0)
+    times = dt * np.arange(1, steps + 1)
+    p_uav = _circle(times)
+    errs = np.zeros((runs, steps, 4))
+    Ps = np.zeros((runs, steps, 4, 4))
+    bounds = np.zeros((runs, steps, 4, 4))
+    Lq = np.linalg.cholesky(process_noise(dt, q))
+    F = transition(dt)
+    for r, child in enumerate(ss.spawn(runs)):
+        rng = np.random.default_rng(child)
+        x_hat0 = np.array([0.0, 1.0, 0.0, 1.0])
+        x = x_hat0 + L0 @ rng.standard_normal(4)
+        est = TrackEstimator(cfg, 0.0)
+        est.add_target(1, x_hat0, P0, 0.0)
+        truth = np.zeros((steps, 4))
+        for k in range(steps):
+            x = F @ x + Lq @ rng.standard_normal(4)
+            truth[k] = x
+            est.ingest([_bearing(x, p_uav[k], rng, times[k])])
+            xe, P = est.estimate()[1]
+            errs[r, k], Ps[r, k] = xe - x, P
+        J0 = np.linalg.inv(process_noise(dt, q) + F @ P0 @ F.T)  # prior predicted to the first step
+        bounds[r] = pcrlb(truth, p_uav, np.ones(steps, bool), dt, q, SIGMA, J0)
+    return errs, Ps, bounds
+
+
+@pytest.fixture(scope="module")
+def mc():
+    return _monte_carlo(runs=50, steps=100, dt=0.2, q=2.5, seed=2021)
+
+
+def test_nees_inside_chi_square_band(mc):
+    errs, Ps, _ = mc
+    runs = errs.shape[0]
+    nees = np.einsum("rki,rkij,rkj->rk", errs, np.linalg.inv(Ps), errs).mean(axis=0)
+    lo, hi = chi2.ppf([0.005, 0.995], 4 * runs) / runs
+    for k in (24, 49, 99):  # 5 s, 10 s, 20 s: far enough apart to be nearly independent
+        assert lo <= nees[k] <= hi, (k, nees[k], lo, hi)
+    lo95, hi95 = chi2.ppf([0.025, 0.975], 4 * runs) / runs
+    assert np.mean((nees >= lo95) & (nees <= hi95)) >= 0.85
+
+
+def test_pcrlb_bounds_filter_covariance_on_average(mc):
+    errs, Ps, bounds = mc
+    late = slice(50, None)
+    tr_p = np.trace(Ps[:, late, ::2, ::2], axis1=-2, axis2=-1).mean()
+    tr_b = np.trace(bounds[:, late, ::2, ::2], axis1=-2, axis2=-1).mean()
+    mse = (errs[:, late, ::2] ** 2).sum(axis=-1).mean()
+    # the filter is not better than the bound and, at this signal-to-noise ratio, close to it
+    assert 0.97 * tr_b <= tr_p <= 1.3 * tr_b
+    assert mse >= 0.8 * tr_b  # sampling error of 50 runs x ~10 independent stretches
