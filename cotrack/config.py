@@ -221,8 +221,11 @@ class EstimatorConfig:
     """Information-form EKF (thesis eqs 34-44)."""
 
     step_s: float = _f(0.1, lo=0.001, hi=10.0, doc="filter step")
-    process_noise_q: float = _f(2.5, lo=0.0, hi=1e4,
-                                doc="spectral density q of the white-noise acceleration [m^2/s^3]")
+    process_noise_q: float = _f(0.5, lo=0.0, hi=1e4,
+                                doc="spectral density q of the white-noise acceleration [m^2/s^3]; "
+                                    "0.5: the smallest value not over-confident on average on road "
+                                    "targets (2-5 m/s, 90 deg turns), within 1 % of the lowest RMSE "
+                                    "(missions/benchmarks/estimator.py q_study; docs/architecture.md)")
     init_sigma_pos_m: float = _f(100.0, lo=0.1, hi=1e5, doc="prior position std ('high')")
     init_sigma_vel_mps: float = _f(5.0, lo=0.01, hi=1e3, doc="prior velocity std")
     late_window_s: float = _f(3.0, lo=0.0, hi=60.0,

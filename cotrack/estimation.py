@@ -612,6 +612,7 @@ class TrackEstimator:
         self._row: dict[int, int] = {}
         self._birth_t: list[float] = []
         self._birth: list[tuple[_F64, _F64]] = []
+        self._last_birth_t = -math.inf
         self._epochs: list[_Epoch] = [_Epoch(float(t0), np.zeros((0, 4)), np.zeros((0, 4, 4)), False)]
         self._times: list[float] = [float(t0)]
 
@@ -665,6 +666,7 @@ class TrackEstimator:
         self._row[target_id] = len(self._ids)
         self._ids.append(target_id)
         self._birth_t.append(t_b)
+        self._last_birth_t = max(self._last_birth_t, t_b)
         self._birth.append((x0, P0))
         # Every kept epoch gains a row; before the birth it is an inert placeholder
         # that the re-run overwrites at the birth epoch.
@@ -848,9 +850,10 @@ class TrackEstimator:
             if k > start or ep.stale:
                 prev = eps[k - 1]
                 ep.x0, ep.P0 = predict_arrays(prev.x, prev.P, ep.t - prev.t, self.q)
-                for row, tb in enumerate(self._birth_t):
-                    if abs(tb - ep.t) <= TIME_TOL_S:
-                        ep.x0[row], ep.P0[row] = self._birth[row]
+                if self._last_birth_t >= ep.t - TIME_TOL_S:  # a target may be born here
+                    for row, tb in enumerate(self._birth_t):
+                        if abs(tb - ep.t) <= TIME_TOL_S:
+                            ep.x0[row], ep.P0[row] = self._birth[row]
                 ep.pending = [f for f in ep.fused if f.alive] + ep.pending
                 ep.fused = []
                 ep.acc = {}

@@ -17,9 +17,11 @@ Line-of-sight boundary semantics
 A segment is *blocked* by a building only if it passes through the
 building's **open interior** shrunk by ``tol`` (default
 :data:`LOS_TOLERANCE_M`, 1 micrometre) on every face.  Hence a segment that
-touches a roof edge or a wall, runs along a wall or a roof, or ends on the
-ground at the foot of a wall is *not* blocked; one that enters the building
-deeper than ``tol`` is.  The micrometre margin makes the exact-touching cases
+touches a roof edge or a wall, runs along a wall or a roof, ends on the
+ground at the foot of a wall, or lies exactly on the ground (``down = 0``,
+touching only a building's base) is *not* blocked; one that enters the
+building deeper than ``tol`` is, including one that ends on the ground
+inside a footprint or starts inside a building.  The micrometre margin makes the exact-touching cases
 robust to floating-point rounding (without it a grazing ray's entry and exit
 parameters differ by an ulp in either direction) and is far below any
 physical scale of the problem.
@@ -59,6 +61,8 @@ _BIG = 1e290
 # chunk; the bound keeps the scratch buffers in cache.
 _CHUNK_CELLS_TABLE = 1 << 18
 _CHUNK_CELLS_BOXES = 1 << 16
+# Largest scratch buffer kept between calls (8 MB of float64).
+_SCRATCH_MAX_ELEMENTS = 1 << 20
 
 
 # ------------------------------------------------------------------- the city
@@ -249,40 +253,46 @@ def line_of_sight(city: City, p_from_ned: ArrayLike, p_to_ned: ArrayLike, *,
     if a.shape[-1:] != (3,) or b.shape[-1:] != (3,):
         raise ValueError(f"points must have a last axis of 3 (got {a.shape} and {b.shape})")
     shape = np.broadcast_shapes(a.shape[:-1], b.shape[:-1])
-    # (3, R): rays on the last axis, so that every operation below runs long
-    # contiguous inner loops (numpy's per-row overhead dominates when the
-    # inner axis has only 3 coordinates or 5 to 25 buildings).
-    a = np.moveaxis(np.broadcast_to(a, shape + (3,)), -1, 0).reshape(3, -1)
-    b = np.moveaxis(np.broadcast_to(b, shape + (3,)), -1, 0).reshape(3, -1)
-    n_rays = a.shape[1]
-    clear = np.ones(n_rays, dtype=bool)
+    n_rays = math.prod(shape)
     if len(city.buildings) == 0 or n_rays == 0:
-        return clear.reshape(shape)
+        return np.ones(shape, dtype=bool)
+    ws = _workspace(city)
+
+    # (3, R) copies in scratch buffers: rays on the last axis, so that every
+    # operation below runs long contiguous inner loops (numpy's per-row
+    # overhead dominates when the inner axis has only 3 coordinates or 5 to
+    # 25 buildings).
+    top = ws.get("top", (3, n_rays))
+    end = ws.get("end", (3, n_rays))
+    np.copyto(top.reshape((3,) + shape), np.moveaxis(np.broadcast_to(a, shape + (3,)), -1, 0))
+    np.copyto(end.reshape((3,) + shape), np.moveaxis(np.broadcast_to(b, shape + (3,)), -1, 0))
 
     # Orient every segment downwards (d_down >= 0, +0 included): the segment
     # is the same set of points, and the ground becomes an exit bound.
-    up = np.signbit(b[2] - a[2])
-    top = np.where(up, b, a)
-    bot = np.where(up, a, b)
+    d = np.subtract(end, top, out=ws.get("d", (3, n_rays)))
+    up = np.signbit(d[2])
+    np.copyto(top, end, where=up)
+    np.negative(d, out=d, where=up)
 
     # Cheap rejection: entirely above every roof, or horizontally clear of
-    # the buildings' overall footprint (both shrunk by tol).
+    # the buildings' overall footprint (both shrunk by tol).  Computed from
+    # (top, d) exactly as the kernel sees the segment.
     n0, n1, e0, e1, h_top = city._extent
-    cand = -bot[2] < h_top - tol  # the lowest point is below the tallest roof
-    cand &= np.maximum(top[0], bot[0]) > n0 + tol
-    cand &= np.minimum(top[0], bot[0]) < n1 - tol
-    cand &= np.maximum(top[1], bot[1]) > e0 + tol
-    cand &= np.minimum(top[1], bot[1]) < e1 - tol
+    x = ws.get("x", (n_rays,))
+    cand = np.greater(np.add(top[2], d[2], out=x), tol - h_top)  # lowest point below the tallest roof
+    cand &= np.add(top[0], np.maximum(d[0], 0.0, out=x), out=x) > n0 + tol
+    cand &= np.add(top[0], np.minimum(d[0], 0.0, out=x), out=x) < n1 - tol
+    cand &= np.add(top[1], np.maximum(d[1], 0.0, out=x), out=x) > e0 + tol
+    cand &= np.add(top[1], np.minimum(d[1], 0.0, out=x), out=x) < e1 - tol
+    clear = ~cand
     idx = np.flatnonzero(cand)
     if idx.size == 0:
         return clear.reshape(shape)
     if idx.size < 0.8 * n_rays:  # compacting costs about a fifth of testing a ray
-        top, bot = top[:, idx], bot[:, idx]
+        top, d = top[:, idx], d[:, idx]
     else:
         idx = slice(None)
-    d = bot - top
 
-    ws = _workspace(city)
     if city._table is not None:
         n_iv, e_iv, h = city._table
         chunk = max(64, _CHUNK_CELLS_TABLE // h.size)
@@ -301,8 +311,7 @@ def line_of_sight(city: City, p_from_ned: ArrayLike, p_to_ned: ArrayLike, *,
         for s0 in range(0, top.shape[1], chunk):
             sl = slice(s0, s0 + chunk)
             blocked[sl] = kernel(top[:, sl], d[:, sl])
-    clear[idx] = ~blocked
-    clear |= ~cand
+    clear[idx] |= ~blocked
     return clear.reshape(shape)
 
 
@@ -314,6 +323,8 @@ class _Scratch:
 
     def get(self, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray:
         size = math.prod(shape)
+        if size > _SCRATCH_MAX_ELEMENTS:  # a one-off huge call: do not keep its memory
+            return np.empty(shape, dtype=dtype)
         buf = self._bufs.get(name)
         if buf is None or buf.size < size or buf.dtype != dtype:
             buf = np.empty(size, dtype=dtype)

@@ -207,7 +207,7 @@ def test_same_time_fusion_is_additive_and_equals_covariance_form():
         est.add_target(1, x0, P0, 0.0)
         assert sum(est.ingest(part) for part in split) == 2
         results.append(est.estimate()[1])
-    xp, Pp = predict_arrays(x0[None], P0[None], t, 2.5)
+    xp, Pp = predict_arrays(x0[None], P0[None], t, EstimatorConfig().process_noise_q)
     ref = _cov_form_ekf(xp[0], Pp[0], bs)
     for x, P in results:
         assert _close(x, ref[0], 1e-9) and _close(P, ref[1], 1e-9)
@@ -507,7 +507,7 @@ def _monte_carlo(runs: int, steps: int, dt: float, q: float, seed: int, sigma0=(
 
 @pytest.fixture(scope="module")
 def mc():
-    return _monte_carlo(runs=50, steps=100, dt=0.2, q=2.5, seed=2021)
+    return _monte_carlo(runs=50, steps=100, dt=0.2, q=EstimatorConfig().process_noise_q, seed=2021)
 
 
 def test_nees_inside_chi_square_band(mc):

@@ -207,7 +207,7 @@ def test_jitter_reorders_but_delivers_each_packet_once_and_never_early():
     seqs = [d.msg for d in got]
     assert sorted(seqs) == list(range(n))  # each exactly once
     assert any(b < a for a, b in zip(seqs, seqs[1:]))  # some overtook others
-    assert all(d.t_due >= d.t_sent + d.hops * 0.0 for d in got)
+    assert all(d.t_due >= d.t_sent for d in got)  # hop latencies are truncated at 0
     times = [d.t_due for d in got]
     assert times == sorted(times)  # released in arrival order
 

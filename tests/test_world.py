@@ -220,6 +220,8 @@ def _building(city: City, i: int, j: int) -> np.ndarray:
 def test_hand_built_cases(city: City) -> None:
     n0, n1, e0, e1, h = _building(city, 2, 3)
     nc, ec = (n0 + n1) / 2, (e0 + e1) / 2
+    tallest = city.buildings[np.argmax(city.buildings[:, 4])]
+    tn = (tallest[0] + tallest[1]) / 2
     cases = [
         # A ray touching the south roof edge (n = n0, down = -h) from below
         # the roof outside to above the roof: touches, never enters.
@@ -251,6 +253,11 @@ def test_hand_built_cases(city: City) -> None:
         ((n1 + 20.0, ec, -3.0), (n1, ec, 0.0), True),
         # High above every roof.
         ((-100.0, -100.0, -(city.max_height + 1.0)), (600.0, 600.0, -(city.max_height + 1.0)), True),
+        # Exactly on the ground, across a footprint: touches only the base.
+        ((nc, e0 - 30.0, 0.0), (nc, e1 + 30.0, 0.0), True),
+        # Just under and just over the tallest roof, horizontally across it.
+        ((tn, -50.0, -(city.max_height - 0.5)), (tn, 550.0, -(city.max_height - 0.5)), False),
+        ((tn, -50.0, -(city.max_height + 0.5)), (tn, 550.0, -(city.max_height + 0.5)), True),
     ]
     p0 = np.array([c[0] for c in cases])
     p1 = np.array([c[1] for c in cases])

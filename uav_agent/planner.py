@@ -485,14 +485,21 @@ class Planner:
         out = np.where(keep, out, np.inf)
         return out <= out.min() + 1e-9, 0
 
-    def _peer_arrays(self, peers: Sequence[PeerForecast], tg: _Targets
-                     ) -> tuple[_F64, _F64]:
-        """Peers' sample positions ``(m, S, P, 3)`` and their per-frame information ``(m, S, P, T, 3)``.
+    def _peer_geometry(self, peers: Sequence[PeerForecast], tg: _Targets
+                       ) -> tuple[_F64, _F64, NDArray[np.bool_]]:
+        """The active peers over the horizon.
 
-        The information already carries ``alpha`` (range, line of sight, the
-        field-of-view cone of their planned gimbal target); a peer pointing
-        at a cluster centre or at a target this UAV does not know
-        contributes none (its exact pointing is not known here).
+        Returns
+        -------
+        pos : ndarray, shape (m, S, P, 3)
+            Sample positions.
+        mid : ndarray, shape (m, P, 3)
+            Mid-period positions (mean of the samples), for beta.
+        seen : ndarray of bool, shape (m, S, P, T)
+            In slant range and inside the field-of-view cone of the peer's
+            planned gimbal target; the line of sight is tested later.  A
+            peer pointing at a cluster centre or at a target this UAV does
+            not know sees nothing here (its exact pointing is not known).
         """
         m, S, T = self.m, self.S, tg.ids.size
         ok = [p for p in peers if p.uav_id != self.own_id and np.all(np.isfinite(p.positions))]
@@ -506,31 +513,26 @@ class Planner:
                 # other sampling: the period-end positions and mid-period gimbal targets stand in
                 sp = np.repeat(np.asarray(p.positions, dtype=float)[:, None, :], S, axis=1)
                 sg = np.repeat(np.asarray(p.gimbal_targets, dtype=np.int64)[:, None], S, axis=1)
-            # horizons differ: truncate, or hold the last step
-            idx = np.minimum(np.arange(m), sp.shape[0] - 1)
+            idx = np.minimum(np.arange(m), sp.shape[0] - 1)  # other horizon: truncate or hold the last step
             pos[:, :, j] = sp[idx]
             gt[:, :, j] = sg[idx]
-        info = np.zeros((m, S, n_p, T, 3))
+        mid = pos.mean(axis=1)
+        seen = np.zeros((m, S, n_p, T), dtype=bool)
         if n_p == 0 or T == 0:
-            return pos, info
-        tgt = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)    # (m, S, T, 3)
-        d = tgt[:, :, None] - pos[:, :, :, None]                                  # (m, S, P, T, 3)
-        r = np.linalg.norm(d, axis=-1)
-        u = d / np.maximum(r, 1e-9)[..., None]
-        vis = r <= self.range_m
-        # pointing: unit line of sight to the planned target, when known
+            return pos, mid, seen
+        dn = tg.samples_ne[:, :, None, :, 0] - pos[..., 0, None]           # (m, S, P, T)
+        de = tg.samples_ne[:, :, None, :, 1] - pos[..., 1, None]
+        dd = -pos[..., 2, None]
+        r = np.sqrt(dn * dn + de * de + dd * dd)
+        # index of the planned gimbal target in this belief, -1 if unknown
         order = np.argsort(tg.ids)
-        pos_in = np.minimum(np.searchsorted(tg.ids[order], gt), T - 1)
-        gi = np.where(tg.ids[order][pos_in] == gt, order[pos_in], -1)
-        has = gi >= 0
-        ug = np.take_along_axis(u, np.maximum(gi, 0)[..., None, None], axis=3)[..., 0, :]  # (m, S, P, 3)
-        cos = np.einsum("mspk,msptk->mspt", ug, u)
-        vis &= has[..., None] & (cos >= self.cos_half_fov)
-        if vis.any():
-            ii = np.nonzero(vis)
-            vis[ii] = line_of_sight(self.city, pos[ii[:3]], tgt[ii[0], ii[1], ii[3]])
-        I = _sym3(position_information(tg.samples_ne[:, :, None], pos[:, :, :, None], self.sigma))
-        return pos, I * vis[..., None]
+        at = np.minimum(np.searchsorted(tg.ids[order], gt), T - 1)
+        gi = np.where(tg.ids[order][at] == gt, order[at], -1)
+        g = np.maximum(gi, 0)[..., None]
+        cos = (dn * np.take_along_axis(dn, g, -1) + de * np.take_along_axis(de, g, -1) + dd * dd) / (
+            r * np.take_along_axis(r, g, -1))
+        seen = (r <= self.range_m) & (gi >= 0)[..., None] & (cos >= self.cos_half_fov)
+        return pos, mid, seen
 
     # ------------------------------------------------------------ evaluation
 
@@ -561,15 +563,18 @@ class Planner:
             np.asarray(roll_cmds, dtype=float).reshape(-1, self.m), -self.roll_limit, self.roll_limit)
         search = gimbal_search or self.gimbal_search
         m, S = self.m, self.S
-        pred = predict_positions(own.n, own.e, own.chi, own.roll, cands, self.period, speed=self.speed,
-                                 roll_gain=self.roll_gain, roll_limit=self.roll_limit, substeps=2 * S)
+        # integration step = the keep-in sampling step (error ~2 mm over a horizon, tested)
+        pred = predict_positions(own.n, own.e, own.chi, own.roll, cands, self.period, self.period / (2 * S),
+                                 speed=self.speed, roll_gain=self.roll_gain, roll_limit=self.roll_limit,
+                                 substeps=2 * S)
         sub = pred.sub_positions                                                   # (C, m, 2S, 2)
         feasible, n_inside = self._keep_in(sub.reshape(cands.shape[0], m * 2 * S, 2))
         index = np.flatnonzero(feasible)
         cands_f, ends = cands[index], pred.positions[index]
         C = index.size
-        own_ne = sub[index][:, :, 0::2]                                            # midpoints, (C, m, S, 2)
-        own_ned = np.concatenate([own_ne, np.full(own_ne.shape[:-1] + (1,), -own.alt)], axis=-1)
+        sub_f = sub[index]
+        own_ne = sub_f[:, :, 0::2]               # sample midpoints (j + 0.5) / S, (C, m, S, 2)
+        alt = float(own.alt)
 
         tg = self._predict_targets(belief, assignment)
         T = tg.ids.size
@@ -592,39 +597,64 @@ class Planner:
         j1_steps = np.zeros((C, m))
         choice = np.full((C, m), -1, dtype=np.int64)
         if T > 0 and C > 0:
-            tgt3 = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)  # (m, S, T, 3)
-            d = tgt3[None] - own_ned[:, :, :, None, :]                              # (C, m, S, T, 3)
-            r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2)
-            u = d / np.maximum(r, 1e-9)[..., None]
+            on, oe = own_ne[..., 0, None], own_ne[..., 1, None]                   # (C, m, S, 1)
+            dn = tg.samples_ne[None, ..., 0] - on                                  # (C, m, S, T)
+            de = tg.samples_ne[None, ..., 1] - oe
+            r = np.sqrt(dn * dn + de * de + alt * alt)
             vis = r <= self.range_m
-            if vis.any():
-                ii = np.nonzero(vis)
-                vis[ii] = line_of_sight(self.city, own_ned[ii[:3]], tgt3[ii[1], ii[2], ii[3]])
+            peer_pos, peer_mid, peer_seen = self._peer_geometry(peers, tg)
+            # one line-of-sight call for this UAV's pairs in range and the peers' pairs in view
+            own_ned = np.concatenate([own_ne, np.full(own_ne.shape[:-1] + (1,), -alt)], axis=-1)
+            tgt3 = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)  # (m, S, T, 3)
+            io, ip = np.nonzero(vis), np.nonzero(peer_seen)
+            n_o = io[0].size
+            if n_o + ip[0].size:
+                clear = line_of_sight(self.city,
+                                      np.concatenate([own_ned[io[:3]], peer_pos[ip[:3]]]),
+                                      np.concatenate([tgt3[io[1], io[2], io[3]], tgt3[ip[0], ip[1], ip[3]]]))
+                vis[io] = clear[:n_o]
+                peer_seen[ip] = clear[n_o:]
+            # field-of-view cone of each pointing option: cos of the angle between lines of sight
+            inv_r = 1.0 / r
+            un, ue, ud = dn * inv_r, de * inv_r, alt * inv_r
+            # only targets this UAV can see from some candidate at some sample get a
+            # per-option information term; the others' terms are 0 whatever the pointing
+            sv = np.flatnonzero(vis.any(axis=(0, 1, 2)))
             if tg.clusters:
-                dc = np.concatenate([cen_s, np.zeros(cen_s.shape[:-1] + (1,))], -1)[None] - own_ned[:, :, :, None]
-                uc = dc / np.maximum(np.linalg.norm(dc, axis=-1), 1e-9)[..., None]
-                uopt = np.concatenate([u, uc], axis=3)                              # (C, m, S, G, 3)
+                cn = cen_s[None, ..., 0] - on
+                ce = cen_s[None, ..., 1] - oe
+                inv_rc = 1.0 / np.sqrt(cn * cn + ce * ce + alt * alt)
+                gn = np.concatenate([un, cn * inv_rc], -1)
+                ge = np.concatenate([ue, ce * inv_rc], -1)
+                gd = np.concatenate([ud, alt * inv_rc], -1)
             else:
-                uopt = u
-            cos = uopt @ np.swapaxes(u, -1, -2)                                     # (C, m, S, G, T)
-            alpha = (cos >= self.cos_half_fov) & vis[:, :, :, None, :]
-            I_own = _sym3(position_information(tg.samples_ne[None], own_ned[:, :, :, None], self.sigma))
-            peer_pos, I_peer = self._peer_arrays(peers, tg)                         # (m,S,P,3), (m,S,P,T,3)
+                gn, ge, gd = un, ue, ud
+            cos = (un[..., sv, None] * gn[..., None, :] + ue[..., sv, None] * ge[..., None, :]
+                   + ud[..., sv, None] * gd[..., None, :])                          # (C, m, S, Tv, G)
+            alpha = ((cos >= self.cos_half_fov) & vis[..., sv, None]).astype(float)
+            # beta (eqs 31-33) once per period at mid-period positions (sample S - 1 of 2S is t = 0.5)
             if self.beta_on:
-                beta = relay_beta(own_ned, peer_pos[None], self.gs_ned, self.channel)  # (C, m, S, 1+P)
+                own_mid = np.concatenate([sub_f[:, :, S - 1], np.full((C, m, 1), -alt)], axis=-1)
+                beta = relay_beta(own_mid, peer_mid[None], self.gs_ned, self.channel)   # (C, m, 1 + P)
             else:
-                beta = np.ones((C, m, S, 1 + peer_pos.shape[2]))
+                beta = np.ones((C, m, 1 + peer_pos.shape[2]))
             w = self.frames_per_sample
-            # sum over the samples as a batched (T, G, S) @ (T, S, 3) product: (C, m, T, G, 3)
-            own_info = np.matmul(alpha.astype(float).transpose(0, 1, 4, 3, 2),
-                                 (w * beta[..., 0, None, None] * I_own).transpose(0, 1, 3, 2, 4))
-            n_p = peer_pos.shape[2]
-            # sum over samples and peers as one (1, S P) @ (S P, 3 T) product per (candidate, step)
-            peer_info = w * np.matmul(beta[..., 1:].reshape(C, m, 1, S * n_p),
-                                      I_peer.reshape(m, S * n_p, T * 3)).reshape(C, m, T, 3)
+            I_own = position_information(tg.samples_ne[None, :, :, sv], own_ned[..., None, :], self.sigma)
+            I_peer = position_information(tg.samples_ne[:, :, None], peer_pos[..., None, :], self.sigma)
+            bw = (w * beta[..., 0])[:, :, None, None]                                  # (C, m, 1, 1)
+            beta_p = np.ascontiguousarray(beta[..., 1:].transpose(1, 0, 2))             # (m, C, P)
+            own_q, peer_q = [], []
+            for a, b in ((0, 0), (0, 1), (1, 1)):
+                bi = bw * I_own[..., a, b]                                               # (C, m, S, Tv)
+                acc = alpha[:, :, 0] * bi[:, :, 0, :, None]
+                for j in range(1, S):
+                    acc += alpha[:, :, j] * bi[:, :, j, :, None]
+                own_q.append(acc)                                                        # (C, m, Tv, G)
+                jp = w * (I_peer[..., a, b] * peer_seen).sum(axis=1)                     # (m, P, T)
+                peer_q.append((beta_p @ jp).transpose(1, 0, 2))                         # (C, m, T)
             norm = float(np.sum(tg.P[:, 0, 0] + tg.P[:, 2, 2]))
             fixed = None if gimbal is None else np.asarray(gimbal, dtype=np.int64).reshape(-1, m)[index]
-            j1_steps, choice, search = self._search_gimbal(tg.P, own_info, peer_info, norm, fixed, search)
+            j1_steps, choice, search = self._search_gimbal(tg.P, own_q, peer_q, sv, norm, fixed, search)
 
         # ---- J2 (eq 51, normalised)
         j2_steps = np.zeros((C, m))
@@ -632,7 +662,7 @@ class Planner:
             f = int(fidx[0])
             d_now = math.hypot(own.n - tg.x[f, 0], own.e - tg.x[f, 2])
             d0 = max(d_now, self.r_turn)
-            dk = np.hypot(*(ends - tg.ends_ne[None, :, f]).transpose(2, 0, 1))      # (C, m)
+            dk = np.hypot(ends[..., 0] - tg.ends_ne[None, :, f, 0], ends[..., 1] - tg.ends_ne[None, :, f, 1])
             j2_steps = d0 / np.maximum(dk, self.r_turn)
         j1, j2 = j1_steps.sum(axis=1), j2_steps.sum(axis=1)
         score = (1.0 - w2) * j1 + w2 * j2
@@ -641,17 +671,22 @@ class Planner:
                                ends_ne=ends, w2=w2, focus_target=int(focus), feasible=feasible,
                                n_targets=int(T), n_inside=n_inside, gimbal_search=search)
 
-    def _search_gimbal(self, P0: _F64, own_info: _F64, peer_info: _F64, norm: float,
+    def _search_gimbal(self, P0: _F64, own_q: list[_F64], peer_q: list[_F64], seen: _I64, norm: float,
                        fixed: _I64 | None, search: str) -> tuple[_F64, _I64, str]:
         """Gimbal options per period and the resulting ``J1n_k`` (eq 46 recursion, eq 50).
 
-        ``own_info (C, m, T, G, 3)`` is this UAV's period information per
-        option, ``peer_info (C, m, T, 3)`` the peers'.  Greedy: per step the
-        option of best step-J1 given the covariance carried from the chosen
-        earlier options.  Exhaustive: every option sequence (a tree of width
-        ``G^k`` at step ``k``), the best sum.  ``fixed``: the given options.
+        ``own_q`` holds the ``(nn, ne, ee)`` entries ``(C, m, Tv, G)`` of this
+        UAV's period information per option for the targets ``seen`` (the
+        others get none from it), ``peer_q`` those ``(C, m, T)`` of the
+        peers'.  Greedy: per step the option of best step-J1 given the
+        covariance carried from the chosen earlier options.  Exhaustive:
+        every option sequence (a tree of width ``G^k`` at step ``k``), the
+        best sum.  ``fixed``: the given options.
         """
-        C, m, T, G, _ = own_info.shape
+        C, m, Tv, G = own_q[0].shape
+        T = P0.shape[0]
+        unseen = np.ones(T, dtype=bool)
+        unseen[seen] = False
         if not (math.isfinite(norm) and norm > 0.0):
             norm = 1.0
         if search == "exhaustive" and C * G ** m * T > EXHAUSTIVE_LIMIT:
@@ -661,34 +696,47 @@ class Planner:
         rows = np.arange(C)
         F, Q = self.F, self.Q
         if search != "exhaustive":
-            P = P0[None]  # the first prediction is common to all candidates
+            P = _cov_first(P0)[:, :, None]            # (4, 4, 1, T): the first prediction is common
             j1 = np.zeros((C, m))
             choice = np.zeros((C, m), dtype=np.int64)
             for k in range(m):
                 P = _predict_cov(P, F, Q)                                   # eq 46, prediction (eq 38)
-                Y = _pos_inverse(P)[:, :, None] + own_info[:, k] + peer_info[:, k][:, :, None]  # (C, T, G, 3)
-                step = -_inv_trace(Y).sum(axis=1) / norm                    # (C, G), eq 50 (A-optimality)
+                y = _pos_inverse(P)                                         # (1 | C, T) each
+                base = [y[q] + peer_q[q][:, k] for q in range(3)]           # (C, T): prior + peers
+                rest = _inv_trace(*(b[:, unseen] for b in base)).sum(axis=1)
+                Y = [base[q][:, seen, None] + own_q[q][:, k] for q in range(3)]  # (C, Tv, G)
+                step = -(_inv_trace(*Y).sum(axis=1) + rest[:, None]) / norm  # (C, G), eq 50 (A-optimality)
                 g = np.clip(fixed[:, k], 0, G - 1) if fixed is not None else np.argmax(step, axis=1)
                 j1[:, k] = step[rows, g]
                 choice[:, k] = g
                 if k + 1 < m:
-                    P = _update(P, own_info[rows, k, :, g] + peer_info[:, k])
+                    sel = [peer_q[q][:, k].copy() for q in range(3)]
+                    for q in range(3):
+                        sel[q][:, seen] += np.take_along_axis(own_q[q][:, k], g[:, None, None], axis=2)[..., 0]
+                    P = _update(P, *sel)
             return j1, choice, search
-        # exhaustive: branch on every option at every step
-        P = np.broadcast_to(P0, (C, 1) + P0.shape)
+        # exhaustive: branch on every option at every step; P is (4, 4, C, B, T)
+        P = _cov_first(P0)[:, :, None, None]
         cum = np.zeros((C, 1))
         steps = np.zeros((C, 1, 0))
         for k in range(m):
-            B = P.shape[1]
             P = _predict_cov(P, F, Q)
-            info = (np.swapaxes(own_info[:, k], 1, 2) + peer_info[:, k][:, None])[:, None]  # (C, 1, G, T, 3)
-            Y = _pos_inverse(P)[:, :, None] + info                                   # (C, B, G, T, 3)
-            step = -_inv_trace(Y).sum(axis=-1) / norm                                 # (C, B, G)
+            y = _pos_inverse(P)                                                      # (C | 1, B, T)
+            B = y[0].shape[1]
+            base = [y[q] + peer_q[q][:, k][:, None] for q in range(3)]               # (C, B, T)
+            rest = _inv_trace(*(b[..., unseen] for b in base)).sum(axis=-1)           # (C, B)
+            Y = [base[q][..., seen, None] + own_q[q][:, k][:, None] for q in range(3)]  # (C, B, Tv, G)
+            step = -(_inv_trace(*Y).sum(axis=2) + rest[..., None]) / norm             # (C, B, G)
             cum = (cum[:, :, None] + step).reshape(C, B * G)
             steps = np.concatenate([np.repeat(steps, G, axis=1), step.reshape(C, B * G, 1)], axis=2)
             if k + 1 < m:
-                P = _update(np.repeat(P, G, axis=1).reshape(C, B, G, T, 4, 4), np.broadcast_to(info, (C, B, G, T, 3)))
-                P = P.reshape(C, B * G, T, 4, 4)
+                info = []
+                for q in range(3):
+                    full = np.repeat(peer_q[q][:, k][:, None], G, axis=1)           # (C, G, T)
+                    full[:, :, seen] += own_q[q][:, k].transpose(0, 2, 1)
+                    info.append(full[:, None])                                       # (C, 1, G, T)
+                P = _update(P[:, :, :, :, None], *info)                              # (4, 4, C, B, G, T)
+                P = P.reshape((4, 4, C, B * G, T))
         best = np.argmax(cum, axis=1)
         choice = np.array(np.unravel_index(best, (G,) * m)).T.reshape(C, m)
         return steps[rows, best], choice.astype(np.int64), "exhaustive"

@@ -1,0 +1,595 @@
+"""UDP transport for MAVLink 2 frames, and a MAVProxy-compatible telemetry log.
+
+The multi-process SITL (``python -m sim_bridge | uav_agent | gcs``) carries
+real MAVLink 2 frames over loopback UDP. This module is the I/O layer under
+the sans-I/O cores (:mod:`cotrack.nodes`): plain non-blocking sockets driven
+by :mod:`selectors`, no threads.
+
+* :class:`UdpListener` is the *udpin* side: it binds ``host:port``,
+  remembers every peer address it has heard and sends to all of them (what a
+  pymavlink ``udpin:`` connection does) or to one.
+* :class:`UdpSender` is the *udpout* side: it sends to one fixed address
+  and receives whatever comes back to its ephemeral port.
+* :class:`MavLink` puts a :class:`~cotrack.mavlink.codec.Decoder` and a
+  shared :class:`EndpointPool` on one of those sockets: ``poll()`` returns
+  decoded messages (never raises; malformed datagrams are counted by reason
+  in :attr:`MavLink.errors` and logged at debug level, rate-limited),
+  ``send(msg)`` encodes with the endpoint of the message's own header ids.
+* :class:`TlogWriter` writes a ``.tlog`` exactly as pymavlink's
+  ``mavlogfile`` does (8-byte big-endian microseconds since the Unix epoch,
+  then the raw frame), flushed regularly so a killed process leaves a file
+  ``mavlogdump.py`` and ``mavutil.mavlink_connection(path)`` read.
+
+Encoding identity
+-----------------
+A process may speak for several MAVLink identities (the simulator for every
+vehicle and for its truth source). The :class:`EndpointPool` keeps one
+:class:`~cotrack.mavlink.codec.MavEndpoint` per ``(system, component)`` and
+encodes a message with the one matching ``msg.get_srcSystem()`` and
+``msg.get_srcComponent()``, which the cores set with
+:func:`cotrack.nodes.stamp`; each identity therefore has its own sequence
+numbers and signing stream. A message that was *received* (decoded by a
+:class:`MavLink`) and is sent on, such as a radio relay or the ground
+station's telemetry forward, goes out as its original frame: a relay never
+re-encodes, so the sender's header, sequence and signature survive (see the
+"Signing" decision in ``docs/architecture.md``).
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import logging
+import os
+import selectors
+import socket
+import struct
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Iterable
+
+from .codec import Decoder, MavEndpoint
+from .dialect import load_dialect
+
+__all__ = [
+    "DEFAULT_HOST",
+    "RCVBUF_BYTES",
+    "MAX_DATAGRAM",
+    "PortInUseError",
+    "UdpListener",
+    "UdpSender",
+    "EndpointPool",
+    "MavLink",
+    "TlogWriter",
+    "RateLimitedLog",
+    "Poller",
+    "port_is_free",
+]
+
+DEFAULT_HOST = "127.0.0.1"
+#: Receive buffer asked for every socket. A 10 Hz camera at 10x speed with a
+#: few UAVs is ~1000 datagrams/s; the Linux default (~208 KiB, ~800 frames)
+#: overflows during a planner pause of the receiving process.
+RCVBUF_BYTES = 4 * 1024 * 1024
+#: Largest UDP payload read in one call (MAVLink frames are <= 280 bytes,
+#: but a datagram may carry several).
+MAX_DATAGRAM = 65535
+#: Attribute set on messages decoded by a :class:`MavLink`: their original
+#: frame is what a relay sends on.
+RX_TAG = "_cotrack_rx"
+
+Address = tuple[str, int]
+
+_log = logging.getLogger("cotrack.transport")
+
+
+class PortInUseError(OSError):
+    """A UDP port that another socket already holds.
+
+    ``str(err)`` is one line naming the port, for a command line to print
+    before exiting with code 2.
+    """
+
+    def __init__(self, host: str, port: int, detail: str = "") -> None:
+        self.host = host
+        self.port = int(port)
+        msg = f"UDP port {port} on {host} is already in use"
+        if detail:
+            msg += f" ({detail})"
+        super().__init__(errno.EADDRINUSE, msg)
+
+    def __str__(self) -> str:
+        return str(self.args[1])
+
+
+class RateLimitedLog:
+    """Log a recurring condition once per key and interval, with the count suppressed.
+
+    Parameters
+    ----------
+    logger : logging.Logger
+    interval_s : float
+        Minimum wall time between two records of one key.
+    """
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
+        self.logger = logger
+        self.interval_s = float(interval_s)
+        self._last: dict[str, float] = {}
+        self._suppressed: collections.Counter[str] = collections.Counter()
+
+    def log(self, level: int, key: str, msg: str, *args: Any) -> None:
+        if not self.logger.isEnabledFor(level):
+            return
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < self.interval_s:
+            self._suppressed[key] += 1
+            return
+        n = self._suppressed.pop(key, 0)
+        self._last[key] = now
+        suffix = f" ({n} similar suppressed)" if n else ""
+        self.logger.log(level, msg + suffix, *args)
+
+
+def _make_socket(rcvbuf: int) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(rcvbuf))
+    except OSError:  # a kernel limit: keep the default rather than fail
+        pass
+    sock.setblocking(False)
+    return sock
+
+
+class _UdpSocket:
+    """Common part of the two sides: non-blocking receive and counted sends.
+
+    Attributes
+    ----------
+    datagrams_in, bytes_in, datagrams_out, bytes_out : int
+    send_errors : collections.Counter
+        Datagrams not sent, by reason: ``would_block`` (send buffer full),
+        ``no_buffers`` (ENOBUFS), ``refused`` (ICMP port unreachable seen on
+        the socket), ``no_peer`` (a listener with nobody to send to),
+        ``other``.
+    """
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.datagrams_in = 0
+        self.bytes_in = 0
+        self.datagrams_out = 0
+        self.bytes_out = 0
+        self.send_errors: collections.Counter[str] = collections.Counter()
+        self.recv_errors: collections.Counter[str] = collections.Counter()
+        self.closed = False
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    @property
+    def local_address(self) -> Address:
+        host, port = self.sock.getsockname()[:2]
+        return str(host), int(port)
+
+    @property
+    def rcvbuf(self) -> int:
+        """The receive buffer the kernel granted (Linux reports twice the request)."""
+        return int(self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+    def _on_datagram(self, addr: Address) -> None:
+        """Hook for the listener's peer table."""
+
+    def recv(self, max_datagrams: int = 4096) -> list[tuple[bytes, Address]]:
+        """Every datagram waiting (at most ``max_datagrams``), without blocking."""
+        out: list[tuple[bytes, Address]] = []
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:
+                # An earlier datagram hit a closed port (ICMP); the socket is fine.
+                self.recv_errors["refused"] += 1
+                continue
+            except OSError as exc:
+                self.recv_errors[errno.errorcode.get(exc.errno or 0, "other")] += 1
+                break
+            addr = (str(addr[0]), int(addr[1]))
+            self.datagrams_in += 1
+            self.bytes_in += len(data)
+            self._on_datagram(addr)
+            out.append((data, addr))
+        return out
+
+    def _sendto(self, data: bytes, addr: Address) -> bool:
+        try:
+            self.sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            self.send_errors["would_block"] += 1
+            return False
+        except ConnectionRefusedError:
+            self.send_errors["refused"] += 1
+            return False
+        except OSError as exc:
+            self.send_errors["no_buffers" if exc.errno == errno.ENOBUFS else "other"] += 1
+            return False
+        self.datagrams_out += 1
+        self.bytes_out += len(data)
+        return True
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.sock.close()
+
+    def __enter__(self) -> "_UdpSocket":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def counters(self) -> dict[str, Any]:
+        return {"datagrams_in": self.datagrams_in, "bytes_in": self.bytes_in,
+                "datagrams_out": self.datagrams_out, "bytes_out": self.bytes_out,
+                "send_errors": dict(self.send_errors), "recv_errors": dict(self.recv_errors)}
+
+
+class UdpListener(_UdpSocket):
+    """The *udpin* side: bound to ``host:port``, replies to every peer it has heard.
+
+    Parameters
+    ----------
+    port : int
+        Port to bind; 0 picks a free one (see :attr:`port`).
+    host : str
+        Address to bind, loopback by default.
+    rcvbuf : int
+        Receive (and send) buffer size asked for, bytes.
+
+    Raises
+    ------
+    PortInUseError
+        When another socket holds the port (no ``SO_REUSEADDR``: two
+        listeners on one port would split the traffic between them).
+
+    Attributes
+    ----------
+    peers : dict
+        ``(host, port) -> wall time (time.monotonic) last heard``, in the
+        order first heard.
+    """
+
+    def __init__(self, port: int, host: str = DEFAULT_HOST, *, rcvbuf: int = RCVBUF_BYTES) -> None:
+        sock = _make_socket(rcvbuf)
+        try:
+            sock.bind((host, int(port)))
+        except OSError as exc:
+            sock.close()
+            if exc.errno in (errno.EADDRINUSE, errno.EACCES):
+                raise PortInUseError(host, port, exc.strerror or "") from None
+            raise
+        super().__init__(sock)
+        self.host = host
+        self.port = self.local_address[1]
+        self.peers: dict[Address, float] = {}
+
+    def _on_datagram(self, addr: Address) -> None:
+        self.peers[addr] = time.monotonic()
+
+    def send(self, data: bytes, addr: Address | None = None) -> int:
+        """Send ``data`` to ``addr``, or to every peer heard when ``addr`` is None.
+
+        Returns
+        -------
+        int
+            Datagrams sent (0 with no peer yet: counted as ``no_peer``).
+        """
+        if addr is not None:
+            return int(self._sendto(data, addr))
+        if not self.peers:
+            self.send_errors["no_peer"] += 1
+            return 0
+        return sum(self._sendto(data, a) for a in list(self.peers))
+
+    def __repr__(self) -> str:
+        return f"UdpListener({self.host}:{self.port}, {len(self.peers)} peers)"
+
+
+class UdpSender(_UdpSocket):
+    """The *udpout* side: sends to ``host:port`` from an ephemeral loopback port.
+
+    The socket is not connected, so an ICMP "port unreachable" (nobody
+    listening yet) does not poison later sends, and it receives replies
+    from any address (as pymavlink's ``udpout:``).
+    """
+
+    def __init__(self, host: str, port: int, *, rcvbuf: int = RCVBUF_BYTES, bind_host: str | None = None) -> None:
+        sock = _make_socket(rcvbuf)
+        try:
+            sock.bind((bind_host if bind_host is not None else (DEFAULT_HOST if host.startswith("127.") else ""), 0))
+        except OSError:
+            sock.close()
+            raise
+        super().__init__(sock)
+        self.remote: Address = (host, int(port))
+
+    def send(self, data: bytes, addr: Address | None = None) -> int:
+        """Send ``data`` to the remote address (or to ``addr``); returns datagrams sent."""
+        return int(self._sendto(data, self.remote if addr is None else addr))
+
+    def __repr__(self) -> str:
+        return f"UdpSender(-> {self.remote[0]}:{self.remote[1]})"
+
+
+def port_is_free(port: int, host: str = DEFAULT_HOST) -> bool:
+    """True when a UDP socket can bind ``host:port`` right now."""
+    try:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError:
+        return False
+    try:
+        s.bind((host, int(port)))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+# --------------------------------------------------------------------------
+# Telemetry log
+# --------------------------------------------------------------------------
+
+
+class TlogWriter:
+    """A MAVProxy-compatible ``.tlog``: per frame, ``>Q`` microseconds since the epoch, then the frame.
+
+    Parameters
+    ----------
+    path : str or Path
+        File to create (truncated); parent directories are created.
+    flush_interval_s : float
+        The file is flushed at most this long (wall clock) after a write, so
+        a killed process leaves at most this much unwritten.
+
+    Notes
+    -----
+    One record holds exactly one frame (a reader expects a timestamp after
+    every frame), so a datagram carrying several frames is written as
+    several records. The timestamp is the wall clock, as MAVProxy writes it;
+    the simulated time is inside the messages.
+    """
+
+    def __init__(self, path: str | Path, *, flush_interval_s: float = 0.5) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = self.path.open("wb")
+        self.flush_interval_s = float(flush_interval_s)
+        self._last_flush = time.monotonic()
+        self.records = 0
+        self.bytes = 0
+
+    def write(self, frame: bytes | bytearray, t_unix: float | None = None) -> None:
+        """Append one frame stamped ``t_unix`` (default now)."""
+        if self._f.closed:
+            return
+        t = time.time() if t_unix is None else float(t_unix)
+        rec = struct.pack(">Q", int(t * 1e6)) + bytes(frame)
+        self._f.write(rec)
+        self.records += 1
+        self.bytes += len(rec)
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_interval_s:
+            self.flush(now)
+
+    def flush(self, now: float | None = None) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._last_flush = time.monotonic() if now is None else now
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            try:
+                os.fsync(self._f.fileno())
+            except OSError:
+                pass
+            self._f.close()
+
+    def __enter__(self) -> "TlogWriter":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------
+# Encoding identities and links
+# --------------------------------------------------------------------------
+
+
+class EndpointPool:
+    """One :class:`MavEndpoint` per ``(system, component)`` this process speaks for.
+
+    Parameters
+    ----------
+    signing_key : bytes, optional
+        32-byte key: every endpoint signs its frames.
+    dialect : module, optional
+
+    Attributes
+    ----------
+    errors : collections.Counter
+        Messages refused: ``unstamped`` (header system id 0: a core forgot
+        :func:`cotrack.nodes.stamp`), ``encode`` (pymavlink could not pack a
+        field value).
+    """
+
+    def __init__(self, signing_key: bytes | None = None, *, dialect: ModuleType | None = None) -> None:
+        self.dialect = load_dialect() if dialect is None else dialect
+        self.signing_key = signing_key
+        self.endpoints: dict[tuple[int, int], MavEndpoint] = {}
+        self.errors: collections.Counter[str] = collections.Counter()
+
+    def endpoint(self, system_id: int, component_id: int) -> MavEndpoint:
+        key = (int(system_id), int(component_id))
+        ep = self.endpoints.get(key)
+        if ep is None:
+            ep = MavEndpoint(key[0], key[1], self.signing_key, dialect=self.dialect)
+            self.endpoints[key] = ep
+        return ep
+
+    def frame(self, msg: Any) -> bytes | None:
+        """The wire frame of ``msg``: its received frame if it was decoded, else a fresh encoding.
+
+        Returns None (and counts the reason) for a message that cannot be sent.
+        """
+        if getattr(msg, RX_TAG, False):
+            return bytes(msg.get_msgbuf())
+        src, comp = int(msg.get_srcSystem()), int(msg.get_srcComponent())
+        if src == 0:
+            self.errors["unstamped"] += 1
+            return None
+        try:
+            return self.endpoint(src, comp).encode(msg)
+        except Exception:  # noqa: BLE001 - struct.error, ValueError, TypeError from pack
+            self.errors["encode"] += 1
+            return None
+
+
+class MavLink:
+    """A UDP socket carrying MAVLink 2: decode what arrives, encode what leaves, log both.
+
+    Parameters
+    ----------
+    sock : UdpListener or UdpSender
+    pool : EndpointPool
+        Shared by every link of the process (one sequence per identity).
+    name : str
+        For logs and statistics.
+    tlog : TlogWriter, optional
+        Every frame sent and received is written to it.
+    signing_key : bytes, optional
+        When given, incoming frames must be signed with it (see
+        :class:`~cotrack.mavlink.codec.Decoder`).
+    allow_unsigned_ids : iterable of int
+        Message ids accepted unsigned on this link when signing.
+
+    Attributes
+    ----------
+    messages_in, messages_out : int
+    errors : collections.Counter
+        Dropped input by reason (the decoder's), see
+        :class:`~cotrack.mavlink.codec.Decoder`.
+    """
+
+    def __init__(self, sock: UdpListener | UdpSender, pool: EndpointPool, name: str, *,
+                 tlog: TlogWriter | None = None, signing_key: bytes | None = None,
+                 allow_unsigned_ids: Iterable[int] = (), logger: logging.Logger | None = None) -> None:
+        self.sock = sock
+        self.pool = pool
+        self.name = name
+        self.tlog = tlog
+        self.decoder = Decoder(signing_key, dialect=pool.dialect, stream=False,
+                               allow_unsigned_ids=allow_unsigned_ids)
+        self.messages_in = 0
+        self.messages_out = 0
+        self.by_type_in: collections.Counter[str] = collections.Counter()
+        self._log = logger or _log
+        self._rate = RateLimitedLog(self._log)
+
+    @property
+    def errors(self) -> collections.Counter[str]:
+        return self.decoder.errors
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def poll(self, max_datagrams: int = 4096) -> list[tuple[Any, Address]]:
+        """Decode every waiting datagram; returns ``(msg, from_address)`` in arrival order. Never raises."""
+        out: list[tuple[Any, Address]] = []
+        for data, addr in self.sock.recv(max_datagrams):
+            before = sum(self.decoder.errors.values())
+            msgs = self.decoder.feed(data)
+            if sum(self.decoder.errors.values()) != before:
+                self._rate.log(logging.DEBUG, "malformed", "%s: malformed datagram of %d bytes from %s:%d "
+                               "(drops so far: %s)", self.name, len(data), addr[0], addr[1],
+                               dict(self.decoder.errors))
+            t = time.time()
+            for m in msgs:
+                setattr(m, RX_TAG, True)
+                self.by_type_in[m.get_type()] += 1
+                if self.tlog is not None:
+                    self.tlog.write(m.get_msgbuf(), t)
+                out.append((m, addr))
+            self.messages_in += len(msgs)
+        return out
+
+    def send_frame(self, frame: bytes, addr: Address | None = None) -> int:
+        """Send an already encoded frame (to ``addr``, or the socket's default); logs it once."""
+        n = self.sock.send(frame, addr)
+        if n:
+            self.messages_out += 1
+            if self.tlog is not None:
+                self.tlog.write(frame)
+        return n
+
+    def send(self, msg: Any, addr: Address | None = None) -> int:
+        """Encode ``msg`` with its own header ids (see :class:`EndpointPool`) and send it."""
+        frame = self.pool.frame(msg)
+        if frame is None:
+            self._rate.log(logging.WARNING, "unsendable", "%s: %s not sent (%s)", self.name, msg.get_type(),
+                           dict(self.pool.errors))
+            return 0
+        return self.send_frame(frame, addr)
+
+    def counters(self) -> dict[str, Any]:
+        return {"messages_in": self.messages_in, "messages_out": self.messages_out,
+                "dropped_in": dict(self.decoder.errors), **self.sock.counters()}
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class Poller:
+    """Wait on several links (and a wake-up socket for signals) with one ``select``."""
+
+    def __init__(self) -> None:
+        self.sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self.sel.register(self._wake_r, selectors.EVENT_READ, None)
+
+    def register(self, link: MavLink) -> None:
+        self.sel.register(link.sock.sock, selectors.EVENT_READ, link)
+
+    @property
+    def wakeup_fd(self) -> int:
+        """Write end for :func:`signal.set_wakeup_fd`: a signal ends the current :meth:`wait`."""
+        return self._wake_w.fileno()
+
+    def wait(self, timeout: float | None) -> list[MavLink]:
+        """Links with data waiting, after at most ``timeout`` seconds (None: forever)."""
+        if timeout is not None and timeout < 0:
+            timeout = 0.0
+        ready = []
+        for key, _ in self.sel.select(timeout):
+            if key.data is None:
+                try:
+                    while self._wake_r.recv(4096):
+                        pass
+                except (BlockingIOError, InterruptedError):
+                    pass
+            else:
+                ready.append(key.data)
+        return ready
+
+    def close(self) -> None:
+        self.sel.close()
+        self._wake_r.close()
+        self._wake_w.close()

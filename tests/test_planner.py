@@ -1,0 +1,353 @@
+"""Tests of uav_agent.planner: J1 (eqs 46-48, 50), J2 (eq 51), beta (eqs 31-33), keep-in, robustness."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cotrack.aircraft import AircraftState, predict_positions, step_aircraft
+from cotrack.channel import best_paths
+from cotrack.config import load_scenario
+from cotrack.estimation import position_information, process_noise, transition
+from cotrack.geometry import wrap_angle
+from cotrack.world import build_city
+from uav_agent.allocation import Assignment, assign_team
+from uav_agent.peers import PeerForecast
+from uav_agent.planner import (
+    OwnState,
+    Planner,
+    TargetBelief,
+    _cov_first,
+    _inv_trace,
+    _pos_inverse,
+    _predict_cov,
+    _update,
+    relay_beta,
+    roll_candidates,
+)
+
+OPEN_FIELD = {"map.building_height_m": [0.0, 0.0]}
+
+
+def _planner(preset="j2-single", own_id=1, **over):
+    sc = load_scenario(preset).replace(**over)
+    city = build_city(sc.map, np.random.default_rng(0))
+    return sc, Planner(sc, city, own_id)
+
+
+def _belief(ne, sigma=100.0, vel=None, ids=None):
+    ne = np.atleast_2d(np.asarray(ne, float))
+    t = ne.shape[0]
+    x = np.zeros((t, 4))
+    x[:, 0], x[:, 2] = ne[:, 0], ne[:, 1]
+    if vel is not None:
+        x[:, 1], x[:, 3] = np.asarray(vel, float).T
+    sig = np.broadcast_to(np.asarray(sigma, float), (t,))
+    P = np.zeros((t, 4, 4))
+    P[:, 0, 0] = P[:, 2, 2] = sig ** 2
+    P[:, 1, 1] = P[:, 3, 3] = 1.0
+    ids = np.arange(t) if ids is None else np.asarray(ids)
+    return TargetBelief(ids.astype(np.int64), x, P)
+
+
+def _team(sc, belief, uav_ne, uav_ids=(1,)):
+    return assign_team(np.asarray(uav_ids), np.atleast_2d(uav_ne), belief.ids, belief.x, belief.P, sc.planner)
+
+
+def _peer(uid, ne, alt, m, S=2, gimbal=-1):
+    """A peer holding position (e.g. a loitering relay) for the whole horizon."""
+    p = np.array([ne[0], ne[1], -alt], float)
+    return PeerForecast(uav_id=uid, alt=alt, positions=np.tile(p, (m, 1)), sample_positions=np.tile(p, (m, S, 1)),
+                        gimbal_targets=np.full(m, gimbal), sample_gimbal_targets=np.full((m, S), gimbal),
+                        cluster=-1, w2=0.0)
+
+
+# ------------------------------------------------------------ closed forms
+
+
+def test_closed_forms_match_linear_algebra():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 4, 4))
+    P = A @ A.transpose(0, 2, 1) * 50 + np.eye(4)
+    B = rng.normal(size=(6, 2, 2))
+    I2 = B @ B.transpose(0, 2, 1)
+    I2[0] = 0.0                                   # no information at all
+    F, Q = transition(2.0), process_noise(2.0, 2.5)
+    Pc = _cov_first(P)
+    got = np.moveaxis(_predict_cov(Pc, F, Q), (0, 1), (-2, -1))
+    assert np.allclose(got, F @ P @ F.T + Q, rtol=1e-12, atol=1e-9)
+    E = np.zeros((4, 2))
+    E[0, 0] = E[2, 1] = 1.0
+    post = np.moveaxis(_update(Pc, I2[:, 0, 0], I2[:, 0, 1], I2[:, 1, 1]), (0, 1), (-2, -1))
+    ref = np.linalg.inv(np.linalg.inv(P) + E @ I2 @ E.T)   # eq 39
+    assert np.allclose(post, ref, rtol=1e-9, atol=1e-9)
+    y = _pos_inverse(Pc)
+    Ppos = P[:, [0, 2]][:, :, [0, 2]]
+    assert np.allclose(np.stack([y[0], y[1], y[2]], -1),
+                       np.linalg.inv(Ppos)[:, [0, 0, 1], [0, 1, 1]])
+    assert np.allclose(_inv_trace(Ppos[:, 0, 0], Ppos[:, 0, 1], Ppos[:, 1, 1]), np.trace(np.linalg.inv(Ppos), axis1=1, axis2=2))
+
+
+def test_roll_candidates_order():
+    c = roll_candidates(0.5, 5, 3)
+    assert c.shape == (125, 3)
+    assert np.all(c[0] == -0.5) and np.all(c[-1] == 0.5)
+    assert np.all(np.abs(c) <= 0.5)
+    assert len({tuple(r) for r in c}) == 125
+
+
+# ------------------------------------------------------------ (a) Scenario I
+
+
+def test_j1_only_far_target_every_candidate_equal_first_circles():
+    sc, pl = _planner(**{"planner.objective": "j1"})
+    bel = _belief([[400.0, 400.0]])
+    own = OwnState(0.0, 0.0, 0.0, 0.0, 120.0)
+    team = _team(sc, bel, [[0.0, 0.0]])
+    s = pl.score_candidates(own, [], bel, team)
+    assert s.w2 == 0.0
+    assert np.ptp(s.score) <= 1e-12 * abs(s.score[0])   # no candidate ever sees the target
+    plan = pl.plan(0.0, own, [], bel, team)
+    assert plan.candidate_index == 0
+    assert np.all(plan.roll_cmds == -sc.uavs.roll_limit_rad)   # full bank: it circles
+
+
+@pytest.mark.parametrize("target_e, sign", [(400.0, 1.0), (-400.0, -1.0)])
+def test_j1_j2_turns_toward_uncertain_target(target_e, sign):
+    sc, pl = _planner(**{"planner.objective": "j1+j2", "keep_in.margin_m": 600.0})
+    bel = _belief([[400.0, target_e]])
+    own = OwnState(0.0, 0.0, 0.0, 0.0, 120.0)
+    team = _team(sc, bel, [[0.0, 0.0]])
+    assert team.uav_w2[0] > 0.5                      # sigma 100 m, far above the 30 m threshold
+    plan = pl.plan(0.0, own, [], bel, team)
+    assert plan.w2 == pytest.approx(team.uav_w2[0])
+    assert np.sign(plan.roll_cmds[0]) == sign
+    pred = predict_positions(own.n, own.e, own.chi, own.roll, plan.roll_cmds[None], sc.planner.period_s,
+                             speed=sc.uavs.speed_mps, roll_gain=sc.uavs.roll_gain,
+                             roll_limit=sc.uavs.roll_limit_rad)
+    n1, e1 = pred.positions[0, 0]
+    err0 = abs(wrap_angle(math.atan2(target_e - own.e, 400.0 - own.n) - own.chi))
+    err1 = abs(wrap_angle(math.atan2(target_e - e1, 400.0 - n1) - pred.courses[0, 0]))
+    assert err1 < err0                               # the course change reduces the bearing error
+    assert plan.j2 > sc.planner.horizon              # closer than now at every step
+
+
+# ------------------------------------------------------------ (b) beta / relays
+
+
+def test_comm_aware_prefers_candidate_keeping_relay():
+    over = {**OPEN_FIELD, "planner.objective": "j1", "channel.lossless": False}
+    sc, pl = _planner("relay-2x1", **over, **{"planner.comm_aware": True})
+    _, pl_off = _planner("relay-2x1", **over, **{"planner.comm_aware": False})
+    # UAV flying north along e = 250 (the ground station's meridian), a target ahead on
+    # that line: the left and right full-bank circles are mirror images...
+    own = OwnState(480.0, 250.0, 0.0, 0.0, 100.0)
+    bel = _belief([[520.0, 250.0]], sigma=50.0)
+    team = Assignment.empty([1])
+    # ... except for a relay peer to the south-west
+    peers = [_peer(2, (250.0, 100.0), 110.0, sc.planner.horizon)]
+    left_right = np.array([pl.candidates[0], pl.candidates[-1]])
+    on = pl.score_candidates(own, peers, bel, team, roll_cmds=left_right)
+    off = pl_off.score_candidates(own, peers, bel, team, roll_cmds=left_right)
+    assert off.score[0] == pytest.approx(off.score[1], rel=1e-9)      # beta off: equal
+    assert on.score[0] > on.score[1] + 1e-3 * abs(on.score[1])        # keeps the relay: higher J1
+    # without the peer the direct link is all there is, and it is symmetric
+    alone = pl.score_candidates(own, [], bel, team, roll_cmds=left_right)
+    assert alone.score[0] == pytest.approx(alone.score[1], rel=1e-9)
+    assert on.score[0] > alone.score[0]                                # the relay helps
+
+
+def test_relay_beta_equals_networkx_best_paths():
+    sc = load_scenario("urban-5x9")
+    cfg = sc.channel
+    rng = np.random.default_rng(7)
+    gs = np.array([-275.0, 250.0, -2.0])
+    for _ in range(40):
+        n_p = int(rng.integers(0, 7))
+        own = np.concatenate([rng.uniform(-300, 900, 2), [-rng.uniform(80, 150)]])
+        peers = np.column_stack([rng.uniform(-300, 900, (n_p, 2)), -rng.uniform(80, 150, n_p)])
+        got = relay_beta(own, peers, gs, cfg)
+        ref, _ = best_paths(np.vstack([gs, own, peers]), cfg, gs_index=0)
+        assert np.allclose(got, ref[1:], rtol=1e-10, atol=1e-300)
+    # batched over candidates and steps, as the planner calls it
+    own_b = np.column_stack([rng.uniform(0, 600, (5, 3, 2)).reshape(-1, 2), np.full(15, -100.0)]).reshape(5, 3, 3)
+    peers_b = np.concatenate([rng.uniform(0, 600, (3, 2, 2)), np.full((3, 2, 1), -110.0)], -1)
+    got = relay_beta(own_b, peers_b[None], gs, cfg)
+    for c in range(5):
+        for k in range(3):
+            ref, _ = best_paths(np.vstack([gs, own_b[c, k], peers_b[k]]), cfg)
+            assert np.allclose(got[c, k], ref[1:], rtol=1e-10)
+
+
+# ------------------------------------------------------------ (e) keep-in
+
+
+def test_keep_in_closed_loop_near_edge():
+    sc, pl = _planner("j2-single", **{"planner.objective": "j1+j2"})
+    n0, n1, e0, e1 = sc.keep_in_box()
+    # heading for the north edge, 110 m away, pulled by a very uncertain target beyond it
+    bel = _belief([[n1 + 300.0, 250.0]], sigma=300.0)
+    st = AircraftState(n=[n1 - 110.0], e=[250.0], chi=[0.0], roll=[0.0], alt=[120.0])
+    kw = dict(speed=sc.uavs.speed_mps, roll_gain=sc.uavs.roll_gain, roll_limit=sc.uavs.roll_limit_rad)
+    discarded = 0
+    for k in range(12):
+        own = OwnState(float(st.n[0]), float(st.e[0]), float(st.chi[0]), float(st.roll[0]), 120.0)
+        team = _team(sc, bel, [[own.n, own.e]])
+        plan = pl.plan(2.0 * k, own, [], bel, team)
+        assert np.all(np.abs(plan.roll_cmds) <= sc.uavs.roll_limit_rad)
+        assert plan.n_feasible > 0
+        discarded += pl.candidates.shape[0] - plan.n_candidates
+        for _ in range(20):
+            st = step_aircraft(st, [plan.roll_cmds[0]], 0.1, **kw)
+            assert n0 - 1.0 <= st.n[0] <= n1 + 1.0 and e0 - 1.0 <= st.e[0] <= e1 + 1.0
+    assert discarded > 0                             # the rule was active
+
+
+def test_keep_in_all_candidates_leave_turns_back():
+    sc, pl = _planner("j2-single", **{"planner.objective": "j1"})
+    n0, n1, e0, e1 = sc.keep_in_box()
+    own = OwnState(n1 + 20.0, 250.0, 0.0, 0.0, 120.0)   # already outside, heading away
+    plan = pl.plan(0.0, own, [], _belief([[0.0, 0.0]]), None)
+    assert plan.n_feasible == 0 and np.all(np.abs(plan.roll_cmds) <= sc.uavs.roll_limit_rad)
+    pred = predict_positions(own.n, own.e, own.chi, own.roll, pl.candidates, sc.planner.period_s,
+                             speed=sc.uavs.speed_mps, roll_gain=sc.uavs.roll_gain,
+                             roll_limit=sc.uavs.roll_limit_rad)
+    final_out = pred.positions[:, -1, 0] - n1
+    assert final_out[plan.candidate_index] <= final_out.min() + 1e-6   # ends least far outside
+
+
+# ------------------------------------------------------------ (f) J1 sanity, cooperation
+
+
+def test_j1_pointing_at_target_in_range_beats_pointing_away():
+    sc, pl = _planner("j2-single", **OPEN_FIELD, **{"planner.objective": "j1"})
+    own = OwnState(100.0, 100.0, 0.0, 0.0, 100.0)
+    bel = _belief([[150.0, 120.0], [100.0, 1500.0]], sigma=[60.0, 60.0])
+    team = Assignment.empty([1])
+    m = sc.planner.horizon
+    one = pl.candidates[:1]
+    at_a = pl.score_candidates(own, [], bel, team, roll_cmds=one, gimbal=np.zeros((1, m), int))
+    at_b = pl.score_candidates(own, [], bel, team, roll_cmds=one, gimbal=np.ones((1, m), int))
+    assert at_a.j1[0] > at_b.j1[0] + 0.05
+    assert np.all(at_a.j1_steps[0] > at_b.j1_steps[0])
+    greedy = pl.score_candidates(own, [], bel, team, roll_cmds=one)
+    assert list(greedy.gimbal[0]) == [0] * m and greedy.j1[0] == pytest.approx(at_a.j1[0])
+    plan = pl.plan(0.0, own, [], bel, team)
+    assert plan.gimbal_targets[0] == 0
+
+
+def test_peer_watching_a_target_makes_gimbal_look_at_the_other():
+    sc, pl = _planner("j2-single", **OPEN_FIELD, **{"planner.objective": "j1"})
+    own = OwnState(100.0, 100.0, 0.0, 0.0, 100.0)
+    # A (more uncertain) east, B west, too far apart for one field of view
+    bel = _belief([[100.0, 180.0], [100.0, 20.0]], sigma=[80.0, 60.0])
+    team = Assignment.empty([1])
+    one = pl.candidates[:1]
+    alone = pl.score_candidates(own, [], bel, team, roll_cmds=one)
+    assert alone.gimbal[0, 0] == 0
+    peer = _peer(2, (100.0, 200.0), 110.0, sc.planner.horizon, gimbal=0)   # right above A, looking at it
+    helped = pl.score_candidates(own, [peer], bel, team, roll_cmds=one)
+    assert helped.gimbal[0, 0] == 1
+    assert helped.j1[0] > alone.j1[0]
+
+
+def test_j1_matches_information_form_reference():
+    """J1 of one candidate equals eqs 46-47 evaluated with 4x4 inverses (open field, target always in view)."""
+    sc, pl = _planner("j2-single", **OPEN_FIELD, **{"planner.objective": "j1"})
+    own = OwnState(0.0, 0.0, 0.3, 0.1, 100.0)
+    bel = _belief([[60.0, 20.0]], sigma=40.0, vel=[[1.0, -2.0]])
+    cand = pl.candidates[[37]]
+    s = pl.score_candidates(own, [], bel, Assignment.empty([1]), roll_cmds=cand)
+    m, S, T = sc.planner.horizon, pl.S, sc.planner.period_s
+    pred = predict_positions(own.n, own.e, own.chi, own.roll, cand, T, T / (2 * S), speed=sc.uavs.speed_mps,
+                             roll_gain=sc.uavs.roll_gain, roll_limit=sc.uavs.roll_limit_rad, substeps=2 * S)
+    F, Q = transition(T), process_noise(T, sc.estimator.process_noise_q)
+    x, P = bel.x[0], bel.P[0]
+    E = np.zeros((4, 2))
+    E[0, 0] = E[2, 1] = 1.0
+    frames = sc.camera.rate_hz * T / S
+    ref = []
+    for k in range(m):
+        P = F @ P @ F.T + Q
+        info = np.zeros((2, 2))
+        for j in range(S):
+            tau = (k + (j + 0.5) / S) * T
+            tgt = transition(tau) @ x
+            p_uav = np.array([*pred.sub_positions[0, k, 2 * j], -own.alt])
+            info += frames * position_information(tgt[[0, 2]], p_uav, sc.camera.noise_rad)
+        P = np.linalg.inv(np.linalg.inv(P) + E @ info @ E.T)
+        ref.append(-np.trace(P[np.ix_([0, 2], [0, 2])]) / (2 * 40.0 ** 2))
+    assert np.allclose(s.j1_steps[0], ref, rtol=1e-9)
+
+
+def test_exhaustive_gimbal_never_worse_than_greedy():
+    sc, pl = _planner("j2-single", **OPEN_FIELD, **{"planner.objective": "j1"})
+    own = OwnState(100.0, 100.0, 0.5, 0.0, 100.0)
+    bel = _belief([[150.0, 170.0], [60.0, 40.0], [170.0, 60.0], [200.0, 200.0]], sigma=[70.0, 50.0, 40.0, 90.0])
+    team = _team(sc, bel, [[own.n, own.e]])
+    g = pl.score_candidates(own, [], bel, team)
+    e = pl.score_candidates(own, [], bel, team, gimbal_search="exhaustive")
+    assert e.gimbal_search == "exhaustive" and g.gimbal_search == "greedy"
+    assert np.all(e.j1 >= g.j1 - 1e-12)
+    # a fixed sequence equal to the exhaustive choice reproduces its J1
+    f = pl.score_candidates(own, [], bel, team, gimbal=e.gimbal)
+    assert np.allclose(f.j1, e.j1, rtol=1e-12)
+
+
+# ------------------------------------------------------------ robustness
+
+
+def _valid(plan, sc):
+    assert plan.roll_cmds.shape == (sc.planner.horizon,)
+    assert np.all(np.isfinite(plan.roll_cmds)) and np.all(np.abs(plan.roll_cmds) <= sc.uavs.roll_limit_rad)
+    assert plan.gimbal_targets.shape == (sc.planner.horizon,)
+    assert plan.gimbal_points_ne.shape == (sc.planner.horizon, 2) and np.all(np.isfinite(plan.gimbal_points_ne))
+
+
+def test_robust_to_missing_and_bad_inputs():
+    sc, pl = _planner("urban-5x9")
+    own = OwnState(250.0, 250.0, 1.0, 0.2, 120.0)
+    empty = pl.plan(0.0, own, [], TargetBelief.empty(), None)
+    _valid(empty, sc)
+    assert empty.candidate_index == 0 and empty.j1 == 0.0 and list(empty.gimbal_targets) == [-1] * 3
+    nan = _belief([[100.0, 100.0], [300.0, 300.0]])
+    nan.x[0, 0] = np.nan
+    nan.P[1, 2, 2] = -1.0                      # not positive definite: ignored too
+    p = pl.plan(0.0, own, [], nan, _team(sc, nan, [[250, 250]]))
+    _valid(p, sc)
+    assert p.candidate_index == 0
+    bad_len = TargetBelief(np.arange(3), np.zeros((2, 4)), np.zeros((3, 4, 4)))
+    _valid(pl.plan(0.0, own, [], bad_len, None), sc)
+    for bad_own in (OwnState(np.nan, 0.0, 0.0, 0.0, 100.0), OwnState(0.0, 0.0, 0.0, np.inf, 100.0)):
+        fb = pl.plan(0.0, bad_own, [], _belief([[0.0, 0.0]]), None)
+        _valid(fb, sc)
+        assert fb.gimbal_search == "fallback"
+    bad_peer = _peer(2, (np.nan, 0.0), 100.0, 3)
+    _valid(pl.plan(0.0, own, [bad_peer], _belief([[260.0, 240.0]]), None), sc)
+    assert pl.failures == 0
+
+
+def test_every_link_down_gives_no_information_and_first_candidate():
+    sc, pl = _planner("urban-5x9", **{"channel.tx_power_w": 1e-9, "planner.objective": "j1"})
+    own = OwnState(250.0, 250.0, 0.0, 0.0, 120.0)
+    bel = _belief([[260.0, 250.0]], sigma=50.0)
+    s = pl.score_candidates(own, [], bel, None)
+    assert np.ptp(s.score) <= 1e-12 * abs(s.score[0])
+    assert pl.plan(0.0, own, [], bel, None).candidate_index == 0
+
+
+def test_plan_is_deterministic():
+    sc, pl = _planner("urban-5x9")
+    rng = np.random.default_rng(3)
+    bel = _belief(rng.uniform(0, 500, (9, 2)), sigma=rng.uniform(5, 120, 9))
+    uav = rng.uniform(0, 500, (5, 2))
+    team = _team(sc, bel, uav, uav_ids=range(1, 6))
+    peers = [_peer(j + 1, uav[j], 120.0 + 10 * j, 3, gimbal=j) for j in range(1, 5)]
+    own = OwnState(float(uav[0, 0]), float(uav[0, 1]), 0.4, 0.0, 110.0)
+    a = pl.plan(10.0, own, peers, bel, team)
+    b = pl.plan(10.0, own, peers, bel, team)
+    assert a.candidate_index == b.candidate_index and a.score == b.score
+    assert np.array_equal(a.gimbal_targets, b.gimbal_targets)
+    _valid(a, sc)
