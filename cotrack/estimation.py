@@ -25,7 +25,11 @@ To first order the elevation error is ``sigma`` and the azimuth error is
 ``sigma / cos(el)`` (a perpendicular error of ``sigma`` sweeps an azimuth arc
 of ``sigma / cos(el)`` on a cone of half-angle ``90 deg - el``), so
 ``R = diag(sigma^2 / cos^2 el, sigma^2)`` evaluated at the linearisation
-point.  The filter uses the whitened product ``R^-1/2 H`` in closed form,
+point (the predicted elevation, like ``H``, so that the filter, the
+planner's predicted information and the PCRLB use one function of the
+geometry).  The first-order model holds while the ray is well away from
+nadir: for sigma = 5 deg the sampled azimuth std exceeds it by 3 % at
+el = 70 deg and by 21 % at 80 deg.  The filter uses the whitened product ``R^-1/2 H`` in closed form,
 whose azimuth row is ``[-sin az, 0, cos az, 0] / (r sigma)`` (``cos(el) / rho
 = 1 / r``): it stays finite at nadir, so the filter needs no cap.  Only the
 explicit ``R`` of :func:`bearing_noise_cov` caps ``cos(el)`` at
@@ -33,8 +37,9 @@ explicit ``R`` of :func:`bearing_noise_cov` caps ``cos(el)`` at
 
 The position block of one bearing's Fisher information is
 ``(I_2 - u_h u_h^T) / (sigma r)^2`` where ``u_h`` is the horizontal part of the
-unit line of sight: the 3-D information of two perpendicular errors,
-``(I_3 - u u^T) / (sigma r)^2``, restricted to the ground plane.
+unit line of sight: the north-east block of the 3-D information of two
+perpendicular errors, ``(I_3 - u u^T) / (sigma r)^2`` (the target's ``down``
+is known).
 """
 
 from __future__ import annotations
@@ -311,7 +316,8 @@ def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float
 
     Returns ``(A_nn, A_ne, A_ee, a_n, a_e)`` with ``A = W^T W`` and
     ``a = W^T nu_w`` on the position components, where ``W = R^-1/2 H`` and
-    ``nu_w = R^-1/2 (z - h(x))`` (azimuth innovation wrapped to (-pi, pi]).
+    ``nu_w = R^-1/2 (z - h(x))`` (azimuth innovation wrapped to [-pi, pi];
+    the two ends are the same angle).
     ``None`` when the geometry is degenerate (observer on the target).
 
     Scalar ``math`` on purpose: one bearing costs ~2 us this way, ~15 us as
@@ -328,8 +334,8 @@ def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float
     rho = math.sqrt(rho2)
     if rho > 0.0:
         ca, sa = lN / rho, lE / rho
-    else:  # exactly at nadir: atan2(0, 0) = 0 convention; the azimuth row is weighted by cos(el) = 0
-        ca, sa = 1.0, 0.0
+    else:  # exactly at nadir: the atan2(0, 0) = 0 convention; the azimuth
+        ca, sa = 1.0, 0.0  # innovation gets weight cos(el) = 0, the information stays I / (r sigma)^2
     az_hat = math.atan2(lE, lN)
     el_hat = math.atan2(lD, rho)
     inv = 1.0 / (r * sigma)
@@ -367,7 +373,7 @@ class Bearing:
 
     t: float
     uav_id: int
-    p_uav_ned: Any
+    p_uav_ned: NDArray[np.float64]
     az: float
     el: float
     sigma: float

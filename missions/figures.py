@@ -16,6 +16,7 @@ Each function takes plain arrays (the run's trace, see
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -96,12 +97,12 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
             if est_cov is not None:
                 _ellipse(ax, est_ne[t], est_cov[t], color="tab:cyan", lw=1.0)
     if ground_station_ne is not None:
-        ax.plot(ground_station_ne[1], ground_station_ne[0], "^", color="navy", ms=10, label="ground station")
+        ax.plot(ground_station_ne[1], ground_station_ne[0], "^", color="navy", ms=10, label="ground station", zorder=5)
         if relay_paths:
             nodes = np.vstack([ground_station_ne[None, :], uav_ne[-1]])
-            for path in relay_paths:
-                if len(path) >= 2:
-                    pts = nodes[path]
+            for hops in relay_paths:
+                if len(hops) >= 2:
+                    pts = nodes[hops]
                     ax.plot(pts[:, 1], pts[:, 0], "--", color="navy", lw=0.8, alpha=0.7)
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
@@ -125,7 +126,7 @@ def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, thresho
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("uncertainty [m]")
-    ax.set_title(f"Uncertainty at the ground station ({definition})", fontsize=9)
+    ax.set_title("Uncertainty at the ground station\n" + textwrap.shorten(definition, 110), fontsize=8)
     ax.legend(fontsize=7, ncol=2)
     return _save(fig, path)
 

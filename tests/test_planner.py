@@ -351,3 +351,92 @@ def test_plan_is_deterministic():
     assert a.candidate_index == b.candidate_index and a.score == b.score
     assert np.array_equal(a.gimbal_targets, b.gimbal_targets)
     _valid(a, sc)
+
+
+# ------------------------------------------------------------ consistency of the tree evaluation
+
+
+def test_scoring_a_subset_equals_scoring_the_full_set():
+    """Shared-prefix evaluation (the full candidate tree) equals scoring any subset on its own."""
+    sc, pl = _planner("urban-5x9")
+    rng = np.random.default_rng(11)
+    bel = _belief(250 + rng.uniform(-150, 150, (6, 2)), sigma=rng.uniform(10, 90, 6), vel=rng.normal(0, 2, (6, 2)))
+    team = _team(sc, bel, [[250.0, 250.0], [100.0, 400.0]], uav_ids=(1, 2))
+    peers = [_peer(2, (100.0, 400.0), 130.0, 3, gimbal=2)]
+    own = OwnState(250.0, 250.0, 2.0, -0.1, 120.0)
+    full = pl.score_candidates(own, peers, bel, team)
+    pick = rng.permutation(pl.candidates.shape[0])[:17]
+    part = pl.score_candidates(own, peers, bel, team, roll_cmds=pl.candidates[pick])
+    where = {int(c): i for i, c in enumerate(full.index)}
+    for i, c in enumerate(pick[part.index]):
+        assert part.score[i] == pytest.approx(full.score[where[int(c)]], rel=1e-12, abs=1e-15)
+        assert np.array_equal(part.gimbal[i], full.gimbal[where[int(c)]])
+
+
+def test_peer_forecast_with_other_sampling_is_used():
+    sc, pl = _planner("j2-single", **OPEN_FIELD, **{"planner.objective": "j1"})
+    own = OwnState(100.0, 100.0, 0.0, 0.0, 100.0)
+    bel = _belief([[100.0, 180.0]], sigma=80.0)
+    one = pl.candidates[:1]
+    base = pl.score_candidates(own, [], bel, None, roll_cmds=one, gimbal=np.ones((1, 3), int))  # no option 1: clipped
+    p = _peer(2, (100.0, 200.0), 110.0, 3, S=5, gimbal=0)
+    other = pl.score_candidates(own, [p], bel, None, roll_cmds=one)
+    assert other.j1[0] > base.j1[0]
+
+
+# ------------------------------------------------------------ Scenario I closed loop
+
+
+def _scenario_one(objective: str, periods: int = 30):
+    """Scenario I cases 1-2 (thesis, section 5.1) closed loop, covariance only.
+
+    One UAV from [0, 0] heading north, a static target at [400, 400] out of
+    sensing range, prior std 100 m.  Each period the UAV flies the first
+    planned roll; one bearing per camera frame (10 Hz) is fused in
+    information form whenever the target is in slant range and in line of
+    sight (the gimbal on the target), between 0.1 s filter predictions.
+    """
+    sc, pl = _planner("j2-single", **{"planner.objective": objective})
+    city = pl.city
+    target = np.array([400.0, 400.0])
+    x = np.array([target[0], 0.0, target[1], 0.0])
+    P = np.diag([1e4, 25.0, 1e4, 25.0])
+    alt = city.max_height + sc.uavs.altitude_clearance_m
+    st = AircraftState(n=[0.0], e=[0.0], chi=[0.0], roll=[0.0], alt=[alt])
+    kw = dict(speed=sc.uavs.speed_mps, roll_gain=sc.uavs.roll_gain, roll_limit=sc.uavs.roll_limit_rad)
+    F, Q = transition(0.1), process_noise(0.1, sc.estimator.process_noise_q)
+    E = np.zeros((4, 2))
+    E[0, 0] = E[2, 1] = 1.0
+    from cotrack.world import line_of_sight
+    log = []
+    for k in range(periods):
+        own = OwnState(float(st.n[0]), float(st.e[0]), float(st.chi[0]), float(st.roll[0]), alt)
+        bel = TargetBelief(np.array([0]), x[None], P[None])
+        team = _team(sc, bel, [[own.n, own.e]])
+        plan = pl.plan(2.0 * k, own, [], bel, team)
+        seen = 0
+        for _ in range(20):
+            st = step_aircraft(st, [plan.roll_cmds[0]], 0.1, **kw)
+            P = F @ P @ F.T + Q
+            p_uav = st.p_ned[0]
+            slant = np.linalg.norm(np.append(target, 0.0) - p_uav)
+            if slant <= sc.camera.range_m and line_of_sight(city, p_uav, np.append(target, 0.0)):
+                I = position_information(target, p_uav, sc.camera.noise_rad)
+                P = np.linalg.inv(np.linalg.inv(P) + E @ I @ E.T)
+                seen += 1
+        d = math.hypot(st.n[0] - target[0], st.e[0] - target[1])
+        log.append((plan.candidate_index, plan.w2, d, seen, math.sqrt(math.sqrt(np.linalg.det(P[np.ix_([0, 2], [0, 2])])))))
+    return log
+
+
+def test_scenario_one_j1_circles_j1_j2_reaches_target():
+    j1 = _scenario_one("j1")
+    assert all(c == 0 for c, *_ in j1)                  # always the first input: it circles
+    assert sum(s for *_, s, _ in j1) == 0 and min(d for _, _, d, _, _ in j1) > 300.0
+    assert j1[-1][4] > j1[0][4]                          # uncertainty only grows
+    j12 = _scenario_one("j1+j2")
+    assert j12[0][1] > 0.5                               # w2 high at the start
+    first = next(k for k, (*_, s, _) in enumerate(j12) if s > 0)
+    assert first * 2.0 < 40.0                            # measurements within 40 s
+    assert min(x for *_, x in j12) < 5.0                 # the target is then tracked to a few metres
+    assert any(w2 == 0.0 for _, w2, *_ in j12[first + 1:first + 4])  # and w2 falls to 0 (thesis Figure 15)

@@ -93,7 +93,10 @@ def cluster_targets(pos_ne: ArrayLike, eps_m: float) -> NDArray[np.int64]:
         return np.zeros(0, dtype=np.int64)
     if not np.all(np.isfinite(p)):
         raise ValueError("target positions must be finite")
-    raw = DBSCAN(eps=float(eps_m), min_samples=1).fit(p).labels_.astype(np.int64)
+    # algorithm="kd_tree": the default ("auto") takes scikit-learn's OpenMP brute-force
+    # path, whose idle threads then spin for milliseconds after every call (measured: ~4 ms
+    # of CPU per call on 2 cores), every period on every agent; the clusters are the same.
+    raw = DBSCAN(eps=float(eps_m), min_samples=1, algorithm="kd_tree").fit(p).labels_.astype(np.int64)
     return _renumber(raw)
 
 

@@ -273,31 +273,40 @@ class PeerTable:
         m, s_n = int(horizon), max(1, int(samples))
         frac = np.concatenate([(np.arange(s_n) + 0.5) / s_n, [1.0]])       # sample fractions, then the end
         rel = (np.arange(m)[:, None] + frac[None, :]) * period               # (m, S+1) times after now
-        for uid in self.active(now):
-            p = self._plans[uid]
-            elapsed = max(0.0, now - p.t_start)
-            times = elapsed + rel                                            # after t_start
-            # Whole plan periods on a fine grid whose step divides period_s,
-            # so command switches fall on grid points.
-            per_step = max(1, math.ceil(p.period_s / FORECAST_DT_S - 1e-9))
-            h = p.period_s / per_step
-            n_per = max(1, math.ceil(times.max() / p.period_s - 1e-9))
-            cmds = p.roll_cmds[np.minimum(np.arange(n_per), p.roll_cmds.size - 1)]
-            pred = predict_positions(p.n, p.e, p.chi, p.roll, cmds, p.period_s, h, speed=speed,
+        active = [self._plans[u] for u in self.active(now)]
+        # one vectorised propagation per plan period length (normally a single group)
+        for period_s in sorted({p.period_s for p in active}):
+            group = [p for p in active if p.period_s == period_s]
+            elapsed = np.array([max(0.0, now - p.t_start) for p in group])
+            times = elapsed[:, None, None] + rel[None]                        # (P, m, S+1) after t_start
+            # whole plan periods on a fine grid whose step divides period_s, so
+            # command switches fall on grid points
+            per_step = max(1, math.ceil(period_s / FORECAST_DT_S - 1e-9))
+            h = period_s / per_step
+            n_per = max(1, math.ceil(times.max() / period_s - 1e-9))
+            cmds = np.stack([p.roll_cmds[np.minimum(np.arange(n_per), p.roll_cmds.size - 1)] for p in group])
+            n0, e0, chi0, roll0 = (np.array([getattr(p, f) for p in group]) for f in ("n", "e", "chi", "roll"))
+            pred = predict_positions(n0, e0, chi0, roll0, cmds, period_s, h, speed=speed,
                                      roll_gain=roll_gain, roll_limit=roll_limit, substeps=per_step)
-            grid = np.vstack([[p.n, p.e], pred.sub_positions.reshape(-1, 2)])  # t = i h, i = 0..
-            tg = np.arange(grid.shape[0]) * h
-            flat = times.ravel()
-            ne = np.column_stack([np.interp(flat, tg, grid[:, 0]), np.interp(flat, tg, grid[:, 1])])
-            ne = ne.reshape(m, s_n + 1, 2)
-            ned = np.concatenate([ne, np.full((m, s_n + 1, 1), -p.alt)], axis=-1)
-            # Gimbal target of the plan period containing each sample time.
-            gi = np.minimum((times / p.period_s).astype(np.int64), p.gimbal_targets.size - 1)
-            g_samples = p.gimbal_targets[gi[:, :s_n]]
-            g_mid = p.gimbal_targets[np.minimum(((elapsed + (np.arange(m) + 0.5) * period) / p.period_s)
-                                                .astype(np.int64), p.gimbal_targets.size - 1)]
-            out.append(PeerForecast(uav_id=uid, alt=p.alt, positions=ned[:, -1], sample_positions=ned[:, :s_n],
-                                    gimbal_targets=g_mid.astype(np.int64),
-                                    sample_gimbal_targets=g_samples.astype(np.int64),
-                                    cluster=p.cluster, w2=p.w2))
+            grid = np.concatenate([np.stack([n0, e0], -1)[:, None],
+                                   pred.sub_positions.reshape(len(group), -1, 2)], axis=1)  # (P, K+1, 2), t = i h
+            # linear interpolation on the uniform grid
+            u = times.reshape(len(group), -1) / h
+            i = np.clip(np.floor(u).astype(np.int64), 0, grid.shape[1] - 2)
+            f = (u - i)[..., None]
+            lo = np.take_along_axis(grid, i[..., None], axis=1)
+            hi = np.take_along_axis(grid, i[..., None] + 1, axis=1)
+            ne = (lo + f * (hi - lo)).reshape(len(group), m, s_n + 1, 2)
+            for j, p in enumerate(group):
+                ned = np.concatenate([ne[j], np.full((m, s_n + 1, 1), -p.alt)], axis=-1)
+                # gimbal target of the plan period containing each sample time
+                last = p.gimbal_targets.size - 1
+                gi = np.minimum((times[j] / period_s).astype(np.int64), last)
+                g_mid = p.gimbal_targets[np.minimum(((elapsed[j] + (np.arange(m) + 0.5) * period) / period_s)
+                                                    .astype(np.int64), last)]
+                out.append(PeerForecast(uav_id=p.uav_id, alt=p.alt, positions=ned[:, -1],
+                                        sample_positions=ned[:, :s_n], gimbal_targets=g_mid.astype(np.int64),
+                                        sample_gimbal_targets=p.gimbal_targets[gi[:, :s_n]].astype(np.int64),
+                                        cluster=p.cluster, w2=p.w2))
+        out.sort(key=lambda f: f.uav_id)
         return out

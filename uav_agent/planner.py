@@ -61,8 +61,24 @@ its pointing at once (its 120 deg/s slew takes well under a frame period
 to a second) and within its limits.  ``beta`` is the best relay-path
 delivery probability to the ground station of eqs 31-33
 (:func:`cotrack.channel.path_probability_batch`) over the predicted
-positions of this UAV, the active peers and the ground station, at every
-sample; 1 when ``planner.comm_aware`` is false or the channel is lossless.
+positions of this UAV, the active peers and the ground station, once per
+period at mid-period (the link probability varies over hundreds of metres,
+a period is 30 m of flight); 1 when ``planner.comm_aware`` is false or the
+channel is lossless.  Peers contribute their information at their forecast
+positions and planned gimbal targets, each multiplied by their own beta;
+a peer pointing at a cluster centre or an unknown target contributes none.
+
+Evaluation
+----------
+All ``L^m`` sequences are evaluated at once with numpy, organised as a
+prefix tree: candidates sharing their first ``k + 1`` roll commands share
+the path, geometry, line of sight, beta, information, greedy gimbal choice
+and carried covariance of period ``k``, so each is computed once per
+distinct prefix (155 nodes instead of 375 candidate-periods for 5 levels and
+``m = 3``).  Only the periods of the horizon are a Python loop.  Covariances
+are stored ``(4, 4, nodes, targets)`` so every operation runs over long
+contiguous axes, with 2x2 closed forms for the position-block inverse, the
+trace of the inverse and the information update.
 
 Keep-in: candidate paths are sub-sampled ``2 S`` times per period; any that
 leaves ``scenario.keep_in_box()`` is discarded.  If all leave, the ones
@@ -82,7 +98,8 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -364,6 +381,56 @@ def _first_best(score: _F64) -> int:
     return int(np.flatnonzero(score >= top - tol)[0])
 
 
+@dataclass(frozen=True)
+class _Tree:
+    """Shared prefixes of input sequences: the horizon as a tree.
+
+    Candidates sharing their first ``k + 1`` inputs share the path and the
+    information up to the end of period ``k``, so every quantity of period
+    ``k`` is computed once per distinct prefix (``L + L^2 + ... + L^m``
+    nodes for the full set instead of ``m L^m``).
+
+    Attributes
+    ----------
+    node : list of ndarray of int, one (C,) per period
+        Node of each candidate at period ``k``.
+    parent : list of ndarray of int, one (N_k,) per period
+        Node of the previous period (0 at period 0: the root).
+    rep : list of ndarray of int, one (N_k,) per period
+        A candidate through each node.
+    offset : ndarray of int, shape (m + 1,)
+        Nodes of period ``k`` are ``offset[k]:offset[k + 1]`` of the flat node list.
+    """
+
+    node: list[_I64]
+    parent: list[_I64]
+    rep: list[_I64]
+    offset: _I64
+
+    @property
+    def level(self) -> _I64:
+        """Period of each flat node."""
+        return np.repeat(np.arange(len(self.node)), np.diff(self.offset))
+
+    def flat(self, k: int) -> _I64:
+        """Flat node index of each candidate at period ``k``."""
+        return self.offset[k] + self.node[k]
+
+
+def _prefix_tree(keys: ArrayLike) -> _Tree:
+    """The prefix tree of sequences ``keys (C, m)`` or ``(C, m, d)`` (rows equal up to period k share a node)."""
+    keys = np.asarray(keys)
+    C, m = keys.shape[:2]
+    node, parent, rep = [], [], []
+    for k in range(m):
+        _, first, inv = np.unique(keys[:, :k + 1].reshape(C, -1), axis=0, return_index=True, return_inverse=True)
+        node.append(inv.reshape(-1).astype(np.int64))
+        rep.append(first.astype(np.int64))
+        parent.append(node[k - 1][first] if k else np.zeros(first.size, dtype=np.int64))
+    offset = np.concatenate([[0], np.cumsum([r.size for r in rep])]).astype(np.int64)
+    return _Tree(node, parent, rep, offset)
+
+
 @dataclass
 class _Targets:
     """Usable targets and their predictions over the horizon."""
@@ -417,22 +484,26 @@ class Planner:
         self.roll_limit = float(scenario.uavs.roll_limit_rad)
         self.roll_gain = float(scenario.uavs.roll_gain)
         self.candidates = roll_candidates(self.roll_limit, pc.roll_levels, self.m)
+        self._tree = _prefix_tree(self.candidates)
         self.use_j2 = pc.objective == "j1+j2"
         self.beta_on = bool(pc.comm_aware) and not scenario.channel.lossless
         self.channel = scenario.channel
         cam = scenario.camera
         self.range_m = float(cam.range_m)
         self.cos_half_fov = math.cos(0.5 * cam.fov_rad)
-        self.sigma = float(cam.noise_rad)
+        # a noiseless camera would give infinite information: floor at 1e-4 rad (0.006 deg)
+        self.sigma = max(float(cam.noise_rad), 1e-4)
         # each geometry sample stands for this many camera frames
         self.frames_per_sample = float(cam.rate_hz) * self.period / self.S
         self.F = transition(self.period)
         self.Q = process_noise(self.period, scenario.estimator.process_noise_q)
         k = np.arange(self.m)
         frac = (np.arange(self.S) + 0.5) / self.S
-        self._t_samples = (k[:, None] + frac[None, :]) * self.period         # (m, S)
-        self._t_mid = (k + 0.5) * self.period
-        self._t_end = (k + 1.0) * self.period
+        # the filter's constant-velocity transition (eq 8) to every sample, mid-period and end time
+        t_samples = (k[:, None] + frac[None, :]) * self.period
+        self._F_samples = np.array([[transition(float(t)) for t in row] for row in t_samples])  # (m, S, 4, 4)
+        self._F_mid = np.array([transition(float(t)) for t in (k + 0.5) * self.period])
+        self._F_end = np.array([transition(float(t)) for t in (k + 1.0) * self.period])
         self.box = scenario.keep_in_box()
         gn, ge = scenario.ground_station.position_m
         self.gs_ned = np.array([gn, ge, -scenario.ground_station.altitude_m], dtype=float)
@@ -453,11 +524,10 @@ class Planner:
         a, b, d = P[:, 0, 0], P[:, 0, 2], P[:, 2, 2]
         ok &= (a > 0) & (d > 0) & (a * d - b * b > 0)
         ids, x, P = ids[ok], x[ok], 0.5 * (P[ok] + P[ok].transpose(0, 2, 1))
-        # constant-velocity prediction (thesis eq 8) of the positions
-        pos, vel = x[:, POS], x[:, [1, 3]]
-        samples = pos + self._t_samples[:, :, None, None] * vel          # (m, S, T, 2)
-        mid = pos + self._t_mid[:, None, None] * vel
-        ends = pos + self._t_end[:, None, None] * vel
+        # predicted positions (thesis eq 36 corrected: x_pred = F x, no noise sample)
+        samples = np.einsum("msij,tj->msti", self._F_samples[:, :, POS], x)   # (m, S, T, 2)
+        mid = np.einsum("mij,tj->mti", self._F_mid[:, POS], x)
+        ends = np.einsum("mij,tj->mti", self._F_end[:, POS], x)
         clusters: list[_I64] = []
         if assignment is not None and ids.size and assignment.target_ids.size:
             lab_of = dict(zip(assignment.target_ids.tolist(), assignment.labels.tolist()))
@@ -542,6 +612,10 @@ class Planner:
                          gimbal_search: Literal["greedy", "exhaustive"] | None = None) -> CandidateScores:
         """Score roll sequences with eqs 46-51 (the inner evaluation of :meth:`plan`).
 
+        Everything of period ``k`` (path, geometry, line of sight, beta,
+        information, the greedy gimbal choice and the carried covariance) is
+        computed once per distinct input prefix (:class:`_Tree`).
+
         Parameters
         ----------
         own, peers, belief, assignment
@@ -559,22 +633,38 @@ class Planner:
         -------
         CandidateScores
         """
-        cands = self.candidates if roll_cmds is None else np.clip(
-            np.asarray(roll_cmds, dtype=float).reshape(-1, self.m), -self.roll_limit, self.roll_limit)
-        search = gimbal_search or self.gimbal_search
         m, S = self.m, self.S
-        # integration step = the keep-in sampling step (error ~2 mm over a horizon, tested)
-        pred = predict_positions(own.n, own.e, own.chi, own.roll, cands, self.period, self.period / (2 * S),
-                                 speed=self.speed, roll_gain=self.roll_gain, roll_limit=self.roll_limit,
-                                 substeps=2 * S)
-        sub = pred.sub_positions                                                   # (C, m, 2S, 2)
-        feasible, n_inside = self._keep_in(sub.reshape(cands.shape[0], m * 2 * S, 2))
-        index = np.flatnonzero(feasible)
-        cands_f, ends = cands[index], pred.positions[index]
-        C = index.size
-        sub_f = sub[index]
-        own_ne = sub_f[:, :, 0::2]               # sample midpoints (j + 0.5) / S, (C, m, S, 2)
+        fixed_all = None if gimbal is None else np.asarray(gimbal, dtype=np.int64).reshape(-1, m)
+        if roll_cmds is None and fixed_all is None:
+            cands, tree = self.candidates, self._tree
+        else:
+            cands = self.candidates if roll_cmds is None else np.clip(
+                np.asarray(roll_cmds, dtype=float).reshape(-1, m), -self.roll_limit, self.roll_limit)
+            keys = cands if fixed_all is None else np.stack([cands, fixed_all.astype(float)], axis=-1)
+            tree = _prefix_tree(keys)
+        search = gimbal_search or self.gimbal_search
+        C_all = cands.shape[0]
         alt = float(own.alt)
+
+        # ---- paths, one period at a time from the parents' end states (eqs 1-5)
+        dt = self.period / (2 * S)   # integration step = keep-in sampling step (error ~2 mm, tested)
+        kw = dict(speed=self.speed, roll_gain=self.roll_gain, roll_limit=self.roll_limit, substeps=2 * S)
+        subs, ends_k = [], []
+        state = (np.array([own.n]), np.array([own.e]), np.array([own.chi]), np.array([own.roll]))
+        for k in range(m):
+            par = tree.parent[k]
+            pr = predict_positions(*(v[par] for v in state), cands[tree.rep[k], k][:, None], self.period, dt, **kw)
+            subs.append(pr.sub_positions[:, 0])                                   # (N_k, 2S, 2)
+            ends_k.append(pr.positions[:, 0])
+            state = (pr.positions[:, 0, 0], pr.positions[:, 0, 1], pr.courses[:, 0], pr.rolls[:, 0])
+        sub_c = np.stack([subs[k][tree.node[k]] for k in range(m)], axis=1)        # (C, m, 2S, 2)
+        feasible, n_inside = self._keep_in(sub_c.reshape(C_all, m * 2 * S, 2))
+        index = np.flatnonzero(feasible)
+        C = index.size
+        ends = sub_c[index][:, :, -1]                                              # (C, m, 2)
+        sub_n = np.concatenate(subs)                                               # (N, 2S, 2) flat nodes
+        lvl = tree.level
+        N = lvl.size
 
         tg = self._predict_targets(belief, assignment)
         T = tg.ids.size
@@ -586,23 +676,24 @@ class Planner:
 
         # gimbal options: every target, then the centre of every cluster of >= 2 targets
         opt_ids = np.concatenate([tg.ids, np.full(len(tg.clusters), -1, dtype=np.int64)])
-        G = opt_ids.size
         cen_s = (np.stack([tg.samples_ne[:, :, c].mean(axis=2) for c in tg.clusters], axis=2)
                  if tg.clusters else np.zeros((m, S, 0, 2)))                       # (m, S, Cl, 2)
         cen_mid = (np.stack([tg.mid_ne[:, c].mean(axis=1) for c in tg.clusters], axis=1)
                    if tg.clusters else np.zeros((m, 0, 2)))
         opt_points = np.concatenate([tg.mid_ne, cen_mid], axis=1)                  # (m, G, 2)
 
-        # ---- J1 (eqs 46-48, 50): information per step and gimbal option
+        # ---- J1 (eqs 46-48, 50): information per node and gimbal option
         j1_steps = np.zeros((C, m))
         choice = np.full((C, m), -1, dtype=np.int64)
         if T > 0 and C > 0:
-            on, oe = own_ne[..., 0, None], own_ne[..., 1, None]                   # (C, m, S, 1)
-            dn = tg.samples_ne[None, ..., 0] - on                                  # (C, m, S, T)
-            de = tg.samples_ne[None, ..., 1] - oe
+            own_ne = sub_n[:, 0::2]                       # sample midpoints (j + 0.5) / S, (N, S, 2)
+            tgt_ne = tg.samples_ne[lvl]                                            # (N, S, T, 2)
+            on, oe = own_ne[..., 0, None], own_ne[..., 1, None]                   # (N, S, 1)
+            dn = tgt_ne[..., 0] - on                                               # (N, S, T)
+            de = tgt_ne[..., 1] - oe
             r = np.sqrt(dn * dn + de * de + alt * alt)
             vis = r <= self.range_m
-            peer_pos, peer_mid, peer_seen = self._peer_geometry(peers, tg)
+            peer_pos, peer_mid, peer_seen = self._peer_geometry(peers, tg)        # per period
             # one line-of-sight call for this UAV's pairs in range and the peers' pairs in view
             own_ned = np.concatenate([own_ne, np.full(own_ne.shape[:-1] + (1,), -alt)], axis=-1)
             tgt3 = np.concatenate([tg.samples_ne, np.zeros((m, S, T, 1))], axis=-1)  # (m, S, T, 3)
@@ -610,19 +701,19 @@ class Planner:
             n_o = io[0].size
             if n_o + ip[0].size:
                 clear = line_of_sight(self.city,
-                                      np.concatenate([own_ned[io[:3]], peer_pos[ip[:3]]]),
-                                      np.concatenate([tgt3[io[1], io[2], io[3]], tgt3[ip[0], ip[1], ip[3]]]))
+                                      np.concatenate([own_ned[io[:2]], peer_pos[ip[:3]]]),
+                                      np.concatenate([tgt3[lvl[io[0]], io[1], io[2]], tgt3[ip[0], ip[1], ip[3]]]))
                 vis[io] = clear[:n_o]
                 peer_seen[ip] = clear[n_o:]
+            # only targets this UAV can see from some node at some sample get a per-option
+            # information term; the others' terms are 0 whatever the pointing
+            sv = np.flatnonzero(vis.any(axis=(0, 1)))
             # field-of-view cone of each pointing option: cos of the angle between lines of sight
             inv_r = 1.0 / r
             un, ue, ud = dn * inv_r, de * inv_r, alt * inv_r
-            # only targets this UAV can see from some candidate at some sample get a
-            # per-option information term; the others' terms are 0 whatever the pointing
-            sv = np.flatnonzero(vis.any(axis=(0, 1, 2)))
             if tg.clusters:
-                cn = cen_s[None, ..., 0] - on
-                ce = cen_s[None, ..., 1] - oe
+                cs = cen_s[lvl]
+                cn, ce = cs[..., 0] - on, cs[..., 1] - oe
                 inv_rc = 1.0 / np.sqrt(cn * cn + ce * ce + alt * alt)
                 gn = np.concatenate([un, cn * inv_rc], -1)
                 ge = np.concatenate([ue, ce * inv_rc], -1)
@@ -630,31 +721,45 @@ class Planner:
             else:
                 gn, ge, gd = un, ue, ud
             cos = (un[..., sv, None] * gn[..., None, :] + ue[..., sv, None] * ge[..., None, :]
-                   + ud[..., sv, None] * gd[..., None, :])                          # (C, m, S, Tv, G)
+                   + ud[..., sv, None] * gd[..., None, :])                          # (N, S, Tv, G)
             alpha = ((cos >= self.cos_half_fov) & vis[..., sv, None]).astype(float)
             # beta (eqs 31-33) once per period at mid-period positions (sample S - 1 of 2S is t = 0.5)
             if self.beta_on:
-                own_mid = np.concatenate([sub_f[:, :, S - 1], np.full((C, m, 1), -alt)], axis=-1)
-                beta = relay_beta(own_mid, peer_mid[None], self.gs_ned, self.channel)   # (C, m, 1 + P)
+                own_mid = np.concatenate([sub_n[:, S - 1], np.full((N, 1), -alt)], axis=-1)
+                beta = relay_beta(own_mid, peer_mid[lvl], self.gs_ned, self.channel)     # (N, 1 + P)
             else:
-                beta = np.ones((C, m, 1 + peer_pos.shape[2]))
+                beta = np.ones((N, 1 + peer_pos.shape[2]))
             w = self.frames_per_sample
-            I_own = position_information(tg.samples_ne[None, :, :, sv], own_ned[..., None, :], self.sigma)
+            I_own = position_information(tgt_ne[:, :, sv], own_ned[..., None, :], self.sigma)  # (N, S, Tv, 2, 2)
             I_peer = position_information(tg.samples_ne[:, :, None], peer_pos[..., None, :], self.sigma)
-            bw = (w * beta[..., 0])[:, :, None, None]                                  # (C, m, 1, 1)
-            beta_p = np.ascontiguousarray(beta[..., 1:].transpose(1, 0, 2))             # (m, C, P)
+            bw = (w * beta[:, 0])[:, None, None]                                       # (N, 1, 1)
+            beta_p = beta[:, 1:, None]                                                 # (N, P, 1)
             own_q, peer_q = [], []
             for a, b in ((0, 0), (0, 1), (1, 1)):
-                bi = bw * I_own[..., a, b]                                               # (C, m, S, Tv)
-                acc = alpha[:, :, 0] * bi[:, :, 0, :, None]
+                bi = bw * I_own[..., a, b]                                             # (N, S, Tv)
+                acc = alpha[:, 0] * bi[:, 0, :, None]
                 for j in range(1, S):
-                    acc += alpha[:, :, j] * bi[:, :, j, :, None]
-                own_q.append(acc)                                                        # (C, m, Tv, G)
-                jp = w * (I_peer[..., a, b] * peer_seen).sum(axis=1)                     # (m, P, T)
-                peer_q.append((beta_p @ jp).transpose(1, 0, 2))                         # (C, m, T)
+                    acc += alpha[:, j] * bi[:, j, :, None]
+                own_q.append(acc)                                                      # (N, Tv, G)
+                jp = w * (I_peer[..., a, b] * peer_seen).sum(axis=1)                   # (m, P, T)
+                peer_q.append((beta_p * jp[lvl]).sum(axis=1))                         # (N, T)
             norm = float(np.sum(tg.P[:, 0, 0] + tg.P[:, 2, 2]))
-            fixed = None if gimbal is None else np.asarray(gimbal, dtype=np.int64).reshape(-1, m)[index]
-            j1_steps, choice, search = self._search_gimbal(tg.P, own_q, peer_q, sv, norm, fixed, search)
+            if not (math.isfinite(norm) and norm > 0.0):
+                norm = 1.0
+            exhaustive = (search == "exhaustive" and fixed_all is None
+                          and C * opt_ids.size ** m * T <= EXHAUSTIVE_LIMIT)
+            if exhaustive:
+                flat = np.stack([tree.flat(k)[index] for k in range(m)], axis=1)       # (C, m)
+                j1_steps, choice = self._exhaustive_gimbal(tg.P, [q[flat] for q in own_q],
+                                                           [q[flat] for q in peer_q], sv, norm)
+                search = "exhaustive"
+            else:
+                g_fixed = None if fixed_all is None else np.concatenate(
+                    [fixed_all[tree.rep[k], k] for k in range(m)])
+                j1_n, g_n = self._greedy_gimbal(tree, tg.P, own_q, peer_q, sv, norm, g_fixed)
+                flat = np.stack([tree.flat(k)[index] for k in range(m)], axis=1)
+                j1_steps, choice = j1_n[flat], g_n[flat]
+                search = "fixed" if fixed_all is not None else "greedy"
 
         # ---- J2 (eq 51, normalised)
         j2_steps = np.zeros((C, m))
@@ -666,61 +771,65 @@ class Planner:
             j2_steps = d0 / np.maximum(dk, self.r_turn)
         j1, j2 = j1_steps.sum(axis=1), j2_steps.sum(axis=1)
         score = (1.0 - w2) * j1 + w2 * j2
-        return CandidateScores(index=index, roll_cmds=cands_f, score=score, j1=j1, j2=j2, j1_steps=j1_steps,
-                               gimbal=choice, option_targets=opt_ids, option_points_ne=opt_points,
-                               ends_ne=ends, w2=w2, focus_target=int(focus), feasible=feasible,
-                               n_targets=int(T), n_inside=n_inside, gimbal_search=search)
+        return CandidateScores(index=index, roll_cmds=cands[index], score=score, j1=j1, j2=j2,
+                               j1_steps=j1_steps, gimbal=choice, option_targets=opt_ids,
+                               option_points_ne=opt_points, ends_ne=ends, w2=w2, focus_target=int(focus),
+                               feasible=feasible, n_targets=int(T), n_inside=n_inside, gimbal_search=search)
 
-    def _search_gimbal(self, P0: _F64, own_q: list[_F64], peer_q: list[_F64], seen: _I64, norm: float,
-                       fixed: _I64 | None, search: str) -> tuple[_F64, _I64, str]:
-        """Gimbal options per period and the resulting ``J1n_k`` (eq 46 recursion, eq 50).
+    def _greedy_gimbal(self, tree: _Tree, P0: _F64, own_q: list[_F64], peer_q: list[_F64], seen: _I64,
+                       norm: float, fixed: _I64 | None) -> tuple[_F64, _I64]:
+        """Greedy gimbal choice and ``J1n`` per tree node (eq 46 recursion, eq 50).
 
-        ``own_q`` holds the ``(nn, ne, ee)`` entries ``(C, m, Tv, G)`` of this
-        UAV's period information per option for the targets ``seen`` (the
-        others get none from it), ``peer_q`` those ``(C, m, T)`` of the
-        peers'.  Greedy: per step the option of best step-J1 given the
-        covariance carried from the chosen earlier options.  Exhaustive:
-        every option sequence (a tree of width ``G^k`` at step ``k``), the
-        best sum.  ``fixed``: the given options.
+        ``own_q`` holds the ``(nn, ne, ee)`` entries ``(N, Tv, G)`` of this
+        UAV's period information per node and option for the targets
+        ``seen`` (the others get none from it), ``peer_q`` those ``(N, T)``
+        of the peers'.  At each node: predict the parent's covariance over
+        the period, pick the option of best step-J1, carry the posterior to
+        the children.  ``fixed (N,)``: the option of each node instead.
+        """
+        T = P0.shape[0]
+        unseen = np.ones(T, dtype=bool)
+        unseen[seen] = False
+        G = own_q[0].shape[-1]
+        j1 = np.zeros(tree.offset[-1])
+        choice = np.zeros(tree.offset[-1], dtype=np.int64)
+        P = _cov_first(P0)[:, :, None]                     # (4, 4, 1, T): the root
+        for k in range(len(tree.node)):
+            sl = slice(tree.offset[k], tree.offset[k + 1])
+            P = _predict_cov(P, self.F, self.Q)[:, :, tree.parent[k]]     # eq 46, prediction (eq 38)
+            y = _pos_inverse(P)                                            # (N_k, T) each
+            base = [y[q] + peer_q[q][sl] for q in range(3)]                # prior + peers
+            rest = _inv_trace(*(b[:, unseen] for b in base)).sum(axis=1)
+            Y = [base[q][:, seen, None] + own_q[q][sl] for q in range(3)]  # (N_k, Tv, G)
+            step = -(_inv_trace(*Y).sum(axis=1) + rest[:, None]) / norm    # (N_k, G), eq 50 (A-optimality)
+            g = np.clip(fixed[sl], 0, G - 1) if fixed is not None else np.argmax(step, axis=1)
+            rows = np.arange(g.size)
+            j1[sl] = step[rows, g]
+            choice[sl] = g
+            if k + 1 < len(tree.node):
+                sel = [peer_q[q][sl].copy() for q in range(3)]
+                for q in range(3):
+                    sel[q][:, seen] += own_q[q][sl][rows, :, g]
+                P = _update(P, *sel)
+        return j1, choice
+
+    def _exhaustive_gimbal(self, P0: _F64, own_q: list[_F64], peer_q: list[_F64], seen: _I64,
+                           norm: float) -> tuple[_F64, _I64]:
+        """Best gimbal sequence of each candidate over all ``G^m`` (for measuring the greedy choice).
+
+        ``own_q`` entries ``(C, m, Tv, G)``, ``peer_q`` ``(C, m, T)``, per
+        candidate and period.  A tree of width ``G^k`` at period ``k``; the
+        covariance is ``(4, 4, C, B, T)``.
         """
         C, m, Tv, G = own_q[0].shape
         T = P0.shape[0]
         unseen = np.ones(T, dtype=bool)
         unseen[seen] = False
-        if not (math.isfinite(norm) and norm > 0.0):
-            norm = 1.0
-        if search == "exhaustive" and C * G ** m * T > EXHAUSTIVE_LIMIT:
-            search = "greedy"
-        if fixed is not None:
-            search = "fixed"
-        rows = np.arange(C)
-        F, Q = self.F, self.Q
-        if search != "exhaustive":
-            P = _cov_first(P0)[:, :, None]            # (4, 4, 1, T): the first prediction is common
-            j1 = np.zeros((C, m))
-            choice = np.zeros((C, m), dtype=np.int64)
-            for k in range(m):
-                P = _predict_cov(P, F, Q)                                   # eq 46, prediction (eq 38)
-                y = _pos_inverse(P)                                         # (1 | C, T) each
-                base = [y[q] + peer_q[q][:, k] for q in range(3)]           # (C, T): prior + peers
-                rest = _inv_trace(*(b[:, unseen] for b in base)).sum(axis=1)
-                Y = [base[q][:, seen, None] + own_q[q][:, k] for q in range(3)]  # (C, Tv, G)
-                step = -(_inv_trace(*Y).sum(axis=1) + rest[:, None]) / norm  # (C, G), eq 50 (A-optimality)
-                g = np.clip(fixed[:, k], 0, G - 1) if fixed is not None else np.argmax(step, axis=1)
-                j1[:, k] = step[rows, g]
-                choice[:, k] = g
-                if k + 1 < m:
-                    sel = [peer_q[q][:, k].copy() for q in range(3)]
-                    for q in range(3):
-                        sel[q][:, seen] += np.take_along_axis(own_q[q][:, k], g[:, None, None], axis=2)[..., 0]
-                    P = _update(P, *sel)
-            return j1, choice, search
-        # exhaustive: branch on every option at every step; P is (4, 4, C, B, T)
         P = _cov_first(P0)[:, :, None, None]
         cum = np.zeros((C, 1))
         steps = np.zeros((C, 1, 0))
         for k in range(m):
-            P = _predict_cov(P, F, Q)
+            P = _predict_cov(P, self.F, self.Q)
             y = _pos_inverse(P)                                                      # (C | 1, B, T)
             B = y[0].shape[1]
             base = [y[q] + peer_q[q][:, k][:, None] for q in range(3)]               # (C, B, T)
@@ -739,21 +848,22 @@ class Planner:
                 P = P.reshape((4, 4, C, B * G, T))
         best = np.argmax(cum, axis=1)
         choice = np.array(np.unravel_index(best, (G,) * m)).T.reshape(C, m)
-        return steps[rows, best], choice.astype(np.int64), "exhaustive"
+        return steps[np.arange(C), best], choice.astype(np.int64)
 
     # ------------------------------------------------------------ planning
 
     def _fallback(self, own: OwnState, t0: float, cluster: int = -1, reason: str = "fallback") -> Plan:
         """Candidate 0 (constant full bank) with the gimbal looking down: always valid."""
         rolls = self.candidates[0].copy()
-        pts = np.zeros((self.m, 2))
-        if all(math.isfinite(v) for v in (own.n, own.e, own.chi, own.roll)):
-            pred = predict_positions(own.n, own.e, own.chi, own.roll, rolls[None], self.period, speed=self.speed,
-                                     roll_gain=self.roll_gain, roll_limit=self.roll_limit)
-            pts = pred.positions[0]
-        else:
-            n0, n1, e0, e1 = self.box
-            pts[:] = (0.5 * (n0 + n1), 0.5 * (e0 + e1))
+        n0, n1, e0, e1 = self.box
+        pts = np.tile([0.5 * (n0 + n1), 0.5 * (e0 + e1)], (self.m, 1))     # no usable state: the box centre
+        try:
+            if all(math.isfinite(float(v)) for v in (own.n, own.e, own.chi, own.roll)):
+                pred = predict_positions(own.n, own.e, own.chi, own.roll, rolls[None], self.period,
+                                         speed=self.speed, roll_gain=self.roll_gain, roll_limit=self.roll_limit)
+                pts = pred.positions[0]
+        except (TypeError, ValueError):
+            pass
         return Plan(roll_cmds=rolls, gimbal_targets=np.full(self.m, -1, dtype=np.int64), gimbal_points_ne=pts,
                     score=0.0, j1=0.0, j2=0.0, w2=0.0, cluster=int(cluster), n_candidates=0,
                     elapsed_s=time.perf_counter() - t0, gimbal_search=reason)
@@ -789,9 +899,10 @@ class Planner:
             sc = self.score_candidates(own, peers, belief, assignment)
             cluster = assignment.for_uav(self.own_id)[0] if assignment is not None else -1
             score = np.where(np.isfinite(sc.score), sc.score, -np.inf)
-            if sc.index.size == 0 or not np.isfinite(score).any():
+            if sc.index.size == 0:
                 return self._fallback(own, t0, cluster, reason="fallback")
-            b = _first_best(score)
+            # no finite score at all (degenerate information): the first candidate kept in the box
+            b = _first_best(score) if np.isfinite(score).any() else 0
             g = sc.gimbal[b]
             if sc.option_targets.size:
                 gsel = np.clip(g, 0, sc.option_targets.size - 1)

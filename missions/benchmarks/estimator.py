@@ -22,9 +22,9 @@ Three parts, one JSON object:
 * **Timing** of the hot paths: one bearing update, a 9-target prediction, the
   planner's batched information (5 UAVs x 9 targets x 500 candidates).
 
-``q_study`` (optional, ``q_values=...``) runs the filter on road-bound
-targets of :class:`cotrack.world.RoadTargets` for several process noise
-densities, the evidence behind the chosen ``estimator.process_noise_q``.
+``q_study`` runs the filter on road-bound targets of
+:class:`cotrack.world.RoadTargets` for several process noise densities, the
+evidence behind the chosen ``estimator.process_noise_q``.
 """
 
 from __future__ import annotations
@@ -497,8 +497,13 @@ def q_study(q_values: Sequence[float], runs: int = 20, duration_s: float = 120.0
 # --------------------------------------------------------------------- run
 
 
+Q_VALUES = (0.25, 0.5, 1.0, 2.5)
+"""Process noise densities of the default :func:`q_study` [m^2/s^3]."""
+
+
 def run(scenario: str | None = None, runs: int = 100, figures: str | None = None, seed: int = 0,
-        q_values: Sequence[float] | None = None, timing_repeats: int = 2000) -> dict:
+        q_values: Sequence[float] | None = Q_VALUES, q_runs: int = 10,
+        timing_repeats: int = 2000) -> dict:
     """Chapter-3 reproduction, Monte Carlo consistency and timing of the estimator.
 
     Parameters
@@ -513,7 +518,9 @@ def run(scenario: str | None = None, runs: int = 100, figures: str | None = None
         Directory for the PNGs of thesis Figures 5-8.
     seed : int
     q_values : sequence of float, optional
-        Also run :func:`q_study` on road targets for these ``q``.
+        Run :func:`q_study` on road targets for these ``q`` (None or empty: skip).
+    q_runs : int
+        Runs of the q study.
     timing_repeats : int
 
     Returns
@@ -551,7 +558,7 @@ def run(scenario: str | None = None, runs: int = 100, figures: str | None = None
     out["consistency_config_prior"] = mc_cfg
     out["chapter3"] = {"static": _case_summary(c_static), "moving": _case_summary(c_moving)}
     if q_values:
-        out["q_study"] = q_study(q_values, seed=seed)
+        out["q_study"] = q_study(q_values, runs=q_runs, seed=seed)
     out["scenario"] = moving.name
     out["wall_s"] = time.perf_counter() - t0
     return out

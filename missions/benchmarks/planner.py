@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import resource
 import time
 import tracemalloc
 from dataclasses import dataclass
@@ -79,8 +80,13 @@ def _random_cov(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def make_situation(sc: Scenario, city: City, rng: np.random.Generator, t: float = 100.0,
-                   samples: int = 2) -> Situation:
-    """A random situation of ``sc.uavs.count`` UAVs and ``sc.targets.count`` targets over ``city``."""
+                   samples: int = 2, target_spread_m: float | None = None) -> Situation:
+    """A random situation of ``sc.uavs.count`` UAVs and ``sc.targets.count`` targets over ``city``.
+
+    Targets lie on roads anywhere in the city, or with ``target_spread_m``
+    uniformly within that distance of UAV 1 (a dense case for the gimbal
+    comparison), moving at 2-5 m/s.
+    """
     U, T = sc.uavs.count, sc.targets.count
     period, m = sc.planner.period_s, sc.planner.horizon
     lim, V = sc.uavs.roll_limit_rad, sc.uavs.speed_mps
@@ -90,6 +96,11 @@ def make_situation(sc: Scenario, city: City, rng: np.random.Generator, t: float 
     roll = rng.uniform(-lim, lim, size=U)
     own = OwnState(float(une[0, 0]), float(une[0, 1]), float(chi[0]), float(roll[0]), float(alt[0]))
     pos, vel = _road_targets(city, T, rng)
+    if target_spread_m is not None:
+        rad = target_spread_m * np.sqrt(rng.random(T))
+        ang = rng.uniform(-np.pi, np.pi, size=(2, T))
+        pos = une[0] + np.column_stack([rad * np.cos(ang[0]), rad * np.sin(ang[0])])
+        vel = rng.uniform(2.0, 5.0, size=T)[:, None] * np.column_stack([np.cos(ang[1]), np.sin(ang[1])])
     x = np.column_stack([pos[:, 0], vel[:, 0], pos[:, 1], vel[:, 1]])
     x[:, [0, 2]] += rng.normal(0.0, 5.0, size=(T, 2))       # estimates are off the truth a little
     P = _random_cov(rng, T)
@@ -130,18 +141,20 @@ def _time_plans(sc: Scenario, repeats: int, seed: int) -> dict:
     planner = Planner(sc, city, own_id=1)
     warm = make_situation(sc, city, rng)
     planner.plan(warm.t, warm.own, warm.peers, warm.belief, warm.assignment)  # imports, first-call costs
-    times, fc = [], []
+    times, cpu, fc, fallbacks = [], [], [], 0
     for _ in range(repeats):
         s = make_situation(sc, city, rng)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         plan = planner.plan(s.t, s.own, s.peers, s.belief, s.assignment)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         fc.append(s.forecast_s)
-        assert plan.gimbal_search != "fallback", "planner fell back during the benchmark"
+        fallbacks += plan.gimbal_search == "fallback"
     ms = 1e3 * np.asarray(times)
     return {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+            "cpu_median_ms": float(1e3 * np.median(cpu)),
             "forecast_ms": float(1e3 * np.median(fc)), "candidates": int(planner.candidates.shape[0]),
-            "failures": planner.failures}
+            "failures": planner.failures + fallbacks}
 
 
 def _peak_mb(sc: Scenario, seed: int) -> float:
@@ -159,12 +172,14 @@ def _peak_mb(sc: Scenario, seed: int) -> float:
 
 
 def gimbal_comparison(scenario: str = "urban-5x9", repeats: int = 20, seed: int = 0,
-                      targets: int = 9, uavs: int = 5) -> dict:
+                      targets: int = 9, uavs: int = 5, target_spread_m: float | None = None) -> dict:
     """Greedy against exhaustive gimbal search on the same situations.
 
     Returns the mean and worst relative loss of the chosen plan's score
     (``(J_exh - J_greedy) / |J_exh|``), how often the chosen roll sequence
-    differs, and the median times of both.  The exhaustive search needs
+    differs, the same loss of J1 for every candidate roll sequence (how
+    often the greedy pointing is beaten at all, and by how much), and the
+    median times of both.  The exhaustive search needs
     ``C G^m T`` below :data:`uav_agent.planner.EXHAUSTIVE_LIMIT`; situations
     above it are skipped and counted.
     """
@@ -174,8 +189,9 @@ def gimbal_comparison(scenario: str = "urban-5x9", repeats: int = 20, seed: int 
     greedy = Planner(sc, city, own_id=1)
     exh = Planner(sc, city, own_id=1, gimbal_search="exhaustive")
     loss, j1_loss, differ, tg, te, skipped = [], [], 0, [], [], 0
+    cand_loss: list[np.ndarray] = []
     for _ in range(repeats):
-        s = make_situation(sc, city, rng)
+        s = make_situation(sc, city, rng, target_spread_m=target_spread_m)
         t0 = time.perf_counter()
         pg = greedy.plan(s.t, s.own, s.peers, s.belief, s.assignment)
         t1 = time.perf_counter()
@@ -189,13 +205,19 @@ def gimbal_comparison(scenario: str = "urban-5x9", repeats: int = 20, seed: int 
         loss.append((pe.score - pg.score) / max(abs(pe.score), 1e-12))
         j1_loss.append((pe.j1 - pg.j1) / max(abs(pe.j1), 1e-12))
         differ += int(pe.candidate_index != pg.candidate_index)
+        sg = greedy.score_candidates(s.own, s.peers, s.belief, s.assignment)
+        se = exh.score_candidates(s.own, s.peers, s.belief, s.assignment)
+        cand_loss.append((se.j1 - sg.j1) / np.maximum(np.abs(se.j1), 1e-12))
     n = len(loss)
-    return {"situations": n, "skipped": skipped, "targets": targets,
+    return {"situations": n, "skipped": skipped, "targets": targets, "target_spread_m": target_spread_m,
             "mean_rel_score_loss": float(np.mean(loss)) if n else math.nan,
             "max_rel_score_loss": float(np.max(loss)) if n else math.nan,
             "min_rel_score_loss": float(np.min(loss)) if n else math.nan,
             "mean_rel_j1_loss": float(np.mean(j1_loss)) if n else math.nan,
             "roll_choice_differs": differ,
+            "candidate_j1_beaten_fraction": float(np.mean(np.concatenate(cand_loss) > 1e-9)) if n else math.nan,
+            "candidate_j1_mean_rel_loss": float(np.mean(np.concatenate(cand_loss))) if n else math.nan,
+            "candidate_j1_max_rel_loss": float(np.max(np.concatenate(cand_loss))) if n else math.nan,
             "greedy_median_ms": float(1e3 * np.median(tg)) if n else math.nan,
             "exhaustive_median_ms": float(1e3 * np.median(te)) if n else math.nan}
 
@@ -213,10 +235,11 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
     seed : int
     scaling : bool
         Also time 1, 3, 5, 8 UAVs; 3, 9, 15 targets; horizon 2, 3, 4
-        (``max(10, repeats // 5)`` plans each).
+        (``max(20, repeats // 2)`` plans each, same seed).  Wall medians.
     compare : bool
-        Also run :func:`gimbal_comparison` (3 targets, 2 UAVs, where the
-        exhaustive search is affordable, and the full 9 targets).
+        Also run :func:`gimbal_comparison`: 3 targets and 2 UAVs, the full
+        9 targets and 5 UAVs (targets on roads over the whole city), and a
+        dense case of 5 targets within 150 m of the planning UAV.
     """
     name = scenario or "urban-5x9"
     sc = _scenario(name)
@@ -225,6 +248,7 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
         "scenario": name,
         "median_ms": base["median_ms"],
         "p95_ms": base["p95_ms"],
+        "cpu_median_ms": base["cpu_median_ms"],
         "forecast_ms": base["forecast_ms"],
         "candidates": base["candidates"],
         "roll_levels": sc.planner.roll_levels,
@@ -234,11 +258,13 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
         "targets": sc.targets.count,
         "repeats": repeats,
         "peak_mb": _peak_mb(sc, seed),
+        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "cores": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
         "failures": base["failures"],
     }
     if scaling:
-        r = max(10, repeats // 5)
+        r = max(20, repeats // 2)
         out["scaling"] = {
             "uavs": {str(u): _time_plans(_scenario(name, uavs=u), r, seed)["median_ms"] for u in (1, 3, 5, 8)},
             "targets": {str(t): _time_plans(_scenario(name, targets=t), r, seed)["median_ms"] for t in (3, 9, 15)},
@@ -248,6 +274,8 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
         out["gimbal_greedy_vs_exhaustive"] = {
             "3_targets": gimbal_comparison(name, repeats=max(10, repeats // 2), seed=seed, targets=3, uavs=2),
             "9_targets": gimbal_comparison(name, repeats=max(5, repeats // 5), seed=seed, targets=9, uavs=5),
+            "5_targets_within_150m": gimbal_comparison(name, repeats=max(10, repeats // 2), seed=seed, targets=5,
+                                                       uavs=2, target_spread_m=150.0),
         }
     print(json.dumps(out, indent=2))
     return out

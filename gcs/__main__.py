@@ -1,0 +1,404 @@
+"""``python -m gcs SCENARIO``: the radio emulation and ground station as a SITL process.
+
+The runner around :class:`gcs.core.GcsCore` (system 200):
+
+* radio port ``B`` (udpin): the agents' radio traffic in, the radio's
+  deliveries out to the addressed agent (its address is learnt from the
+  frames it sends); the sim_bridge's truth feed and vehicle telemetry in.
+* monitor port ``B + 99`` (udpin, reserved for the monitor): what the core
+  addresses to ``ground`` goes to every peer heard there.
+* forward (udpout, ``--forward HOST:PORT``, default 127.0.0.1:14550; off
+  with ``--no-forward``): what the core addresses to ``ground`` (vehicle
+  telemetry as received, the station's COTRACK_LINK_STATUS and estimates);
+  commands coming back with ``target_system N`` are relayed unchanged to
+  the simulator's vehicle port ``B + N`` (``0``: every vehicle).
+
+"now" is the newest stamp of the simulator's messages (vehicles and the
+truth source 210). On the simulator's "mission complete" the gcs keeps
+draining for ``--drain`` wall seconds (late radio traffic of the last
+frame), ticks the core once more and, with ``--out DIR``, writes
+``DIR/summary.json`` (the schema of ``cotrack run``; the agents' and the
+simulator's own figures are filled in by ``cotrack sitl``), the filter
+record for ``cotrack replay DIR`` and the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.config import Scenario, config_sha256
+from cotrack.mavlink import codec
+from cotrack.mavlink.transport import MavLink
+from cotrack.nodes import parse_address
+from missions import service as svc
+
+__all__ = ["GcsService", "build_parser", "main", "sitl_summary", "figure_data"]
+
+
+class GcsService(svc.Service):
+    """Radio and ground station behind UDP (see the module docstring)."""
+
+    def __init__(self, args: argparse.Namespace, scenario: Scenario) -> None:
+        args.forward_addr = None if args.no_forward else svc.parse_hostport(args.forward)
+        super().__init__("gcs", args, scenario, sysid=codec.GCS_SYSID, compid=codec.GCS_COMPID,
+                         mav_type=svc.MAV_TYPE_GCS)
+        from cotrack.worldgen import initial_conditions, rng_streams
+        from gcs.core import GcsCore
+
+        self.initial = initial_conditions(scenario)
+        self.core = GcsCore(scenario, self.initial, rng_streams(scenario.mission.seed)["radio"],
+                            record=bool(args.out))
+        self.radio = self.listen("radio", self.plan.radio)
+        self.monitor = self.listen("monitor", self.plan.monitor)
+        self.forward = self.connect("forward", *args.forward_addr) if args.forward_addr else None
+        self.relays: dict[int, MavLink] = {}
+        self.agent_addr: dict[int, tuple[str, int]] = {}   # agent UAV n -> its radio socket address
+        self.agent_heard: dict[int, float] = {}
+        self.sim_addrs: set[tuple[str, int]] = set()
+        self.heard_sim: float | None = None
+        self.clock = svc.StampClock()
+        self.lost = False
+        self.complete = False
+        self.tick_wall = svc.Series()
+        # Truth tracks for the map figure, one row per truth-feed time.
+        self._uav_pos: dict[int, tuple[float, float]] = {}
+        self._uav_rows: list[tuple[float, list[tuple[float, float]]]] = []
+        self._target_rows: list[tuple[float, dict[int, tuple[float, float]]]] = []
+
+    # ------------------------------------------------------------ routing
+
+    def destinations(self, dest: str) -> list[tuple[MavLink, Any]]:
+        kind, num = parse_address(dest)
+        if kind == "agent" and num is not None:
+            addr = self.agent_addr.get(num)
+            return [(self.radio, addr)] if addr is not None else []
+        if kind == "ground":
+            out: list[tuple[MavLink, Any]] = []
+            if self.forward is not None:
+                out.append((self.forward, None))
+            out.extend((self.monitor, a) for a in list(self.monitor.sock.peers))
+            if not out:
+                self.counts["ground_no_listener"] += 1
+            return out if out else [(_NullLink, None)]
+        return []
+
+    def heartbeat_links(self) -> list[tuple[MavLink, Any]]:
+        return [(self.radio, None)]  # every agent and the simulator
+
+    def _relay(self, msg: Any, origin: str) -> None:
+        """A command from an external station: to the vehicle(s) it names, as received."""
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            self.counts[f"external_heartbeat:{origin}"] += 1
+            return
+        target = getattr(msg, "target_system", None)
+        if target is None:
+            self.counts["external_untargeted"] += 1
+            return
+        target = int(target)
+        if target == 0:
+            vehicles = list(self.uav_ids)
+        elif target in self.uav_ids:
+            vehicles = [target]
+        else:
+            self.counts["external_other_target"] += 1
+            return
+        frame = bytes(msg.get_msgbuf())
+        for n in vehicles:
+            link = self.relays.get(n)
+            if link is None:
+                link = self.connect(f"relay{n}", self.plan.host, self.plan.vehicle(n))
+                self.relays[n] = link
+            link.send_frame(frame)
+            self.counts["relayed_commands"] += 1
+
+    # ------------------------------------------------------------ loop
+
+    def _tick(self, now: float) -> None:
+        t0 = time.perf_counter()
+        self.route(self.core.tick(now))
+        self.tick_wall.add(time.perf_counter() - t0)
+        self.clock.ticked = now
+
+    def _record_truth(self, msg: Any, mtype: str, src: int) -> None:
+        if mtype == "LOCAL_POSITION_NED" and src in self.uav_ids:
+            t = svc.sim_stamp(msg)
+            self._uav_pos[src] = (float(msg.x), float(msg.y))
+            if len(self._uav_pos) == len(self.uav_ids) and t is not None:
+                if not self._uav_rows or self._uav_rows[-1][0] != t:
+                    self._uav_rows.append((t, [self._uav_pos[u] for u in self.uav_ids]))
+        elif mtype == "COTRACK_TARGET_TRUTH":
+            t = svc.sim_stamp(msg)
+            rows = {i: (n, e) for i, n, e, _vn, _ve in codec.truth_from_message(msg)}
+            if self._target_rows and self._target_rows[-1][0] == t:
+                self._target_rows[-1][1].update(rows)
+            elif t is not None:
+                self._target_rows.append((t, rows))
+
+    def _on_radio(self, msg: Any, addr: tuple[str, int]) -> None:
+        src = msg.get_srcSystem()
+        mtype = msg.get_type()
+        if 101 <= src <= 100 + codec.MAX_UAVS:
+            n = src - 100
+            if n in self.uav_ids:
+                if self.agent_addr.get(n) != addr:
+                    if n in self.agent_addr:
+                        self.log.info("agent %d moved to %s:%d", n, *addr)
+                    self.agent_addr[n] = addr
+                self.agent_heard[n] = time.monotonic()
+            if mtype == "HEARTBEAT":
+                return  # keep-alive
+            self.route(self.core.handle(msg, self.clock.now))
+            return
+        if svc.is_sim_source(src, self.uav_ids):
+            self.sim_addrs.add(addr)
+            self.heard_sim = time.monotonic()
+            if svc.is_mission_complete(msg):
+                self.complete = True
+                return
+            due = self.clock.observe(msg)
+            if due is not None:
+                self._tick(due)
+            self._record_truth(msg, mtype, src)
+        self.route(self.core.handle(msg, self.clock.now))
+
+    def _ready(self) -> tuple[bool, list[str]]:
+        missing = [f"agent {n}" for n in self.uav_ids if n not in self.agent_addr]
+        if self.heard_sim is None:
+            missing.append("sim_bridge")
+        return not missing, missing
+
+    def _housekeeping(self) -> None:
+        t = time.monotonic()
+        self.check_parent()
+        ready, missing = self._ready()
+        if self.heard_sim is not None and t - self.heard_sim > self.args.peer_timeout:
+            if not self.lost:
+                self.lost = True
+                self.log.warning("no message from the simulator for %.1f s (wall): MAV_STATE_CRITICAL",
+                                 self.args.peer_timeout)
+                self.set_mav_state(svc.MAV_STATE_CRITICAL)
+        else:
+            if self.lost:
+                self.lost = False
+                self.log.info("simulator heard again")
+            if ready:
+                self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
+        for n, heard in self.agent_heard.items():
+            if t - heard > self.args.peer_timeout:
+                self.counts[f"agent_silent:{n}"] += 1
+                if self.counts[f"agent_silent:{n}"] == 1:
+                    self.log.warning("no message from agent %d for %.1f s (wall)", n, self.args.peer_timeout)
+        self.send_heartbeat(now_wall=t)
+        state = "running" if self.clock.seen else ("ready" if ready else "waiting")
+        self.write_status(state, sim_t=round(self.clock.now, 3), missing=missing)
+
+    def run(self) -> int:
+        self.log.info("gcs (system 200): radio port %d, monitor port %d, forward %s", self.plan.radio,
+                      self.plan.monitor, "%s:%d" % self.args.forward_addr if self.args.forward_addr else "off")
+        wall0 = time.perf_counter()
+        self.write_status("waiting", force=True, sim_t=0.0, missing=[])
+        while self.stop_reason is None and not self.complete:
+            self._poll(0.1)
+            self._housekeeping()
+        end_reason = "mission complete" if self.complete else self.stop_reason
+        if self.complete:
+            self.log.info("mission complete at t=%.3f s: draining %.2f s", self.clock.now, self.args.drain)
+            self.write_status("finishing", force=True)
+            t_end = time.monotonic() + self.args.drain
+            while self.stop_reason is None and time.monotonic() < t_end:
+                self._poll(max(0.0, min(0.05, t_end - time.monotonic())))
+        else:
+            self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
+        due = self.clock.due()  # the last frame's tick, if the drain brought it
+        if due is not None:
+            self._tick(due)
+        stats = self.write_stats(self._extra_stats(end_reason))
+        if self.args.out:
+            self._write_outputs(Path(self.args.out), wall0, stats, complete=self.complete)
+        if self.complete:
+            self.write_status("done", force=True)
+        return svc.EXIT_OK
+
+    def _poll(self, timeout: float) -> None:
+        for link in self.poller.wait(timeout):
+            if link is self.radio:
+                for msg, addr in link.poll():
+                    self._on_radio(msg, addr)
+            elif link is self.forward or link is self.monitor:
+                for msg, _addr in link.poll():
+                    self._relay(msg, link.name)
+            else:  # a relay socket hears the vehicle port's traffic: not ours
+                n = len(link.sock.recv())
+                self.counts["relay_echo"] += n
+        due = self.clock.due()
+        if due is not None:
+            self._tick(due)
+
+    # ------------------------------------------------------------ results
+
+    def _extra_stats(self, reason: str | None) -> dict[str, Any]:
+        return {
+            "exit_reason": reason,
+            "sim_t": self.clock.now,
+            "core": {"rejected": dict(self.core.rejected), "forwarded": self.core.forwarded,
+                     "radio": self.core.radio.counters(), "in_flight": self.core.radio.in_flight},
+            "tick_wall_ms": self.tick_wall.summary(1e3, 3),
+            "busy_s": round(math.fsum(self.tick_wall.values), 6),
+            "agents_heard": sorted(self.agent_addr),
+        }
+
+    def _write_outputs(self, out: Path, wall0: float, stats: dict[str, Any], *, complete: bool) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        summary = sitl_summary(self.core, self.s, sim_s=self.clock.now, wall_s=time.perf_counter() - wall0,
+                               routing_s=stats["busy_s"], complete=complete, base_port=self.plan.base,
+                               speedup=self.speedup)
+        summary["processes"] = {self.name: {k: stats[k] for k in _PROCESS_KEYS}}
+        svc.write_json(out / "summary.json", summary)
+        try:
+            from missions.replay import write_estimator_trace
+
+            write_estimator_trace(self.core.station.estimator, out)
+        except Exception:  # noqa: BLE001 - the summary is written; a replay record is a bonus
+            self.log.exception("could not write the filter record")
+        if self.args.figures:
+            try:
+                from missions.figures import write_all
+
+                write_all(out, figure_data(self.core, self.s, self.initial, self._uav_rows, self._target_rows))
+            except Exception:  # noqa: BLE001
+                self.log.exception("could not write the figures")
+        self.log.info("summary written to %s", out / "summary.json")
+
+
+class _NullLinkType:
+    """Destination for ``ground`` traffic with nobody listening: not an error, just nowhere to go."""
+
+    name = "nowhere"
+
+    def send_frame(self, frame: bytes, addr: Any = None) -> int:
+        return 0
+
+
+_NullLink: Any = _NullLinkType()
+
+#: Per-process fields of the launcher's ``processes`` table.
+_PROCESS_KEYS = ("pid", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s", "cpu_user_s",
+                 "cpu_system_s", "peak_rss_mb", "wall_s")
+
+
+def _finite(v: Any) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def sitl_summary(core: Any, s: Scenario, *, sim_s: float, wall_s: float, routing_s: float, complete: bool,
+                 base_port: int, speedup: float) -> dict[str, Any]:
+    """The mission summary a SITL gcs can give, in the schema of ``cotrack run`` (:data:`svc.SUMMARY_SCHEMA`).
+
+    The station's figures are exactly those of the in-process runner
+    (``GcsCore.station.summary()``); the figures only other processes know
+    (``planner_ms``, ``failsafe_entries``, the agents' and the simulator's
+    ``rejected`` and ``component_s``) are None or empty here and filled in
+    by :func:`missions.sitl.merge_summary`.
+    """
+    st = core.station.summary()
+    out: dict[str, Any] = {
+        "scenario": s.name,
+        "seed": s.mission.seed,
+        "success": st["success"],
+        "failure_time_s": st["failure_time_s"],
+        "uncertainty_definition": st["uncertainty_definition"],
+        "max_uncertainty_m": st["max_uncertainty_m"],
+        "per_target": st["per_target"],
+        "rmse_m": st["rmse_m"],
+        "nees_mean": st["nees_mean"],
+        "agents": st["agents"],
+        "link_probability": st["link_probability"],
+        "delivery_ratio": st["delivery_ratio"],
+        "fim_trace_cumulative": st["fim_trace_cumulative"],
+        "planner_ms": {"median": None, "p95": None},
+        "sim_s": round(float(sim_s), 6),
+        "wall_s": round(float(wall_s), 3),
+        "config_sha256": config_sha256(s),
+        "objective": s.planner.objective,
+        "comm_aware": s.planner.comm_aware,
+        "failsafe_entries": None,
+        "component_s": {"sim": None, "estimation": None, "planning": None, "routing": round(float(routing_s), 6)},
+        "rejected": {"sim": {}, "gcs": dict(core.rejected)},
+        "radio": core.radio.counters(),
+        "sitl": {"complete": bool(complete), "base_port": int(base_port), "speedup": float(speedup)},
+    }
+    return out
+
+
+def figure_data(core: Any, s: Scenario, initial: Any, uav_rows: list[tuple[float, list[tuple[float, float]]]],
+                target_rows: list[tuple[float, dict[int, tuple[float, float]]]]) -> dict[str, Any]:
+    """The trace dictionary of :func:`missions.figures.write_all` from what the gcs saw.
+
+    Same content as the in-process runner's, with the truth tracks taken
+    from the truth feed (the vehicles' LOCAL_POSITION_NED and
+    COTRACK_TARGET_TRUTH) and w2 from the plans the station recorded.
+    """
+    ts = core.station.time_series()
+    city = initial.city
+    tids = [int(t) for t in initial.target_ids]
+    uav_ids = [int(u) for u in initial.uav_ids]
+    final = core.station.estimate(ts["t"][-1] if len(ts["t"]) else 0.0)
+    est_ne = np.array([[final[t][0][0], final[t][0][2]] if t in final else [np.nan, np.nan] for t in tids])
+    est_cov = np.array([final[t][1][np.ix_([0, 2], [0, 2])] if t in final else np.full((2, 2), np.nan)
+                        for t in tids])
+    uav_ne = np.array([row for _t, row in uav_rows], dtype=float).reshape(-1, len(uav_ids), 2)
+    target_ne = np.array([[rows.get(t, (np.nan, np.nan)) for t in tids] for _t, rows in target_rows],
+                         dtype=float).reshape(-1, len(tids), 2)
+    paths = []
+    for u in uav_ids:
+        labels = core.radio.path_to_station(u)
+        paths.append([0 if lab == "station" else uav_ids.index(int(lab)) + 1 for lab in labels])
+    w2 = {int(u): (np.asarray(p["t"]), np.asarray(p["w2"])) for u, p in ts["plans"].items() if len(p["t"])}
+    link_p = ts["link_probability"] if len(ts["link_probability"]) else np.full((1, len(uav_ids)), np.nan)
+    return {
+        "buildings": city.buildings, "road_spacing_m": city.road_spacing_m, "size_m": city.size_m,
+        "uav_ne": uav_ne, "target_ne": target_ne, "final_est_ne": est_ne, "final_est_cov": est_cov,
+        "ground_station_ne": np.array(s.ground_station.position_m), "relay_paths": paths,
+        "title": f"{s.name} (SITL), seed {s.mission.seed}, {s.planner.objective}, "
+                 f"comm-aware {'on' if s.planner.comm_aware else 'off'}",
+        "t": ts["t"], "uncertainty": ts["uncertainty_m"], "threshold_m": s.mission.failure_uncertainty_m,
+        "target_ids": tids, "uncertainty_definition": core.station.summary()["uncertainty_definition"],
+        "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
+        "w2": w2,
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = svc.service_parser(
+        "gcs",
+        "Run the radio emulation and the ground station (fusion, mission metrics) as a SITL process over "
+        "MAVLink 2 / UDP.",
+        epilog="Vehicle telemetry and the station's reports go to --forward (MAVProxy: "
+               "`mavproxy.py --master udpin:127.0.0.1:14550`); commands from there reach the vehicles.")
+    p.add_argument("--forward", default="%s:%d" % svc.DEFAULT_FORWARD, metavar="HOST:PORT",
+                   help="udpout target for the telemetry forward (default %(default)s)")
+    p.add_argument("--no-forward", action="store_true", help="do not forward telemetry")
+    p.add_argument("--out", metavar="DIR", help="write summary.json, the filter record and figures into DIR")
+    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
+                   help="write the PNG figures into --out (default on)")
+    p.add_argument("--drain", type=float, default=0.5, metavar="S",
+                   help="wall seconds to keep receiving after the mission ends (default 0.5)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return svc.run_main(GcsService, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

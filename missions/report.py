@@ -1,0 +1,334 @@
+"""Outputs of a finished sweep: results table (CSV, JSON), figures (PNG) and ``report.md``.
+
+Figures use a matplotlib :class:`~matplotlib.figure.Figure` on an Agg canvas
+(never pyplot, never a user's backend):
+
+* ``fig16_success_rate.png``: mission success rate against sensing range
+  with 95 % Wilson error bars, J1 against J1 + J2 (thesis Figure 16);
+* ``fig24_link_probability.png``: per-UAV time-averaged probability of
+  successful transmission to the ground station, mean over environments
+  with standard-deviation error bars, communication awareness off against
+  on (thesis Figure 24);
+* ``fig25_fim.png``: cumulative trace of the position Fisher information at
+  the ground station over time, mean and 10-90 % band over environments,
+  off against on (thesis Figure 25, which shows a single environment).
+
+``report.md`` puts the table beside the thesis' reported numbers
+(:data:`THESIS`), with the mission length and the success definition.
+Every file is written to a temporary name and renamed, so a reader never
+sees half a table.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+__all__ = ["THESIS", "CSV_COLUMNS", "results_csv", "plot_success_rate", "plot_link_probability", "plot_fim",
+           "report_markdown", "write_outputs"]
+
+#: What the thesis reports (J. Oh, 2021): section 5.1 / Figure 16 and section 5.2 / Figures 24-25, conclusion.
+THESIS: dict[str, Any] = {
+    "scenario-1": {"runs": 70, "sensing_range_m": [150, 200, 250, 300],
+                   "improvement": "J1 + J2 succeeds 30-40 % more often than J1 alone (Figure 16; conclusion); "
+                                  "J1 alone falls steeply as the sensing range shrinks",
+                   "improvement_points": (30.0, 40.0)},
+    "scenario-2": {"runs": 70,
+                   "off_mean": 0.55, "off_std": 0.15,
+                   "on_gain_points": 30.0,
+                   "summary": "without communication awareness about 55 % mean link probability with a standard "
+                              "deviation of about 15 %; with it about 30 points higher and a much smaller spread "
+                              "(Figure 24); cumulative Fisher information at the ground station higher with it "
+                              "(Figure 25, one environment shown)"},
+}
+
+CSV_COLUMNS = ["sweep", "case", "sensing_range_m", "objective", "comm_aware", "runs", "errors", "successes",
+               "success_rate", "success_ci_low", "success_ci_high", "agents_success_rate",
+               "link_probability_mean", "link_probability_std", "fim_trace_cumulative_mean",
+               "fim_trace_cumulative_std"]
+
+# The thesis' colours: red J1 / comm-aware, blue J1 + J2 / not comm-aware.
+_COLOUR = {"j1": "tab:red", "j1+j2": "tab:blue", False: "tab:blue", True: "tab:red"}
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.10g}"
+    return str(v)
+
+
+def _uav_ids(table: dict[str, Any]) -> list[str]:
+    return sorted({u for c in table["cases"] for u in c["link_probability_per_uav"]}, key=int)
+
+
+def results_csv(table: dict[str, Any]) -> str:
+    """One row per case: parameters, runs, successes, rate, Wilson CI, link probability, FIM; per-UAV link columns."""
+    uavs = _uav_ids(table)
+    cols = CSV_COLUMNS + [f"link_probability_uav{u}_{k}" for u in uavs for k in ("mean", "std")]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for c in table["cases"]:
+        row = {**c, "sweep": table["sweep"], "success_ci_low": c["success_ci"][0],
+               "success_ci_high": c["success_ci"][1]}
+        for u in uavs:
+            pu = c["link_probability_per_uav"].get(u, {})
+            row[f"link_probability_uav{u}_mean"] = pu.get("mean")
+            row[f"link_probability_uav{u}_std"] = pu.get("std")
+        w.writerow([_fmt(row.get(k)) for k in cols])
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------ figures
+
+
+def _figure(w: float = 6.4, h: float = 4.4) -> Figure:
+    fig = Figure(figsize=(w, h), dpi=110)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png")
+    tmp.replace(path)
+    return path
+
+
+def _nan(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def plot_success_rate(path: Path, table: dict[str, Any]) -> Path:
+    """Success rate [%] against sensing range with 95 % Wilson error bars, one line per objective (Figure 16)."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    objectives = [o for o in ("j1", "j1+j2") if any(c["objective"] == o for c in table["cases"])]
+    for j, obj in enumerate(objectives):
+        cs = sorted((c for c in table["cases"] if c["objective"] == obj), key=lambda c: c["sensing_range_m"])
+        x = np.array([c["sensing_range_m"] for c in cs]) + (j - 0.5) * 4.0  # side by side, bars readable
+        y = np.array([_nan(c["success_rate"]) for c in cs]) * 100
+        lo = np.array([_nan(c["success_ci"][0]) for c in cs]) * 100
+        hi = np.array([_nan(c["success_ci"][1]) for c in cs]) * 100
+        label = {"j1": "$J_1$", "j1+j2": "$J_1 + J_2$ (proposed)"}[obj]
+        ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=4, color=_COLOUR[obj], label=label)
+    ax.set_xlabel("sensing range [m]")
+    ax.set_ylabel("mission success rate [%]")
+    ax.set_ylim(-2, 102)
+    ax.set_xticks(sorted({c["sensing_range_m"] for c in table["cases"]}))
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{table['sweep']}: {table['runs_per_case']} environments per point, 95 % Wilson intervals",
+                 fontsize=9)
+    ax.legend(loc="lower right", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_link_probability(path: Path, table: dict[str, Any]) -> Path:
+    """Per-UAV mean link probability to the ground station with std error bars, comm-aware off / on (Figure 24)."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    uavs = _uav_ids(table)
+    x = np.arange(1, len(uavs) + 1, dtype=float)
+    for c in sorted(table["cases"], key=lambda c: c["comm_aware"]):
+        on = c["comm_aware"]
+        m = np.array([_nan(c["link_probability_per_uav"].get(u, {}).get("mean")) for u in uavs])
+        s = np.array([_nan(c["link_probability_per_uav"].get(u, {}).get("std")) for u in uavs])
+        dx = 0.06 if on else -0.06
+        overall = (f"mean {c['link_probability_mean']:.2f}, std {c['link_probability_std'] or 0:.2f}"
+                   if c["link_probability_mean"] is not None else "no data")
+        ax.errorbar(x + dx, m, yerr=np.nan_to_num(s), marker="o", capsize=4, color=_COLOUR[on],
+                    label=f"comm-aware {'on' if on else 'off'} ({overall})")
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"UAV {u}" for u in uavs])
+    ax.set_ylabel("time-averaged P(successful transmission to GS)")
+    ax.set_ylim(0, 1.05)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{table['sweep']}: mean and std over {table['runs_per_case']} environments", fontsize=9)
+    ax.legend(loc="lower right", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_fim(path: Path, table: dict[str, Any]) -> Path:
+    """Cumulative FIM trace at the ground station: mean and 10-90 % band per case (Figure 25)."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    for c in sorted(table["cases"], key=lambda c: c["comm_aware"]):
+        series = c.get("fim_trace_series")
+        if not series:
+            continue
+        on = c["comm_aware"]
+        t = np.array(series["t"], dtype=float)
+        mean = np.array([_nan(v) for v in series["mean"]])
+        lo = np.array([_nan(v) for v in series["p10"]])
+        hi = np.array([_nan(v) for v in series["p90"]])
+        ax.fill_between(t, lo, hi, color=_COLOUR[on], alpha=0.2, linewidth=0)
+        ax.plot(t, mean, color=_COLOUR[on], label=f"comm-aware {'on' if on else 'off'}: mean, 10-90 % band")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(r"cumulative $\sum$ trace of position FIM [1/m$^2$]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{table['sweep']}: ground station, {table['runs_per_case']} environments", fontsize=9)
+    ax.legend(loc="upper left", fontsize=8)
+    return _save(fig, path)
+
+
+_PLOTS = {"success": ("fig16_success_rate.png", plot_success_rate),
+          "links": ("fig24_link_probability.png", plot_link_probability),
+          "fim": ("fig25_fim.png", plot_fim)}
+
+
+# ------------------------------------------------------------------ report.md
+
+
+def _pct(v: Any, digits: int = 1) -> str:
+    return "n/a" if v is None else f"{100 * v:.{digits}f} %"
+
+
+def _num(v: Any, fmt: str = ".3g") -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def _case_table(table: dict[str, Any]) -> list[str]:
+    lines = ["| case | sensing range [m] | objective | comm-aware | runs | errors | successes | success rate "
+             "| 95 % CI | link p mean | link p std | cum. FIM mean [1/m^2] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in table["cases"]:
+        ci = c["success_ci"]
+        ci_s = "n/a" if ci[0] is None else f"{100 * ci[0]:.1f}-{100 * ci[1]:.1f} %"
+        lines.append(f"| {c['case']} | {c['sensing_range_m']:g} | {c['objective']} | "
+                     f"{'on' if c['comm_aware'] else 'off'} | {c['runs']} | {c['errors']} | {c['successes']} | "
+                     f"{_pct(c['success_rate'])} | {ci_s} | {_num(c['link_probability_mean'], '.3f')} | "
+                     f"{_num(c['link_probability_std'], '.3f')} | {_num(c['fim_trace_cumulative_mean'], '.4g')} |")
+    return lines
+
+
+def _scenario_1_section(table: dict[str, Any]) -> list[str]:
+    th = THESIS["scenario-1"]
+    lines = ["## Against the thesis (Figure 16)", "",
+             f"Thesis ({th['runs']} environments per point): {th['improvement']}.", "",
+             "Paired on the same environments (exact McNemar test on the discordant environments):", "",
+             "| sensing range [m] | J1 | J1 + J2 | difference [points] | relative | J1 only / J1+J2 only "
+             "| McNemar p | thesis |", "|---|---|---|---|---|---|---|---|"]
+    lo, hi = th["improvement_points"]
+    for c in table["comparisons"]:
+        rel = "n/a" if c["relative_percent"] is None else f"{c['relative_percent']:+.0f} %"
+        diff = "n/a" if c["difference_points"] is None else f"{c['difference_points']:+.1f}"
+        lines.append(f"| {c['sensing_range_m']:g} | {_pct(c['baseline_rate'])} | {_pct(c['treatment_rate'])} | "
+                     f"{diff} | {rel} | {c['only_baseline']} / {c['only_treatment']} | "
+                     f"{_num(c['mcnemar_p'], '.3g')} | +{lo:g} to +{hi:g} |")
+    diffs = [c["difference_points"] for c in table["comparisons"] if c["difference_points"] is not None]
+    if diffs:
+        inside = sum(lo <= d <= hi for d in diffs)
+        lines += ["", f"Here J1 + J2 changes the success rate by {min(diffs):+.1f} to {max(diffs):+.1f} points "
+                      f"across sensing ranges ({inside} of {len(diffs)} ranges inside the thesis' 30-40 points, "
+                      f"reading its \"30-40 %\" as percentage points; the relative change is listed too)."]
+    return lines
+
+
+def _scenario_2_section(table: dict[str, Any]) -> list[str]:
+    th = THESIS["scenario-2"]
+    by = {c["comm_aware"]: c for c in table["cases"]}
+    lines = ["## Against the thesis (Figures 24, 25)", "", f"Thesis ({th['runs']} environments): {th['summary']}.",
+             "", "| quantity | comm-aware off | comm-aware on | thesis off | thesis on |", "|---|---|---|---|---|"]
+    off, on = by.get(False), by.get(True)
+
+    def g(c: dict[str, Any] | None, k: str) -> Any:
+        return None if c is None else c.get(k)
+
+    on_mean = th["off_mean"] + th["on_gain_points"] / 100
+    lines += [f"| mean link probability (average over UAVs) | {_pct(g(off, 'link_probability_mean'))} | "
+              f"{_pct(g(on, 'link_probability_mean'))} | {_pct(th['off_mean'], 0)} | about {_pct(on_mean, 0)} |",
+              f"| std over environments | {_pct(g(off, 'link_probability_std'))} | "
+              f"{_pct(g(on, 'link_probability_std'))} | {_pct(th['off_std'], 0)} | much smaller |",
+              f"| final cumulative FIM trace [1/m^2] | {_num(g(off, 'fim_trace_cumulative_mean'), '.4g')} | "
+              f"{_num(g(on, 'fim_trace_cumulative_mean'), '.4g')} | lower | higher |",
+              f"| success rate | {_pct(g(off, 'success_rate'))} | {_pct(g(on, 'success_rate'))} | | |"]
+    for c in table["comparisons"]:
+        ci = c["link_probability_difference_ci"]
+        fci = c["fim_difference_ci"]
+        d = c["link_probability_difference"]
+        lines += ["", f"Paired over {c['pairs']} environments: link probability on - off "
+                      f"{'n/a' if d is None else f'{100 * d:+.1f}'} points (95 % t-interval "
+                      f"{'n/a' if ci[0] is None else f'{100 * ci[0]:+.1f} to {100 * ci[1]:+.1f}'}); "
+                      f"cumulative FIM on - off {_num(c['fim_difference'], '.4g')} "
+                      f"({'n/a' if fci[0] is None else f'{fci[0]:.4g} to {fci[1]:.4g}'}), higher with "
+                      f"communication awareness in {c['fim_higher_with_treatment']} of {c['pairs']} environments."]
+    lines += ["", "Per UAV (mean +- std over environments):", "", "| UAV | comm-aware off | comm-aware on |",
+              "|---|---|---|"]
+    for u in _uav_ids(table):
+        cells = []
+        for c in (off, on):
+            pu = {} if c is None else c["link_probability_per_uav"].get(u, {})
+            cells.append("n/a" if pu.get("mean") is None else f"{pu['mean']:.3f} +- {_num(pu.get('std'), '.3f')}")
+        lines.append(f"| {u} | {cells[0]} | {cells[1]} |")
+    return lines
+
+
+def report_markdown(table: dict[str, Any], figures: Sequence[str] = ()) -> str:
+    """``report.md``: setup, the results table, the thesis side by side, errors, figures."""
+    n = table["runs_per_case"]
+    lines = [f"# Sweep {table['sweep']}", "", table["title"] + ".", "",
+             f"* Preset `{table['preset']}`; {n} random environments per case (`mission.seed` = 0..{n - 1}), "
+             f"the same environments in every case (paired).",
+             f"* Mission length: {table['duration_s']:g} s simulated.",
+             f"* Success: the ground station's uncertainty of every target stays at or below "
+             f"`mission.failure_uncertainty_m` = {table['failure_uncertainty_m']:g} m for the whole mission; "
+             f"uncertainty = {table['uncertainty_definition'] or 'n/a'}.",
+             "* Success-rate intervals: 95 % Wilson score intervals; standard deviations are over environments "
+             "(ddof = 1).",
+             f"* Ran on {table.get('executor', 'n/a')}: {table.get('missions_run', 0)} missions in "
+             f"{table.get('wall_s', 0):.1f} s"
+             + (f", {table['runs_per_min_per_worker']:.2f} runs per minute per worker"
+                if table.get("runs_per_min_per_worker") else "") + ".",
+             "", "## Results", "", *_case_table(table), ""]
+    if table["sweep"] == "scenario-1":
+        lines += _scenario_1_section(table)
+    elif table["sweep"] == "scenario-2":
+        lines += _scenario_2_section(table)
+    errs = [(c["case"], e) for c in table["cases"] for e in c["error_messages"]]
+    lines += ["", "## Errors", ""]
+    lines += [f"* {case} seed {e['seed']}: `{e['error']}`" for case, e in errs] if errs else \
+        ["None: every mission ran to its end."]
+    if figures:
+        lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+def _write_text(path: Path, text: str) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def write_outputs(out_dir: str | Path, table: dict[str, Any], figures: Sequence[str] = ()) -> list[Path]:
+    """Write ``results.csv``, ``results.json``, the figures named in ``figures`` and ``report.md`` (last).
+
+    Parameters
+    ----------
+    figures : sequence of {"success", "links", "fim"}
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [_write_text(out / "results.csv", results_csv(table)),
+               _write_text(out / "results.json", json.dumps(table, indent=2) + "\n")]
+    names = []
+    for key in figures:
+        fname, fn = _PLOTS[key]
+        written.append(fn(out / fname, table))
+        names.append(fname)
+    written.append(_write_text(out / "report.md", report_markdown(table, names)))
+    return written

@@ -1,0 +1,659 @@
+"""Shared runner machinery of the three SITL services (``python -m sim_bridge | uav_agent | gcs``).
+
+Each service process is a sans-I/O core (:mod:`cotrack.nodes`) plus a thin
+runner built from this module: argument parsing, the port plan, logging,
+MAVLink-over-UDP links (:mod:`cotrack.mavlink.transport`), the simulated
+clock taken from the simulator's stamps, HEARTBEAT keep-alives to the peers
+with a MAV_STATE that says how the service is doing, a status file for the
+launcher, per-process statistics and clean shutdown on SIGTERM / SIGINT.
+
+Port plan (one base port ``B``, default 14600)
+----------------------------------------------
+=====================  ======================================================
+``B``                  gcs, udpin: the radio port. Agents send their radio
+                       traffic here and get the radio's deliveries back; the
+                       sim_bridge sends its truth feed and vehicle telemetry
+                       here (udpout) and hears the gcs's HEARTBEAT on that
+                       socket.
+``B + N``              sim_bridge, udpin: vehicle ``N``'s link (1 <= N <= 98).
+                       Agent ``N`` connects as udpout; so can MAVProxy
+                       (``mavproxy.py --master udpout:127.0.0.1:B+N``) or any
+                       common-dialect client.
+``B + 99``             gcs, udpin: reserved for the monitor; everything the
+                       gcs sends to ``ground`` goes to every peer heard here.
+``--forward H:P``      gcs, udpout (default 127.0.0.1:14550): vehicle
+                       telemetry and the station's reports (messages the gcs
+                       core addresses to ``ground``) for an external ground
+                       station; commands coming back with ``target_system N``
+                       are relayed, as received, to the vehicle port ``B + N``.
+=====================  ======================================================
+
+Keep-alives and readiness
+-------------------------
+HEARTBEATs between the services (agents 100 + N as
+MAV_TYPE_ONBOARD_CONTROLLER, gcs 200 as MAV_TYPE_GCS, 1 Hz wall) are link
+keep-alives handled by the runners and never handed to a core, so the
+in-process and UDP paths give the cores the same traffic. A service's
+``system_status`` is MAV_STATE_BOOT while it waits for its peers,
+MAV_STATE_STANDBY once it has heard them (ready), MAV_STATE_ACTIVE while
+the mission clock runs and MAV_STATE_CRITICAL when the simulator has been
+silent for ``--peer-timeout`` seconds of wall time (it keeps running). The
+simulator starts the mission clock once every agent and the gcs report
+ready.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import resource
+import signal
+import socket
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.config import ConfigError, Scenario, load_scenario
+from cotrack.mavlink import codec
+from cotrack.mavlink.transport import (DEFAULT_HOST, EndpointPool, MavLink, Poller, PortInUseError, TlogWriter,
+                                       UdpListener, UdpSender, port_is_free)
+from cotrack.nodes import Outgoing
+
+__all__ = [
+    "DEFAULT_BASE_PORT", "DEFAULT_FORWARD", "MONITOR_OFFSET", "MAX_SITL_UAVS", "PEER_TIMEOUT_S",
+    "HEARTBEAT_PERIOD_S", "MISSION_COMPLETE", "EXIT_OK", "EXIT_ERROR", "EXIT_USAGE",
+    "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
+    "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
+    "write_json", "SUMMARY_SCHEMA",
+]
+
+DEFAULT_BASE_PORT = 14600
+DEFAULT_FORWARD = ("127.0.0.1", 14550)
+#: The monitor's port is ``B + MONITOR_OFFSET``.
+MONITOR_OFFSET = 99
+#: Vehicle ports ``B + 1 .. B + 98`` stay below the monitor's.
+MAX_SITL_UAVS = MONITOR_OFFSET - 1
+PEER_TIMEOUT_S = 3.0
+HEARTBEAT_PERIOD_S = 1.0
+#: STATUSTEXT the simulator (system 210) sends to everyone when the mission ends.
+MISSION_COMPLETE = "mission complete"
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+#: Keys of ``cotrack run``'s summary.json (missions.runner.SUMMARY_KEYS plus the
+#: extras it writes), which the SITL summary reproduces (tested against the runner).
+SUMMARY_SCHEMA = ("scenario", "seed", "success", "failure_time_s", "uncertainty_definition",
+                  "max_uncertainty_m", "per_target", "rmse_m", "nees_mean", "agents", "link_probability",
+                  "delivery_ratio", "fim_trace_cumulative", "planner_ms", "sim_s", "wall_s", "config_sha256",
+                  "objective", "comm_aware", "failsafe_entries", "component_s", "rejected")
+
+# MAV_STATE and MAV_TYPE literals (common.xml), so building a heartbeat needs no lookup.
+MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 1, 3, 4, 5
+MAV_TYPE_FIXED_WING, MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER = 1, 6, 18
+MAV_AUTOPILOT_GENERIC, MAV_AUTOPILOT_INVALID = 0, 8
+_READY_STATES = frozenset({MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL})
+
+
+# --------------------------------------------------------------------------
+# Port plan
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PortPlan:
+    """The SITL's UDP ports for base ``base`` and UAVs ``uav_ids`` (see the module docstring)."""
+
+    base: int
+    uav_ids: tuple[int, ...]
+    host: str = DEFAULT_HOST
+    forward: tuple[str, int] | None = DEFAULT_FORWARD
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.base <= 65535 - MONITOR_OFFSET:
+            raise ValueError(f"base port must be in 1..{65535 - MONITOR_OFFSET} (got {self.base})")
+        bad = [u for u in self.uav_ids if not 1 <= u <= MAX_SITL_UAVS]
+        if bad:
+            raise ValueError(f"SITL vehicle ports fit UAVs 1..{MAX_SITL_UAVS} (got {bad})")
+
+    @property
+    def radio(self) -> int:
+        """The gcs's radio port ``B``."""
+        return self.base
+
+    def vehicle(self, n: int) -> int:
+        """Vehicle ``n``'s port ``B + n`` on the sim_bridge."""
+        return self.base + int(n)
+
+    @property
+    def monitor(self) -> int:
+        """The gcs's monitor port ``B + 99``."""
+        return self.base + MONITOR_OFFSET
+
+    def bound_ports(self) -> list[int]:
+        """Every port a SITL binds (the forward target is the external station's)."""
+        return [self.radio, *(self.vehicle(n) for n in self.uav_ids), self.monitor]
+
+    def lines(self, *, forward: bool = True) -> list[str]:
+        """Human-readable plan, one line per port (``forward``: include the gcs's forward target)."""
+        h = self.host
+        out = [f"port plan (base {self.base}):",
+               f"  {h}:{self.radio:<5d}  gcs radio port (udpin): agents' radio traffic, the sim's truth feed"]
+        for n in self.uav_ids:
+            out.append(f"  {h}:{self.vehicle(n):<5d}  sim_bridge vehicle {n} (udpin): agent {n}; "
+                       f"mavproxy.py --master udpout:{h}:{self.vehicle(n)}")
+        out.append(f"  {h}:{self.monitor:<5d}  gcs monitor port (udpin, reserved for the monitor)")
+        if not forward:
+            pass
+        elif self.forward is not None:
+            out.append(f"  {self.forward[0]}:{self.forward[1]:<5d}  gcs telemetry forward (udpout): "
+                       f"mavproxy.py --master udpin:{self.forward[0]}:{self.forward[1]}")
+        else:
+            out.append("  (telemetry forward off)")
+        return out
+
+
+def free_base_port(n_uavs: int, host: str = DEFAULT_HOST, *, lo: int = 20000, hi: int = 32600,
+                   start: int | None = None) -> int:
+    """A base port ``B`` whose whole block (``B``, ``B+1..B+n``, ``B+99``) is free now.
+
+    The scan stays below Linux's ephemeral range (32768-60999), so the
+    services' own udpout sockets never take a planned port; it starts at an
+    offset derived from the process id, so concurrent launchers (parallel
+    tests) try different blocks first. There is a window between this check
+    and the services binding; a service that then finds its port taken
+    exits with code 2 naming the port.
+    """
+    span = 100
+    slots = (hi - lo) // span
+    first = (os.getpid() * 7919 if start is None else int(start)) % slots
+    for i in range(slots):
+        base = lo + ((first + i) % slots) * span
+        ports = [base, *(base + k for k in range(1, n_uavs + 1)), base + MONITOR_OFFSET]
+        if all(port_is_free(p, host) for p in ports):
+            return base
+    raise OSError(f"no free block of UDP ports in {lo}..{hi} on {host}")
+
+
+def parse_hostport(text: str) -> tuple[str, int]:
+    """``"127.0.0.1:14550"`` or ``"14550"`` -> ``("127.0.0.1", 14550)``; ValueError otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = DEFAULT_HOST, text
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"expected HOST:PORT (got {text!r})") from None
+    if not 1 <= p <= 65535:
+        raise ValueError(f"port must be in 1..65535 (got {p})")
+    return host or DEFAULT_HOST, p
+
+
+# --------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------
+
+
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0 or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a positive number (got {text})")
+    return v
+
+
+def _port(text: str) -> int:
+    v = int(text)
+    if not 0 <= v <= 65535 - MONITOR_OFFSET:
+        raise argparse.ArgumentTypeError(f"must be in 0..{65535 - MONITOR_OFFSET} (got {text})")
+    return v
+
+
+def service_parser(prog: str, description: str, *, epilog: str | None = None) -> argparse.ArgumentParser:
+    """The options every service shares (scenario, clock, ports, logs, statistics)."""
+    p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", help="preset name (`cotrack scenarios`) or path of a scenario .toml file; "
+                                    "every service of one SITL must get the same scenario and seed")
+    p.add_argument("--speedup", type=_positive, default=1.0,
+                   help="simulated seconds per wall-clock second (the sim_bridge paces physics with it; "
+                        "default 1)")
+    p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, metavar="B",
+                   help=f"base UDP port of the port plan (default {DEFAULT_BASE_PORT}): gcs radio B, "
+                        f"vehicle N at B+N, monitor B+{MONITOR_OFFSET}")
+    p.add_argument("--host", default=DEFAULT_HOST, help="address of the SITL's sockets (default loopback)")
+    p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
+    p.add_argument("--duration", type=_positive, help="mission length in simulated seconds (default: the "
+                                                      "scenario's)")
+    p.add_argument("--tlog", metavar="FILE", help="write every MAVLink frame sent and received to FILE "
+                                                  "(MAVProxy .tlog format, readable by mavlogdump.py)")
+    p.add_argument("--stats", metavar="FILE", help="write this process's statistics (packets, drops, CPU, "
+                                                   "peak memory) as JSON to FILE on exit")
+    p.add_argument("--status", metavar="FILE", help="keep a small JSON status (state, simulated time, "
+                                                    "peers) in FILE, rewritten about 4 times a second")
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default INFO)")
+    p.add_argument("--peer-timeout", type=_positive, default=PEER_TIMEOUT_S, metavar="S",
+                   help=f"wall seconds without the simulator before MAV_STATE_CRITICAL (default "
+                        f"{PEER_TIMEOUT_S:g})")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex digits or a passphrase); every service of "
+                        "the SITL must use the same one")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop cleanly when the parent process (the launcher) goes away")
+    return p
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario named on the command line with ``--seed`` and ``--duration`` applied."""
+    over: dict[str, Any] = {}
+    if args.seed is not None:
+        over["mission.seed"] = args.seed
+    if args.duration is not None:
+        over["mission.duration_s"] = args.duration
+    return load_scenario(args.scenario, over or None)
+
+
+def setup_logging(name: str, level: str) -> logging.Logger:
+    """Log records to stderr, one line each, wall-clock stamped (the launcher redirects to a file)."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(logging.Formatter("%(asctime)s.%(msecs)03d %(name)s %(levelname)s %(message)s", "%H:%M:%S"))
+    root.addHandler(h)
+    root.setLevel(getattr(logging, level.upper(), logging.INFO))
+    return logging.getLogger(name)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` atomically (a reader never sees half a file)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    tmp.replace(p)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    raise TypeError(type(o).__name__)
+
+
+# --------------------------------------------------------------------------
+# Simulated time from the simulator's stamps
+# --------------------------------------------------------------------------
+
+
+def sim_stamp(msg: Any) -> float | None:
+    """Simulated seconds a message is stamped with: ``time_usec`` or ``time_boot_ms``, else None.
+
+    Division by the exact power of ten, so ``300000 us`` and ``300 ms`` give
+    the same float.
+    """
+    t = getattr(msg, "time_usec", None)
+    if t is not None:
+        return int(t) / 1e6
+    t = getattr(msg, "time_boot_ms", None)
+    if t is not None:
+        return int(t) / 1e3
+    return None
+
+
+def is_sim_source(sysid: int, uav_ids: Iterable[int]) -> bool:
+    """True for the simulator's identities: a vehicle of the scenario or the truth source 210."""
+    return sysid == codec.SIM_SYSID or sysid in set(uav_ids)
+
+
+def is_mission_complete(msg: Any) -> bool:
+    """The simulator's end-of-mission STATUSTEXT."""
+    if msg.get_type() != "STATUSTEXT" or msg.get_srcSystem() != codec.SIM_SYSID:
+        return False
+    text = msg.text
+    if isinstance(text, (bytes, bytearray)):
+        text = text.decode("utf-8", "replace")
+    return str(text).rstrip("\x00").startswith(MISSION_COMPLETE)
+
+
+class Series:
+    """Samples of one quantity; summarised as count, median, p95 and max."""
+
+    def __init__(self) -> None:
+        self.values: list[float] = []
+
+    def add(self, v: float) -> None:
+        self.values.append(float(v))
+
+    def summary(self, scale: float = 1.0, digits: int = 6) -> dict[str, float | int | None]:
+        a = np.asarray(self.values, dtype=float) * scale
+        if a.size == 0:
+            return {"count": 0, "median": None, "p95": None, "max": None}
+        return {"count": int(a.size), "median": round(float(np.median(a)), digits),
+                "p95": round(float(np.percentile(a, 95)), digits), "max": round(float(a.max()), digits)}
+
+
+class StampClock:
+    """The agent's and gcs's "now": the newest simulator stamp seen, never the wall clock.
+
+    Feed every simulator message to :meth:`observe` *before* handling it;
+    it returns True when the clock is about to advance past a time that was
+    not yet ticked, so the caller ticks the core at the old time first. With
+    a backlog (a slow receiver) every frame is still ticked, in order, and
+    each message is handled at the time of the frame it belongs to.
+    """
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.seen = False  # a stamped simulator message has arrived
+        self.ticked: float | None = None
+
+    def observe(self, msg: Any) -> float | None:
+        """Returns the time to tick *before* adopting the message's newer stamp, or None."""
+        t = sim_stamp(msg)
+        if t is None:
+            return None
+        due = None
+        if not self.seen:
+            self.seen = True
+            self.now = t
+            return None
+        if t > self.now:
+            if self.ticked is None or self.now > self.ticked:
+                due = self.now
+            self.now = t
+        return due
+
+    def due(self) -> float | None:
+        """The time to tick after a drain (None when already ticked or no stamp yet)."""
+        if self.seen and (self.ticked is None or self.now > self.ticked):
+            return self.now
+        return None
+
+
+# --------------------------------------------------------------------------
+# The service base
+# --------------------------------------------------------------------------
+
+
+class Service:
+    """Sockets, tlog, keep-alives, status file, statistics and signals of one service process.
+
+    Subclasses implement :meth:`run` (returning an exit code) and
+    :meth:`destinations` (node address -> links).
+
+    Parameters
+    ----------
+    name : str
+        Service name for logs and statistics (``sim_bridge``, ``uav_agent.2``, ``gcs``).
+    args : argparse.Namespace
+        From :func:`service_parser` (plus the service's own options).
+    scenario : Scenario
+    sysid, compid : int
+        The service's own MAVLink identity (its HEARTBEATs).
+    mav_type : int
+        MAV_TYPE of its HEARTBEAT.
+    """
+
+    def __init__(self, name: str, args: argparse.Namespace, scenario: Scenario, *, sysid: int, compid: int,
+                 mav_type: int) -> None:
+        self.name = name
+        self.args = args
+        self.s = scenario
+        self.log = logging.getLogger(name)
+        self.uav_ids = tuple(range(1, scenario.uavs.count + 1))
+        forward = getattr(args, "forward_addr", None)
+        self.plan = PortPlan(args.base_port, self.uav_ids, args.host, forward)
+        self.speedup = float(args.speedup)
+        self.signing_key = codec.load_signing_key(args.signing_key) if args.signing_key else None
+        self.pool = EndpointPool(self.signing_key)
+        self.d = self.pool.dialect
+        self.sysid, self.compid, self.mav_type = int(sysid), int(compid), int(mav_type)
+        self.tlog = TlogWriter(args.tlog) if args.tlog else None
+        self.poller = Poller()
+        self.links: dict[str, MavLink] = {}
+        #: runner-level events and drops (``no_route:<dest>``, ...)
+        self.counts: Counter[str] = Counter()
+        self.stop_reason: str | None = None
+        self.mav_state = MAV_STATE_BOOT
+        self.state = "starting"
+        self.t_start = time.monotonic()
+        self._next_heartbeat = 0.0
+        self._next_status = 0.0
+        self._status_extra: dict[str, Any] = {}
+        self._parent = os.getppid() if args.exit_with_parent else None
+        self._next_parent_check = 0.0
+        self._stats_written = False
+
+    # ------------------------------------------------------------ sockets
+
+    def listen(self, name: str, port: int) -> MavLink:
+        link = MavLink(UdpListener(port, self.plan.host), self.pool, name, tlog=self.tlog,
+                       signing_key=self.signing_key, logger=self.log)
+        self.links[name] = link
+        self.poller.register(link)
+        return link
+
+    def connect(self, name: str, host: str, port: int) -> MavLink:
+        link = MavLink(UdpSender(host, port), self.pool, name, tlog=self.tlog, signing_key=self.signing_key,
+                       logger=self.log)
+        self.links[name] = link
+        self.poller.register(link)
+        return link
+
+    def destinations(self, dest: str) -> list[tuple[MavLink, tuple[str, int] | None]]:
+        """Links (and peer address, None for the link's default) that carry messages for node ``dest``."""
+        raise NotImplementedError
+
+    def route(self, outgoing: Sequence[Outgoing]) -> None:
+        """Send what a core returned. A message addressed to two nodes that share a link goes once."""
+        if not outgoing:
+            return
+        frames: dict[int, bytes | None] = {}
+        sent: set[tuple[int, int, Any]] = set()
+        for out in outgoing:
+            targets = self.destinations(out.dest)
+            if not targets:
+                self.counts[f"no_route:{out.dest}"] += 1
+                continue
+            key = id(out.msg)
+            if key not in frames:
+                frames[key] = self.pool.frame(out.msg)
+            frame = frames[key]
+            if frame is None:
+                self.counts["unsendable"] += 1
+                continue
+            for link, addr in targets:
+                k = (key, id(link), addr)
+                if k in sent:
+                    continue
+                sent.add(k)
+                link.send_frame(frame, addr)
+
+    # ------------------------------------------------------------ keep-alives
+
+    def heartbeat_msg(self) -> Any:
+        """This service's HEARTBEAT with its current MAV_STATE."""
+        from cotrack.nodes import stamp
+
+        hb = self.d.MAVLink_heartbeat_message(self.mav_type, MAV_AUTOPILOT_INVALID, 0, 0, self.mav_state, 3)
+        return stamp(hb, self.sysid, self.compid)
+
+    def heartbeat_links(self) -> list[tuple[MavLink, tuple[str, int] | None]]:
+        """Where this service's HEARTBEATs go (subclasses choose)."""
+        return []
+
+    def send_heartbeat(self, *, now_wall: float | None = None, force: bool = False) -> None:
+        t = time.monotonic() if now_wall is None else now_wall
+        if not force and t < self._next_heartbeat:
+            return
+        self._next_heartbeat = t + HEARTBEAT_PERIOD_S
+        hb = self.heartbeat_msg()
+        frame = self.pool.frame(hb)
+        if frame is None:
+            return
+        for link, addr in self.heartbeat_links():
+            link.send_frame(frame, addr)
+
+    def set_mav_state(self, state: int) -> None:
+        """Change the advertised MAV_STATE and tell the peers at once."""
+        if state != self.mav_state:
+            self.mav_state = state
+            self.send_heartbeat(force=True)
+
+    # ------------------------------------------------------------ status and signals
+
+    def write_status(self, state: str | None = None, *, force: bool = False, **extra: Any) -> None:
+        """Rewrite the ``--status`` file (at most 4 times a second unless ``force``)."""
+        if state is not None:
+            self.state = state
+        self._status_extra.update(extra)
+        path = self.args.status
+        if not path:
+            return
+        t = time.monotonic()
+        if not force and t < self._next_status:
+            return
+        self._next_status = t + 0.25
+        obj = {"service": self.name, "pid": os.getpid(), "state": self.state, "mav_state": self.mav_state,
+               "wall_s": round(t - self.t_start, 3), **self._status_extra}
+        try:
+            write_json(path, obj)
+        except OSError as exc:  # a full disk must not stop the mission
+            self.counts["status_write_error"] += 1
+            self.log.debug("status file: %s", exc)
+
+    def install_signal_handlers(self) -> None:
+        """SIGTERM / SIGINT ask the loop to stop; they also wake a blocked select at once."""
+        def handler(signum: int, frame: Any) -> None:
+            self.stop_reason = signal.Signals(signum).name
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+        try:
+            signal.set_wakeup_fd(self.poller.wakeup_fd, warn_on_full_buffer=False)
+        except (ValueError, OSError):  # not the main thread (tests driving a service in a thread)
+            pass
+
+    def check_parent(self) -> None:
+        """With ``--exit-with-parent``, stop when the launcher is gone (we were re-parented)."""
+        if self._parent is None:
+            return
+        t = time.monotonic()
+        if t < self._next_parent_check:
+            return
+        self._next_parent_check = t + 0.5
+        if os.getppid() != self._parent:
+            self.log.warning("parent process %d is gone: stopping", self._parent)
+            self.stop_reason = "parent exited"
+
+    # ------------------------------------------------------------ statistics
+
+    def process_stats(self) -> dict[str, Any]:
+        """Packets in/out, drops by reason, CPU seconds and peak memory of this process."""
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        links = {name: link.counters() for name, link in self.links.items()}
+        dropped: Counter[str] = Counter()
+        for link in self.links.values():
+            for k, v in link.errors.items():
+                dropped[f"decode:{k}"] += v
+            for k, v in link.sock.send_errors.items():
+                dropped[f"send:{k}"] += v
+            for k, v in link.sock.recv_errors.items():
+                dropped[f"recv:{k}"] += v
+        for k, v in self.pool.errors.items():
+            dropped[f"encode:{k}"] += v
+        for k, v in self.counts.items():
+            if k.startswith(("no_route", "unsendable", "dropped")):
+                dropped[k] += v
+        peak_kb = ru.ru_maxrss if sys.platform != "darwin" else ru.ru_maxrss / 1024
+        return {
+            "service": self.name,
+            "pid": os.getpid(),
+            "packets_in": sum(link.sock.datagrams_in for link in self.links.values()),
+            "packets_out": sum(link.sock.datagrams_out for link in self.links.values()),
+            "messages_in": sum(link.messages_in for link in self.links.values()),
+            "messages_out": sum(link.messages_out for link in self.links.values()),
+            "bytes_in": sum(link.sock.bytes_in for link in self.links.values()),
+            "bytes_out": sum(link.sock.bytes_out for link in self.links.values()),
+            "dropped": dict(sorted(dropped.items())),
+            "dropped_total": int(sum(dropped.values())),
+            "cpu_user_s": round(ru.ru_utime, 3),
+            "cpu_system_s": round(ru.ru_stime, 3),
+            "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
+            "peak_rss_mb": round(peak_kb / 1024.0, 1),
+            "wall_s": round(time.monotonic() - self.t_start, 3),
+            "links": links,
+            "events": dict(sorted(self.counts.items())),
+            "tlog": {"path": str(self.tlog.path), "records": self.tlog.records} if self.tlog else None,
+        }
+
+    def write_stats(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        st = self.process_stats()
+        if extra:
+            st.update(extra)
+        if self.args.stats:
+            write_json(self.args.stats, st)
+        self._stats_written = True
+        return st
+
+    # ------------------------------------------------------------ lifecycle
+
+    def run(self) -> int:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        if self.tlog is not None:
+            self.tlog.close()
+        for link in self.links.values():
+            link.close()
+        self.poller.close()
+
+    def main(self) -> int:
+        """Run, then always flush the tlog, write the statistics and close the sockets."""
+        self.install_signal_handlers()
+        code = EXIT_ERROR
+        try:
+            code = self.run()
+        except Exception:  # noqa: BLE001 - log the bug, still leave stats and a flushed tlog behind
+            self.log.exception("%s failed", self.name)
+            code = EXIT_ERROR
+        finally:
+            try:
+                if not self._stats_written:
+                    self.write_stats({"exit_reason": self.stop_reason or "error"})
+            except Exception:  # noqa: BLE001
+                self.log.exception("could not write statistics")
+            self.write_status("stopped" if self.stop_reason else self.state, force=True)
+            self.close()
+        return code
+
+
+def run_main(build: Callable[[argparse.Namespace, Scenario], Service], parser: argparse.ArgumentParser,
+             argv: Sequence[str] | None = None) -> int:
+    """Parse, set up logging, build and run a service; user errors print one line and exit 2."""
+    args = parser.parse_args(argv)
+    log = setup_logging(parser.prog, args.log_level)
+    try:
+        scenario = scenario_from_args(args)
+        svc = build(args, scenario)
+    except (ConfigError, ValueError, FileNotFoundError) as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except PortInUseError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    for line in svc.plan.lines(forward=hasattr(args, "forward_addr")):
+        log.info("%s", line)
+    return svc.main()

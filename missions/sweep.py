@@ -1,0 +1,951 @@
+"""Monte Carlo sweeps of the thesis' Scenario I and II statistics (thesis Figures 16, 24, 25).
+
+``cotrack sweep NAME [--runs N] [--workers K] [--scheduler ADDRESS] [--out DIR] [--resume]
+[--json] [--duration S]`` (also ``python -m missions.sweep``).
+
+Sweeps
+------
+``scenario-1`` (thesis 5.1, case 3; Figure 16)
+    preset ``urban-2x3`` (2 UAVs, 3 road targets at random intersections,
+    UAVs near them, lossless radio); ``camera.range_m`` 150, 200, 250,
+    300 m times ``planner.objective`` ``j1`` and ``j1+j2``: 8 cases.
+``scenario-2`` (thesis 5.2, case 3; Figures 24, 25)
+    preset ``urban-5x9`` (5 UAVs, 9 targets far from the ground station,
+    lossy multi-hop radio); ``planner.comm_aware`` off and on: 2 cases.
+
+Environment ``i`` is ``mission.seed = i`` for ``i = 0 .. N-1`` (the map,
+the targets and the UAV starts all derive from it, see
+:mod:`cotrack.worldgen`), the *same* environments in every case, so cases
+are paired and compared environment by environment.
+
+Execution and storage
+---------------------
+Every mission is one task ``(case, seed)`` run by :func:`run_one` on a
+:class:`~missions.executors.SweepExecutor` (a local process pool, or a Dask
+cluster with ``--scheduler``). The parent appends each finished run to
+``DIR/runs.jsonl`` as one JSON line, written with a single ``write`` and
+flushed to disk, so an interrupted sweep loses only the runs in flight and
+``--resume`` runs what is missing (and retries runs recorded as errors).
+A mission that raises becomes an error row with its message. Results are
+keyed and sorted by ``(case, seed)``, never by completion order: the same
+seeds give the same table on any number of workers. ``DIR/sweep.json``
+records what the sweep is (preset, cases, mission length, the resolved
+configuration hashes) so a resume cannot mix two different sweeps.
+
+Only a finished sweep writes ``results.csv``, ``results.json``,
+``report.md`` and the figures (:mod:`missions.report`); a new invocation
+first removes those of an earlier one, so a half-done directory never
+shows a stale table as if complete.
+
+Scenario II's cumulative Fisher information over time (Figure 25) is not
+in a run's summary (only its final value is); each Scenario II run is
+therefore written into a temporary directory and :func:`fim_series_from_run`
+rebuilds the series from the ground station's filter record
+(``priors.csv``, ``estimates.csv``), exactly as
+:meth:`gcs.station.Station.tick` sums it, apart from bearings still in
+flight at a tick (see the function). The run directory is then deleted
+(kept with ``--keep-runs``); the worker returns a small row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import importlib
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
+from missions import stats
+from missions.executors import ExecutorError, SweepExecutor, make_executor
+
+__all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "sweep_names",
+           "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
+           "register", "add_arguments", "cmd_sweep", "main", "RUNS_FILE", "META_FILE"]
+
+RUNS_FILE = "runs.jsonl"
+META_FILE = "sweep.json"
+#: Files of a finished sweep; removed when a sweep (re)starts, written when it ends.
+FINAL_FILES = ("results.csv", "results.json", "report.md", "fig16_success_rate.png",
+               "fig24_link_probability.png", "fig25_fim.png")
+_META_FORMAT = 1
+_TIME_TOL_S = 1e-6
+
+#: ``runner(scenario, out_dir, figures=False) -> summary``, :func:`missions.runner.run_mission`'s signature.
+Runner = Callable[..., dict[str, Any]]
+
+
+class SweepError(ValueError):
+    """A sweep the user asked for cannot run (bad name, count, directory, scheduler): exit 2."""
+
+
+class SweepInterrupted(Exception):
+    """Ctrl-C during a sweep: the finished runs are in ``runs.jsonl``, nothing final was written."""
+
+    def __init__(self, done: int, total: int, runs_path: Path) -> None:
+        super().__init__(f"interrupted: {done} of {total} runs recorded in {runs_path}")
+        self.done, self.total, self.runs_path = done, total, runs_path
+
+
+# ------------------------------------------------------------------ sweep definitions
+
+
+@dataclass(frozen=True)
+class Case:
+    """One point of a sweep: dotted scenario overrides shared by all its environments.
+
+    ``case_id`` is the stable key stored in ``runs.jsonl``.
+    """
+
+    case_id: str
+    overrides: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A named sweep: a preset, its cases and what its report shows."""
+
+    name: str
+    preset: str
+    title: str
+    cases: tuple[Case, ...]
+    #: Rebuild the FIM time series per run (needs a run directory; Figure 25).
+    fim_series: bool
+    #: Figures of the report: "success" (Fig 16), "links" (Fig 24), "fim" (Fig 25).
+    figures: tuple[str, ...]
+
+
+def _scenario_1_cases() -> tuple[Case, ...]:
+    return tuple(Case(f"range{r}-{obj}", {"camera.range_m": float(r), "planner.objective": obj})
+                 for r in (150, 200, 250, 300) for obj in ("j1", "j1+j2"))
+
+
+def _scenario_2_cases() -> tuple[Case, ...]:
+    return tuple(Case(f"comm-{'on' if on else 'off'}", {"planner.comm_aware": on}) for on in (False, True))
+
+
+SWEEPS: dict[str, SweepSpec] = {
+    "scenario-1": SweepSpec("scenario-1", "urban-2x3",
+                            "Scenario I: success rate against sensing range, J1 against J1 + J2 (thesis Figure 16)",
+                            _scenario_1_cases(), fim_series=False, figures=("success",)),
+    "scenario-2": SweepSpec("scenario-2", "urban-5x9",
+                            "Scenario II: link probability and ground-station information, communication "
+                            "awareness off against on (thesis Figures 24, 25)",
+                            _scenario_2_cases(), fim_series=True, figures=("links", "fim")),
+}
+
+
+def sweep_names() -> list[str]:
+    return sorted(SWEEPS)
+
+
+def _spec(name: str) -> SweepSpec:
+    if name not in SWEEPS:
+        raise SweepError(f"unknown sweep {name!r} (sweeps: {', '.join(sweep_names())})")
+    return SWEEPS[name]
+
+
+# ------------------------------------------------------------------ planning
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One mission of a sweep: what a worker needs, picklable."""
+
+    sweep: str
+    case_id: str
+    seed: int
+    scenario: Scenario
+    fim_series: bool
+    keep_dir: str | None = None
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return (self.case_id, self.seed)
+
+
+def _check_count(value: Any, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise SweepError(f"{what} must be a positive integer (got {value!r})")
+    return value
+
+
+def _case_scenarios(spec: SweepSpec, duration: float | None) -> dict[str, Scenario]:
+    """The resolved scenario of each case at seed 0, validated."""
+    out = {}
+    for c in spec.cases:
+        over = dict(c.overrides)
+        if duration is not None:
+            over["mission.duration_s"] = duration
+        try:
+            out[c.case_id] = load_scenario(spec.preset, over)
+        except ConfigError as exc:
+            raise SweepError(str(exc)) from None
+    return out
+
+
+def plan_sweep(name: str, runs: int = 70, duration: float | None = None, *,
+               cases: Sequence[str] | None = None, keep_root: str | Path | None = None) -> list[RunTask]:
+    """Every task of a sweep, seed-major (environment 0 in every case, then 1, ...).
+
+    Seed-major order means an interrupted sweep holds complete pairs of
+    cases for its first environments.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`SWEEPS`.
+    runs : int
+        Environments per case (seeds ``0 .. runs - 1``).
+    duration : float, optional
+        Mission length in simulated seconds (default: the preset's).
+    cases : sequence of str, optional
+        A subset of the case ids (default: all).
+    keep_root : path, optional
+        Keep each run's directory at ``keep_root/<case>/seed-<i>``.
+    """
+    spec = _spec(name)
+    _check_count(runs, "--runs")
+    scen = _case_scenarios(spec, duration)
+    chosen = [c.case_id for c in spec.cases]
+    if cases is not None:
+        unknown = [c for c in cases if c not in scen]
+        if unknown:
+            raise SweepError(f"unknown case(s) {', '.join(unknown)} of {name} (cases: {', '.join(chosen)})")
+        chosen = [c for c in chosen if c in set(cases)]
+    tasks = []
+    for seed in range(runs):
+        for cid in chosen:
+            keep = str(Path(keep_root) / cid / f"seed-{seed}") if keep_root is not None else None
+            tasks.append(RunTask(name, cid, seed, scen[cid].replace(**{"mission.seed": seed}),
+                                 spec.fim_series, keep))
+    return tasks
+
+
+# ------------------------------------------------------------------ the worker
+
+
+def _read_state_rows(path: Path) -> np.ndarray:
+    """``(M, 22)`` rows ``t, target_id, x (4), P (16)`` of a filter record CSV (see :mod:`missions.replay`)."""
+    with path.open(newline="") as f:
+        r = csv.reader(f)
+        header = next(r, None)
+        if header is None or len(header) != 22 or header[:2] != ["t", "target_id"]:
+            raise ValueError(f"{path}: unexpected columns")
+        rows = [[float(v) for v in row] for row in r if row]
+    return np.array(rows, dtype=float).reshape(-1, 22)
+
+
+def _predict_cov(P: np.ndarray, dt: np.ndarray, q: float) -> np.ndarray:
+    """``F(dt) P F(dt)^T + Q(dt)`` for stacked covariances (thesis eqs 8, 38; continuous-white-noise Q)."""
+    from cotrack.estimation import process_noise, transition
+
+    F = np.stack([transition(float(d)) for d in dt]) if len(dt) else np.zeros((0, 4, 4))
+    Q = np.stack([process_noise(float(d), q) for d in dt]) if len(dt) else np.zeros((0, 4, 4))
+    return np.einsum("nij,njk,nlk->nil", F, P, F) + Q
+
+
+def fim_series_from_run(run_dir: str | Path, s: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative Fisher information at the ground station over time, from a run's filter record.
+
+    Rebuilds :data:`gcs.station.FIM_DEFINITION` (thesis Figures 20, 25):
+    at every control period ``t_k = k planner.period_s`` (``1 <= k``,
+    ``t_k <= mission.duration_s``) the sum over targets of
+    ``trace(P_pos^-1)`` of the station's estimate, cumulated. The estimate
+    of a target at ``t_k`` is its last posterior strictly before ``t_k`` in
+    ``estimates.csv`` (its prior in ``priors.csv`` before any update),
+    predicted to ``t_k`` with the filter's motion model (thesis eqs 8, 38).
+    "Strictly before": a bearing taken at ``t_k`` needs at least one radio
+    hop (``channel.latency_s > 0``) to reach the station, so the station's
+    online tick at ``t_k`` (:meth:`gcs.station.Station.tick`) never has it.
+    The record holds every bearing the station fused by the end, so a
+    bearing taken before ``t_k`` but delivered after it (a long relay path,
+    jitter) counts here and did not online: the series can sit slightly
+    above the online one (checked under 1 % on Scenario II runs); the final
+    value in the summary (``fim_trace_cumulative``) is the online one.
+
+    Returns
+    -------
+    t : ndarray, shape (K,)
+        Control-period times [s].
+    cumulative : ndarray, shape (K,)
+        Cumulative trace of the position Fisher information [1/m^2].
+    """
+    from gcs.station import position_information_trace
+
+    d = Path(run_dir)
+    period = float(s.planner.period_s)
+    k = np.arange(1, int(math.floor(s.mission.duration_s / period + 1e-9)) + 1)
+    t_grid = k * period
+    priors = _read_state_rows(d / "priors.csv")
+    updates = _read_state_rows(d / "estimates.csv")
+    q = float(s.estimator.process_noise_q)
+    per_tick = np.zeros(t_grid.shape)
+    for tid in np.unique(priors[:, 1]):
+        rows = np.vstack([priors[priors[:, 1] == tid], updates[updates[:, 1] == tid]])
+        rows = rows[np.argsort(rows[:, 0], kind="stable")]  # the prior sorts ahead of an update at t = 0
+        src = np.searchsorted(rows[:, 0], t_grid - _TIME_TOL_S, side="right") - 1
+        born = src >= 0
+        if not born.any():
+            continue
+        r = rows[src[born]]
+        P = _predict_cov(r[:, 6:22].reshape(-1, 4, 4), np.maximum(t_grid[born] - r[:, 0], 0.0), q)
+        per_tick[born] += position_information_trace(P)
+    return t_grid, np.cumsum(per_tick)
+
+
+def _default_runner() -> Runner:
+    from missions.runner import run_mission
+
+    return run_mission
+
+
+def _finite(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _sig(v: float, digits: int = 10) -> float | None:
+    """A float rounded to ``digits`` significant digits (short JSON lines; None if not finite)."""
+    f = _finite(v)
+    return None if f is None else float(f"{f:.{digits}g}")
+
+
+def _row_base(task: RunTask) -> dict[str, Any]:
+    return {"case": task.case_id, "seed": task.seed, "config_sha256": config_sha256(task.scenario)}
+
+
+def _ok_row(task: RunTask, summary: dict[str, Any], fim: tuple[np.ndarray, np.ndarray] | None,
+            wall_s: float) -> dict[str, Any]:
+    s = task.scenario
+    agents = summary.get("agents") or {}
+    row = {
+        **_row_base(task), "ok": True,
+        "success": bool(summary["success"]),
+        "failure_time_s": _finite(summary.get("failure_time_s")),
+        "max_uncertainty_m": _finite(summary.get("max_uncertainty_m")),
+        "rmse_m": _finite(summary.get("rmse_m")),
+        "nees_mean": _finite(summary.get("nees_mean")),
+        "agents_success": agents.get("success") if isinstance(agents, dict) else None,
+        "link_probability": {str(u): _finite(p) for u, p in (summary.get("link_probability") or {}).items()},
+        "delivery_ratio": {str(u): _finite(p) for u, p in (summary.get("delivery_ratio") or {}).items()},
+        "fim_trace_cumulative": _finite(summary.get("fim_trace_cumulative")),
+        "uncertainty_definition": summary.get("uncertainty_definition"),
+        "failure_uncertainty_m": float(s.mission.failure_uncertainty_m),
+        "sim_s": _finite(summary.get("sim_s", s.mission.duration_s)),
+        "wall_s": round(wall_s, 3),
+    }
+    if fim is not None:
+        row["fim_t"] = [round(float(t), 6) for t in fim[0]]
+        row["fim"] = [_sig(v) for v in fim[1]]
+    return row
+
+
+def _error_row(task: RunTask, exc: BaseException, wall_s: float, tb: str | None = None) -> dict[str, Any]:
+    text = tb if tb is not None else "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return {**_row_base(task), "ok": False, "error": f"{type(exc).__name__}: {exc}",
+            "traceback": "\n".join(lines[-6:]), "wall_s": round(wall_s, 3)}
+
+
+def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
+    """Run one mission and return its ``runs.jsonl`` row (never raises for a failing mission).
+
+    Scenario I runs write nothing (``out_dir=None``); a run that needs the
+    FIM series (Scenario II) is written into a temporary directory, or
+    ``task.keep_dir``, with ``figures=False``, and the series is rebuilt
+    from it (:func:`fim_series_from_run`).
+
+    Parameters
+    ----------
+    task : RunTask
+    runner : callable, optional
+        ``runner(scenario, out_dir, figures=False) -> summary``; default
+        :func:`missions.runner.run_mission`.
+    """
+    t0 = time.perf_counter()
+    try:
+        run = runner if runner is not None else _default_runner()
+        if not task.fim_series and task.keep_dir is None:
+            return _ok_row(task, run(task.scenario, None, figures=False), None, time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory(prefix="cotrack-sweep-") as tmp:
+            run_dir = Path(task.keep_dir) if task.keep_dir is not None else Path(tmp)
+            summary = run(task.scenario, run_dir, figures=False)
+            fim = fim_series_from_run(run_dir, task.scenario) if task.fim_series else None
+        return _ok_row(task, summary, fim, time.perf_counter() - t0)
+    except Exception as exc:  # recorded as an error row, reported, retried by --resume
+        return _error_row(task, exc, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------ storage
+
+
+def _json_line(row: dict[str, Any]) -> bytes:
+    return (json.dumps(row, sort_keys=True, separators=(",", ":"), allow_nan=False) + "\n").encode()
+
+
+class _RowWriter:
+    """Appends rows to ``runs.jsonl``: one ``os.write`` per line, then fsync (a kill leaves whole lines)."""
+
+    def __init__(self, path: Path) -> None:
+        _repair_tail(path)
+        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+
+    def write(self, row: dict[str, Any]) -> None:
+        data = _json_line(row)
+        n = os.write(self.fd, data)
+        if n != len(data):  # a short write to a regular file: disk full; the reader drops the partial line
+            raise OSError(f"short write to {RUNS_FILE} ({n} of {len(data)} bytes)")
+        os.fsync(self.fd)
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def _repair_tail(path: Path) -> None:
+    """Cut a half-written last line (the process was killed inside a write) so appends stay line-aligned."""
+    if not path.exists():
+        return
+    with path.open("rb+") as f:
+        data = f.read()
+        if data and not data.endswith(b"\n"):
+            f.truncate(data.rfind(b"\n") + 1)
+
+
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a ``runs.jsonl``, in file order; lines that do not parse (a half-written tail) are skipped."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    rows = []
+    for line in p.read_bytes().split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and "case" in row and "seed" in row:
+            rows.append(row)
+    return rows
+
+
+def _latest_by_key(rows: Iterable[dict[str, Any]]) -> dict[tuple[str, int], dict[str, Any]]:
+    """The last row per ``(case, seed)``; a success recorded after an error replaces it."""
+    out: dict[tuple[str, int], dict[str, Any]] = {}
+    for r in rows:
+        key = (str(r["case"]), int(r["seed"]))
+        if key in out and out[key].get("ok") and not r.get("ok"):
+            continue  # never let a later error hide a completed run
+        out[key] = r
+    return out
+
+
+def _meta(spec: SweepSpec, scen: dict[str, Scenario], duration: float | None) -> dict[str, Any]:
+    return {"format": _META_FORMAT, "sweep": spec.name, "preset": spec.preset,
+            "duration_s": next(iter(scen.values())).mission.duration_s,
+            "cases": {c.case_id: c.overrides for c in spec.cases},
+            "config_sha256_seed0": {cid: config_sha256(s) for cid, s in scen.items()}}
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+# ------------------------------------------------------------------ aggregation
+
+
+def _case_params(s: Scenario) -> dict[str, Any]:
+    return {"sensing_range_m": float(s.camera.range_m), "objective": s.planner.objective,
+            "comm_aware": bool(s.planner.comm_aware)}
+
+
+def _round(v: Any, digits: int = 6) -> Any:
+    f = _finite(v)
+    return None if f is None else round(f, digits)
+
+
+def _fim_grid(rows: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Stack the runs' FIM series on their common grid: ``(t (K,), values (R, K))``."""
+    series = [r for r in rows if r.get("fim_t")]
+    if not series:
+        return None
+    k = min(len(r["fim_t"]) for r in series)
+    t = np.array(series[0]["fim_t"][:k], dtype=float)
+    vals = np.array([[np.nan if v is None else v for v in r["fim"][:k]] for r in series], dtype=float)
+    return t, vals
+
+
+def _aggregate_case(case_id: str, s: Scenario, rows: list[dict[str, Any]], runs: int) -> dict[str, Any]:
+    ok = [r for r in rows if r.get("ok")]
+    errors = [r for r in rows if not r.get("ok")]
+    n = len(ok)
+    k = sum(1 for r in ok if r["success"])
+    lo, hi = stats.wilson_interval(k, n)
+    agents_ok = [r["agents_success"] for r in ok if r.get("agents_success") is not None]
+    uav_ids = sorted({u for r in ok for u in r["link_probability"]}, key=lambda u: int(u))
+    lp = np.array([[np.nan if r["link_probability"].get(u) is None else r["link_probability"][u]
+                    for u in uav_ids] for r in ok], dtype=float).reshape(n, len(uav_ids))
+    with np.errstate(invalid="ignore"):
+        run_avg = np.array([np.nanmean(row) if np.any(~np.isnan(row)) else np.nan for row in lp])
+    lp_mean, lp_std = stats.mean_std(run_avg)
+    u_mean, u_std = stats.mean_std(lp, axis=0) if n else (np.full(len(uav_ids), np.nan),) * 2
+    fim_final = np.array([np.nan if r.get("fim_trace_cumulative") is None else r["fim_trace_cumulative"]
+                          for r in ok], dtype=float)
+    f_mean, f_std = stats.mean_std(fim_final)
+    fail_t = [r["failure_time_s"] for r in ok if not r["success"] and r.get("failure_time_s") is not None]
+    out: dict[str, Any] = {
+        "case": case_id, **_case_params(s),
+        "runs": n, "errors": len(errors), "missing": runs - n - len(errors),
+        "successes": k,
+        "success_rate": _round(k / n) if n else None,
+        "success_ci": [_round(lo), _round(hi)],
+        "agents_success_rate": _round(sum(agents_ok) / len(agents_ok)) if agents_ok else None,
+        "link_probability_mean": _round(lp_mean),
+        "link_probability_std": _round(lp_std),
+        "link_probability_per_uav": {u: {"mean": _round(m), "std": _round(sd)}
+                                     for u, m, sd in zip(uav_ids, np.atleast_1d(u_mean), np.atleast_1d(u_std))},
+        "fim_trace_cumulative_mean": _round(f_mean, 9),
+        "fim_trace_cumulative_std": _round(f_std, 9),
+        "failure_time_s_median": _round(np.median(fail_t)) if fail_t else None,
+    }
+    grid = _fim_grid(ok)
+    if grid is not None:
+        mean, p10, p90 = stats.quantile_band(grid[1], 0.1, 0.9)
+        out["fim_trace_series"] = {"t": [_round(v) for v in grid[0]], "mean": [_round(v, 9) for v in mean],
+                                   "p10": [_round(v, 9) for v in p10], "p90": [_round(v, 9) for v in p90]}
+    out["error_messages"] = [{"seed": r["seed"], "error": r.get("error")} for r in
+                             sorted(errors, key=lambda r: r["seed"])]
+    return out
+
+
+def _pairs(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """Runs of two cases on the same environments, both completed, by seed."""
+    bmap = {r["seed"]: r for r in b if r.get("ok")}
+    return [(r, bmap[r["seed"]]) for r in sorted(a, key=lambda r: r["seed"]) if r.get("ok") and r["seed"] in bmap]
+
+
+def _run_link_avg(r: dict[str, Any]) -> float:
+    vals = [v for v in r["link_probability"].values() if v is not None]
+    return float(np.mean(vals)) if vals else math.nan
+
+
+def _comparisons(spec: SweepSpec, by_case: dict[str, list[dict[str, Any]]],
+                 scen: dict[str, Scenario]) -> list[dict[str, Any]]:
+    """Paired comparisons on shared environments: J1+J2 - J1 per range (I), comm-aware on - off (II)."""
+    out = []
+    if spec.name == "scenario-1":
+        for r in (150, 200, 250, 300):
+            a, b = f"range{r}-j1", f"range{r}-j1+j2"
+            if a not in by_case or b not in by_case:
+                continue
+            pairs = _pairs(by_case[a], by_case[b])
+            n = len(pairs)
+            sa = sum(x["success"] for x, _ in pairs)
+            sb = sum(y["success"] for _, y in pairs)
+            only_a = sum(x["success"] and not y["success"] for x, y in pairs)
+            only_b = sum(y["success"] and not x["success"] for x, y in pairs)
+            out.append({"sensing_range_m": float(r), "baseline": a, "treatment": b, "pairs": n,
+                        "baseline_rate": _round(sa / n) if n else None,
+                        "treatment_rate": _round(sb / n) if n else None,
+                        "difference_points": _round(100.0 * (sb - sa) / n, 3) if n else None,
+                        "relative_percent": _round(100.0 * (sb - sa) / sa, 3) if sa else None,
+                        "only_baseline": only_a, "only_treatment": only_b,
+                        "mcnemar_p": _round(stats.mcnemar_exact(only_a, only_b), 6)})
+    elif spec.name == "scenario-2":
+        a, b = "comm-off", "comm-on"
+        if a in by_case and b in by_case:
+            pairs = _pairs(by_case[a], by_case[b])
+            la = np.array([_run_link_avg(x) for x, _ in pairs])
+            lb = np.array([_run_link_avg(y) for _, y in pairs])
+            d, dlo, dhi = stats.paired_mean_difference(la, lb)
+            fa = np.array([np.nan if x.get("fim_trace_cumulative") is None else x["fim_trace_cumulative"]
+                           for x, _ in pairs])
+            fb = np.array([np.nan if y.get("fim_trace_cumulative") is None else y["fim_trace_cumulative"]
+                           for _, y in pairs])
+            fd, fdlo, fdhi = stats.paired_mean_difference(fa, fb)
+            out.append({"baseline": a, "treatment": b, "pairs": len(pairs),
+                        "link_probability_difference": _round(d), "link_probability_difference_ci":
+                            [_round(dlo), _round(dhi)],
+                        "fim_difference": _round(fd, 9), "fim_difference_ci": [_round(fdlo, 9), _round(fdhi, 9)],
+                        "fim_higher_with_treatment": int(np.sum(fb > fa)),
+                        "success_baseline": sum(x["success"] for x, _ in pairs),
+                        "success_treatment": sum(y["success"] for _, y in pairs)})
+    return out
+
+
+def aggregate(name: str, rows: Iterable[dict[str, Any]], runs: int, duration: float | None = None,
+              *, cases: Sequence[str] | None = None) -> dict[str, Any]:
+    """The sweep's table from its rows: per case statistics and paired comparisons.
+
+    Only seeds ``0 .. runs - 1`` of the listed cases count; the latest row
+    per ``(case, seed)`` wins. Deterministic: rows are grouped by case in the
+    sweep's case order and sorted by seed, so the completion order (and the
+    number of workers) never changes the result.
+
+    Returns
+    -------
+    dict
+        ``sweep``, ``preset``, ``title``, ``runs_per_case``, ``duration_s``,
+        ``uncertainty_definition``, ``failure_uncertainty_m``, ``cases``
+        (see :func:`_aggregate_case`), ``comparisons``, ``errors``,
+        ``complete``.
+    """
+    spec = _spec(name)
+    scen = _case_scenarios(spec, duration)
+    wanted = [c.case_id for c in spec.cases if cases is None or c.case_id in set(cases)]
+    latest = _latest_by_key(rows)
+    by_case = {cid: [latest[(cid, i)] for i in range(runs) if (cid, i) in latest] for cid in wanted}
+    table_cases = [_aggregate_case(cid, scen[cid], by_case[cid], runs) for cid in wanted]
+    defs = [r.get("uncertainty_definition") for rs in by_case.values() for r in rs if r.get("ok")]
+    s0 = scen[wanted[0]]
+    return {
+        "sweep": name, "preset": spec.preset, "title": spec.title,
+        "runs_per_case": runs, "seeds": [0, runs - 1],
+        "duration_s": s0.mission.duration_s,
+        "uncertainty_definition": defs[0] if defs else None,
+        "failure_uncertainty_m": s0.mission.failure_uncertainty_m,
+        "cases": table_cases,
+        "comparisons": _comparisons(spec, by_case, scen),
+        "errors": sum(c["errors"] for c in table_cases),
+        "complete": all(c["missing"] == 0 for c in table_cases),
+    }
+
+
+# ------------------------------------------------------------------ orchestration
+
+
+def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
+               expected_sha: dict[tuple[str, int], str]) -> list[dict[str, Any]]:
+    """Read-only check of ``out`` against the sweep asked for; returns the rows already there."""
+    runs_path, meta_path = out / RUNS_FILE, out / META_FILE
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"{out}: not a directory")
+    rows = read_rows(runs_path)
+    if rows and not resume:
+        raise SweepError(f"{runs_path} already holds {len(rows)} runs: pass --resume to complete that sweep, "
+                         f"or choose another --out")
+    if not rows:
+        return rows
+    if not meta_path.exists():
+        raise SweepError(f"{runs_path} has runs but no {META_FILE}; cannot tell which sweep they belong to")
+    try:
+        old = json.loads(meta_path.read_text())
+    except ValueError:
+        raise SweepError(f"{meta_path}: not valid JSON; cannot resume") from None
+    for k in ("format", "sweep", "preset", "duration_s", "cases", "config_sha256_seed0"):
+        if old.get(k) != json.loads(json.dumps(meta[k])):
+            raise SweepError(f"{out} holds a different sweep ({k}: {old.get(k)!r} there, {meta[k]!r} asked); "
+                             f"choose another --out")
+    for r in rows:
+        want = expected_sha.get((str(r["case"]), int(r["seed"])))
+        if want is not None and r.get("config_sha256") != want:
+            raise SweepError(f"{runs_path}: the run of case {r['case']} seed {r['seed']} used another "
+                             f"configuration (config_sha256 differs); choose another --out")
+    return rows
+
+
+def _init_dir(out: Path, meta: dict[str, Any]) -> None:
+    """Create ``out``, remove an earlier sweep's final files, record what this sweep is."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in FINAL_FILES:
+        (out / name).unlink(missing_ok=True)
+    _write_atomic(out / META_FILE, json.dumps(meta, indent=2) + "\n")
+
+
+def _progress_bar(total: int, done: int, label: str) -> Any:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
+        TimeRemainingColumn
+
+    bar = Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("elapsed"),
+                   TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
+                   console=Console(stderr=True), transient=False)
+    task = bar.add_task("runs", total=total, completed=done)
+    bar.start()
+    return bar, task
+
+
+def _worker_fn(runner: Runner | None) -> Callable[[RunTask], dict[str, Any]]:
+    # By module name, so a sweep started as ``python -m missions.sweep`` pickles
+    # ``missions.sweep.run_one`` rather than ``__main__.run_one``.
+    fn = importlib.import_module("missions.sweep").run_one
+    return fn if runner is None else functools.partial(fn, runner=runner)
+
+
+def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, scheduler: str | None = None,
+              out: str | Path | None = None, resume: bool = False, duration: float | None = None,
+              progress: bool = False, executor: SweepExecutor | None = None, runner: Runner | None = None,
+              keep_runs: bool = False, connect_timeout: float = 5.0, figures: bool = True,
+              cases: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run (or complete, with ``resume``) a sweep and write its results into ``out``.
+
+    Parameters
+    ----------
+    name : str
+        ``scenario-1`` or ``scenario-2`` (:data:`SWEEPS`).
+    runs : int
+        Environments per case (seeds ``0 .. runs - 1``).
+    workers : int, optional
+        Local worker processes (default: the core count).
+    scheduler : str, optional
+        Dask scheduler address; the sweep then runs on that cluster.
+    out : path, optional
+        Output directory (default ``out/sweep-NAME``).
+    resume : bool
+        Keep the runs already in ``out/runs.jsonl`` and run only the missing
+        ones (and those recorded as errors).
+    duration : float, optional
+        Mission length in simulated seconds (default: the preset's).
+    progress : bool
+        A rich progress bar with the time left, on stderr.
+    executor : SweepExecutor, optional
+        Use this executor (not closed here) instead of building one.
+    runner : callable, optional
+        The mission function (default :func:`missions.runner.run_mission`).
+    keep_runs : bool
+        Keep every run's directory under ``out/runs/`` (needs a file system
+        the workers share with this process).
+    connect_timeout : float
+        Seconds allowed to reach a Dask scheduler.
+    figures : bool
+        Write the report's PNG figures.
+    cases : sequence of str, optional
+        A subset of the case ids (default: all).
+
+    Returns
+    -------
+    dict
+        :func:`aggregate`'s table plus ``wall_s``, ``workers``,
+        ``executor``, ``missions_run`` (this invocation), ``runs_per_min_per_worker``,
+        ``out_dir`` and ``files`` (the outputs written).
+
+    Raises
+    ------
+    SweepError
+        Bad name, count, duration, directory or scheduler (nothing written).
+    SweepInterrupted
+        Ctrl-C: the finished runs stay in ``runs.jsonl``; no table is written.
+    """
+    spec = _spec(name)
+    _check_count(runs, "--runs")
+    if workers is not None and executor is None and not scheduler:
+        _check_count(workers, "--workers")
+    if duration is not None and (not isinstance(duration, (int, float)) or not duration > 0):
+        raise SweepError(f"--duration must be a positive number of seconds (got {duration!r})")
+    out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
+    scen = _case_scenarios(spec, duration)
+    tasks = plan_sweep(name, runs, duration, cases=cases,
+                       keep_root=(out_dir / "runs") if keep_runs else None)
+    expected = {t.key: config_sha256(t.scenario) for t in tasks}
+    meta = _meta(spec, scen, duration)
+    rows = _check_dir(out_dir, meta, resume, expected)
+
+    own_executor = executor is None
+    if own_executor:
+        try:
+            executor = make_executor(workers, scheduler, connect_timeout=connect_timeout)
+        except ExecutorError as exc:
+            raise SweepError(str(exc)) from None
+    assert executor is not None
+    try:
+        _init_dir(out_dir, meta)
+        done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
+        pending = [t for t in tasks if t.key not in done]
+        result = _execute(executor, pending, out_dir, runner, progress, len(tasks), len(tasks) - len(pending),
+                          name)
+    finally:
+        if own_executor:
+            executor.close()
+
+    table = aggregate(name, read_rows(out_dir / RUNS_FILE), runs, duration, cases=cases)
+    wall = result["wall_s"]
+    n_run = result["missions_run"]
+    table.update({
+        "wall_s": round(wall, 3), "workers": executor.workers, "executor": executor.describe(),
+        "missions": len(tasks), "missions_run": n_run,
+        "runs_per_min_per_worker": round(n_run / (wall / 60.0) / executor.workers, 4) if wall > 0 and n_run
+        else None,
+        "mission_wall_s_median": result["mission_wall_s_median"],
+        "out_dir": str(out_dir),
+    })
+    from missions.report import write_outputs
+
+    table["files"] = [str(p) for p in write_outputs(out_dir, table, spec.figures if figures else ())]
+    return table
+
+
+def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, runner: Runner | None,
+             progress: bool, total: int, already: int, name: str) -> dict[str, Any]:
+    """Run the pending tasks, appending each row as it arrives; Ctrl-C raises :class:`SweepInterrupted`."""
+    runs_path = out_dir / RUNS_FILE
+    writer = _RowWriter(runs_path)
+    bar = task_id = None
+    if progress and pending:
+        bar, task_id = _progress_bar(total, already, f"{name} ({executor.workers} workers)")
+    walls: list[float] = []
+    n = 0
+    t0 = time.perf_counter()
+    try:
+        for outcome in executor.run_unordered(_worker_fn(runner), pending):
+            task = pending[outcome.index]
+            if outcome.error is not None:
+                row = _error_row(task, outcome.error, 0.0)
+            else:
+                row = outcome.value
+            writer.write(row)
+            n += 1
+            if row.get("ok"):
+                walls.append(float(row.get("wall_s", 0.0)))
+            if bar is not None:
+                bar.update(task_id, advance=1)
+    except KeyboardInterrupt:
+        executor.cancel()
+        raise SweepInterrupted(already + n, total, runs_path) from None
+    finally:
+        writer.close()
+        if bar is not None:
+            bar.stop()
+    return {"wall_s": time.perf_counter() - t0, "missions_run": n,
+            "mission_wall_s_median": round(float(np.median(walls)), 3) if walls else None}
+
+
+# ------------------------------------------------------------------ command line
+
+
+def _int(text: str) -> int:
+    """An integer option; its sign is checked by :func:`run_sweep` (one clear error, exit 2)."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer (got {text!r})") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``sweep`` options (shared by ``cotrack sweep`` and ``python -m missions.sweep``)."""
+    p.add_argument("name", metavar="NAME", help=f"which sweep: {', '.join(sweep_names())}")
+    p.add_argument("--runs", type=_int, default=70, metavar="N",
+                   help="random environments per case, seeds 0..N-1, shared by every case (default 70)")
+    p.add_argument("--workers", type=_int, default=None, metavar="K",
+                   help="local worker processes (default: the core count; ignored with --scheduler)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask distributed cluster, e.g. tcp://host:8786")
+    p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
+                   help="seconds allowed to reach the scheduler (default 5)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/sweep-NAME)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the runs in DIR/runs.jsonl and run only the missing ones (and errors)")
+    p.add_argument("--json", action="store_true", help="print the aggregated table as one JSON object")
+    p.add_argument("--duration", type=float, metavar="S", help="mission length in simulated seconds "
+                                                                "(default: the preset's)")
+    p.add_argument("--cases", metavar="ID[,ID...]", type=lambda v: [c for c in v.split(",") if c],
+                   help="run only these cases (ids as in runs.jsonl, e.g. range150-j1,range150-j1+j2)")
+    p.add_argument("--keep-runs", action="store_true",
+                   help="keep every run's directory (summary, trace, filter record) under DIR/runs/")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def _table_json(table: dict[str, Any]) -> dict[str, Any]:
+    """The ``--json`` object: the documented keys first, everything else after."""
+    first = ("sweep", "runs_per_case", "wall_s", "workers", "cases")
+    return {**{k: table[k] for k in first}, **{k: v for k, v in table.items() if k not in first}}
+
+
+def _print_table(table: dict[str, Any]) -> None:
+    print(f"{table['sweep']}: {table['runs_per_case']} environments per case, "
+          f"{table['duration_s']:g} s missions, {table['executor']}")
+    for c in table["cases"]:
+        rate = "n/a" if c["success_rate"] is None else f"{100 * c['success_rate']:5.1f} %"
+        ci = c["success_ci"]
+        ci_s = "" if ci[0] is None else f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+        lp = "" if c["link_probability_mean"] is None else \
+            f"  link p {c['link_probability_mean']:.3f} +- {c['link_probability_std'] or 0:.3f}"
+        err = f"  {c['errors']} errors" if c["errors"] else ""
+        print(f"  {c['case']:16s} success {c['successes']:3d}/{c['runs']:<3d} {rate}{ci_s}{lp}{err}")
+    for f in table.get("files", []):
+        if f.endswith("report.md"):
+            print(f"  report: {f}")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run ``cotrack sweep``; returns the exit code (2 for a bad request, 130 interrupted, 1 with error runs)."""
+    try:
+        table = run_sweep(args.name, runs=args.runs, workers=args.workers, scheduler=args.scheduler,
+                          out=args.out, resume=args.resume, duration=args.duration,
+                          progress=sys.stderr.isatty(), keep_runs=args.keep_runs,
+                          connect_timeout=args.connect_timeout, figures=not args.no_figures,
+                          cases=args.cases)
+    except (SweepError, ConfigError) as exc:
+        print(f"cotrack: error: {exc}", file=sys.stderr)
+        return 2
+    except SweepInterrupted as exc:
+        print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
+              file=sys.stderr)
+        return 130
+    if args.json:
+        print(json.dumps(_table_json(table), indent=2))
+    else:
+        _print_table(table)
+    for c in table["cases"]:
+        for e in c["error_messages"]:
+            print(f"cotrack: run {c['case']} seed {e['seed']} failed: {e['error']}", file=sys.stderr)
+    rate = table["runs_per_min_per_worker"]
+    final = (f"{table['missions_run']} runs in {table['wall_s']:.1f} s on {table['workers']} workers: "
+             + (f"{rate:.2f} runs per minute per worker" if rate is not None else "nothing left to run"))
+    print(final, file=sys.stderr if args.json else sys.stdout)
+    return 1 if table["errors"] else 0
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``sweep`` subcommand to ``cotrack``'s subparsers (``args.func`` is :func:`cmd_sweep`)."""
+    p = subparsers.add_parser(
+        "sweep", help="Monte Carlo sweep of Scenario I or II (thesis Figures 16, 24, 25)",
+        description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    p.set_defaults(func=cmd_sweep)
+    return p
+
+
+_DESCRIPTION = """\
+Monte Carlo sweep over N random environments (mission.seed = 0..N-1, the same in every case).
+  scenario-1  urban-2x3, sensing range 150/200/250/300 m x objective j1 / j1+j2: success rate
+              with 95 % Wilson intervals (thesis Figure 16)
+  scenario-2  urban-5x9, comm-aware off / on: link probability to the ground station per UAV
+              and cumulative Fisher information at the ground station (thesis Figures 24, 25)
+Each run is appended to DIR/runs.jsonl as it finishes; --resume completes an interrupted sweep.
+DIR/results.csv, results.json, report.md and figures are written when the sweep finishes."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m missions.sweep", description=_DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return cmd_sweep(args)
+    except KeyboardInterrupt:
+        print("cotrack: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

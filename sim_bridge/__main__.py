@@ -1,0 +1,337 @@
+"""``python -m sim_bridge SCENARIO``: the simulator as a SITL process, the owner of the clock.
+
+The runner around :class:`sim_bridge.core.SimBridgeCore`:
+
+* one udpin vehicle port ``B + N`` per UAV: what the core addresses to
+  ``agent:N`` goes to every peer heard there (agent ``N``, and MAVProxy or
+  any client connected with ``udpout:127.0.0.1:B+N``); everything received
+  there is handed to the core, which acts only on its own target systems;
+* one udpout socket to the gcs's radio port ``B``: the truth feed (``gcs``)
+  and the vehicle telemetry for external ground stations (``ground``),
+  which the gcs forwards. The telemetry copy of LOCAL_POSITION_NED is left
+  out: the gcs takes vehicles' LOCAL_POSITION_NED as the truth feed (it
+  gets that at the camera rate, addressed to it) and never forwards it.
+
+Clock: frame ``k`` is at simulated ``t = k / camera.rate_hz``; the runner
+sleeps until ``wall0 + t / speedup``, ticks the core and sends, and between
+frames hands every received message to the core at the current simulated
+time. Before the mission clock starts it sends each vehicle's HEARTBEAT at
+1 Hz wall (MAV_STATE_STANDBY) and waits until every agent and the gcs
+report ready (their HEARTBEAT's system_status, see :mod:`missions.service`);
+then it logs "mission clock started". At ``t >= duration`` it sends the
+STATUSTEXT "mission complete" (system 210) to every peer, writes its
+statistics and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.config import Scenario
+from cotrack.mavlink import codec
+from cotrack.mavlink.transport import MavLink
+from cotrack.nodes import parse_address, stamp
+from missions import service as svc
+
+__all__ = ["SimService", "build_parser", "main"]
+
+_MAV_SEVERITY_NOTICE = 5
+
+
+class _TraceWriter:
+    """``--trace FILE``: the simulator's truth per frame (CSV, flushed every second)."""
+
+    def __init__(self, path: Path, uav_ids: Sequence[int], target_ids: Sequence[int]) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = path.open("w", newline="")
+        self.w = csv.writer(self.f)
+        cols = ["t"]
+        for u in uav_ids:
+            cols += [f"uav{u}_{c}" for c in ("n", "e", "alt", "chi", "roll", "roll_cmd", "failsafe", "mode")]
+        for tid in target_ids:
+            cols += [f"target{tid}_{c}" for c in ("n", "vn", "e", "ve")]
+        self.w.writerow(cols)
+        self._last_flush = time.monotonic()
+
+    def write(self, snap: dict[str, Any]) -> None:
+        row: list[Any] = [f"{snap['time']:.6f}"]
+        for i in range(len(snap["uav_ids"])):
+            row += [f"{float(snap[k][i]):.9g}" for k in ("uav_n", "uav_e", "uav_alt", "uav_chi", "uav_roll",
+                                                          "roll_cmd")]
+            row += [int(bool(snap["failsafe"][i])), snap["modes"][i]]
+        for x in snap["target_truth"]:
+            row += [f"{float(v):.9g}" for v in x]
+        self.w.writerow(row)
+        t = time.monotonic()
+        if t - self._last_flush > 1.0:
+            self.f.flush()
+            self._last_flush = t
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class SimService(svc.Service):
+    """The simulator behind UDP (see the module docstring)."""
+
+    def __init__(self, args: argparse.Namespace, scenario: Scenario) -> None:
+        super().__init__("sim_bridge", args, scenario, sysid=codec.SIM_SYSID, compid=codec.SIM_COMPID,
+                         mav_type=svc.MAV_TYPE_FIXED_WING)
+        from cotrack.worldgen import initial_conditions
+        from sim_bridge.core import SimBridgeCore
+
+        self.initial = initial_conditions(scenario)
+        self.core = SimBridgeCore(scenario, self.initial)
+        self.vehicle_links = {n: self.listen(f"vehicle{n}", self.plan.vehicle(n)) for n in self.uav_ids}
+        self.gcs_link = self.connect("gcs", self.plan.host, self.plan.radio)
+        self._link_uav = {id(link): n for n, link in self.vehicle_links.items()}
+        self.frame_dt = 1.0 / scenario.camera.rate_hz
+        self.n_frames = int(round(scenario.mission.duration_s / self.frame_dt))
+        self.duration = self.n_frames * self.frame_dt
+        self.now = 0.0
+        self.clock_started = False
+        self.agent_state: dict[int, int] = {}      # UAV n -> MAV_STATE of its agent's HEARTBEAT
+        self.agent_heard: dict[int, float] = {}
+        self.gcs_state: int | None = None
+        self.gcs_heard: float | None = None
+        self._warned: set[str] = set()
+        self.lateness = svc.Series()    # wall seconds a frame started after its schedule
+        self.tick_wall = svc.Series()   # wall seconds of core.tick per frame
+        self.command_lag = {n: svc.Series() for n in self.uav_ids}  # sim seconds: now - command stamp
+        self.trace = (_TraceWriter(Path(args.trace), self.uav_ids, [int(t) for t in self.initial.target_ids])
+                      if args.trace else None)
+
+    # ------------------------------------------------------------ routing
+
+    def destinations(self, dest: str) -> list[tuple[MavLink, Any]]:
+        kind, num = parse_address(dest)
+        if kind == "agent" and num in self.vehicle_links:
+            return [(self.vehicle_links[num], None)]
+        if kind in ("gcs", "ground"):
+            return [(self.gcs_link, None)]
+        return []
+
+    def route(self, outgoing: Sequence[Any]) -> None:
+        # The gcs takes LOCAL_POSITION_NED as the truth feed (addressed to it); the
+        # telemetry copy for `ground` would duplicate it and is never forwarded.
+        super().route([o for o in outgoing
+                       if not (o.dest == "ground" and o.msg.get_type() == "LOCAL_POSITION_NED")])
+
+    def heartbeat_links(self) -> list[tuple[MavLink, Any]]:
+        return []  # the vehicles' own HEARTBEATs stand for the simulator
+
+    def _vehicle_heartbeats(self) -> None:
+        """Each vehicle's HEARTBEAT while the clock waits (the core's own once it runs)."""
+        d = self.d
+        base = (d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | d.MAV_MODE_FLAG_SAFETY_ARMED
+                | d.MAV_MODE_FLAG_GUIDED_ENABLED | d.MAV_MODE_FLAG_STABILIZE_ENABLED)
+        for i, n in enumerate(self.uav_ids):
+            hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_FIXED_WING, d.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
+                                             int(self.core.mode[i]), svc.MAV_STATE_STANDBY, 3)
+            frame = self.pool.frame(stamp(hb, n, codec.VEHICLE_COMPID))
+            if frame is not None:
+                self.vehicle_links[n].send_frame(frame)
+                self.gcs_link.send_frame(frame)
+
+    # ------------------------------------------------------------ input
+
+    def _drain(self, links: Sequence[MavLink]) -> None:
+        for link in links:
+            for msg, _addr in link.poll():
+                self._on_message(link, msg)
+
+    def _on_message(self, link: MavLink, msg: Any) -> None:
+        src = msg.get_srcSystem()
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT" and (src == codec.GCS_SYSID or 101 <= src <= 100 + codec.MAX_UAVS):
+            self._on_keepalive(link, msg, src)
+            return
+        if 101 <= src <= 100 + codec.MAX_UAVS and (src - 100) in self.command_lag:
+            t = svc.sim_stamp(msg)
+            if t is not None and self.clock_started:
+                self.command_lag[src - 100].add(self.now - t)
+        self.route(self.core.handle(msg, self.now))
+
+    def _on_keepalive(self, link: MavLink, msg: Any, src: int) -> None:
+        t = time.monotonic()
+        if src == codec.GCS_SYSID:
+            if self.gcs_heard is None:
+                self.log.info("gcs heard")
+            self.gcs_state, self.gcs_heard = int(msg.system_status), t
+            return
+        n = src - 100
+        if self._link_uav.get(id(link)) != n:
+            self.counts["agent_on_wrong_port"] += 1
+            return
+        if n not in self.agent_heard:
+            self.log.info("agent %d heard", n)
+            if not self.clock_started:
+                self._vehicle_heartbeats()  # answer at once: the agent becomes ready sooner
+        self.agent_state[n], self.agent_heard[n] = int(msg.system_status), t
+
+    def _missing(self) -> list[str]:
+        missing = [f"uav_agent {n}" for n in self.uav_ids if self.agent_state.get(n) not in svc._READY_STATES]
+        if self.gcs_state not in svc._READY_STATES:
+            missing.append("gcs")
+        return missing
+
+    def _housekeeping(self) -> None:
+        t = time.monotonic()
+        self.check_parent()
+        for n in self.uav_ids:
+            heard = self.agent_heard.get(n)
+            key = f"agent{n}"
+            if heard is not None and t - heard > self.args.peer_timeout:
+                if key not in self._warned:
+                    self._warned.add(key)
+                    self.log.warning("no HEARTBEAT from agent %d for %.1f s (wall)", n, self.args.peer_timeout)
+            elif key in self._warned and heard is not None:
+                self._warned.discard(key)
+                self.log.info("agent %d heard again", n)
+        if self.gcs_heard is not None and t - self.gcs_heard > self.args.peer_timeout:
+            if "gcs" not in self._warned:
+                self._warned.add("gcs")
+                self.log.warning("no HEARTBEAT from the gcs for %.1f s (wall)", self.args.peer_timeout)
+        elif "gcs" in self._warned:
+            self._warned.discard("gcs")
+            self.log.info("gcs heard again")
+
+    # ------------------------------------------------------------ loop
+
+    def _wait_for_peers(self) -> bool:
+        """Heartbeats at 1 Hz wall until every agent and the gcs are ready; False if stopped."""
+        self.write_status("waiting", force=True, sim_t=0.0, clock_started=False, missing=self._missing())
+        next_hb = 0.0
+        last_missing: list[str] | None = None
+        t_wait = time.monotonic()
+        while self.stop_reason is None:
+            t = time.monotonic()
+            if t >= next_hb:
+                self._vehicle_heartbeats()
+                next_hb = t + svc.HEARTBEAT_PERIOD_S
+            self._drain(self.poller.wait(min(0.1, max(0.0, next_hb - time.monotonic()))))
+            self._housekeeping()
+            missing = self._missing()
+            if missing != last_missing:
+                if missing:
+                    self.log.info("waiting for %s", ", ".join(missing))
+                last_missing = missing
+            if not missing:
+                self.log.info("all peers ready after %.2f s", time.monotonic() - t_wait)
+                return True
+            self.write_status("waiting", sim_t=0.0, clock_started=False, missing=missing)
+        return False
+
+    def _frame(self, k: int) -> None:
+        self.now = k * self.frame_dt
+        t0 = time.perf_counter()
+        self.route(self.core.tick(self.now))
+        self.tick_wall.add(time.perf_counter() - t0)
+        if self.trace is not None:
+            self.trace.write(self.core.truth_snapshot())
+
+    def run(self) -> int:
+        self.log.info("simulator: %d vehicles, %d frames of %.3f s (%.1f s), speedup %g", len(self.uav_ids),
+                      self.n_frames, self.frame_dt, self.duration, self.speedup)
+        if not self._wait_for_peers():
+            self.log.info("stopping (%s) before the mission clock started", self.stop_reason)
+            self.write_stats(self._extra_stats(False))
+            return svc.EXIT_OK
+        self.clock_started = True
+        wall0 = time.monotonic()
+        self.log.info("mission clock started")
+        self.write_status("running", force=True, sim_t=0.0, clock_started=True, wall0_unix=time.time(),
+                          duration_s=self.duration, missing=[])
+        next_progress = 10.0
+        k = 0
+        while k <= self.n_frames and self.stop_reason is None:
+            due = wall0 + k * self.frame_dt / self.speedup
+            # Between frames: commands are handled at the current simulated time.
+            while self.stop_reason is None:
+                remaining = due - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._drain(self.poller.wait(min(remaining, 0.1)))
+            self._drain(self.poller.wait(0.0))
+            self.lateness.add(max(0.0, time.monotonic() - due))
+            self._frame(k)
+            self._housekeeping()
+            self.write_status("running", sim_t=round(self.now, 3))
+            if self.now >= next_progress - 1e-9:
+                self.log.info("sim time %.1f s of %.1f s (%.2fx wall)", self.now, self.duration,
+                              self.now / max(time.monotonic() - wall0, 1e-9))
+                next_progress += 10.0
+            k += 1
+        wall_run = time.monotonic() - wall0
+        complete = k > self.n_frames
+        if complete:
+            self.log.info("mission complete at t=%.3f s after %.2f s wall (%.2fx)", self.now, wall_run,
+                          self.now / max(wall_run, 1e-9))
+            self._announce_complete()
+            self.write_status("done", force=True, sim_t=round(self.now, 3))
+        else:
+            self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.now)
+        self.write_stats(self._extra_stats(complete, wall_run))
+        return svc.EXIT_OK
+
+    def _announce_complete(self) -> None:
+        """STATUSTEXT "mission complete" to every peer, three times (UDP; duplicates are harmless)."""
+        text = f"{svc.MISSION_COMPLETE} t={self.now:.3f}".encode("ascii")
+        for _ in range(3):
+            msg = stamp(self.d.MAVLink_statustext_message(_MAV_SEVERITY_NOTICE, text), codec.SIM_SYSID,
+                        codec.SIM_COMPID)
+            frame = self.pool.frame(msg)
+            if frame is not None:
+                for link in [*self.vehicle_links.values(), self.gcs_link]:
+                    link.send_frame(frame)
+            t_end = time.monotonic() + 0.05
+            while time.monotonic() < t_end:
+                self._drain(self.poller.wait(max(0.0, t_end - time.monotonic())))
+
+    def _extra_stats(self, complete: bool, wall_run: float | None = None) -> dict[str, Any]:
+        counters = self.core.counters()
+        return {
+            "exit_reason": "mission complete" if complete else self.stop_reason,
+            "sim_t": self.now,
+            "duration_s": self.duration,
+            "speedup": self.speedup,
+            "achieved_speedup": round(self.now / wall_run, 3) if wall_run else None,
+            "frame_lateness_ms": self.lateness.summary(1e3, 3),
+            "tick_wall_ms": self.tick_wall.summary(1e3, 3),
+            "busy_s": round(math.fsum(self.tick_wall.values), 6),
+            "command_lag_s": {str(n): s.summary() for n, s in self.command_lag.items()},
+            "core": {"counters": counters, "rejected": dict(self.core.rejected), "ignored": dict(self.core.ignored)},
+            "failsafe_entries": int(counters.get("failsafe_entries", 0)),
+        }
+
+    def close(self) -> None:
+        if self.trace is not None:
+            self.trace.close()
+        super().close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = svc.service_parser(
+        "sim_bridge",
+        "Run the simulator (truth, physics, cameras; N fixed-wing MAVLink vehicles) as a SITL process. "
+        "It owns the mission clock and starts it once every agent and the gcs are up.",
+        epilog="MAVProxy can fly along: mavproxy.py --master udpout:127.0.0.1:<B+N> (vehicle N).")
+    p.add_argument("--trace", metavar="FILE", help="write the truth of every frame (UAV states, roll commands, "
+                                                   "failsafe, targets) as CSV")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return svc.run_main(SimService, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,877 @@
+"""The simulator's sans-I/O core: truth, physics, camera and the vehicles' MAVLink face.
+
+:class:`SimBridgeCore` owns the ground truth and the simulated clock.  It
+steps the UAVs (thesis eqs 1-6, :func:`cotrack.aircraft.step_aircraft`),
+their gimbals (eqs 19-27) and the targets (section 2.2) in fixed physics
+steps, renders every camera frame (eqs 10-18, :func:`cotrack.camera.detect`
+with occlusion by the city), and speaks MAVLink 2 as N fixed-wing vehicles
+(system ids 1..N) that MAVProxy and QGroundControl recognise as ArduPlane.
+
+Outputs (``tick``)
+------------------
+=================================  ==============  ==================================
+message                            rate            to
+=================================  ==============  ==================================
+HEARTBEAT, SYS_STATUS, SYSTEM_TIME 1 Hz            ``agent:N`` and ``ground``
+ATTITUDE, GLOBAL_POSITION_INT,     telemetry_hz    ``agent:N`` and ``ground``
+LOCAL_POSITION_NED,
+GIMBAL_DEVICE_ATTITUDE_STATUS
+COTRACK_TARGET_DETECTION           camera.rate_hz  ``agent:N`` (one per frame, count 0
+                                                   when nothing is seen; split in parts)
+LOCAL_POSITION_NED (truth feed),   camera.rate_hz  ``gcs`` (radio placement, metrics)
+COTRACK_TARGET_TRUTH
+=================================  ==============  ==================================
+
+Every message is stamped (:func:`cotrack.nodes.stamp`) with the vehicle's
+system id ``N`` and ``MAV_COMP_ID_AUTOPILOT1``; COTRACK_TARGET_TRUTH comes
+from ``codec.SIM_SYSID`` (210) / ``codec.SIM_COMPID`` (25), which is not a
+vehicle.  Every time field is simulated time since mission start
+(``time_boot_ms``, ``time_usec``).  The local frame of LOCAL_POSITION_NED
+and of the cotrack messages is the scenario's NED frame, whose geodetic
+origin (ground level, ``down = 0``) is ``scenario.origin``;
+GLOBAL_POSITION_INT converts with :func:`pymap3d.ned2geodetic` (``alt`` is
+the ellipsoidal height, taken as MSL; ``relative_alt`` the height above the
+ground).
+
+Inputs (``handle``)
+-------------------
+Only messages whose ``target_system`` is a vehicle's own id are acted on
+(``0`` = every vehicle for COMMAND_LONG, PARAM_REQUEST_LIST,
+PARAM_REQUEST_READ and MISSION_REQUEST_LIST, never for setpoints):
+
+* SET_ATTITUDE_TARGET: the roll of the quaternion becomes the held roll
+  command (GUIDED only), clamped to ``phi_max`` (counted).
+* GIMBAL_MANAGER_SET_PITCHYAW: pitch (positive up, from the horizon) and
+  yaw of the camera axis.  Yaw is from north when GIMBAL_MANAGER_FLAGS_YAW_LOCK
+  or _YAW_IN_EARTH_FRAME is set, else from the nose (MAVLink's rule; the
+  agents set YAW_LOCK).  The direction is held in that frame and converted
+  to body azimuth/elevation commands with the current attitude at every
+  physics step (:func:`cotrack.aircraft.gimbal_command`), as a stabilised
+  gimbal manager does.
+* SET_MODE, COMMAND_LONG MAV_CMD_DO_SET_MODE: GUIDED (15), LOITER (12),
+  RTL (11), ArduPlane numbering.
+* The ground-station handshakes: PARAM_REQUEST_LIST / _READ / PARAM_SET
+  (:data:`PARAMS`), FILE_TRANSFER_PROTOCOL (NAK, so MAVProxy falls back to
+  PARAM_REQUEST_LIST), MISSION_REQUEST_LIST (MISSION_COUNT 0), COMMAND_LONG
+  REQUEST_MESSAGE / REQUEST_AUTOPILOT_CAPABILITIES / SET_MESSAGE_INTERVAL;
+  any other command is answered MAV_RESULT_UNSUPPORTED.
+
+Replies go to ``agent:N`` when the sender is agent ``100 + N``, else to
+``ground``.  Anything else is ignored and counted in :attr:`rejected`
+(reason -> count); expected traffic without effect (a ground station's
+HEARTBEAT, REQUEST_DATA_STREAM, ...) is counted in :attr:`ignored`.
+:meth:`SimBridgeCore.handle` never raises.  A command acts at the
+simulator's current time (the simulator owns the clock; ``now`` is only the
+sender's idea of it).
+
+Flight modes
+------------
+GUIDED: the agent's roll command is held.  A vehicle in GUIDED without a
+SET_ATTITUDE_TARGET for longer than ``mission.command_timeout_s``
+(parameter FS_CMD_TMO) enters the failsafe: it orbits (clockwise,
+radius WP_LOITER_RAD) a circle tangent to its course where it is, with the
+centre moved inside the keep-in box if needed; HEARTBEAT system_status is
+MAV_STATE_CRITICAL and the RC-receiver health bit of SYS_STATUS is cleared
+(the agent's command stream stands in for a pilot's RC link).  The next
+accepted SET_ATTITUDE_TARGET ends it.  LOITER: orbit the tangent circle
+where the mode was entered.  RTL: fly to home (the start point) and orbit
+it.  All orbits use :func:`sim_bridge.guidance.orbit_roll_command`.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import math
+import numbers
+import struct
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack import camera, world
+from cotrack.aircraft import G, AircraftState, GimbalState, gimbal_command, step_aircraft, step_gimbal
+from cotrack.config import Scenario
+from cotrack.geometry import az_el_to_unit, wrap_angle
+from cotrack.mavlink import codec
+from cotrack.mavlink.dialect import load_dialect
+from cotrack.nodes import GCS, GROUND, Outgoing, agent, stamp
+from cotrack.worldgen import Initial, initial_conditions, rng_stream
+from sim_bridge.guidance import min_orbit_radius, orbit_roll_command, tangent_orbit_centre
+
+__all__ = [
+    "MODE_GUIDED",
+    "MODE_LOITER",
+    "MODE_RTL",
+    "MODE_NAMES",
+    "NOMINAL_PHYSICS_DT",
+    "ParamSpec",
+    "PARAMS",
+    "SimBridgeCore",
+]
+
+# ArduPlane custom_mode numbers (ardupilotmega.xml PLANE_MODE), so MAVProxy
+# and QGroundControl show the mode names.
+MODE_RTL = 11
+MODE_LOITER = 12
+MODE_GUIDED = 15
+MODE_NAMES = {MODE_GUIDED: "GUIDED", MODE_LOITER: "LOITER", MODE_RTL: "RTL"}
+
+#: Physics step aimed at [s]; the step used divides the camera period exactly.
+#: The integrators are exact for a held command (aircraft.step_aircraft
+#: sub-steps at 0.1 s, the gimbal servo is solved in closed form), so the
+#: step only sets how often commands and the orbit guidance are sampled:
+#: 10 Hz, ArduPlane's navigation rate, and one step per default camera frame.
+NOMINAL_PHYSICS_DT = 0.1
+
+#: Default loiter / failsafe radius [m] (ArduPlane's WP_LOITER_RAD is 60 m).
+DEFAULT_LOITER_RADIUS_M = 60.0
+#: The loiter radius is kept at least this multiple of the tightest turn.
+LOITER_RADIUS_MARGIN = 1.25
+
+# A roll command counts as clamped only beyond this [rad], so that a command
+# at exactly phi_max that went through float32 (on the wire) is not counted.
+_CLAMP_TOL = 1e-4
+# The gimbal command counts as clamped when the reachable axis is further
+# than this [rad] from the requested direction.
+_GIMBAL_CLAMP_TOL = 1e-3
+_EPS_T = 1e-9
+
+# Gimbal command frames.
+_GIMBAL_BODY = 0       # hold body az/el angles (the start: straight down)
+_GIMBAL_EARTH = 1      # hold an earth-frame direction (yaw from north)
+_GIMBAL_VEHICLE = 2    # yaw from the nose, pitch from the horizon
+
+# Message types a ground station or agent sends routinely that need no answer.
+_IGNORED_TYPES = frozenset({
+    "HEARTBEAT", "REQUEST_DATA_STREAM", "SYSTEM_TIME", "TIMESYNC", "COMMAND_ACK", "PARAM_VALUE",
+    "RADIO_STATUS", "MISSION_ACK", "STATUSTEXT", "PING",
+})
+# Requests that MAVLink allows to be broadcast (target_system 0).
+_BROADCAST_OK = frozenset({"COMMAND_LONG", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "MISSION_REQUEST_LIST"})
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL payload) opcodes and errors.
+_FTP_NAK = 129
+_FTP_OPEN_RO = 4
+_FTP_LIST_DIR = 3
+_FTP_ERR_UNKNOWN_COMMAND = 7
+_FTP_ERR_FILE_NOT_FOUND = 10
+_FTP_HEADER = struct.Struct("<HBBBBBBI")
+_FTP_PAYLOAD_LEN = 251
+
+# MAV_CMD numbers used here (common.xml).
+_CMD_DO_SET_MODE = 176
+_CMD_SET_MESSAGE_INTERVAL = 511
+_CMD_REQUEST_MESSAGE = 512
+_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+_MSG_ID_SET_MODE = 11  # ArduPilot acks SET_MODE with this as `command`
+
+#: cotrack's version in AUTOPILOT_VERSION.flight_sw_version (major, minor, patch).
+_SW_VERSION = (0, 1, 0)
+
+
+# ---------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One vehicle parameter (PARAM_VALUE, MAV_PARAM_TYPE_REAL32).
+
+    ``value`` computes the default from the scenario and the vehicle id;
+    read-only parameters mirror the scenario (every process must agree on
+    them: the agents plan with the same numbers) and ignore PARAM_SET.
+    """
+
+    name: str
+    doc: str
+    value: Callable[[Scenario, int], float]
+    writable: bool = False
+    bounds: Callable[[Scenario], tuple[float, float]] | None = None
+
+
+def _loiter_radius_bounds(s: Scenario) -> tuple[float, float]:
+    return (LOITER_RADIUS_MARGIN * min_orbit_radius(s.uavs.speed_mps, s.uavs.roll_limit_rad), 5000.0)
+
+
+def _default_loiter_radius(s: Scenario) -> float:
+    return max(DEFAULT_LOITER_RADIUS_M, _loiter_radius_bounds(s)[0])
+
+
+#: The parameter set every vehicle reports, in PARAM_VALUE index order.
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("SYSID_THISMAV", "vehicle system id", lambda s, n: float(n)),
+    ParamSpec("AIRSPEED", "constant speed V_g [m/s] (uavs.speed_mps)", lambda s, n: s.uavs.speed_mps),
+    ParamSpec("ROLL_LIMIT_DEG", "phi_max [deg] (uavs.roll_limit_deg)", lambda s, n: s.uavs.roll_limit_deg),
+    ParamSpec("ROLL_GAIN", "k_roll of eq 4 [1/s] (uavs.roll_gain)", lambda s, n: s.uavs.roll_gain),
+    ParamSpec("CAM_FOV", "camera full field of view [deg]", lambda s, n: s.camera.fov_deg),
+    ParamSpec("CAM_RANGE", "camera slant range [m]", lambda s, n: s.camera.range_m),
+    ParamSpec("CAM_RATE", "camera frame rate [Hz]", lambda s, n: s.camera.rate_hz),
+    ParamSpec("FS_CMD_TMO", "command time-out before the failsafe orbit [s]",
+              lambda s, n: s.mission.command_timeout_s, True, lambda s: (0.1, 600.0)),
+    ParamSpec("WP_LOITER_RAD", "LOITER / RTL / failsafe orbit radius [m]",
+              lambda s, n: _default_loiter_radius(s), True, _loiter_radius_bounds),
+)
+_PARAM_INDEX = {p.name: i for i, p in enumerate(PARAMS)}
+
+
+def _param_name(raw: Any) -> str:
+    if isinstance(raw, (bytes, bytearray)):
+        raw = bytes(raw).split(b"\x00", 1)[0].decode("ascii", errors="replace")
+    return str(raw).split("\x00", 1)[0]
+
+
+def _finite(*values: Any) -> bool:
+    """True if every value is a real number (not a bool) and finite."""
+    return all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
+               for v in values)
+
+
+# ---------------------------------------------------------------- the core
+
+
+class SimBridgeCore:
+    """Ground truth, physics and camera of every UAV, behind a MAVLink face.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    initial : Initial, optional
+        Initial conditions (:func:`cotrack.worldgen.initial_conditions` of the
+        scenario when not given).  The simulator steps its own copies of the
+        states and of the targets, so the object can be shared.
+    physics_dt : float, optional
+        Physics step [s]; must divide the camera period ``1 / camera.rate_hz``
+        into a whole number of steps.  Default: the step nearest
+        :data:`NOMINAL_PHYSICS_DT` (0.1 s) that does.
+
+    Attributes
+    ----------
+    rejected : collections.Counter
+        Ignored input by reason (``other_system``, ``nan``, ``not_guided``,
+        ``unexpected_type``, ``error:<exception>``, ...).
+    ignored : collections.Counter
+        Expected input that needs no action, by message type.
+    """
+
+    def __init__(self, scenario: Scenario, initial: Initial | None = None, *,
+                 physics_dt: float | None = None) -> None:
+        s = scenario
+        self.s = s
+        self.d = load_dialect()
+        init = initial if initial is not None else initial_conditions(s)
+        self.city = init.city
+        self.targets = copy.deepcopy(init.targets, memo={id(init.city): init.city})
+        self.uav: AircraftState = init.uavs.copy()
+        self.gimbal: GimbalState = init.gimbals.copy()
+        self.home = np.array(init.home, dtype=float).reshape(-1, 2)
+        self.uav_ids = np.asarray(init.uav_ids, dtype=np.int64)
+        self.target_ids = np.asarray(init.target_ids, dtype=np.int64)
+        n_uav = len(self.uav_ids)
+        self._index = {int(u): i for i, u in enumerate(self.uav_ids)}
+
+        # Clock: physics step k is at t = k * dt; a frame every `_frame_steps`.
+        period = 1.0 / s.camera.rate_hz
+        if physics_dt is None:
+            self._frame_steps = max(1, round(period / NOMINAL_PHYSICS_DT))
+        else:
+            ratio = period / float(physics_dt)
+            if physics_dt <= 0 or abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+                raise ValueError(f"physics_dt {physics_dt} must divide the camera period {period} s")
+            self._frame_steps = int(round(ratio))
+        self.dt = period / self._frame_steps
+        self._k = 0
+        self._events_done = -1
+        self._next_telemetry = 0.0
+        self._next_slow = 0.0
+
+        # Random streams of the scenario seed (cotrack.worldgen.STREAMS).
+        self._motion_rng = rng_stream(s.mission.seed, "motion")
+        self._camera_rng = rng_stream(s.mission.seed, "camera")
+        self._los = functools.partial(world.line_of_sight, self.city)
+
+        # Per-vehicle autopilot state.
+        self.mode = np.full(n_uav, MODE_GUIDED, dtype=np.int64)
+        self.roll_cmd = np.zeros(n_uav)           # held GUIDED roll command
+        self._u_applied = np.zeros(n_uav)         # command of the last physics step
+        self.last_command_t = np.zeros(n_uav)     # mission start counts as a command
+        self.failsafe = np.zeros(n_uav, dtype=bool)
+        self.orbit_centre = self.home.copy()
+        self._gimbal_frame = np.full(n_uav, _GIMBAL_BODY, dtype=np.int64)
+        self._gimbal_body_cmd = np.stack([self.gimbal.az.copy(), self.gimbal.el.copy()], axis=-1)
+        self._gimbal_pitch = np.zeros(n_uav)      # MAVLink pitch, positive up
+        self._gimbal_yaw = np.zeros(n_uav)
+        self.frame_seq = np.zeros(n_uav, dtype=np.int64)
+        self.params = [{p.name: float(p.value(s, int(u))) for p in PARAMS} for u in self.uav_ids]
+
+        self.rejected: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        self._count: Counter[str] = Counter()
+        self._handlers: dict[str, Callable[[Any, int, tuple[str, int, int]], list[Outgoing]]] = {
+            "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "GIMBAL_MANAGER_SET_PITCHYAW": self._on_gimbal_pitchyaw,
+            "SET_MODE": self._on_set_mode,
+            "COMMAND_LONG": self._on_command_long,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+        }
+
+    # ------------------------------------------------------------ clock
+
+    @property
+    def time(self) -> float:
+        """Simulated time of the current state [s]."""
+        return self._k * self.dt
+
+    @property
+    def frame_period(self) -> float:
+        """Camera frame period [s] (a whole number of physics steps)."""
+        return self.dt * self._frame_steps
+
+    def tick(self, now: float) -> list[Outgoing]:
+        """Advance the physics in fixed steps up to ``now`` and emit what falls due.
+
+        The events of each step (telemetry, camera frames, truth feed) are
+        emitted once, at the step's time; the events of ``t = 0`` on the
+        first call.  ``now`` earlier than the current time does nothing.
+        """
+        out: list[Outgoing] = []
+        target_k = math.floor(float(now) / self.dt + 1e-6)
+        while True:
+            if self._events_done < self._k:
+                out.extend(self._events())
+                self._events_done = self._k
+            if self._k >= target_k:
+                return out
+            self._step()
+
+    def _step(self) -> None:
+        """One physics step of every UAV, gimbal and target (commands held)."""
+        u = self._roll_commands()
+        az_c, el_c = self._gimbal_commands()
+        uc = self.s.uavs
+        self.uav = step_aircraft(self.uav, u, self.dt, speed=uc.speed_mps, roll_gain=uc.roll_gain,
+                                 roll_limit=uc.roll_limit_rad)
+        self.gimbal = step_gimbal(self.gimbal, az_c, el_c, self.dt, self.s.gimbal)
+        if len(self.targets):
+            self.targets.step(self.dt, self._motion_rng)
+        self._u_applied = u
+        self._k += 1
+        self._count["physics_steps"] += 1
+        self._check_failsafe()
+
+    def _roll_commands(self) -> NDArray[np.float64]:
+        """Roll command per UAV: the agent's in GUIDED, the orbit guidance otherwise."""
+        auto = (self.mode != MODE_GUIDED) | self.failsafe
+        u = np.clip(self.roll_cmd, -self.s.uavs.roll_limit_rad, self.s.uavs.roll_limit_rad)
+        if auto.any():
+            radius = np.array([p["WP_LOITER_RAD"] for p in self.params])
+            orbit = orbit_roll_command(self.uav.n, self.uav.e, self.uav.chi, self.orbit_centre, radius,
+                                       self.s.uavs.speed_mps, self.s.uavs.roll_limit_rad, 1)
+            u = np.where(auto, orbit, u)
+        return u
+
+    def _gimbal_commands(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Body az/el commands: held angles, or the held direction under the current attitude."""
+        az = self._gimbal_body_cmd[:, 0].copy()
+        el = self._gimbal_body_cmd[:, 1].copy()
+        held = self._gimbal_frame != _GIMBAL_BODY
+        if held.any():
+            a, e = self._direction_to_body(np.flatnonzero(held))
+            az[held], el[held] = a, e
+        return az, el
+
+    def _direction_to_body(self, idx: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Gimbal angles (clamped) that put the camera axis on the held direction of UAVs ``idx``."""
+        chi = self.uav.chi[idx]
+        yaw = np.where(self._gimbal_frame[idx] == _GIMBAL_VEHICLE, chi + self._gimbal_yaw[idx],
+                       self._gimbal_yaw[idx])
+        # MAVLink pitch is positive up; the project's elevation positive down.
+        l_ned = az_el_to_unit(yaw, -self._gimbal_pitch[idx])
+        p = self.uav.p_ned[idx]
+        return gimbal_command(p, self.uav.roll[idx], 0.0, chi, p + l_ned, self.s.gimbal)
+
+    def _check_failsafe(self) -> None:
+        """Enter the failsafe orbit where GUIDED commands have timed out."""
+        timeout = np.array([p["FS_CMD_TMO"] for p in self.params])
+        late = (self.mode == MODE_GUIDED) & ~self.failsafe & (self.time - self.last_command_t > timeout + _EPS_T)
+        for i in np.flatnonzero(late):
+            self.failsafe[i] = True
+            self.orbit_centre[i] = self._safe_orbit_centre(i)
+            self._count["failsafe_entries"] += 1
+
+    def _tangent_centre(self, i: int) -> NDArray[np.float64]:
+        r = self.params[i]["WP_LOITER_RAD"]
+        return tangent_orbit_centre(self.uav.n[i], self.uav.e[i], self.uav.chi[i], r, 1)
+
+    def _safe_orbit_centre(self, i: int) -> NDArray[np.float64]:
+        """Tangent-circle centre, moved so the whole circle lies in the keep-in box."""
+        c = self._tangent_centre(i)
+        r = self.params[i]["WP_LOITER_RAD"]
+        n0, n1, e0, e1 = self.s.keep_in_box()
+        lo = np.array([n0 + r, e0 + r])
+        hi = np.array([n1 - r, e1 - r])
+        mid = 0.5 * (lo + hi)
+        return np.where(lo <= hi, np.clip(c, lo, hi), mid)
+
+    # ------------------------------------------------------------ outputs
+
+    def _events(self) -> list[Outgoing]:
+        t = self.time
+        out: list[Outgoing] = []
+        if t >= self._next_slow - _EPS_T:
+            out.extend(self._slow_telemetry(t))
+            self._next_slow = math.floor(t + _EPS_T) + 1.0
+        hz = self.s.mission.telemetry_hz
+        if t >= self._next_telemetry - _EPS_T:
+            out.extend(self._telemetry(t))
+            self._next_telemetry = (math.floor(t * hz + 1e-6) + 1) / hz
+        if self._k % self._frame_steps == 0:
+            out.extend(self._camera_frame(t))
+            out.extend(self._truth_feed(t))
+        return out
+
+    def _vehicle(self, i: int, msg: Any) -> Any:
+        return stamp(msg, int(self.uav_ids[i]), codec.VEHICLE_COMPID)
+
+    def _both(self, i: int, msg: Any) -> list[Outgoing]:
+        """To the vehicle's agent and to the external ground station (one object)."""
+        m = self._vehicle(i, msg)
+        return [Outgoing(agent(int(self.uav_ids[i])), m), Outgoing(GROUND, m)]
+
+    def _slow_telemetry(self, t: float) -> list[Outgoing]:
+        """HEARTBEAT, SYS_STATUS and SYSTEM_TIME of every vehicle (1 Hz)."""
+        out: list[Outgoing] = []
+        for i in range(len(self.uav_ids)):
+            for msg in (self._heartbeat(i), self._sys_status(i),
+                        self.d.MAVLink_system_time_message(0, _ms(t))):
+                out.extend(self._both(i, msg))
+        return out
+
+    def _heartbeat(self, i: int) -> Any:
+        d = self.d
+        # ArduPlane reports these flags in GUIDED, LOITER and RTL alike.
+        base = (d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | d.MAV_MODE_FLAG_SAFETY_ARMED
+                | d.MAV_MODE_FLAG_GUIDED_ENABLED | d.MAV_MODE_FLAG_STABILIZE_ENABLED)
+        status = d.MAV_STATE_CRITICAL if self.failsafe[i] else d.MAV_STATE_ACTIVE
+        return d.MAVLink_heartbeat_message(d.MAV_TYPE_FIXED_WING, d.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
+                                           int(self.mode[i]), status, 3)
+
+    def _sensor_bits(self) -> int:
+        d = self.d
+        return (d.MAV_SYS_STATUS_SENSOR_3D_GYRO | d.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                | d.MAV_SYS_STATUS_SENSOR_3D_MAG | d.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                | d.MAV_SYS_STATUS_SENSOR_GPS | d.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+                | d.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | d.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+                | d.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | d.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+                | d.MAV_SYS_STATUS_SENSOR_RC_RECEIVER | d.MAV_SYS_STATUS_AHRS)
+
+    def _sys_status(self, i: int) -> Any:
+        present = self._sensor_bits()
+        health = present & ~self.d.MAV_SYS_STATUS_SENSOR_RC_RECEIVER if self.failsafe[i] else present
+        # Battery unknown: voltage UINT16_MAX, current and remaining -1.
+        return self.d.MAVLink_sys_status_message(present, present, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def _telemetry(self, t: float) -> list[Outgoing]:
+        """ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GIMBAL_DEVICE_ATTITUDE_STATUS."""
+        d, s, st = self.d, self.s, self.uav
+        v = s.uavs.speed_mps
+        ms = _ms(t)
+        vn, ve = v * np.cos(st.chi), v * np.sin(st.chi)
+        yaw_rate = (G / v) * np.tan(st.roll)  # eq 3 corrected
+        roll_rate = s.uavs.roll_gain * (self._roll_commands() - st.roll)  # eq 4
+        lat, lon, h = pymap3d.ned2geodetic(st.n, st.e, -st.alt, s.origin.latitude_deg,
+                                           s.origin.longitude_deg, s.origin.altitude_m)
+        lat, lon, h = np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(h)
+        hdg = np.round(np.degrees(np.mod(st.chi, 2.0 * np.pi)) * 100.0).astype(int) % 36000
+        q = self._gimbal_quaternions()
+        flags = d.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME
+        out: list[Outgoing] = []
+        for i in range(len(self.uav_ids)):
+            g_flags = flags | (d.GIMBAL_DEVICE_FLAGS_YAW_LOCK if self._gimbal_frame[i] == _GIMBAL_EARTH else 0)
+            msgs = (
+                d.MAVLink_attitude_message(ms, float(st.roll[i]), 0.0, float(st.chi[i]),
+                                           float(roll_rate[i]), 0.0, float(yaw_rate[i])),
+                d.MAVLink_global_position_int_message(
+                    ms, int(round(lat[i] * 1e7)), int(round(lon[i] * 1e7)), int(round(h[i] * 1e3)),
+                    int(round(st.alt[i] * 1e3)), _cm(vn[i]), _cm(ve[i]), 0, int(hdg[i])),
+                d.MAVLink_local_position_ned_message(ms, float(st.n[i]), float(st.e[i]), float(-st.alt[i]),
+                                                     float(vn[i]), float(ve[i]), 0.0),
+                d.MAVLink_gimbal_device_attitude_status_message(
+                    0, 0, ms, g_flags, [float(x) for x in q[i]], math.nan, math.nan, math.nan, 0,
+                    float(st.chi[i]), float(yaw_rate[i]), 1),
+            )
+            for m in msgs:
+                out.extend(self._both(i, m))
+        return out
+
+    def _gimbal_quaternions(self) -> NDArray[np.float64]:
+        """Earth-frame attitude of each camera (gimbal frame, x = optical axis) as ``[w, x, y, z]``.
+
+        ``R_gimbal_from_ned = R_gimbal_from_body R_body_from_ned`` (eqs 11-12
+        corrected); the attitude quaternion is the active rotation taking NED
+        axes to the gimbal axes, its inverse.  Its 3-2-1 Euler angles are the
+        camera's yaw from north and pitch (positive up) in MAVLink's sense.
+        """
+        r = camera.R_gimbal_from_body(self.gimbal.az, self.gimbal.el) * camera.R_body_from_ned(
+            self.uav.roll, 0.0, self.uav.chi)
+        xyzw = r.inv().as_quat().reshape(-1, 4)
+        return np.column_stack([xyzw[:, 3], xyzw[:, :3]])
+
+    def _camera_frame(self, t: float) -> list[Outgoing]:
+        """One frame of every camera: COTRACK_TARGET_DETECTION to each agent (eqs 10-18)."""
+        st, g = self.uav, self.gimbal
+        n_uav = len(self.uav_ids)
+        p_uav = st.p_ned
+        if len(self.targets):
+            p_t = np.column_stack([self.targets.pos, np.zeros(len(self.targets))])
+            seen = camera.detect(p_uav, st.roll, 0.0, st.chi, g.az, g.el, p_t, self.s.camera,
+                                 self._camera_rng, line_of_sight=self._los)
+        else:
+            seen = [(np.zeros(0, dtype=np.int64), np.zeros((0, 2)))] * n_uav
+        usec = _us(t)
+        out: list[Outgoing] = []
+        for i, (idx, px) in enumerate(seen):
+            state = [p_uav[i, 0], p_uav[i, 1], p_uav[i, 2], st.roll[i], 0.0, st.chi[i], g.az[i], g.el[i]]
+            msgs = codec.detection_messages(self.d, usec, int(self.frame_seq[i]) & 0xFFFFFFFF, state,
+                                            self.target_ids[idx], px)
+            self.frame_seq[i] += 1
+            self._count["frames"] += 1
+            self._count["detections"] += len(idx)
+            dest = agent(int(self.uav_ids[i]))
+            out.extend(Outgoing(dest, self._vehicle(i, m)) for m in msgs)
+        return out
+
+    def _truth_feed(self, t: float) -> list[Outgoing]:
+        """Truth to the ground-station process: UAV positions (radio) and targets (metrics)."""
+        st = self.uav
+        ms = _ms(t)
+        v = self.s.uavs.speed_mps
+        out = [Outgoing(GCS, self._vehicle(i, self.d.MAVLink_local_position_ned_message(
+            ms, float(st.n[i]), float(st.e[i]), float(-st.alt[i]),
+            float(v * math.cos(st.chi[i])), float(v * math.sin(st.chi[i])), 0.0)))
+            for i in range(len(self.uav_ids))]
+        for m in codec.truth_messages(self.d, _us(t), self.target_ids, self.targets.pos, self.targets.vel):
+            out.append(Outgoing(GCS, stamp(m, codec.SIM_SYSID, codec.SIM_COMPID)))
+        return out
+
+    # ------------------------------------------------------------ inputs
+
+    def handle(self, msg: Any, now: float) -> list[Outgoing]:
+        """Act on one received message (see the module docstring); never raises."""
+        try:
+            return self._dispatch(msg)
+        except Exception as exc:  # noqa: BLE001 - a service never crashes on a packet
+            self.rejected[f"error:{type(exc).__name__}"] += 1
+            return []
+
+    def _dispatch(self, msg: Any) -> list[Outgoing]:
+        get_type = getattr(msg, "get_type", None)
+        if not callable(get_type):
+            self.rejected["not_a_message"] += 1
+            return []
+        mtype = get_type()
+        handler = self._handlers.get(mtype)
+        if handler is None:
+            if mtype in _IGNORED_TYPES:
+                self.ignored[mtype] += 1
+            else:
+                self.rejected["unexpected_type"] += 1
+            return []
+        target = getattr(msg, "target_system", None)
+        if not isinstance(target, numbers.Integral) or isinstance(target, bool):
+            self.rejected["no_target"] += 1
+            return []
+        if target == 0:
+            if mtype not in _BROADCAST_OK:
+                self.rejected["broadcast_setpoint"] += 1
+                return []
+            targets = list(range(len(self.uav_ids)))
+        elif int(target) in self._index:
+            targets = [self._index[int(target)]]
+        else:
+            self.rejected["other_system"] += 1
+            return []
+        src_sys, src_comp = int(msg.get_srcSystem()), int(msg.get_srcComponent())
+        n = src_sys - 100
+        dest = agent(n) if n in self._index else GROUND
+        out: list[Outgoing] = []
+        for i in targets:
+            out.extend(handler(msg, i, (dest, src_sys, src_comp)))
+        return out
+
+    # -- setpoints
+
+    def _on_set_attitude_target(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        q = [float(x) for x in msg.q]
+        if len(q) != 4 or not _finite(*q):
+            self.rejected["nan"] += 1
+            return []
+        if msg.type_mask & self.d.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
+            self.rejected["attitude_ignored"] += 1
+            return []
+        w, x, y, z = q
+        norm2 = w * w + x * x + y * y + z * z
+        if norm2 < 1e-6:
+            self.rejected["bad_quaternion"] += 1
+            return []
+        # Roll of the 3-2-1 Euler angles of the (normalised) quaternion.
+        roll = math.atan2(2.0 * (w * x + y * z), norm2 - 2.0 * (x * x + y * y))
+        if self.mode[i] != MODE_GUIDED:
+            self.rejected["not_guided"] += 1
+            return []
+        lim = self.s.uavs.roll_limit_rad
+        if abs(roll) > lim + _CLAMP_TOL:
+            self._count["roll_clamped"] += 1
+        self.roll_cmd[i] = min(max(roll, -lim), lim)
+        self.last_command_t[i] = self.time
+        self._count["attitude_commands"] += 1
+        if self.failsafe[i]:
+            self.failsafe[i] = False
+            self._count["failsafe_exits"] += 1
+        return []
+
+    def _on_gimbal_pitchyaw(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        pitch, yaw = msg.pitch, msg.yaw
+        if not _finite(pitch, yaw):
+            self.rejected["nan"] += 1
+            return []
+        d = self.d
+        flags = int(msg.flags)
+        if flags & d.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME:
+            frame = _GIMBAL_VEHICLE
+        elif flags & (d.GIMBAL_MANAGER_FLAGS_YAW_LOCK | d.GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME):
+            frame = _GIMBAL_EARTH
+        else:
+            frame = _GIMBAL_VEHICLE  # MAVLink: without YAW_LOCK, yaw follows the vehicle
+        self._gimbal_frame[i] = frame
+        self._gimbal_pitch[i] = float(pitch)
+        self._gimbal_yaw[i] = float(yaw)
+        self._count["gimbal_commands"] += 1
+        # Count a command the limits keep the camera axis from reaching.
+        idx = np.array([i])
+        az_c, el_c = self._direction_to_body(idx)
+        m = camera.cam_from_ned_matrix(self.uav.roll[idx], 0.0, self.uav.chi[idx], az_c, el_c)
+        axis = m[0, 2, :]  # camera z (optical axis) in NED
+        yaw_e = float(yaw) + (float(self.uav.chi[i]) if frame == _GIMBAL_VEHICLE else 0.0)
+        want = az_el_to_unit(yaw_e, -float(pitch))
+        if math.acos(min(1.0, float(axis @ want))) > _GIMBAL_CLAMP_TOL:
+            self._count["gimbal_clamped"] += 1
+        return []
+
+    # -- modes
+
+    def _set_mode(self, i: int, mode: int) -> bool:
+        """Switch vehicle ``i`` to ``mode``; False if the mode is not supported."""
+        if mode not in MODE_NAMES:
+            return False
+        if mode != self.mode[i]:
+            self._count["mode_changes"] += 1
+        if mode == MODE_LOITER and self.mode[i] != MODE_LOITER:
+            self.orbit_centre[i] = self._tangent_centre(i)
+        elif mode == MODE_RTL:
+            self.orbit_centre[i] = self.home[i]
+        elif mode == MODE_GUIDED and (self.mode[i] != MODE_GUIDED or self.failsafe[i]):
+            # Keep the bank it has until the agent's first command; the
+            # command time-out starts now.
+            self.roll_cmd[i] = float(self._u_applied[i])
+            self.last_command_t[i] = self.time
+        self.failsafe[i] = False  # the mode now governs
+        self.mode[i] = mode
+        return True
+
+    def _ack(self, i: int, command: int, result: int, src: tuple[str, int, int]) -> Outgoing:
+        dest, sys_id, comp_id = src
+        m = self.d.MAVLink_command_ack_message(int(command), int(result), 0, 0, sys_id, comp_id)
+        return Outgoing(dest, self._vehicle(i, m))
+
+    def _on_set_mode(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        d = self.d
+        ok = bool(msg.base_mode & d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) and self._set_mode(i, int(msg.custom_mode))
+        if not ok:
+            self.rejected["unsupported_mode"] += 1
+        result = d.MAV_RESULT_ACCEPTED if ok else d.MAV_RESULT_UNSUPPORTED
+        return [self._ack(i, _MSG_ID_SET_MODE, result, src)]
+
+    def _on_command_long(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        d = self.d
+        cmd = int(msg.command)
+        if cmd == _CMD_DO_SET_MODE:
+            if not _finite(msg.param1, msg.param2):
+                self.rejected["nan"] += 1
+                return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
+            custom = int(msg.param1) & d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            ok = bool(custom) and float(msg.param2).is_integer() and self._set_mode(i, int(msg.param2))
+            if not ok:
+                self.rejected["unsupported_mode"] += 1
+            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED if ok else d.MAV_RESULT_UNSUPPORTED, src)]
+        if cmd == _CMD_REQUEST_MESSAGE:
+            if not _finite(msg.param1):
+                self.rejected["nan"] += 1
+                return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
+            reply = self._requested_message(i, int(msg.param1))
+            if reply is None:
+                return [self._ack(i, cmd, d.MAV_RESULT_UNSUPPORTED, src)]
+            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
+        if cmd == _CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            reply = self._autopilot_version(i)
+            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
+        if cmd == _CMD_SET_MESSAGE_INTERVAL:
+            # Accepted so ground stations proceed; the rates are the scenario's.
+            self._count["message_interval_requests"] += 1
+            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src)]
+        self._count["unsupported_commands"] += 1
+        return [self._ack(i, cmd, d.MAV_RESULT_UNSUPPORTED, src)]
+
+    def _requested_message(self, i: int, msg_id: int) -> Any | None:
+        """A message MAV_CMD_REQUEST_MESSAGE may ask for, or None."""
+        if msg_id == self.d.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self._autopilot_version(i)
+        if msg_id == self.d.MAVLINK_MSG_ID_HOME_POSITION:
+            return self._home_position(i)
+        if msg_id == self.d.MAVLINK_MSG_ID_HEARTBEAT:
+            return self._heartbeat(i)
+        if msg_id == self.d.MAVLINK_MSG_ID_SYS_STATUS:
+            return self._sys_status(i)
+        return None
+
+    def _autopilot_version(self, i: int) -> Any:
+        d = self.d
+        caps = (d.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | d.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | d.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)  # no FTP: params by PARAM_REQUEST_LIST
+        major, minor, patch = _SW_VERSION
+        version = (major << 24) | (minor << 16) | (patch << 8) | d.FIRMWARE_VERSION_TYPE_DEV
+        return d.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                                                   int(self.uav_ids[i]))
+
+    def _home_position(self, i: int) -> Any:
+        o = self.s.origin
+        hn, he = (float(v) for v in self.home[i])
+        lat, lon, h = pymap3d.ned2geodetic(hn, he, 0.0, o.latitude_deg, o.longitude_deg, o.altitude_m)
+        return self.d.MAVLink_home_position_message(
+            int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), int(round(float(h) * 1e3)),
+            hn, he, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(self.time))
+
+    # -- parameters
+
+    def _param_value(self, i: int, k: int) -> Outgoing:
+        p = PARAMS[k]
+        m = self.d.MAVLink_param_value_message(p.name.encode("ascii"), float(self.params[i][p.name]),
+                                               self.d.MAV_PARAM_TYPE_REAL32, len(PARAMS), k)
+        return m
+
+    def _on_param_request_list(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        return [Outgoing(src[0], self._vehicle(i, self._param_value(i, k))) for k in range(len(PARAMS))]
+
+    def _on_param_request_read(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        k = int(msg.param_index)
+        if k < 0:
+            k = _PARAM_INDEX.get(_param_name(msg.param_id), -1)
+        if not 0 <= k < len(PARAMS):
+            self.rejected["unknown_param"] += 1
+            return []
+        return [Outgoing(src[0], self._vehicle(i, self._param_value(i, k)))]
+
+    def _on_param_set(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        name = _param_name(msg.param_id)
+        k = _PARAM_INDEX.get(name)
+        if k is None:
+            self.rejected["unknown_param"] += 1
+            return []
+        spec = PARAMS[k]
+        value = msg.param_value
+        if not _finite(value):
+            self.rejected["nan"] += 1
+        elif not spec.writable:
+            self._count["param_read_only"] += 1
+        else:
+            lo, hi = spec.bounds(self.s) if spec.bounds is not None else (-math.inf, math.inf)
+            if lo <= float(value) <= hi:
+                self.params[i][name] = float(value)
+                self._count["param_set"] += 1
+            else:
+                self.rejected["param_out_of_range"] += 1
+        # Always echo the value now in force (the ground station's confirmation).
+        return [Outgoing(src[0], self._vehicle(i, self._param_value(i, k)))]
+
+    # -- ground-station handshakes
+
+    def _on_ftp(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        """NAK every MAVLink FTP request: no file server (MAVProxy then fetches params by list)."""
+        raw = bytes(int(b) & 0xFF for b in list(msg.payload)[:_FTP_HEADER.size])
+        if len(raw) < _FTP_HEADER.size:
+            self.rejected["malformed"] += 1
+            return []
+        seq, session, opcode = _FTP_HEADER.unpack(raw)[:3]
+        err = _FTP_ERR_FILE_NOT_FOUND if opcode in (_FTP_OPEN_RO, _FTP_LIST_DIR) else _FTP_ERR_UNKNOWN_COMMAND
+        head = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, _FTP_NAK, 1, opcode, 0, 0, 0)
+        payload = list(head) + [err] + [0] * (_FTP_PAYLOAD_LEN - len(head) - 1)
+        _, sys_id, comp_id = src
+        reply = self.d.MAVLink_file_transfer_protocol_message(0, sys_id, comp_id, payload)
+        self._count["ftp_nak"] += 1
+        return [Outgoing(src[0], self._vehicle(i, reply))]
+
+    def _on_mission_request_list(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        _, sys_id, comp_id = src
+        reply = self.d.MAVLink_mission_count_message(sys_id, comp_id, 0, int(getattr(msg, "mission_type", 0)))
+        return [Outgoing(src[0], self._vehicle(i, reply))]
+
+    # ------------------------------------------------------------ accessors
+
+    def truth_snapshot(self) -> dict[str, Any]:
+        """The current truth (copies): for the runner, the trace and tests.
+
+        Keys: ``time``; ``uav_ids``; ``uav_n``, ``uav_e``, ``uav_chi``,
+        ``uav_roll``, ``uav_alt`` (U,); ``gimbal_az``, ``gimbal_el`` (U,);
+        ``roll_cmd`` (U,, the command in force: the agent's in GUIDED, the
+        orbit guidance's otherwise); ``target_truth`` (T, 4) ``[n, v_n, e,
+        v_e]``; ``target_ids`` (T,); ``failsafe`` (U,) bool; ``modes`` list of
+        mode names.
+        """
+        st = self.uav
+        return {
+            "time": self.time,
+            "uav_ids": self.uav_ids.copy(),
+            "uav_n": st.n.copy(), "uav_e": st.e.copy(), "uav_chi": st.chi.copy(),
+            "uav_roll": st.roll.copy(), "uav_alt": st.alt.copy(),
+            "gimbal_az": self.gimbal.az.copy(), "gimbal_el": self.gimbal.el.copy(),
+            "roll_cmd": self._roll_commands(),
+            "target_truth": self.targets.truth_state() if len(self.targets) else np.zeros((0, 4)),
+            "target_ids": self.target_ids.copy(),
+            "failsafe": self.failsafe.copy(),
+            "modes": [MODE_NAMES[int(m)] for m in self.mode],
+        }
+
+    def counters(self) -> dict[str, int]:
+        """Event counts: ``frames``, ``detections``, ``physics_steps``, ``attitude_commands``,
+        ``roll_clamped``, ``gimbal_commands``, ``gimbal_clamped``, ``failsafe_entries``,
+        ``failsafe_exits``, ``mode_changes``, ``unsupported_commands``, ``param_set``,
+        ``param_read_only``, ``ftp_nak``, ..., plus ``rejected`` (total of :attr:`rejected`)."""
+        out = {k: 0 for k in ("frames", "detections", "physics_steps", "attitude_commands", "roll_clamped",
+                              "gimbal_commands", "gimbal_clamped", "failsafe_entries", "failsafe_exits",
+                              "mode_changes", "unsupported_commands")}
+        out.update(self._count)
+        out["rejected"] = sum(self.rejected.values())
+        return out
+
+
+def _ms(t: float) -> int:
+    """Simulated milliseconds (time_boot_ms, uint32)."""
+    return int(round(t * 1e3)) & 0xFFFFFFFF
+
+
+def _us(t: float) -> int:
+    """Simulated microseconds (time_usec)."""
+    return int(round(t * 1e6))
+
+
+def _cm(v: float) -> int:
+    """m/s to the int16 cm/s of GLOBAL_POSITION_INT."""
+    return int(max(-32768, min(32767, round(v * 100.0))))

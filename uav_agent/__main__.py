@@ -1,0 +1,165 @@
+"""``python -m uav_agent SCENARIO --id N``: one UAV's agent as a SITL process.
+
+The runner around :class:`uav_agent.core.AgentCore` (system ``100 + N``):
+
+* vehicle link: udpout to the sim_bridge's vehicle port ``B + N`` (the
+  on-board wire): telemetry and camera detections in, roll and gimbal
+  commands out;
+* radio link: udpout to the gcs's radio port ``B``: bearings, plans and
+  estimates out, the radio's deliveries from the other agents in.
+
+"now" is the newest stamp (``time_usec`` / ``time_boot_ms``) of the own
+vehicle's messages, never the wall clock; the core is ticked whenever it
+advances (see :class:`missions.service.StampClock`). HEARTBEAT at 1 Hz wall
+on both links (MAV_TYPE_ONBOARD_CONTROLLER); MAV_STATE_CRITICAL after
+``--peer-timeout`` wall seconds without the vehicle. On the simulator's
+"mission complete" the agent writes its statistics (``--stats``) and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.config import Scenario
+from cotrack.mavlink import codec
+from cotrack.mavlink.transport import MavLink
+from cotrack.nodes import parse_address
+from missions import service as svc
+
+__all__ = ["AgentService", "build_parser", "main"]
+
+
+class AgentService(svc.Service):
+    """The agent of UAV ``uav_id`` behind UDP (see the module docstring)."""
+
+    def __init__(self, args: argparse.Namespace, scenario: Scenario) -> None:
+        n = int(args.id)
+        if not 1 <= n <= scenario.uavs.count:
+            raise ValueError(f"--id must be a UAV of the scenario, 1..{scenario.uavs.count} (got {n})")
+        super().__init__(f"uav_agent.{n}", args, scenario, sysid=codec.AGENT_SYSID(n),
+                         compid=codec.AGENT_COMPID, mav_type=svc.MAV_TYPE_ONBOARD_CONTROLLER)
+        from cotrack.worldgen import initial_conditions
+        from uav_agent.core import AgentCore
+
+        self.n = n
+        self.core = AgentCore(scenario, n, initial_conditions(scenario))
+        self.vehicle_link = self.connect("vehicle", self.plan.host, self.plan.vehicle(n))
+        self.radio_link = self.connect("radio", self.plan.host, self.plan.radio)
+        self.clock = svc.StampClock()
+        self.heard_vehicle: float | None = None  # monotonic wall time of the last vehicle message
+        self.heard_gcs: float | None = None
+        self.lost = False
+        self.complete = False
+        self.tick_wall = svc.Series()  # wall seconds per core.tick
+
+    def destinations(self, dest: str) -> list[tuple[MavLink, Any]]:
+        kind, num = parse_address(dest)
+        if kind == "vehicle" and num == self.n:
+            return [(self.vehicle_link, None)]
+        if kind == "gcs":
+            return [(self.radio_link, None)]
+        return []
+
+    def heartbeat_links(self) -> list[tuple[MavLink, Any]]:
+        return [(self.vehicle_link, None), (self.radio_link, None)]
+
+    # ------------------------------------------------------------ loop
+
+    def _tick(self, now: float) -> None:
+        t0 = time.perf_counter()
+        self.route(self.core.tick(now))
+        self.tick_wall.add(time.perf_counter() - t0)
+        self.clock.ticked = now
+
+    def _on_message(self, link: MavLink, msg: Any) -> None:
+        src = msg.get_srcSystem()
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT" and src == codec.GCS_SYSID:
+            self.heard_gcs = time.monotonic()  # keep-alive, not core traffic
+            return
+        if svc.is_mission_complete(msg):
+            self.complete = True
+            return
+        if link is self.vehicle_link and src == self.n:
+            self.heard_vehicle = time.monotonic()
+            due = self.clock.observe(msg)
+            if due is not None:
+                self._tick(due)
+        self.route(self.core.handle(msg, self.clock.now))
+
+    def _housekeeping(self) -> None:
+        t = time.monotonic()
+        self.check_parent()
+        if self.heard_vehicle is not None and t - self.heard_vehicle > self.args.peer_timeout:
+            if not self.lost:
+                self.lost = True
+                self.log.warning("no message from vehicle %d for %.1f s (wall): MAV_STATE_CRITICAL",
+                                 self.n, self.args.peer_timeout)
+                self.set_mav_state(svc.MAV_STATE_CRITICAL)
+        elif self.heard_vehicle is not None:
+            if self.lost:
+                self.lost = False
+                self.log.info("vehicle %d heard again", self.n)
+            self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
+        self.send_heartbeat(now_wall=t)
+        state = "running" if self.clock.seen else ("ready" if self.heard_vehicle else "waiting")
+        self.write_status(state, sim_t=round(self.clock.now, 3),
+                          missing=[] if self.heard_vehicle else [f"vehicle {self.n}"])
+
+    def run(self) -> int:
+        self.log.info("agent of UAV %d (system %d): vehicle link -> %s:%d, radio -> %s:%d", self.n, self.sysid,
+                      self.plan.host, self.plan.vehicle(self.n), self.plan.host, self.plan.radio)
+        self.send_heartbeat(force=True)
+        while self.stop_reason is None and not self.complete:
+            for link in self.poller.wait(0.1):
+                for msg, _addr in link.poll():
+                    self._on_message(link, msg)
+                    if self.complete:
+                        break
+            due = self.clock.due()
+            if due is not None:
+                self._tick(due)
+            self._housekeeping()
+        if self.complete:
+            self.log.info("mission complete at t=%.3f s", self.clock.now)
+            self.write_status("done", force=True, sim_t=round(self.clock.now, 3))
+        else:
+            self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
+        self.write_stats(self._extra_stats())
+        return svc.EXIT_OK
+
+    def _extra_stats(self) -> dict[str, Any]:
+        core = self.core.stats()
+        return {
+            "exit_reason": "mission complete" if self.complete else self.stop_reason,
+            "uav_id": self.n,
+            "sim_t": self.clock.now,
+            "core": core,
+            # raw planner samples: the launcher merges them into the mission's planner_ms
+            "planner_s": [round(float(v), 7) for v in self.core.planner_s],
+            "tick_wall_ms": self.tick_wall.summary(1e3, 3),
+            "busy_s": round(math.fsum(self.tick_wall.values), 6),
+        }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = svc.service_parser(
+        "uav_agent",
+        "Run the agent of one UAV (estimation, allocation, planning) as a SITL process over MAVLink 2 / UDP.",
+        epilog="Starts with the other services (see `cotrack sitl`); its clock is the simulator's stamps.")
+    p.add_argument("--id", type=int, required=True, metavar="N", help="UAV number N (1-based, system id 100+N)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return svc.run_main(AgentService, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
