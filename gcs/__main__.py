@@ -157,6 +157,7 @@ class GcsService(svc.Service):
                 self.agent_heard[n] = time.monotonic()
             if mtype == "HEARTBEAT":
                 return  # keep-alive
+            self.counts[f"from_agent:{n}"] += 1
             self.route(self.core.handle(msg, self.clock.now))
             return
         if svc.is_sim_source(src, self.uav_ids):

@@ -107,12 +107,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
         options["figures"] = args.figures
     if args.runs is not None:
         options["runs"] = args.runs
+    if args.duration is not None:
+        options["duration"] = args.duration
     result = mod.run(**options)
     if args.json:
         _print_json(result)
     else:
         for k, v in result.items():
             print(f"{k:24s} {json.dumps(v, default=_json_default)}")
+    return 0
+
+
+def cmd_install_dialect(args: argparse.Namespace) -> int:
+    from cotrack.mavlink.dialect import install_dialect
+
+    try:
+        path = install_dialect(args.dir)
+    except OSError as exc:
+        raise UserError(f"cannot install the dialect into {args.dir or 'pymavlink dialects/v20'}: {exc}") from None
+    print(f"installed {path}: use `mavlogdump.py --dialect cotrack` and `mavproxy.py --dialect cotrack`")
     return 0
 
 
@@ -228,8 +241,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one)")
     p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator)")
-    p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator)")
+    p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator, sweep)")
+    p.add_argument("--duration", type=float, help="simulated seconds (mission)")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("mavlink", help="MAVLink tooling", description="MAVLink tooling.")
+    msub = p.add_subparsers(dest="mavlink_command", metavar="ACTION", required=True)
+    q = msub.add_parser("install-dialect", help="make mavlogdump.py and MAVProxy decode cotrack messages",
+                        description="Copy the generated cotrack dialect (common.xml + cotrack.xml) into "
+                                    "pymavlink's dialects/v20 folder (or DIR), so `--dialect cotrack` works.")
+    q.add_argument("--dir", help="destination folder (default: pymavlink's installed dialects/v20)")
+    q.set_defaults(func=cmd_install_dialect)
 
     return parser
 

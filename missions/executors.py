@@ -240,7 +240,7 @@ class DaskExecutor(SweepExecutor):
             index[fut.key] = i
             futures.append(fut)
         self._futures = futures
-        for fut in dask_as_completed(futures):
+        for fut in dask_as_completed(futures, loop=self.client.loop):
             i = index[fut.key]
             try:
                 value = fut.result()

@@ -456,6 +456,10 @@ class Service:
         """Links (and peer address, None for the link's default) that carry messages for node ``dest``."""
         raise NotImplementedError
 
+    def targets_for(self, out: Outgoing) -> list[tuple[MavLink, tuple[str, int] | None]]:
+        """Where one outgoing message goes; by default :meth:`destinations` of its address."""
+        return self.destinations(out.dest)
+
     def route(self, outgoing: Sequence[Outgoing]) -> None:
         """Send what a core returned. A message addressed to two nodes that share a link goes once."""
         if not outgoing:
@@ -463,7 +467,7 @@ class Service:
         frames: dict[int, bytes | None] = {}
         sent: set[tuple[int, int, Any]] = set()
         for out in outgoing:
-            targets = self.destinations(out.dest)
+            targets = self.targets_for(out)
             if not targets:
                 self.counts[f"no_route:{out.dest}"] += 1
                 continue
@@ -569,7 +573,8 @@ class Service:
             for k, v in link.errors.items():
                 dropped[f"decode:{k}"] += v
             for k, v in link.sock.send_errors.items():
-                dropped[f"send:{k}"] += v
+                if k != "no_peer":  # nobody listening yet (a heartbeat into the void): not a loss
+                    dropped[f"send:{k}"] += v
             for k, v in link.sock.recv_errors.items():
                 dropped[f"recv:{k}"] += v
         for k, v in self.pool.errors.items():

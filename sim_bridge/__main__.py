@@ -115,15 +115,28 @@ class SimService(svc.Service):
         kind, num = parse_address(dest)
         if kind == "agent" and num in self.vehicle_links:
             return [(self.vehicle_links[num], None)]
-        if kind in ("gcs", "ground"):
+        if kind == "gcs":
             return [(self.gcs_link, None)]
         return []
 
-    def route(self, outgoing: Sequence[Any]) -> None:
-        # The gcs takes LOCAL_POSITION_NED as the truth feed (addressed to it); the
-        # telemetry copy for `ground` would duplicate it and is never forwarded.
-        super().route([o for o in outgoing
-                       if not (o.dest == "ground" and o.msg.get_type() == "LOCAL_POSITION_NED")])
+    def targets_for(self, out: Any) -> list[tuple[MavLink, Any]]:
+        """``ground`` is every external station: those on the vehicle's own port and those behind the gcs.
+
+        A message the core sends to both ``agent:N`` and ``ground`` (one
+        object) therefore goes once to vehicle port ``N``'s peers and once to
+        the gcs. The telemetry copy of LOCAL_POSITION_NED is not sent to the
+        gcs: it takes vehicles' LOCAL_POSITION_NED as the truth feed (which it
+        gets addressed to it at the camera rate) and never forwards it.
+        """
+        if out.dest != "ground":
+            return self.destinations(out.dest)
+        targets: list[tuple[MavLink, Any]] = []
+        link = self.vehicle_links.get(int(out.msg.get_srcSystem()))
+        if link is not None:
+            targets.append((link, None))
+        if out.msg.get_type() != "LOCAL_POSITION_NED":
+            targets.append((self.gcs_link, None))
+        return targets
 
     def heartbeat_links(self) -> list[tuple[MavLink, Any]]:
         return []  # the vehicles' own HEARTBEATs stand for the simulator

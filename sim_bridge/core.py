@@ -515,15 +515,16 @@ class SimBridgeCore:
     def _gimbal_quaternions(self) -> NDArray[np.float64]:
         """Earth-frame attitude of each camera (gimbal frame, x = optical axis) as ``[w, x, y, z]``.
 
-        ``R_gimbal_from_ned = R_gimbal_from_body R_body_from_ned`` (eqs 11-12
-        corrected); the attitude quaternion is the active rotation taking NED
-        axes to the gimbal axes, its inverse.  Its 3-2-1 Euler angles are the
+        The gimbal axes in NED are ``R_ned_from_body R_body_from_gimbal =
+        Rz(chi) Rx(roll) . Rz(az) Ry(-el)`` (active; the inverses of eqs 12
+        and 11 corrected, pitch 0), so the quaternion is the Hamilton product
+        ``qz(chi) qx(roll) qz(az) qy(-el)``.  Its 3-2-1 Euler angles are the
         camera's yaw from north and pitch (positive up) in MAVLink's sense.
         """
-        r = camera.R_gimbal_from_body(self.gimbal.az, self.gimbal.el) * camera.R_body_from_ned(
-            self.uav.roll, 0.0, self.uav.chi)
-        xyzw = r.inv().as_quat().reshape(-1, 4)
-        return np.column_stack([xyzw[:, 3], xyzw[:, :3]])
+        q = _q_axis(self.uav.chi, 3)
+        for angle, axis in ((self.uav.roll, 1), (self.gimbal.az, 3), (-self.gimbal.el, 2)):
+            q = _q_mul(q, _q_axis(angle, axis))
+        return q
 
     def _camera_frame(self, t: float) -> list[Outgoing]:
         """One frame of every camera: COTRACK_TARGET_DETECTION to each agent (eqs 10-18)."""
@@ -860,6 +861,25 @@ class SimBridgeCore:
         out.update(self._count)
         out["rejected"] = sum(self.rejected.values())
         return out
+
+
+def _q_axis(angle: NDArray[np.float64], axis: int) -> NDArray[np.float64]:
+    """Quaternions ``[w, x, y, z]`` (N, 4) of rotations by ``angle`` about x (1), y (2) or z (3)."""
+    a = np.asarray(angle, dtype=float).reshape(-1)
+    q = np.zeros((a.size, 4))
+    q[:, 0] = np.cos(a / 2.0)
+    q[:, axis] = np.sin(a / 2.0)
+    return q
+
+
+def _q_mul(p: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Hamilton product of quaternion stacks ``[w, x, y, z]`` (N, 4)."""
+    pw, px, py, pz = p.T
+    qw, qx, qy, qz = q.T
+    return np.stack([pw * qw - px * qx - py * qy - pz * qz,
+                     pw * qx + px * qw + py * qz - pz * qy,
+                     pw * qy - px * qz + py * qw + pz * qx,
+                     pw * qz + px * qy - py * qx + pz * qw], axis=-1)
 
 
 def _ms(t: float) -> int:

@@ -440,3 +440,27 @@ def test_scenario_one_j1_circles_j1_j2_reaches_target():
     assert first * 2.0 < 40.0                            # measurements within 40 s
     assert min(x for *_, x in j12) < 5.0                 # the target is then tracked to a few metres
     assert any(w2 == 0.0 for _, w2, *_ in j12[first + 1:first + 4])  # and w2 falls to 0 (thesis Figure 15)
+
+
+def test_building_in_the_way_gives_no_information():
+    """alpha includes the line of sight: a target in range behind a building adds nothing (eq 47)."""
+    tall = {"map.building_height_m": [70.0, 70.0], "planner.objective": "j1"}
+    sc, pl = _planner("j2-single", **tall)
+    _, open_pl = _planner("j2-single", **OPEN_FIELD, **{"planner.objective": "j1"})
+    own = OwnState(150.0, 150.0, math.pi / 2, 0.0, 80.0)       # over a block, 80 m up
+    bel = _belief([[200.0, 300.0]], sigma=50.0)                 # an intersection 177 m away, in range
+    one = pl.candidates[62:63]                                 # wings level
+    S, T = pl.S, sc.planner.period_s
+    pred = predict_positions(own.n, own.e, own.chi, own.roll, one, T, T / (2 * S), speed=sc.uavs.speed_mps,
+                             roll_gain=sc.uavs.roll_gain, roll_limit=sc.uavs.roll_limit_rad, substeps=2 * S)
+    from cotrack.world import line_of_sight
+    pts = np.column_stack([pred.sub_positions[0, 0, 0::2], np.full(S, -own.alt)])
+    assert np.all(np.linalg.norm(pts - [200.0, 300.0, 0.0], axis=1) <= sc.camera.range_m)
+    assert not line_of_sight(pl.city, pts, np.array([200.0, 300.0, 0.0])).any()
+    blocked = pl.score_candidates(own, [], bel, None, roll_cmds=one)
+    seen = open_pl.score_candidates(own, [], bel, None, roll_cmds=one)
+    F, Q = transition(T), process_noise(T, sc.estimator.process_noise_q)
+    Pp = F @ bel.P[0] @ F.T + Q
+    prior_only = -(Pp[0, 0] + Pp[2, 2]) / (bel.P[0, 0, 0] + bel.P[0, 2, 2])
+    assert blocked.j1_steps[0, 0] == pytest.approx(prior_only, rel=1e-12)
+    assert seen.j1_steps[0, 0] > 0.5 * prior_only                # in the open it would see it

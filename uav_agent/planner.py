@@ -181,8 +181,8 @@ class Plan:
         or nothing to point at.
     gimbal_points_ne : ndarray, shape (m, 2)
         The predicted point it points at, at the middle of each period
-        (the UAV's own predicted position, straight down, when there is no
-        target).
+        (without targets: the UAV's own predicted position at the period's
+        end, i.e. straight down).
     score : float
         ``J`` (eq 49, normalised terms).
     j1, j2 : float
@@ -249,11 +249,13 @@ class CandidateScores:
     focus_target : int
     feasible : ndarray of bool, shape (C,)
         Keep-in status of every input sequence (kept by the keep-in rule).
+    n_targets : int
+        Targets with a usable estimate.
     n_inside : int
         Input sequences that stay inside the box (0: none; the longest
         staying were kept).
-    n_targets : int
-        Targets with a usable estimate.
+    gimbal_search : str
+        ``"greedy"``, ``"exhaustive"`` or ``"fixed"`` (options given).
     """
 
     index: _I64

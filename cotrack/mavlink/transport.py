@@ -549,7 +549,8 @@ class MavLink:
 
     def counters(self) -> dict[str, Any]:
         return {"messages_in": self.messages_in, "messages_out": self.messages_out,
-                "dropped_in": dict(self.decoder.errors), **self.sock.counters()}
+                "dropped_in": dict(self.decoder.errors), "by_type_in": dict(sorted(self.by_type_in.items())),
+                **self.sock.counters()}
 
     def close(self) -> None:
         self.sock.close()

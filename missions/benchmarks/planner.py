@@ -223,7 +223,7 @@ def gimbal_comparison(scenario: str = "urban-5x9", repeats: int = 20, seed: int 
 
 
 def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, scaling: bool = True,
-        compare: bool = True) -> dict:
+        compare: bool = True, runs: int | None = None, print_json: bool = False) -> dict:
     """Time the planner (see the module docstring) and return the JSON-ready figures.
 
     Parameters
@@ -240,8 +240,15 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
         Also run :func:`gimbal_comparison`: 3 targets and 2 UAVs, the full
         9 targets and 5 UAVs (targets on roads over the whole city), and a
         dense case of 5 targets within 150 m of the planning UAV.
+    runs : int, optional
+        Alias of ``repeats`` (the CLI's ``--runs``).
+    print_json : bool
+        Also print the result as JSON (``python -m missions.benchmarks.planner``
+        does; ``cotrack bench planner --json`` prints it itself).
     """
     name = scenario or "urban-5x9"
+    if runs is not None:
+        repeats = int(runs)
     sc = _scenario(name)
     base = _time_plans(sc, repeats, seed)
     out = {
@@ -277,9 +284,10 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
             "5_targets_within_150m": gimbal_comparison(name, repeats=max(10, repeats // 2), seed=seed, targets=5,
                                                        uavs=2, target_spread_m=150.0),
         }
-    print(json.dumps(out, indent=2))
+    if print_json:
+        print(json.dumps(out, indent=2))
     return out
 
 
 if __name__ == "__main__":
-    run()
+    run(print_json=True)

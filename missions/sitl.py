@@ -1,0 +1,613 @@
+"""``cotrack sitl SCENARIO``: the multi-process SITL launcher.
+
+Starts the three services as separate OS processes talking MAVLink 2 over
+loopback UDP (port plan in :mod:`missions.service`): ``python -m sim_bridge``,
+``python -m gcs`` and one ``python -m uav_agent --id N`` per UAV, each with
+its log, tlog, statistics and status file in the output directory::
+
+    DIR/<service>.log          stdout and stderr of the process
+    DIR/<service>.tlog         every MAVLink frame it sent and received
+    DIR/<service>.stats.json   packets in/out/dropped, CPU time, peak memory
+    DIR/<service>.status.json  state and simulated time while it runs
+    DIR/processes.json         the children's process ids (written at start)
+    DIR/sim_trace.csv          the simulator's truth per frame
+    DIR/summary.json           the gcs's mission summary (schema of ``cotrack run``),
+                               completed with the agents' and simulator's figures
+                               and ``processes`` (per-process statistics)
+    DIR/*.png, bearings.csv... the figures and filter record, as ``cotrack run``
+
+It waits until every service is up and the mission clock has started
+(``--startup-timeout``, naming who did not come up), shows the simulated
+time, and stops everything cleanly on Ctrl-C or SIGTERM (SIGTERM to each
+child's process group, SIGKILL after a grace period, so no orphan remains).
+A child that dies is reported with its exit code and the tail of its log,
+and the launcher exits non-zero.
+
+``register(subparsers)`` adds the ``sitl`` subcommand to the ``cotrack``
+CLI; ``python -m missions.sitl`` runs it standalone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from missions import service as svc
+
+__all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
+           "EXIT_CHILD_FAILED"]
+
+#: A child died, or a service did not come up in time.
+EXIT_CHILD_FAILED = 1
+_LOG_TAIL_LINES = 25
+_PROJECT_ROOT = Path(__file__).resolve().parent.parent
+
+
+class SitlError(Exception):
+    """A SITL failure, printed as one paragraph; ``code`` is the exit status (2: the user can fix it)."""
+
+    def __init__(self, message: str, code: int = EXIT_CHILD_FAILED) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class Child:
+    """One service process of the SITL."""
+
+    name: str
+    argv: list[str]
+    out: Path
+    proc: subprocess.Popen[bytes] | None = None
+    returncode: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def log(self) -> Path:
+        return self.out / f"{self.name}.log"
+
+    @property
+    def tlog(self) -> Path:
+        return self.out / f"{self.name}.tlog"
+
+    @property
+    def stats(self) -> Path:
+        return self.out / f"{self.name}.stats.json"
+
+    @property
+    def status_path(self) -> Path:
+        return self.out / f"{self.name}.status.json"
+
+    def status(self) -> dict[str, Any] | None:
+        try:
+            return json.loads(self.status_path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def poll(self) -> int | None:
+        if self.proc is not None and self.returncode is None:
+            self.returncode = self.proc.poll()
+        return self.returncode
+
+    def log_tail(self, n: int = _LOG_TAIL_LINES) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join("    " + line for line in lines[-n:])
+
+
+def _child_argv(module: str, scenario: str, common: list[str], extra: list[str], c_out: Path, name: str) -> list[str]:
+    return [sys.executable, "-m", module, scenario, *common,
+            "--tlog", str(c_out / f"{name}.tlog"), "--stats", str(c_out / f"{name}.stats.json"),
+            "--status", str(c_out / f"{name}.status.json"), "--exit-with-parent", *extra]
+
+
+def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, speedup: float, seed: int | None,
+                  duration: float | None, forward: tuple[str, int] | None, log_level: str,
+                  signing_key: str | None = None, figures: bool = True) -> list[Child]:
+    """The command lines of the SITL's processes: sim_bridge, gcs, then the agents."""
+    common = ["--base-port", str(base_port), "--speedup", repr(float(speedup)), "--log-level", log_level]
+    if seed is not None:
+        common += ["--seed", str(int(seed))]
+    if duration is not None:
+        common += ["--duration", repr(float(duration))]
+    if signing_key:
+        common += ["--signing-key", str(signing_key)]
+    children = [Child("sim_bridge", _child_argv("sim_bridge", scenario, common,
+                                                ["--trace", str(out / "sim_trace.csv")], out, "sim_bridge"), out)]
+    gcs_extra = ["--out", str(out)] + (["--forward", f"{forward[0]}:{forward[1]}"] if forward else ["--no-forward"])
+    if not figures:
+        gcs_extra.append("--no-figures")
+    children.append(Child("gcs", _child_argv("gcs", scenario, common, gcs_extra, out, "gcs"), out))
+    for n in range(1, n_uavs + 1):
+        name = f"uav_agent.{n}"
+        children.append(Child(name, _child_argv("uav_agent", scenario, common, ["--id", str(n)], out, name), out,
+                              extra={"uav_id": n}))
+    return children
+
+
+# --------------------------------------------------------------------------
+# Summary
+# --------------------------------------------------------------------------
+
+#: Per-process fields copied into ``summary["processes"]``.
+PROCESS_FIELDS = ("pid", "exit_code", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s",
+                  "cpu_user_s", "cpu_system_s", "peak_rss_mb", "wall_s")
+
+
+def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]], *,
+                  exit_codes: dict[str, int | None] | None = None, wall_s: float | None = None) -> dict[str, Any]:
+    """Complete the gcs's summary with what only the other processes know.
+
+    ``planner_ms`` from every agent's planner samples (the same median and
+    95th percentile as the in-process runner), ``failsafe_entries`` and the
+    simulator's rejections from its statistics, each agent's rejections, the
+    component seconds (``sim``: the simulator's ticks; ``planning``: the
+    planner samples; ``estimation``: the rest of the agents' ticks;
+    ``routing``: the gcs's ticks), and ``processes``: per-process packets,
+    drops, CPU time and peak memory.
+    """
+    out = dict(gcs_summary)
+    agents = {name: st for name, st in stats.items() if name.startswith("uav_agent.")}
+    sim = stats.get("sim_bridge", {})
+    samples = np.concatenate([np.asarray(st.get("planner_s", []), dtype=float) for st in agents.values()]) \
+        if agents else np.zeros(0)
+    ms = samples * 1e3
+    out["planner_ms"] = {"median": float(np.median(ms)) if ms.size else None,
+                         "p95": float(np.percentile(ms, 95)) if ms.size else None}
+    if "failsafe_entries" in sim:
+        out["failsafe_entries"] = int(sim["failsafe_entries"])
+    rejected = dict(out.get("rejected", {}))
+    if sim:
+        rejected["sim"] = dict(sim.get("core", {}).get("rejected", {}))
+    for st in agents.values():
+        rejected[f"agent{st.get('uav_id')}"] = dict(st.get("core", {}).get("rejected", {}))
+    out["rejected"] = rejected
+    comp = dict(out.get("component_s", {}))
+    planning = float(samples.sum()) if samples.size else 0.0
+    agent_busy = sum(float(st.get("busy_s", 0.0)) for st in agents.values())
+    if sim:
+        comp["sim"] = round(float(sim.get("busy_s", 0.0)), 6)
+    if agents:
+        comp["planning"] = round(planning, 6)
+        comp["estimation"] = round(max(agent_busy - planning, 0.0), 6)
+    out["component_s"] = comp
+    if wall_s is not None:
+        out["wall_s"] = round(float(wall_s), 3)
+    procs = {}
+    for name, st in stats.items():
+        row = {k: st.get(k) for k in PROCESS_FIELDS if k in st}
+        if exit_codes is not None:
+            row["exit_code"] = exit_codes.get(name)
+        procs[name] = row
+    out["processes"] = procs
+    sitl = dict(out.get("sitl", {}))
+    if sim:
+        sitl.update({"achieved_speedup": sim.get("achieved_speedup"),
+                     "frame_lateness_ms": sim.get("frame_lateness_ms"),
+                     "command_lag_s": sim.get("command_lag_s")})
+    out["sitl"] = sitl
+    return out
+
+
+# --------------------------------------------------------------------------
+# The launcher
+# --------------------------------------------------------------------------
+
+
+def _format_plan_error(children: list[Child], timeout: float) -> str:
+    lines = [f"SITL services not up after {timeout:g} s:"]
+    for c in children:
+        st = c.status()
+        code = c.poll()
+        if code is not None:
+            lines.append(f"  {c.name}: exited with code {code}")
+        elif st is None:
+            lines.append(f"  {c.name}: not started yet (no status; see {c.log})")
+        elif st.get("state") in ("waiting", "starting"):
+            missing = st.get("missing") or []
+            lines.append(f"  {c.name}: waiting" + (f" for {', '.join(missing)}" if missing else ""))
+    return "\n".join(lines)
+
+
+class _Stop(Exception):
+    """SIGINT or SIGTERM reached the launcher."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _terminate(children: list[Child], grace_s: float) -> None:
+    """SIGTERM every child's process group, then SIGKILL what is left after ``grace_s``; reap all."""
+    live = [c for c in children if c.proc is not None and c.poll() is None]
+    for c in live:
+        try:
+            os.killpg(c.proc.pid, signal.SIGTERM)  # type: ignore[union-attr]
+        except (ProcessLookupError, PermissionError):
+            pass
+    deadline = time.monotonic() + grace_s
+    for c in live:
+        try:
+            c.proc.wait(max(0.0, deadline - time.monotonic()))  # type: ignore[union-attr]
+        except subprocess.TimeoutExpired:
+            pass
+    for c in live:
+        if c.poll() is None:
+            try:
+                os.killpg(c.proc.pid, signal.SIGKILL)  # type: ignore[union-attr]
+            except (ProcessLookupError, PermissionError):
+                pass
+            c.proc.wait()  # type: ignore[union-attr]
+            c.returncode = c.proc.returncode  # type: ignore[union-attr]
+    for c in children:
+        c.poll()
+
+
+def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = None, out: str | Path | None = None,
+             seed: int | None = None, base_port: int = svc.DEFAULT_BASE_PORT,
+             forward: tuple[str, int] | None = svc.DEFAULT_FORWARD, startup_timeout: float = 60.0,
+             finish_timeout: float = 60.0, grace_s: float = 5.0, log_level: str = "INFO",
+             signing_key: str | None = None, figures: bool = True, progress: bool = False,
+             echo: Any = None) -> dict[str, Any]:
+    """Run one SITL mission and return its merged summary (also in ``DIR/summary.json``).
+
+    Parameters
+    ----------
+    scenario : str
+        Preset name or scenario file, passed to every service.
+    speedup : float
+        Simulated seconds per wall second.
+    duration, seed : optional
+        Overrides of ``mission.duration_s`` and ``mission.seed``.
+    out : path, optional
+        Output directory (default ``out/<scenario name>-sitl``).
+    base_port : int
+        Base of the port plan; 0 picks a free block.
+    forward : (host, port) or None
+        The gcs's telemetry forward (None: off).
+    startup_timeout, finish_timeout : float
+        Wall seconds for every service to come up and the clock to start,
+        and for the services to finish after the simulator did.
+    grace_s : float
+        Wall seconds between SIGTERM and SIGKILL when stopping.
+    progress : bool
+        Show the simulated time with a rich progress bar on stderr.
+    echo : callable, optional
+        Called with one-line progress messages (default: nothing).
+
+    Raises
+    ------
+    SitlError
+        A port in use or a bad scenario (code 2), a service that did not come
+        up or died (code 1).
+    KeyboardInterrupt
+        After SIGINT or SIGTERM, once every child is stopped (``args[0]`` is
+        the signal number).
+    """
+    from cotrack.config import ConfigError, load_scenario
+    from cotrack.mavlink.transport import port_is_free
+
+    say = echo if echo is not None else (lambda _msg: None)
+    over: dict[str, Any] = {}
+    if seed is not None:
+        over["mission.seed"] = seed
+    if duration is not None:
+        over["mission.duration_s"] = duration
+    try:
+        s = load_scenario(scenario, over or None)
+    except (ConfigError, FileNotFoundError) as exc:
+        raise SitlError(str(exc), 2) from None
+    n = s.uavs.count
+    if n > svc.MAX_SITL_UAVS:
+        raise SitlError(f"the SITL port plan fits {svc.MAX_SITL_UAVS} UAVs (scenario has {n})", 2)
+    if base_port == 0:
+        base_port = svc.free_base_port(n)
+    plan = svc.PortPlan(base_port, tuple(range(1, n + 1)), forward=forward)
+    for p in plan.bound_ports():
+        if not port_is_free(p, plan.host):
+            raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "
+                            f"--base-port 0 picks a free block)", 2)
+    out_dir = Path(out) if out is not None else Path("out") / f"{s.name}-sitl"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
+    children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
+                             duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
+                             figures=figures)
+    for c in children:
+        for p in (c.status_path, c.stats):
+            p.unlink(missing_ok=True)
+
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONPATH"] = os.pathsep.join([str(_PROJECT_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+
+    def on_signal(signum: int, frame: Any) -> None:
+        raise _Stop(signum)
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    wall0 = time.monotonic()
+    bar = None
+    try:
+        for line in plan.lines():
+            say(line)
+        for c in children:
+            with c.log.open("wb") as logf:
+                # Own session and process group: a terminal's Ctrl-C reaches only the
+                # launcher, which stops the children in order, and killpg reaches all.
+                c.proc = subprocess.Popen(c.argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
+                                          env=env, start_new_session=True)
+        svc.write_json(out_dir / "processes.json",
+                       {"launcher": os.getpid(), "base_port": base_port,
+                        "children": {c.name: c.proc.pid for c in children if c.proc is not None}})
+        sim = children[0]
+        deadline = time.monotonic() + startup_timeout
+        while True:
+            _check_children(children, allow_done=False)
+            st = sim.status()
+            if st is not None and st.get("clock_started"):
+                break
+            if time.monotonic() > deadline:
+                raise SitlError(_format_plan_error(children, startup_timeout))
+            time.sleep(0.05)
+        say(f"mission clock started ({time.monotonic() - wall0:.1f} s after launch); "
+            f"{s.mission.duration_s:g} s simulated at {speedup:g}x")
+        if progress:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            bar = Progress(TextColumn(f"SITL {s.name}"), BarColumn(),
+                           TextColumn("{task.completed:.1f}/{task.total:.0f} s simulated"), TimeRemainingColumn(),
+                           transient=True)
+            bar.start()
+            task = bar.add_task("sitl", total=s.mission.duration_s)
+        # Running: until the simulator has finished the mission.
+        while sim.poll() is None:
+            _check_children(children, allow_done=False)
+            if bar is not None:
+                st = sim.status() or {}
+                bar.update(task, completed=float(st.get("sim_t", 0.0)))
+            time.sleep(0.1)
+        st = sim.status() or {}
+        if sim.returncode != 0 or st.get("state") != "done":
+            raise SitlError(_death_report(sim, "before the mission was complete"))
+        if bar is not None:
+            bar.update(task, completed=s.mission.duration_s)
+            bar.stop()
+            bar = None
+        # Finishing: the agents stop on "mission complete", the gcs writes the summary.
+        deadline = time.monotonic() + finish_timeout
+        while any(c.poll() is None for c in children):
+            _check_children(children, allow_done=True)
+            if time.monotonic() > deadline:
+                late = [c.name for c in children if c.poll() is None]
+                raise SitlError(f"services still running {finish_timeout:g} s after the mission ended: "
+                                f"{', '.join(late)}")
+            time.sleep(0.05)
+        _check_children(children, allow_done=True)
+    except _Stop as stop:
+        _quiet_signals()
+        if bar is not None:
+            bar.stop()
+        say(f"{stop}: stopping the SITL")
+        _terminate(children, grace_s)
+        raise KeyboardInterrupt(stop.signum) from None
+    except BaseException:
+        _quiet_signals()  # a second Ctrl-C must not interrupt the clean-up
+        if bar is not None:
+            bar.stop()
+        _terminate(children, grace_s)
+        raise
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+    stats = {}
+    for c in children:
+        try:
+            stats[c.name] = json.loads(c.stats.read_text())
+        except (OSError, ValueError):
+            stats[c.name] = {}
+    try:
+        gcs_summary = json.loads((out_dir / "summary.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise SitlError(f"the gcs wrote no summary ({exc}); see {children[1].log}") from None
+    summary = merge_summary(gcs_summary, stats, exit_codes={c.name: c.returncode for c in children},
+                            wall_s=time.monotonic() - wall0)
+    svc.write_json(out_dir / "summary.json", summary)
+    return summary
+
+
+def _quiet_signals() -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+
+
+def _death_report(c: Child, when: str) -> str:
+    return f"{c.name} exited with code {c.returncode} {when}; last lines of {c.log}:\n{c.log_tail()}"
+
+
+def _check_children(children: list[Child], *, allow_done: bool) -> None:
+    """Raise SitlError for a child that died (non-zero), or ended early (zero before the mission ended)."""
+    for c in children:
+        code = c.poll()
+        if code is None:
+            continue
+        if code != 0:
+            raise SitlError(_death_report(c, ""))
+        if not allow_done and c.name != "sim_bridge":
+            st = c.status() or {}
+            if st.get("state") != "done":
+                raise SitlError(_death_report(c, "before the mission was complete"))
+
+
+# --------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="preset name (`cotrack scenarios`) or path of a scenario .toml file")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
+    p.add_argument("--duration", type=float, help="mission length in simulated seconds (default: the scenario's)")
+    p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/<scenario>-sitl)")
+    p.add_argument("--base-port", type=int, default=svc.DEFAULT_BASE_PORT, metavar="B",
+                   help=f"base UDP port (default {svc.DEFAULT_BASE_PORT}): gcs radio B, vehicle N at B+N, "
+                        f"monitor B+{svc.MONITOR_OFFSET}; 0 picks a free block")
+    p.add_argument("--forward", default="%s:%d" % svc.DEFAULT_FORWARD, metavar="HOST:PORT",
+                   help="where the gcs forwards vehicle telemetry (default %(default)s; MAVProxy: "
+                        "mavproxy.py --master udpin:127.0.0.1:14550)")
+    p.add_argument("--no-forward", action="store_true", help="no telemetry forward")
+    p.add_argument("--signing-key", metavar="FILE", help="sign every link with this MAVLink 2 key file")
+    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+                   help="wall seconds for every service to come up (default 60)")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="the services' log level (default INFO)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress, print nothing on success")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def cmd_sitl(args: argparse.Namespace) -> int:
+    """Run ``cotrack sitl`` from parsed arguments; returns the exit code."""
+    prog = "cotrack sitl"
+    try:
+        forward = None if args.no_forward else svc.parse_hostport(args.forward)
+    except ValueError as exc:
+        print(f"{prog}: error: --forward: {exc}", file=sys.stderr)
+        return svc.EXIT_USAGE
+    if not args.speedup > 0:
+        print(f"{prog}: error: --speedup must be positive (got {args.speedup})", file=sys.stderr)
+        return svc.EXIT_USAGE
+    if not 0 <= args.base_port <= 65535 - svc.MONITOR_OFFSET:
+        print(f"{prog}: error: --base-port must be in 0..{65535 - svc.MONITOR_OFFSET}", file=sys.stderr)
+        return svc.EXIT_USAGE
+    quiet = args.quiet or args.json
+    echo = None if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    try:
+        summary = run_sitl(args.scenario, speedup=args.speedup, duration=args.duration, out=args.out, seed=args.seed,
+                           base_port=args.base_port, forward=forward, startup_timeout=args.startup_timeout,
+                           log_level=args.log_level, signing_key=args.signing_key, figures=not args.no_figures,
+                           progress=not quiet and sys.stderr.isatty(), echo=echo)
+    except SitlError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt as exc:
+        signum = exc.args[0] if exc.args and isinstance(exc.args[0], int) else signal.SIGINT
+        print(f"{prog}: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+        return 128 + int(signum)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet:
+        _print_summary(summary, args.out)
+    return 0
+
+
+def _print_summary(summary: dict[str, Any], out: str | None) -> None:
+    ok = "SUCCESS" if summary["success"] else f"FAILURE at {summary['failure_time_s']} s"
+    print(f"{summary['scenario']} seed {summary['seed']} (SITL): {ok}")
+    if summary.get("rmse_m") is not None:
+        print(f"  max uncertainty {summary['max_uncertainty_m']:.1f} m, RMSE {summary['rmse_m']:.1f} m, "
+              f"NEES {summary['nees_mean']:.2f}")
+    sitl = summary.get("sitl", {})
+    print(f"  {summary['sim_s']:g} s simulated in {summary['wall_s']:.1f} s wall "
+          f"(achieved {sitl.get('achieved_speedup')}x), failsafe entries {summary.get('failsafe_entries')}")
+    for name, p in summary.get("processes", {}).items():
+        print(f"  {name:12s} pid {p.get('pid')}: {p.get('packets_in')} in / {p.get('packets_out')} out, "
+              f"{p.get('dropped_total')} dropped, CPU {p.get('cpu_s')} s, peak {p.get('peak_rss_mb')} MB")
+    if out:
+        print(f"  summary, tlogs, logs and figures in {out}/")
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``sitl`` subcommand to the ``cotrack`` CLI (``subparsers`` from ``add_subparsers``)."""
+    p = subparsers.add_parser(
+        "sitl", help="run the multi-process SITL (one process per service, MAVLink 2 over UDP)",
+        description="Run the SITL: sim_bridge, gcs and one uav_agent per UAV as separate processes talking "
+                    "MAVLink 2 over loopback UDP. Writes logs, tlogs, per-process statistics, summary.json "
+                    "and figures into DIR. MAVProxy can join: mavproxy.py --master udpout:127.0.0.1:<B+N>.")
+    _add_arguments(p)
+    p.set_defaults(func=cmd_sitl)
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The standalone parser of ``python -m missions.sitl`` (the options of ``cotrack sitl``)."""
+    p = argparse.ArgumentParser(
+        prog="python -m missions.sitl",
+        description="Run the cotrack multi-process SITL (the same as `cotrack sitl`): sim_bridge, gcs and one "
+                    "uav_agent per UAV as separate processes talking MAVLink 2 over loopback UDP.")
+    _add_arguments(p)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cmd_sitl(build_parser().parse_args(argv))
+
+
+# --------------------------------------------------------------------------
+# Benchmark
+# --------------------------------------------------------------------------
+
+
+def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 5.0, 10.0, 20.0),
+              duration: float = 30.0, out: str | Path | None = None, lag_frames: float = 2.0) -> dict[str, Any]:
+    """How fast the SITL can run: one mission per speedup, and each process's CPU and memory.
+
+    "Keeps up" means: the simulator hit its wall schedule (95th-percentile
+    frame lateness under one frame period) and the agents' commands reached
+    it within ``lag_frames`` frames of simulated time (95th percentile of
+    ``now - command stamp``), with no datagram dropped.
+
+    Returns
+    -------
+    dict
+        ``cores``, ``scenario``, ``duration_s``, ``runs`` (per speedup:
+        achieved speedup, lateness, command lag, drops, per-process CPU and
+        peak RSS), ``max_speedup_keeping_up``.
+    """
+    import tempfile
+
+    from cotrack.config import load_scenario
+
+    name = scenario or "urban-2x3"
+    s = load_scenario(name)
+    frame = 1.0 / s.camera.rate_hz
+    runs = []
+    best = None
+    with tempfile.TemporaryDirectory(prefix="cotrack-sitl-bench-") as tmp:
+        for sp in speedups:
+            d = Path(out) / f"x{sp:g}" if out is not None else Path(tmp) / f"x{sp:g}"
+            summary = run_sitl(name, speedup=sp, duration=duration, out=d, base_port=0, forward=None, figures=False,
+                               log_level="WARNING")
+            sitl = summary["sitl"]
+            late = sitl["frame_lateness_ms"]["p95"] or 0.0
+            lags = [v["p95"] for v in sitl["command_lag_s"].values() if v["p95"] is not None]
+            lag = max(lags) if lags else None
+            drops = sum(p.get("dropped_total") or 0 for p in summary["processes"].values())
+            keeps = late / 1e3 < frame / sp and lag is not None and lag <= lag_frames * frame + 1e-9 and drops == 0
+            runs.append({"speedup": sp, "achieved_speedup": sitl["achieved_speedup"],
+                         "frame_lateness_p95_ms": late, "command_lag_p95_s": lag, "dropped": drops,
+                         "keeps_up": bool(keeps), "rmse_m": summary["rmse_m"],
+                         "processes": {k: {"cpu_s": v.get("cpu_s"), "peak_rss_mb": v.get("peak_rss_mb")}
+                                       for k, v in summary["processes"].items()}})
+            if keeps:
+                best = sp
+    return {"cores": os.cpu_count(), "scenario": name, "duration_s": duration, "runs": runs,
+            "max_speedup_keeping_up": best}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

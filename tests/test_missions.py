@@ -1,0 +1,194 @@
+"""Full in-process missions over the in-memory bus: tracking, radio, failsafe, determinism, replay.
+
+These run the real cores (simulator, agents, gcs) on one simulated clock. The
+thesis' behaviours (J. Oh, 2021, Scenario I cases 1-2 and Scenario II cases
+1-2) are asserted on fixed seeds.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cotrack.config import load_scenario
+from missions.runner import WALL_CLOCK_KEYS, Mission, run_mission
+
+
+def _read_trace(path: Path) -> dict[str, np.ndarray]:
+    with path.open() as f:
+        rows = list(csv.reader(f))
+    header, data = rows[0], np.array(rows[1:], dtype=float)
+    return {h: data[:, i] for i, h in enumerate(header)}
+
+
+@pytest.fixture(scope="module")
+def urban_runs(tmp_path_factory):
+    """urban-2x3 (lossless, Scenario I case 3) on 5 fixed seeds."""
+    out = {}
+    for seed in range(5):
+        d = tmp_path_factory.mktemp(f"urban{seed}")
+        s = load_scenario("urban-2x3", {"mission.seed": seed, "mission.duration_s": 90.0})
+        out[seed] = (run_mission(s, d, figures=False), d)
+    return out
+
+
+def test_urban_2x3_tracks_all_targets_on_five_seeds(urban_runs):
+    for seed, (summary, _) in urban_runs.items():
+        assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
+        assert summary["rmse_m"] < 20.0, f"seed {seed}: RMSE {summary['rmse_m']:.1f} m"
+        assert summary["max_uncertainty_m"] < summary_threshold()
+
+
+def summary_threshold() -> float:
+    return load_scenario("urban-2x3").mission.failure_uncertainty_m
+
+
+def test_roll_tracks_command_and_failsafe_never_triggers(urban_runs):
+    s = load_scenario("urban-2x3")
+    tau = 1.0 / s.uavs.roll_gain
+    for seed, (summary, d) in urban_runs.items():
+        assert summary["failsafe_entries"] == 0
+        tr = _read_trace(d / "trace.csv")
+        t = tr["t"]
+        for u in (1, 2):
+            roll, cmd, fs = tr[f"uav{u}_roll"], tr[f"uav{u}_roll_cmd"], tr[f"uav{u}_failsafe"]
+            assert not fs.any()
+            changed = np.r_[True, np.abs(np.diff(cmd)) > 1e-9]
+            last_change = np.maximum.accumulate(np.where(changed, t, -np.inf))
+            settled = (t - last_change) >= 3.5 * tau
+            assert settled.sum() > 50
+            err = np.degrees(np.abs(roll[settled] - cmd[settled]))
+            assert err.max() < 2.0, f"seed {seed} UAV {u}: roll error {err.max():.2f} deg once settled"
+
+
+def test_same_seed_same_summary_byte_for_byte(tmp_path):
+    s = load_scenario("demo", {"mission.duration_s": 15.0})
+    a = run_mission(s, tmp_path / "a", figures=False)
+    b = run_mission(s, tmp_path / "b", figures=False)
+    for k in WALL_CLOCK_KEYS:
+        a.pop(k, None)
+        b.pop(k, None)
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    ta = (tmp_path / "a" / "trace.csv").read_bytes()
+    assert ta == (tmp_path / "b" / "trace.csv").read_bytes()
+
+
+def test_summary_keys_and_files(tmp_path):
+    s = load_scenario("demo", {"mission.duration_s": 10.0})
+    summary = run_mission(s, tmp_path, figures=True)
+    for key in ("scenario", "seed", "success", "failure_time_s", "uncertainty_definition", "max_uncertainty_m",
+                "per_target", "rmse_m", "nees_mean", "agents", "link_probability", "delivery_ratio",
+                "fim_trace_cumulative", "planner_ms", "sim_s", "wall_s", "config_sha256"):
+        assert key in summary
+    assert set(summary["planner_ms"]) >= {"median", "p95"}
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["config_sha256"] == summary["config_sha256"]
+    for name in ("trace.csv", "bearings.csv", "estimates.csv", "map.png", "uncertainty.png", "links.png"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_replay_reproduces_the_ground_station(tmp_path):
+    from missions.replay import replay_dir
+
+    s = load_scenario("demo", {"mission.duration_s": 20.0})
+    run_mission(s, tmp_path, figures=False)
+    r = replay_dir(tmp_path)
+    assert r["bearings"] > 50 and r["updates"] > 50
+    assert r["match"], r
+    assert r["max_abs_diff_x"] <= 1e-9 and r["max_abs_diff_P"] <= 1e-9
+
+
+def test_radio_counters_are_conserved():
+    s = load_scenario("urban-5x9", {"mission.duration_s": 12.0})
+    m = Mission(s)
+    for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+        m.step(k * m.dt)
+    c = m.gcs.radio.counters()
+    links = c["links"]
+    assert links, "no packet crossed the air"
+    dropped = 0
+    for row in links.values():
+        assert row["sent"] == row["delivered"] + row["dropped"]
+        dropped += row["dropped"]
+    assert dropped > 0  # the radio of urban-5x9 is lossy
+    for row in c["flows"].values():
+        assert row["sent"] == row["delivered"] + row["dropped"] + row["in_flight"]
+
+
+def test_lossless_station_equals_agents_fused_estimate():
+    s = load_scenario("urban-2x3", {"mission.duration_s": 20.0, "channel.lossless": True})
+    m = Mission(s)
+    for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+        m.step(k * m.dt)
+    t = s.mission.duration_s - 1.0  # every packet sent before t has arrived (latency << 1 s)
+    gs = m.gcs.station.estimate(t)
+    for a in m.agents.values():
+        est = a.estimator.estimate(t)
+        assert est.keys() == gs.keys()
+        for tid, (x, P) in gs.items():
+            np.testing.assert_allclose(est[tid][0], x, rtol=1e-7, atol=1e-6)
+            np.testing.assert_allclose(est[tid][1], P, rtol=1e-7, atol=1e-8)
+
+
+def test_vehicle_without_agent_enters_failsafe_orbit():
+    s = load_scenario("urban-2x3", {"mission.duration_s": 30.0})
+    m = Mission(s)
+    # UAV 2 loses its agent: nothing commands its vehicle any more.
+    del m.bus.routes["agent:2"]
+    m.order.remove("agent:2")
+    for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+        m.step(k * m.dt)
+    snap = m.sim.truth_snapshot()
+    assert bool(snap["failsafe"][1]) and not bool(snap["failsafe"][0])
+    assert m.sim.counters()["failsafe_entries"] == 1
+
+
+def test_j2_single_j1_circles_j1_j2_reaches_the_target(tmp_path):
+    """Thesis Scenario I cases 1-2 (Figures 13-15)."""
+    res = {}
+    for obj in ("j1", "j1+j2"):
+        s = load_scenario("j2-single", {"planner.objective": obj})
+        m = Mission(s)
+        for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+            m.step(k * m.dt)
+        res[obj] = (m.gcs.station.summary(), m.agents[1].plan_log)
+    assert res["j1"][0]["success"] is False
+    assert res["j1+j2"][0]["success"] is True
+    log = res["j1+j2"][1]
+    w2 = np.array([r[2] for r in log])
+    assert w2[0] > 0.3           # far, uncertain target: J2 drives
+    assert w2[-5:].max() == 0.0  # once bearings arrive, w2 falls to 0 and stays there
+    # With J1 alone every candidate scores the same: the first input, full bank, circling.
+    rolls = np.array([r[1] for r in res["j1"][1]])
+    assert np.allclose(rolls, rolls[0]) and abs(rolls[0]) == pytest.approx(
+        load_scenario("j2-single").uavs.roll_limit_rad)
+
+
+def test_relay_2x1_comm_awareness_raises_link_probability_and_fim():
+    """Thesis Scenario II cases 1-2 (Figures 17-20)."""
+    out = {}
+    for aware in (False, True):
+        s = load_scenario("relay-2x1", {"planner.comm_aware": aware, "mission.duration_s": 120.0})
+        m = Mission(s)
+        for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+            m.step(k * m.dt)
+        out[aware] = m.gcs.station.summary()
+    mean = {a: np.mean(list(v["link_probability"].values())) for a, v in out.items()}
+    assert mean[True] > mean[False] + 0.1
+    assert out[True]["fim_trace_cumulative"] > out[False]["fim_trace_cumulative"]
+
+
+def test_cli_run_and_bad_scenario(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "missions.cli", "run", "demo", "--duration", "5", "--quiet",
+                        "--no-figures", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["sim_s"] == 5.0
+    r = subprocess.run([sys.executable, "-m", "missions.cli", "run", "demo", "--duration", "-1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "mission.duration_s" in r.stderr and "Traceback" not in r.stderr

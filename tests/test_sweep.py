@@ -1,0 +1,406 @@
+"""Tests of the Monte Carlo sweeps (missions/sweep.py, missions/executors.py, missions/report.py).
+
+Real missions, kept very short (10 s simulated, 2 environments, a subset
+of cases): the machinery is what is under test, not the thesis' numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cotrack import worldgen
+from cotrack.config import load_scenario, scenario_to_dict
+from cotrack.estimation import Bearing
+from cotrack.geometry import los_az_el
+from gcs.station import Station
+from missions import sweep
+from missions.executors import DaskExecutor, LocalExecutor, Outcome, SweepExecutor
+from missions.replay import write_estimator_trace
+
+DURATION = 10.0
+RUNS = 2
+CASES_1 = ["range150-j1", "range150-j1+j2"]
+#: Keys that depend on the machine, the executor or the directory, not on the missions.
+MACHINE_KEYS = {"wall_s", "workers", "executor", "missions_run", "runs_per_min_per_worker",
+                "mission_wall_s_median", "out_dir", "files"}
+REPO = Path(__file__).resolve().parents[1]
+
+
+def comparable(table: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in table.items() if k not in MACHINE_KEYS}
+
+
+def rows_without_wall(path: Path) -> list[dict[str, Any]]:
+    rows = [{k: v for k, v in r.items() if k != "wall_s"} for r in sweep.read_rows(path)]
+    return sorted(rows, key=lambda r: (r["case"], r["seed"]))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """An uninterrupted local sweep on 2 workers: the table every other execution must reproduce."""
+    out = tmp_path_factory.mktemp("ref")
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=2, out=out, cases=CASES_1,
+                            figures=True)
+    return {"table": table, "out": out}
+
+
+# ------------------------------------------------------------------ test doubles (tests only)
+
+
+class ReversedSerialExecutor(SweepExecutor):
+    """In-process executor that completes items in *reverse* submission order."""
+
+    kind = "serial-test"
+
+    @property
+    def workers(self) -> int:
+        return 1
+
+    def run_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Outcome]:
+        for i in reversed(range(len(items))):
+            yield Outcome(i, value=fn(items[i]))
+
+    def cancel(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def failing_on_seed_1(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
+    """The real runner, except environment 1 of the J1 case raises."""
+    if scenario.mission.seed == 1 and scenario.planner.objective == "j1":
+        raise RuntimeError("simulated core failure at seed 1")
+    from missions.runner import run_mission
+
+    return run_mission(scenario, out_dir, **kw)
+
+
+# ------------------------------------------------------------------ planning and aggregation
+
+
+def test_plan_is_paired_and_seed_major() -> None:
+    tasks = sweep.plan_sweep("scenario-1", runs=3, duration=DURATION)
+    assert len(tasks) == 3 * 8
+    assert [t.seed for t in tasks] == [i for i in range(3) for _ in range(8)]
+    assert len({t.key for t in tasks}) == len(tasks)
+    by_seed: dict[int, list[sweep.RunTask]] = {}
+    for t in tasks:
+        by_seed.setdefault(t.seed, []).append(t)
+    for seed, ts in by_seed.items():
+        base = scenario_to_dict(ts[0].scenario)
+        for t in ts[1:]:
+            d = scenario_to_dict(t.scenario)
+            changed = {f"{table}.{k}" for table in d if isinstance(d[table], dict)
+                       for k in d[table] if d[table][k] != base[table][k]}
+            assert changed <= {"camera.range_m", "planner.objective"}
+        # The same environment in every case: map, targets and starts from mission.seed alone.
+        a = worldgen.initial_conditions(ts[0].scenario)
+        b = worldgen.initial_conditions(ts[-1].scenario)
+        np.testing.assert_array_equal(a.city.buildings, b.city.buildings)
+        np.testing.assert_array_equal(a.targets.pos, b.targets.pos)
+        np.testing.assert_array_equal(a.uavs.n, b.uavs.n)
+    env0 = worldgen.initial_conditions(by_seed[0][0].scenario)
+    env1 = worldgen.initial_conditions(by_seed[1][0].scenario)
+    assert not np.array_equal(env0.targets.pos, env1.targets.pos)
+
+
+def test_scenario_2_cases() -> None:
+    tasks = sweep.plan_sweep("scenario-2", runs=2)
+    assert [(t.case_id, t.scenario.planner.comm_aware) for t in tasks[:2]] == [("comm-off", False),
+                                                                               ("comm-on", True)]
+    s = tasks[0].scenario
+    assert (s.uavs.count, s.targets.count, s.channel.lossless) == (5, 9, False)
+    assert all(t.fim_series for t in tasks)
+
+
+def test_aggregate_independent_of_row_order(reference: dict[str, Any]) -> None:
+    rows = sweep.read_rows(reference["out"] / sweep.RUNS_FILE)
+    rng = np.random.default_rng(7)
+    a = sweep.aggregate("scenario-1", rows, RUNS, DURATION, cases=CASES_1)
+    for _ in range(3):
+        shuffled = [rows[i] for i in rng.permutation(len(rows))]
+        assert sweep.aggregate("scenario-1", shuffled, RUNS, DURATION, cases=CASES_1) == a
+    assert comparable(reference["table"]) == {**comparable(reference["table"]), **a}
+
+
+def test_fim_series_rebuilds_the_station_sum(tmp_path: Path) -> None:
+    """The record-based series equals Station.tick's online sum when bearings arrive after the tick."""
+    s = load_scenario("urban-5x9", {"mission.duration_s": 12.0})
+    ini = worldgen.initial_conditions(s)
+    st = Station(s, ini, record=True)
+    rng = np.random.default_rng(3)
+    pos = np.asarray(ini.targets.pos, dtype=float).reshape(-1, 2)
+    for k in range(1, 121):
+        t = 0.1 * k
+        st.tick(t)  # the radio delivers a frame's bearings after the station's tick of that instant
+        bs = []
+        for j, tid in enumerate(int(x) for x in ini.target_ids):
+            if rng.random() < 0.5 or (j == 2 and t < 7.0):  # target 2 unseen for a while: prior only
+                continue
+            p_t = np.array([pos[j, 0] + 2.0 * t, pos[j, 1], 0.0])
+            p_u = np.array([pos[j, 0] + 60.0, pos[j, 1] - 30.0, -120.0])
+            az, el = los_az_el(p_u, p_t)
+            bs.append(Bearing(t, 1, p_u, float(az) + rng.normal(0, 0.05), float(el) + rng.normal(0, 0.05),
+                              0.087, tid))
+        st.ingest(bs)
+    st.tick(12.0)
+    write_estimator_trace(st.estimator, tmp_path)
+    t, cum = sweep.fim_series_from_run(tmp_path, s)
+    ts = st.time_series()
+    np.testing.assert_allclose(t, ts["fim_t"])
+    np.testing.assert_allclose(cum, ts["fim_trace_cumulative"], rtol=1e-9)
+    assert np.all(np.diff(cum) > 0)
+
+
+def test_read_rows_skips_a_half_written_line_and_appends_stay_aligned(tmp_path: Path) -> None:
+    p = tmp_path / sweep.RUNS_FILE
+    p.write_bytes(b'{"case":"a","seed":0,"ok":true}\n{"case":"a","se')
+    assert [r["seed"] for r in sweep.read_rows(p)] == [0]
+    w = sweep._RowWriter(p)
+    w.write({"case": "a", "seed": 1, "ok": True})
+    w.close()
+    assert [r["seed"] for r in sweep.read_rows(p)] == [0, 1]
+    assert p.read_bytes().count(b"\n") == 2
+
+
+# ------------------------------------------------------------------ execution
+
+
+def test_reference_sweep_outputs(reference: dict[str, Any]) -> None:
+    table, out = reference["table"], reference["out"]
+    assert table["complete"] and table["errors"] == 0 and table["missions_run"] == RUNS * len(CASES_1)
+    assert [c["case"] for c in table["cases"]] == CASES_1
+    for c in table["cases"]:
+        assert c["runs"] == RUNS and 0 <= c["successes"] <= RUNS
+        lo, hi = c["success_ci"]
+        assert lo <= c["success_rate"] <= hi
+        assert c["link_probability_mean"] == pytest.approx(1.0)  # Scenario I: lossless radio
+        assert c["fim_trace_cumulative_mean"] > 0
+    assert len(table["comparisons"]) == 1 and table["comparisons"][0]["pairs"] == RUNS
+    assert len(sweep.read_rows(out / sweep.RUNS_FILE)) == RUNS * len(CASES_1)
+    for name in ("results.csv", "results.json", "report.md", "fig16_success_rate.png"):
+        assert (out / name).is_file()
+    assert (out / "fig16_success_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    csv_lines = (out / "results.csv").read_text().splitlines()
+    assert len(csv_lines) == 1 + len(CASES_1) and csv_lines[0].startswith("sweep,case,sensing_range_m")
+    report = (out / "report.md").read_text()
+    assert "10 s simulated" in report and "500 m" in report and "30-40" in report
+    assert table["uncertainty_definition"] in report
+    assert table["runs_per_min_per_worker"] > 0
+
+
+def test_worker_count_does_not_change_results(reference: dict[str, Any], tmp_path: Path) -> None:
+    one = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=1, out=tmp_path, cases=CASES_1,
+                          figures=False)
+    assert one["workers"] == 1
+    assert comparable(one) == comparable(reference["table"])
+    assert rows_without_wall(tmp_path / sweep.RUNS_FILE) == rows_without_wall(reference["out"] / sweep.RUNS_FILE)
+
+
+def test_dask_local_cluster_gives_the_local_results(reference: dict[str, Any], tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=40) as cluster:
+        with DaskExecutor(cluster, connect_timeout=20.0) as ex:
+            assert ex.workers == 2
+            table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=ex, out=tmp_path,
+                                    cases=CASES_1, figures=False)
+    assert table["executor"].startswith("dask")
+    assert comparable(table) == comparable(reference["table"])
+
+
+def test_resume_after_a_kill_mid_write(reference: dict[str, Any], tmp_path: Path) -> None:
+    """A runs.jsonl cut inside its second line (a kill mid-write): --resume runs only the missing runs."""
+    src = reference["out"]
+    shutil.copy(src / sweep.META_FILE, tmp_path / sweep.META_FILE)
+    lines = (src / sweep.RUNS_FILE).read_bytes().split(b"\n")
+    (tmp_path / sweep.RUNS_FILE).write_bytes(lines[0] + b"\n" + lines[1][: len(lines[1]) // 2])
+    (tmp_path / "results.csv").write_text("stale\n")
+    with pytest.raises(sweep.SweepError, match="--resume"):
+        sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=1, out=tmp_path, cases=CASES_1)
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=2, out=tmp_path, cases=CASES_1,
+                            resume=True, figures=False)
+    assert table["missions_run"] == RUNS * len(CASES_1) - 1
+    assert comparable(table) == comparable(reference["table"])
+    assert (tmp_path / "results.csv").read_text() == (src / "results.csv").read_text()
+    # Nothing left to do: a second resume runs nothing and gives the same table.
+    again = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=1, out=tmp_path, cases=CASES_1,
+                            resume=True, figures=False)
+    assert again["missions_run"] == 0 and comparable(again) == comparable(reference["table"])
+    # A resume with another mission length is another sweep.
+    with pytest.raises(sweep.SweepError, match="different sweep"):
+        sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION + 1, out=tmp_path, cases=CASES_1,
+                        resume=True)
+
+
+def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str, Any], tmp_path: Path) -> None:
+    """Ctrl-C a real `python -m missions.sweep` after its first run: exit 130, no table; --resume completes it."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "missions.sweep", "scenario-1", "--runs", str(RUNS), "--duration",
+           str(DURATION), "--workers", "1", "--cases", ",".join(CASES_1), "--out", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=tmp_path,
+                            start_new_session=True)
+    runs = tmp_path / sweep.RUNS_FILE
+    deadline = time.monotonic() + 60.0
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if runs.exists() and runs.read_bytes().count(b"\n") >= 1:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err.decode()
+    assert b"interrupted" in err and b"--resume" in err
+    done = len(sweep.read_rows(runs))
+    assert 1 <= done < RUNS * len(CASES_1)
+    assert not (tmp_path / "report.md").exists() and not (tmp_path / "results.csv").exists()
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=2, out=tmp_path, cases=CASES_1,
+                            resume=True, figures=False)
+    assert table["missions_run"] == RUNS * len(CASES_1) - done
+    assert comparable(table) == comparable(reference["table"])
+
+
+def test_error_rows_are_recorded_reported_and_retried(reference: dict[str, Any], tmp_path: Path) -> None:
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=ReversedSerialExecutor(),
+                            runner=failing_on_seed_1, out=tmp_path, cases=CASES_1, figures=False)
+    rows = sweep.read_rows(tmp_path / sweep.RUNS_FILE)
+    bad = [r for r in rows if not r["ok"]]
+    assert [(r["case"], r["seed"]) for r in bad] == [("range150-j1", 1)]
+    assert "simulated core failure at seed 1" in bad[0]["error"] and "RuntimeError" in bad[0]["error"]
+    assert table["errors"] == 1
+    j1 = table["cases"][0]
+    assert j1["runs"] == RUNS - 1 and j1["errors"] == 1 and j1["error_messages"][0]["seed"] == 1
+    assert "simulated core failure" in (tmp_path / "report.md").read_text()
+    # Completion order was reversed; the other case still equals the reference.
+    assert table["cases"][1] == reference["table"]["cases"][1]
+    fixed = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=ReversedSerialExecutor(),
+                            out=tmp_path, cases=CASES_1, resume=True, figures=False)
+    assert fixed["missions_run"] == 1 and fixed["errors"] == 0
+    assert comparable(fixed) == comparable(reference["table"])
+
+
+def test_scenario_2_link_probability_and_fim_series(tmp_path: Path) -> None:
+    table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, workers=2, out=tmp_path)
+    assert [c["comm_aware"] for c in table["cases"]] == [False, True]
+    for c in table["cases"]:
+        assert c["runs"] == RUNS and c["errors"] == 0
+        per_uav = c["link_probability_per_uav"]
+        assert sorted(per_uav, key=int) == ["1", "2", "3", "4", "5"]
+        assert all(0.0 <= v["mean"] <= 1.0 for v in per_uav.values())
+        assert 0.0 <= c["link_probability_mean"] <= 1.0 and c["link_probability_std"] >= 0.0
+        series = c["fim_trace_series"]
+        assert series["t"] == [2.0, 4.0, 6.0, 8.0, 10.0]
+        mean, lo, hi = (np.array(series[k]) for k in ("mean", "p10", "p90"))
+        assert np.all(np.diff(mean) >= 0) and np.all(lo <= mean + 1e-12) and np.all(mean <= hi + 1e-12)
+    for r in sweep.read_rows(tmp_path / sweep.RUNS_FILE):
+        # The rebuilt series ends where the station's online sum ended (bearings in flight aside).
+        assert r["fim"][-1] == pytest.approx(r["fim_trace_cumulative"], rel=0.02)
+        assert len(json.dumps(r)) < 4000  # a small row per run
+    for name in ("fig24_link_probability.png", "fig25_fim.png", "report.md", "results.csv"):
+        assert (tmp_path / name).is_file()
+    assert "55 %" in (tmp_path / "report.md").read_text()
+    assert not list(tmp_path.glob("runs/*"))  # run directories were temporary
+
+
+# ------------------------------------------------------------------ command line
+
+
+def _main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = sweep.main(argv)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["nope"], "unknown sweep"),
+    (["scenario-1", "--runs", "0"], "--runs must be a positive integer"),
+    (["scenario-1", "--runs", "-4"], "--runs must be a positive integer"),
+    (["scenario-1", "--workers", "0"], "--workers must be a positive integer"),
+    (["scenario-1", "--duration", "-5"], "--duration"),
+    (["scenario-1", "--cases", "range999-j1"], "unknown case"),
+])
+def test_bad_input_exits_2_with_one_line(argv: list[str], message: str, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    rc, stdout, err = _main(argv + ["--out", str(out)], capsys)
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1 and stdout == ""
+    assert not out.exists()
+
+
+def test_unreachable_scheduler_fails_fast(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    rc, _, err = _main(["scenario-1", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout", "1",
+                        "--out", str(out)], capsys)
+    assert rc == 2 and "cannot connect to the Dask scheduler" in err and len(err.strip().splitlines()) == 1
+    assert time.monotonic() - t0 < 10.0
+    assert not out.exists()
+
+
+def test_existing_runs_need_resume(reference: dict[str, Any], capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = _main(["scenario-1", "--runs", str(RUNS), "--duration", str(DURATION), "--cases",
+                        ",".join(CASES_1), "--out", str(reference["out"])], capsys)
+    assert rc == 2 and "--resume" in err
+    assert (reference["out"] / "report.md").exists()  # the finished sweep was left alone
+
+
+def test_json_output_has_the_documented_keys(reference: dict[str, Any], tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    shutil.copytree(reference["out"], tmp_path / "copy")
+    rc, stdout, err = _main(["scenario-1", "--runs", str(RUNS), "--duration", str(DURATION), "--cases",
+                             ",".join(CASES_1), "--out", str(tmp_path / "copy"), "--resume", "--json",
+                             "--no-figures"], capsys)
+    assert rc == 0
+    obj = json.loads(stdout)
+    assert list(obj)[:5] == ["sweep", "runs_per_case", "wall_s", "workers", "cases"]
+    for c in obj["cases"]:
+        for k in ("sensing_range_m", "objective", "comm_aware", "runs", "success_rate", "success_ci",
+                  "link_probability_mean", "link_probability_std", "link_probability_per_uav",
+                  "fim_trace_cumulative_mean"):
+            assert k in c
+    assert comparable(obj) == comparable(reference["table"])
+    assert "runs per minute per worker" in err or "nothing left to run" in err
+
+
+def test_register_adds_the_subcommand() -> None:
+    parser = argparse.ArgumentParser(prog="cotrack")
+    sub = parser.add_subparsers(dest="command")
+    sweep.register(sub)
+    args = parser.parse_args(["sweep", "scenario-2", "--runs", "3", "--workers", "2", "--resume"])
+    assert args.func is sweep.cmd_sweep and (args.name, args.runs, args.workers, args.resume) == \
+        ("scenario-2", 3, 2, True)
+
+
+def test_standalone_help() -> None:
+    r = subprocess.run([sys.executable, "-m", "missions.sweep", "--help"], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60)
+    assert r.returncode == 0
+    for opt in ("--runs", "--workers", "--scheduler", "--out", "--resume", "--json", "--duration"):
+        assert opt in r.stdout
+
+
+def test_local_executor_rejects_bad_worker_counts() -> None:
+    from missions.executors import ExecutorError
+
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ExecutorError):
+            LocalExecutor(bad)  # type: ignore[arg-type]
