@@ -289,6 +289,9 @@ class _NullLinkType:
     def send_frame(self, frame: bytes, addr: Any = None) -> int:
         return 0
 
+    def send_frames(self, frames: Any, addr: Any = None) -> int:
+        return 0
+
 
 _NullLink: Any = _NullLinkType()
 

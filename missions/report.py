@@ -129,7 +129,9 @@ def plot_success_rate(path: Path, table: dict[str, Any]) -> Path:
     ax.set_xlabel("sensing range [m]")
     ax.set_ylabel("mission success rate [%]")
     ax.set_ylim(-2, 102)
-    ax.set_xticks(sorted({c["sensing_range_m"] for c in table["cases"]}))
+    ranges = sorted({c["sensing_range_m"] for c in table["cases"]})
+    ax.set_xticks(ranges)
+    ax.set_xlim(ranges[0] - 30.0, ranges[-1] + 30.0)
     ax.grid(True, alpha=0.3)
     ax.set_title(f"{table['sweep']}: {table['runs_per_case']} environments per point, 95 % Wilson intervals",
                  fontsize=9)
@@ -266,6 +268,9 @@ def _scenario_2_section(table: dict[str, Any]) -> list[str]:
                       f"cumulative FIM on - off {_num(c['fim_difference'], '.4g')} "
                       f"({'n/a' if fci[0] is None else f'{fci[0]:.4g} to {fci[1]:.4g}'}), higher with "
                       f"communication awareness in {c['fim_higher_with_treatment']} of {c['pairs']} environments."]
+    lines += ["", "Figure 25 here shows the mean and the 10-90 % band over all environments (the thesis shows one); "
+                  "its series is rebuilt from each run's ground-station filter record "
+                  "(`missions.sweep.fim_series_from_run`), the table's final values are the station's own sums."]
     lines += ["", "Per UAV (mean +- std over environments):", "", "| UAV | comm-aware off | comm-aware on |",
               "|---|---|---|"]
     for u in _uav_ids(table):

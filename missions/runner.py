@@ -88,7 +88,7 @@ class _TraceWriter:
         for u in uav_ids:
             cols += [f"uav{u}_{c}" for c in ("n", "e", "alt", "chi", "roll", "roll_cmd", "failsafe", "link_p")]
         for tid in target_ids:
-            cols += [f"target{tid}_{c}" for c in ("n", "e", "vn", "ve", "est_n", "est_e", "est_vn", "est_ve",
+            cols += [f"target{tid}_{c}" for c in ("n", "vn", "e", "ve", "est_n", "est_vn", "est_e", "est_ve",
                                                    "unc_m")]
         self.w.writerow(cols)
         self.rows = 0

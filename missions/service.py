@@ -465,7 +465,8 @@ class Service:
         if not outgoing:
             return
         frames: dict[int, bytes | None] = {}
-        sent: set[tuple[int, int, Any]] = set()
+        # One datagram per (link, peer) for the whole batch: a receiver never drains half of it.
+        batches: dict[tuple[int, Any], tuple[MavLink, Any, list[bytes], set[int]]] = {}
         for out in outgoing:
             targets = self.targets_for(out)
             if not targets:
@@ -479,11 +480,12 @@ class Service:
                 self.counts["unsendable"] += 1
                 continue
             for link, addr in targets:
-                k = (key, id(link), addr)
-                if k in sent:
-                    continue
-                sent.add(k)
-                link.send_frame(frame, addr)
+                b = batches.setdefault((id(link), addr), (link, addr, [], set()))
+                if key not in b[3]:
+                    b[3].add(key)
+                    b[2].append(frame)
+        for link, addr, fs, _keys in batches.values():
+            link.send_frames(fs, addr)
 
     # ------------------------------------------------------------ keep-alives
 

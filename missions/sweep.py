@@ -58,6 +58,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -312,6 +313,23 @@ def _default_runner() -> Runner:
     return run_mission
 
 
+_PROCESS_LOCK = threading.Lock()
+
+
+def _prepare_process() -> None:
+    """Load the MAVLink dialect once per process, under a lock, before any mission starts.
+
+    A Dask worker with several threads runs missions side by side in one
+    process; the dialect's first load (``load_dialect``) is not safe against
+    a concurrent first load (a second thread can see the module half
+    executed), so the first mission of a process takes it alone.
+    """
+    with _PROCESS_LOCK:
+        from cotrack.mavlink.dialect import load_dialect
+
+        load_dialect()
+
+
 def _finite(v: Any) -> float | None:
     try:
         f = float(v)
@@ -380,6 +398,7 @@ def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
     """
     t0 = time.perf_counter()
     try:
+        _prepare_process()
         run = runner if runner is not None else _default_runner()
         if not task.fim_series and task.keep_dir is None:
             return _ok_row(task, run(task.scenario, None, figures=False), None, time.perf_counter() - t0)

@@ -22,7 +22,9 @@ LOCAL_POSITION_NED (truth feed),   camera.rate_hz  ``gcs`` (radio placement, met
 COTRACK_TARGET_TRUTH
 =================================  ==============  ==================================
 
-Every message is stamped (:func:`cotrack.nodes.stamp`) with the vehicle's
+Rates are realised on the physics grid: an event is sent at the first step
+at or after its due time, at most once per step.  Every message is stamped
+(:func:`cotrack.nodes.stamp`) with the vehicle's
 system id ``N`` and ``MAV_COMP_ID_AUTOPILOT1``; COTRACK_TARGET_TRUTH comes
 from ``codec.SIM_SYSID`` (210) / ``codec.SIM_COMPID`` (25), which is not a
 vehicle.  Every time field is simulated time since mission start
@@ -97,7 +99,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack import camera, world
 from cotrack.aircraft import G, AircraftState, GimbalState, gimbal_command, step_aircraft, step_gimbal
 from cotrack.config import Scenario
-from cotrack.geometry import az_el_to_unit, wrap_angle
+from cotrack.geometry import az_el_to_unit
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from cotrack.nodes import GCS, GROUND, Outgoing, agent, stamp
@@ -531,12 +533,18 @@ class SimBridgeCore:
         st, g = self.uav, self.gimbal
         n_uav = len(self.uav_ids)
         p_uav = st.p_ned
+        seen = [(np.zeros(0, dtype=np.int64), np.zeros((0, 2)))] * n_uav
         if len(self.targets):
             p_t = np.column_stack([self.targets.pos, np.zeros(len(self.targets))])
-            seen = camera.detect(p_uav, st.roll, 0.0, st.chi, g.az, g.el, p_t, self.s.camera,
-                                 self._camera_rng, line_of_sight=self._los)
-        else:
-            seen = [(np.zeros(0, dtype=np.int64), np.zeros((0, 2)))] * n_uav
+            # Only targets within some camera's slant range can be seen.  detect()
+            # draws noise per visible pair in UAV-major, target-ascending order,
+            # so passing the in-range subset (in order) gives the same draws.
+            rng_m = np.linalg.norm(p_uav[:, None, :] - p_t[None, :, :], axis=-1)
+            near = np.flatnonzero((rng_m <= self.s.camera.range_m).any(axis=0))
+            if near.size:
+                sub = camera.detect(p_uav, st.roll, 0.0, st.chi, g.az, g.el, p_t[near], self.s.camera,
+                                    self._camera_rng, line_of_sight=self._los)
+                seen = [(near[idx], px) for idx, px in sub]
         usec = _us(t)
         out: list[Outgoing] = []
         for i, (idx, px) in enumerate(seen):
@@ -659,8 +667,10 @@ class SimBridgeCore:
         # Count a command the limits keep the camera axis from reaching.
         idx = np.array([i])
         az_c, el_c = self._direction_to_body(idx)
-        m = camera.cam_from_ned_matrix(self.uav.roll[idx], 0.0, self.uav.chi[idx], az_c, el_c)
-        axis = m[0, 2, :]  # camera z (optical axis) in NED
+        # The optical axis in the body frame (camera.R_gimbal_from_body), then in NED.
+        ce = math.cos(float(el_c[0]))
+        axis_b = np.array([ce * math.cos(float(az_c[0])), ce * math.sin(float(az_c[0])), math.sin(float(el_c[0]))])
+        axis = camera.body_from_ned_matrix(self.uav.roll[i], 0.0, self.uav.chi[i]).T @ axis_b
         yaw_e = float(yaw) + (float(self.uav.chi[i]) if frame == _GIMBAL_VEHICLE else 0.0)
         want = az_el_to_unit(yaw_e, -float(pitch))
         if math.acos(min(1.0, float(axis @ want))) > _GIMBAL_CLAMP_TOL:

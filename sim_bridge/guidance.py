@@ -35,9 +35,9 @@ __all__ = ["K_ORBIT", "K_COURSE", "orbit_roll_command", "tangent_orbit_centre", 
 #: Convergence gain of the vector field (dimensionless): near the circle the
 #: radial error decays with time constant ``R / (V k_orbit)`` (2 s for a
 #: 60 m circle at 15 m/s), slow enough for a roll loop of time constant
-#: ``1 / k_roll`` = 0.5 s to follow (tuned in simulation: every start
-#: inside or outside a 50-200 m circle settles to < 0.1 m, no overshoot
-#: beyond the roll limit's reach).
+#: ``1 / k_roll`` = 0.5 s to follow (tuned in simulation with the eqs 1-5
+#: aircraft at 15 m/s, phi_max 30 deg, k_roll 2 /s: starts inside, on and
+#: far outside 50-200 m circles settle to < 0.1 m radial error).
 K_ORBIT = 2.0
 
 #: Course-error gain [1/s] on top of the feed-forward rate.

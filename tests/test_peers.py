@@ -72,6 +72,7 @@ def test_forecast_straight_line_exact():
     assert np.allclose(f.positions[:, 2], -100.0)
     mids = 1.0 + 2.0 * (np.arange(3)[:, None] + np.array([0.25, 0.75]))
     assert np.allclose(f.sample_positions[..., 1], 20.0 + V * mids, atol=1e-6)
+    assert np.allclose(f.position_now, [50.0, 20.0 + V * 1.0, -100.0], atol=1e-6)  # 1 s after t_start
 
 
 def test_forecast_matches_closed_loop_aircraft_and_holds_last_roll():
@@ -94,6 +95,10 @@ def test_forecast_matches_closed_loop_aircraft_and_holds_last_roll():
         if steps in checks:
             want[steps] = (s.n[0], s.e[0])
     assert np.allclose(f.positions[:, :2], [want[c] for c in checks], atol=0.02)
+    # and the position now, 1.3 s into the plan
+    s0 = AircraftState(n=[p.n], e=[p.e], chi=[p.chi], roll=[p.roll], alt=[p.alt])
+    s0 = step_aircraft(s0, [rolls[0]], now - p.t_start, speed=V, roll_gain=K, roll_limit=LIM)
+    assert np.allclose(f.position_now, [s0.n[0], s0.e[0], -p.alt], atol=0.02)
     # the last two points (roll settled at -0.2 for > 5 time constants) turn left at the
     # rate g / V tan(-0.2): chord between them of length 2 r sin(V T / (2 r))
     r = abs(float(turn_radius(V, -0.2)))

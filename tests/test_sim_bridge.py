@@ -8,6 +8,7 @@ message and random garbage input.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections import Counter, defaultdict
@@ -25,6 +26,7 @@ from cotrack.geometry import los_az_el, wrap_angle
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from cotrack.nodes import stamp
+from cotrack.worldgen import rng_stream
 from sim_bridge import guidance
 from sim_bridge.core import MODE_GUIDED, MODE_LOITER, MODE_RTL, PARAMS, SimBridgeCore
 
@@ -384,6 +386,17 @@ def test_detections_at_the_camera_rate_only_for_visible_targets():
             wrong += len(expect.symmetric_difference(set(ids.tolist())))
             assert np.all(np.abs(px) <= s.camera.image_px / 2 + 4 * s.camera.noise_rad * 1500)
     assert visible_total > 50 and occluded > 10  # both cases happen
+    # The pixels are camera.detect's on the "camera" stream, frame after frame, all UAVs at once.
+    ref_rng = rng_stream(s.mission.seed, "camera")
+    los = functools.partial(world.line_of_sight, sim.city)
+    for seq in range(51):
+        states = [codec.detections_from_messages([m for m in frames[f"agent:{u}"] if m.frame_seq == seq])
+                  for u in (1, 2)]
+        st = np.array([x[0] for x in states])
+        ref = camera.detect(st[:, :3], st[:, 3], st[:, 4], st[:, 5], st[:, 6], st[:, 7], p_t, s.camera,
+                            ref_rng, line_of_sight=los)
+        for (_, ids, px), (ref_idx, ref_px) in zip(states, ref):
+            assert np.array_equal(ids, ref_idx + 1) and np.array_equal(px, ref_px)
     assert wrong == 0
 
 

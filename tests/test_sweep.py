@@ -49,10 +49,17 @@ def rows_without_wall(path: Path) -> list[dict[str, Any]]:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def pool() -> Iterator[LocalExecutor]:
+    """One 2-process pool for the module's sweeps (worker start-up is most of a short sweep's time)."""
+    with LocalExecutor(2) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory, pool: LocalExecutor) -> dict[str, Any]:
     """An uninterrupted local sweep on 2 workers: the table every other execution must reproduce."""
     out = tmp_path_factory.mktemp("ref")
-    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=2, out=out, cases=CASES_1,
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=pool, out=out, cases=CASES_1,
                             figures=True)
     return {"table": table, "out": out}
 
@@ -213,7 +220,9 @@ def test_worker_count_does_not_change_results(reference: dict[str, Any], tmp_pat
 
 def test_dask_local_cluster_gives_the_local_results(reference: dict[str, Any], tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    # In-process workers (threads): no process start-up; two run at once, so this also checks that
+    # concurrent missions in one process do not share state.
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None,
                                   silence_logs=40) as cluster:
         with DaskExecutor(cluster, connect_timeout=20.0) as ex:
             assert ex.workers == 2
@@ -223,7 +232,7 @@ def test_dask_local_cluster_gives_the_local_results(reference: dict[str, Any], t
     assert comparable(table) == comparable(reference["table"])
 
 
-def test_resume_after_a_kill_mid_write(reference: dict[str, Any], tmp_path: Path) -> None:
+def test_resume_after_a_kill_mid_write(reference: dict[str, Any], pool: LocalExecutor, tmp_path: Path) -> None:
     """A runs.jsonl cut inside its second line (a kill mid-write): --resume runs only the missing runs."""
     src = reference["out"]
     shutil.copy(src / sweep.META_FILE, tmp_path / sweep.META_FILE)
@@ -231,15 +240,15 @@ def test_resume_after_a_kill_mid_write(reference: dict[str, Any], tmp_path: Path
     (tmp_path / sweep.RUNS_FILE).write_bytes(lines[0] + b"\n" + lines[1][: len(lines[1]) // 2])
     (tmp_path / "results.csv").write_text("stale\n")
     with pytest.raises(sweep.SweepError, match="--resume"):
-        sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=1, out=tmp_path, cases=CASES_1)
-    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=2, out=tmp_path, cases=CASES_1,
-                            resume=True, figures=False)
+        sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path, cases=CASES_1)
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path,
+                            cases=CASES_1, resume=True, figures=True)
     assert table["missions_run"] == RUNS * len(CASES_1) - 1
     assert comparable(table) == comparable(reference["table"])
     assert (tmp_path / "results.csv").read_text() == (src / "results.csv").read_text()
     # Nothing left to do: a second resume runs nothing and gives the same table.
-    again = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=1, out=tmp_path, cases=CASES_1,
-                            resume=True, figures=False)
+    again = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path,
+                            cases=CASES_1, resume=True, figures=False)
     assert again["missions_run"] == 0 and comparable(again) == comparable(reference["table"])
     # A resume with another mission length is another sweep.
     with pytest.raises(sweep.SweepError, match="different sweep"):
@@ -247,7 +256,9 @@ def test_resume_after_a_kill_mid_write(reference: dict[str, Any], tmp_path: Path
                         resume=True)
 
 
-def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str, Any], tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str, Any], pool: LocalExecutor,
+                                                             tmp_path: Path) -> None:
     """Ctrl-C a real `python -m missions.sweep` after its first run: exit 130, no table; --resume completes it."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "missions.sweep", "scenario-1", "--runs", str(RUNS), "--duration",
@@ -273,8 +284,8 @@ def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str
     done = len(sweep.read_rows(runs))
     assert 1 <= done < RUNS * len(CASES_1)
     assert not (tmp_path / "report.md").exists() and not (tmp_path / "results.csv").exists()
-    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, workers=2, out=tmp_path, cases=CASES_1,
-                            resume=True, figures=False)
+    table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path,
+                            cases=CASES_1, resume=True, figures=False)
     assert table["missions_run"] == RUNS * len(CASES_1) - done
     assert comparable(table) == comparable(reference["table"])
 
@@ -298,8 +309,8 @@ def test_error_rows_are_recorded_reported_and_retried(reference: dict[str, Any],
     assert comparable(fixed) == comparable(reference["table"])
 
 
-def test_scenario_2_link_probability_and_fim_series(tmp_path: Path) -> None:
-    table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, workers=2, out=tmp_path)
+def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_path: Path) -> None:
+    table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path)
     assert [c["comm_aware"] for c in table["cases"]] == [False, True]
     for c in table["cases"]:
         assert c["runs"] == RUNS and c["errors"] == 0

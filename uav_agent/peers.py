@@ -103,6 +103,9 @@ class PeerForecast:
         The gimbal target at each sample time.
     cluster : int
     w2 : float
+    position_now : ndarray, shape (3,)
+        NED position at the forecast's ``now`` (the plan propagated to it),
+        e.g. for the allocation; always set by :meth:`PeerTable.forecast`.
     """
 
     uav_id: int
@@ -113,6 +116,7 @@ class PeerForecast:
     sample_gimbal_targets: NDArray[np.int64]
     cluster: int
     w2: float
+    position_now: NDArray[np.float64] | None = None
 
 
 def _plan_problem(plan: PeerPlan, roll_limit: float) -> str | None:
@@ -273,12 +277,13 @@ class PeerTable:
         m, s_n = int(horizon), max(1, int(samples))
         frac = np.concatenate([(np.arange(s_n) + 0.5) / s_n, [1.0]])       # sample fractions, then the end
         rel = (np.arange(m)[:, None] + frac[None, :]) * period               # (m, S+1) times after now
+        rel_all = np.append(rel.ravel(), 0.0)                                # ... and now itself
         active = [self._plans[u] for u in self.active(now)]
         # one vectorised propagation per plan period length (normally a single group)
         for period_s in sorted({p.period_s for p in active}):
             group = [p for p in active if p.period_s == period_s]
             elapsed = np.array([max(0.0, now - p.t_start) for p in group])
-            times = elapsed[:, None, None] + rel[None]                        # (P, m, S+1) after t_start
+            times = elapsed[:, None] + rel_all[None]                          # (P, m (S+1) + 1) after t_start
             # whole plan periods on a fine grid whose step divides period_s, so
             # command switches fall on grid points
             per_step = max(1, math.ceil(period_s / FORECAST_DT_S - 1e-9))
@@ -291,22 +296,24 @@ class PeerTable:
             grid = np.concatenate([np.stack([n0, e0], -1)[:, None],
                                    pred.sub_positions.reshape(len(group), -1, 2)], axis=1)  # (P, K+1, 2), t = i h
             # linear interpolation on the uniform grid
-            u = times.reshape(len(group), -1) / h
+            u = times / h
             i = np.clip(np.floor(u).astype(np.int64), 0, grid.shape[1] - 2)
             f = (u - i)[..., None]
             lo = np.take_along_axis(grid, i[..., None], axis=1)
             hi = np.take_along_axis(grid, i[..., None] + 1, axis=1)
-            ne = (lo + f * (hi - lo)).reshape(len(group), m, s_n + 1, 2)
+            ne_all = lo + f * (hi - lo)                                       # (P, m (S+1) + 1, 2)
+            ne = ne_all[:, :-1].reshape(len(group), m, s_n + 1, 2)
             for j, p in enumerate(group):
                 ned = np.concatenate([ne[j], np.full((m, s_n + 1, 1), -p.alt)], axis=-1)
                 # gimbal target of the plan period containing each sample time
                 last = p.gimbal_targets.size - 1
-                gi = np.minimum((times[j] / period_s).astype(np.int64), last)
+                gi = np.minimum((times[j, :-1].reshape(m, s_n + 1) / period_s).astype(np.int64), last)
                 g_mid = p.gimbal_targets[np.minimum(((elapsed[j] + (np.arange(m) + 0.5) * period) / period_s)
                                                     .astype(np.int64), last)]
                 out.append(PeerForecast(uav_id=p.uav_id, alt=p.alt, positions=ned[:, -1],
                                         sample_positions=ned[:, :s_n], gimbal_targets=g_mid.astype(np.int64),
                                         sample_gimbal_targets=p.gimbal_targets[gi[:, :s_n]].astype(np.int64),
-                                        cluster=p.cluster, w2=p.w2))
+                                        cluster=p.cluster, w2=p.w2,
+                                        position_now=np.array([*ne_all[j, -1], -p.alt])))
         out.sort(key=lambda f: f.uav_id)
         return out

@@ -14,7 +14,8 @@ by :mod:`selectors`, no threads.
   shared :class:`EndpointPool` on one of those sockets: ``poll()`` returns
   decoded messages (never raises; malformed datagrams are counted by reason
   in :attr:`MavLink.errors` and logged at debug level, rate-limited),
-  ``send(msg)`` encodes with the endpoint of the message's own header ids.
+  ``send(msg)`` encodes with the endpoint of the message's own header ids,
+  ``send_frames(frames)`` packs several frames into one datagram.
 * :class:`TlogWriter` writes a ``.tlog`` exactly as pymavlink's
   ``mavlogfile`` does (8-byte big-endian microseconds since the Unix epoch,
   then the raw frame), flushed regularly so a killed process leaves a file
@@ -47,7 +48,7 @@ import struct
 import time
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 from .codec import Decoder, MavEndpoint
 from .dialect import load_dialect
@@ -75,6 +76,9 @@ RCVBUF_BYTES = 4 * 1024 * 1024
 #: Largest UDP payload read in one call (MAVLink frames are <= 280 bytes,
 #: but a datagram may carry several).
 MAX_DATAGRAM = 65535
+#: Datagram size limits of :meth:`MavLink.send_frames`.
+LOOPBACK_DATAGRAM = 60000
+MTU_DATAGRAM = 1472
 #: Attribute set on messages decoded by a :class:`MavLink`: their original
 #: frame is what a relay sends on.
 RX_TAG = "_cotrack_rx"
@@ -489,8 +493,13 @@ class MavLink:
 
     def __init__(self, sock: UdpListener | UdpSender, pool: EndpointPool, name: str, *,
                  tlog: TlogWriter | None = None, signing_key: bytes | None = None,
-                 allow_unsigned_ids: Iterable[int] = (), logger: logging.Logger | None = None) -> None:
+                 allow_unsigned_ids: Iterable[int] = (), logger: logging.Logger | None = None,
+                 max_datagram: int | None = None) -> None:
         self.sock = sock
+        #: Largest datagram :meth:`send_frames` builds: a loopback link takes
+        #: ~64 KB, anything else one Ethernet MTU of UDP payload.
+        self.max_datagram = int(max_datagram) if max_datagram is not None else (
+            LOOPBACK_DATAGRAM if _is_loopback(sock) else MTU_DATAGRAM)
         self.pool = pool
         self.name = name
         self.tlog = tlog
@@ -499,6 +508,7 @@ class MavLink:
         self.messages_in = 0
         self.messages_out = 0
         self.by_type_in: collections.Counter[str] = collections.Counter()
+        self._ids_out: collections.Counter[int] = collections.Counter()
         self._log = logger or _log
         self._rate = RateLimitedLog(self._log)
 
@@ -530,13 +540,45 @@ class MavLink:
         return out
 
     def send_frame(self, frame: bytes, addr: Address | None = None) -> int:
-        """Send an already encoded frame (to ``addr``, or the socket's default); logs it once."""
-        n = self.sock.send(frame, addr)
-        if n:
+        """Send one encoded frame as one datagram (to ``addr``, or the socket's default); logs it."""
+        return self.send_frames([frame], addr)
+
+    def send_frames(self, frames: Sequence[bytes], addr: Address | None = None) -> int:
+        """Send encoded frames in order, packed into as few datagrams of at most :attr:`max_datagram` bytes.
+
+        MAVLink over UDP may carry several frames per datagram (pymavlink and
+        MAVProxy parse them in order). The SITL sends each simulator frame's
+        traffic for one peer as one datagram, so a receiver never sees half
+        of a frame when it drains its socket. Returns the frames sent; a
+        datagram the socket refuses loses all its frames (counted by the
+        socket as one send error).
+        """
+        sent = 0
+        batch: list[bytes] = []
+        size = 0
+        for f in frames:
+            if batch and size + len(f) > self.max_datagram:
+                sent += self._send_batch(batch, size, addr)
+                batch, size = [], 0
+            batch.append(f)
+            size += len(f)
+        if batch:
+            sent += self._send_batch(batch, size, addr)
+        return sent
+
+    def _send_batch(self, batch: list[bytes], size: int, addr: Address | None) -> int:
+        data = batch[0] if len(batch) == 1 else b"".join(batch)
+        n = self.sock.send(data, addr)
+        if not n:
+            return 0
+        t = time.time()
+        for frame in batch:
             self.messages_out += 1
+            if len(frame) > 9 and frame[0] == 0xFD:  # MAVLink 2: 24-bit message id at bytes 7..9
+                self._ids_out[frame[7] | frame[8] << 8 | frame[9] << 16] += 1
             if self.tlog is not None:
-                self.tlog.write(frame)
-        return n
+                self.tlog.write(frame, t)
+        return len(batch)
 
     def send(self, msg: Any, addr: Address | None = None) -> int:
         """Encode ``msg`` with its own header ids (see :class:`EndpointPool`) and send it."""
@@ -547,13 +589,28 @@ class MavLink:
             return 0
         return self.send_frame(frame, addr)
 
+    @property
+    def by_type_out(self) -> dict[str, int]:
+        """Frames sent, by message name (``UNKNOWN_<id>`` outside the dialect)."""
+        names = self.pool.dialect.mavlink_map
+        out: collections.Counter[str] = collections.Counter()
+        for mid, k in self._ids_out.items():
+            cls = names.get(mid)
+            out[cls.msgname if cls is not None else f"UNKNOWN_{mid}"] += k
+        return dict(sorted(out.items()))
+
     def counters(self) -> dict[str, Any]:
         return {"messages_in": self.messages_in, "messages_out": self.messages_out,
                 "dropped_in": dict(self.decoder.errors), "by_type_in": dict(sorted(self.by_type_in.items())),
-                **self.sock.counters()}
+                "by_type_out": self.by_type_out, **self.sock.counters()}
 
     def close(self) -> None:
         self.sock.close()
+
+
+def _is_loopback(sock: "UdpListener | UdpSender") -> bool:
+    host = sock.remote[0] if isinstance(sock, UdpSender) else sock.host
+    return host.startswith("127.") or host == "localhost"
 
 
 class Poller:

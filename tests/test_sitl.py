@@ -1,0 +1,453 @@
+"""The multi-process SITL: real processes over loopback UDP (missions/sitl.py, missions/service.py, the runners).
+
+One short urban-2x3 mission (24 s simulated at 8x, free ports) runs once for
+the module, with two common-dialect pymavlink clients on the vehicle ports
+(as MAVProxy would connect) and a pymavlink udpin on the gcs's telemetry
+forward; the tests then check what those clients saw, the tlogs, the truth
+trace and the summary. Separate short runs check SIGTERM and a dying child.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.config import load_scenario
+from cotrack.mavlink.transport import port_is_free
+from missions import service as svc
+from missions.sitl import merge_summary
+
+SCENARIO = "urban-2x3"
+DURATION = 24.0
+SPEEDUP = 8.0
+N_UAV = load_scenario(SCENARIO).uavs.count
+CLIENT_SYSID = 250  # clear of the services (1..99, 101..199, 200, 210) and MAVProxy's 255
+
+
+def _launch(out: Path, base: int, *extra: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "missions.sitl", SCENARIO, "--out", str(out), "--base-port", str(base),
+           "--log-level", "INFO", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parent.parent)
+
+
+def _wait_clock(out: Path, launcher: subprocess.Popen[str], timeout: float = 45.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            if json.loads((out / "sim_bridge.status.json").read_text()).get("clock_started"):
+                return
+        except (OSError, ValueError):
+            pass
+        assert launcher.poll() is None, launcher.communicate()
+        time.sleep(0.05)
+    raise AssertionError("mission clock did not start")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _read_tlog(path: Path, types: list[str]) -> list:
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while True:
+        m = conn.recv_match(type=types)
+        if m is None:
+            break
+        out.append(m)
+    conn.close()
+    return out
+
+
+def _roll_of_q(q) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+
+
+@pytest.fixture(scope="module")
+def mission(tmp_path_factory):
+    from pymavlink import mavutil
+
+    out = tmp_path_factory.mktemp("sitl")
+    base = svc.free_base_port(N_UAV)
+    fwd_port = base + 50  # inside the block free_base_port checked the ends of
+    assert port_is_free(fwd_port)
+    forward = mavutil.mavlink_connection(f"udpin:127.0.0.1:{fwd_port}", dialect="common",
+                                         source_system=CLIENT_SYSID + 1)
+    clients = {n: mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + n}", dialect="common",
+                                             source_system=CLIENT_SYSID) for n in range(1, N_UAV + 1)}
+    for n, c in clients.items():  # targets set explicitly: wait_heartbeat would lock onto any vehicle
+        c.target_system, c.target_component = n, 1
+    seen: dict[str, list] = {"hb": [], "pos": [], "att": [], "param": [], "fwd_hb": [], "fwd_param": []}
+    launcher = _launch(out, base, "--duration", str(DURATION), "--speedup", str(SPEEDUP),
+                       "--forward", f"127.0.0.1:{fwd_port}", "--quiet")
+    asked = False
+    asked_fwd = False
+    next_hb = 0.0
+    t_end = time.monotonic() + 120.0
+    try:
+        while launcher.poll() is None and time.monotonic() < t_end:
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 0.5
+                for c in clients.values():
+                    c.mav.heartbeat_send(6, 8, 0, 0, 4)
+            for n, c in clients.items():
+                while (m := c.recv_match(blocking=False)) is not None:
+                    if m.get_srcSystem() != n:
+                        continue
+                    kind = m.get_type()
+                    if kind == "HEARTBEAT":
+                        seen["hb"].append((n, m.get_srcComponent(), m.type, m.autopilot, m.system_status))
+                        if not asked:
+                            asked = True
+                            for k, cc in clients.items():
+                                cc.mav.param_request_read_send(k, 1, b"SYSID_THISMAV", -1)
+                    elif kind == "LOCAL_POSITION_NED":
+                        seen["pos"].append((n, m.time_boot_ms, m.x, m.y, m.z))
+                    elif kind == "ATTITUDE":
+                        seen["att"].append((n, m.time_boot_ms, m.roll))
+                    elif kind == "PARAM_VALUE":
+                        seen["param"].append((n, m.param_id, m.param_value))
+            while (m := forward.recv_match(blocking=False)) is not None:
+                src = m.get_srcSystem()
+                if m.get_type() == "HEARTBEAT":
+                    seen["fwd_hb"].append((src, m.type))
+                    if not asked_fwd and src == 2:
+                        asked_fwd = True
+                        forward.mav.srcSystem = CLIENT_SYSID + 1
+                        forward.mav.param_request_read_send(2, 1, b"ROLL_LIMIT_DEG", -1)
+                elif m.get_type() == "PARAM_VALUE":
+                    seen["fwd_param"].append((src, m.param_id, m.param_value))
+            # Sleep until a client socket has data (a busy loop would steal the services' CPU).
+            select.select([c.port for c in (*clients.values(), forward)], [], [], 0.05)
+        stdout, stderr = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        for c in [*clients.values(), forward]:
+            c.close()
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    stats = {}
+    for p in out.glob("*.stats.json"):
+        stats[p.name.removesuffix(".stats.json")] = json.loads(p.read_text())
+    return {"out": out, "base": base, "rc": launcher.returncode, "stdout": stdout, "stderr": stderr,
+            "seen": seen, "summary": summary, "stats": stats}
+
+
+def test_mission_completes_and_every_process_exits(mission):
+    assert mission["rc"] == 0, mission["stderr"]
+    procs = mission["summary"]["processes"]
+    assert set(procs) == {"sim_bridge", "gcs", *(f"uav_agent.{n}" for n in range(1, N_UAV + 1))}
+    for name, p in procs.items():
+        assert p["exit_code"] == 0, name
+        assert p["packets_in"] > 0 and p["packets_out"] > 0, name
+        assert p["dropped_total"] == 0, (name, p["dropped"])
+        assert 0 < p["cpu_s"] < 60 and 20 < p["peak_rss_mb"] < 2000, name
+        assert not _alive(p["pid"]), name
+    assert mission["summary"]["sitl"]["complete"] is True
+    assert mission["summary"]["sim_s"] == pytest.approx(DURATION)
+    # The ports are free again: bind every one of the plan.
+    plan = svc.PortPlan(mission["base"], tuple(range(1, N_UAV + 1)))
+    assert all(port_is_free(p) for p in plan.bound_ports())
+
+
+def test_outputs_written(mission):
+    out = mission["out"]
+    for name in mission["summary"]["processes"]:
+        assert (out / f"{name}.tlog").stat().st_size > 1000
+        assert (out / f"{name}.log").exists()
+    for f in ("map.png", "uncertainty.png", "links.png", "bearings.csv", "sim_trace.csv", "processes.json"):
+        assert (out / f).exists(), f
+
+
+def test_common_dialect_client_sees_fixed_wing_vehicles_at_the_truth_positions(mission):
+    seen = mission["seen"]
+    for n in range(1, N_UAV + 1):
+        hbs = [h for h in seen["hb"] if h[0] == n]
+        assert len(hbs) >= DURATION / 2, n  # 1 Hz simulated at 8x, plus the wait phase
+        assert {(c, t, a) for _, c, t, a, _s in hbs} == {(1, 1, 3)}  # autopilot comp, FIXED_WING, ArduPilot
+    # Vehicle telemetry equals the truth feed the gcs got (same simulated time, float32 on both).
+    truth = {(m.get_srcSystem(), m.time_boot_ms): (m.x, m.y, m.z)
+             for m in _read_tlog(mission["out"] / "gcs.tlog", ["LOCAL_POSITION_NED"])}
+    pos = seen["pos"]
+    assert len(pos) >= 0.8 * N_UAV * DURATION * 10
+    matched = [(truth[(n, t)], (x, y, z)) for n, t, x, y, z in pos if (n, t) in truth]
+    assert len(matched) >= 0.95 * len(pos)
+    assert all(a == b for a, b in matched)
+    # ... and the simulator's own truth trace (float64, so float32 rounding apart).
+    trace = np.genfromtxt(mission["out"] / "sim_trace.csv", delimiter=",", names=True, dtype=None, encoding="ascii")
+    by_t = {round(float(t) * 1000): i for i, t in enumerate(trace["t"])}
+    for n, t, x, y, z in pos[::7]:
+        i = by_t[t]
+        assert (x, y, -z) == pytest.approx((trace[f"uav{n}_n"][i], trace[f"uav{n}_e"][i], trace[f"uav{n}_alt"][i]),
+                                           abs=1e-3)
+
+
+def test_vehicle_answers_on_its_port_and_through_the_forward(mission):
+    seen = mission["seen"]
+    got = {(n, pid, v) for n, pid, v in seen["param"]}
+    assert {(n, "SYSID_THISMAV", float(n)) for n in range(1, N_UAV + 1)} <= got
+    # `ground` means every external station: the reply to the forward's request reaches this port too.
+    assert got - {(n, "SYSID_THISMAV", float(n)) for n in range(1, N_UAV + 1)} <= {(2, "ROLL_LIMIT_DEG", 30.0)}
+    s = load_scenario(SCENARIO)
+    assert any(
+        src == 2 and pid == "ROLL_LIMIT_DEG" and v == pytest.approx(s.uavs.roll_limit_deg)
+        for src, pid, v in seen["fwd_param"])
+    assert {src for src, t in seen["fwd_hb"] if t == 1} == set(range(1, N_UAV + 1))
+    assert mission["stats"]["gcs"]["events"].get("relayed_commands", 0) >= 1
+
+
+def test_roll_tracks_the_agents_commands_and_no_failsafe(mission):
+    s = load_scenario(SCENARIO)
+    lim = s.uavs.roll_limit_rad
+    att = mission["seen"]["att"]
+    settled_total = 0
+    for n in range(1, N_UAV + 1):
+        cmds = sorted((m.time_boot_ms / 1e3, _roll_of_q(m.q)) for m in
+                      _read_tlog(mission["out"] / f"uav_agent.{n}.tlog", ["SET_ATTITUDE_TARGET"])
+                      if m.get_srcSystem() == 100 + n)
+        assert len(cmds) >= DURATION / 0.5 * 0.8, n  # re-sent every 0.5 s
+        t_c = np.array([c[0] for c in cmds])
+        v_c = np.array([c[1] for c in cmds])
+        for _n, t_ms, roll in (a for a in att if a[0] == n):
+            t = t_ms / 1e3
+            k = np.searchsorted(t_c, t, side="right")  # commands stamped up to t
+            j = np.searchsorted(t_c, t - 2.0, side="right") - 1  # the one in force 2 s earlier
+            if j < 0 or k == 0:
+                continue
+            window = v_c[j:k]
+            if np.ptp(window) > 1e-6:
+                continue  # the command changed within the last 2 s: not settled
+            settled_total += 1
+            target = float(np.clip(window[-1], -lim, lim))
+            assert abs(roll - target) < math.radians(2.0), (n, t, roll, target)
+    assert settled_total >= 20
+    sim = mission["stats"]["sim_bridge"]
+    assert sim["failsafe_entries"] == 0 and mission["summary"]["failsafe_entries"] == 0
+    assert all(st != svc.MAV_STATE_CRITICAL for *_x, st in mission["seen"]["hb"])
+    # Every command the simulator applied came from the agent (same value, through float32),
+    # apart from the level flight it starts with.
+    trace = np.genfromtxt(mission["out"] / "sim_trace.csv", delimiter=",", names=True, dtype=None, encoding="ascii")
+    for n in range(1, N_UAV + 1):
+        sent = np.array([0.0] + [_roll_of_q(m.q) for m in _read_tlog(mission["out"] / f"uav_agent.{n}.tlog",
+                                                                      ["SET_ATTITUDE_TARGET"])])
+        applied = np.unique(np.round(trace[f"uav{n}_roll_cmd"], 6))
+        assert np.all(np.min(np.abs(applied[:, None] - np.clip(sent, -lim, lim)[None, :]), axis=1) < 1e-5)
+        assert not np.any(trace[f"uav{n}_failsafe"])
+
+
+def test_targets_tracked(mission):
+    s = mission["summary"]
+    threshold = load_scenario(SCENARIO).mission.failure_uncertainty_m
+    assert s["success"] is True and s["failure_time_s"] is None
+    assert s["max_uncertainty_m"] < threshold
+    assert s["rmse_m"] < 20.0
+    assert s["planner_ms"]["median"] is not None and s["planner_ms"]["median"] > 0
+
+
+def test_radio_counters_conserved(mission):
+    s, stats = mission["summary"], mission["stats"]
+    radio = s["radio"]
+    for key, c in radio["links"].items():
+        assert c["sent"] == c["delivered"] + c["dropped"], key
+    for key, c in radio["flows"].items():
+        assert c["sent"] == c["delivered"] + c["dropped"] + c["in_flight"], key
+    gcs = stats["gcs"]
+    for n in range(1, N_UAV + 1):
+        agent = stats[f"uav_agent.{n}"]
+        radio_link = agent["links"]["radio"]
+        sent_by_agent = radio_link["messages_out"] - _heartbeats_sent(agent)
+        heard_by_gcs = gcs["events"][f"from_agent:{n}"]
+        assert sent_by_agent == heard_by_gcs, n  # no loss on loopback
+        # Every message is broadcast: one copy per other agent and one for the station.
+        copies = sum(c["sent"] for k, c in radio["flows"].items() if k.split("->")[0] == str(n))
+        assert copies == heard_by_gcs * N_UAV
+        delivered_to_n = sum(c["delivered"] for k, c in radio["flows"].items() if k.split("->")[1] == str(n))
+        got = radio_link["messages_in"] - radio_link["by_type_in"].get("HEARTBEAT", 0)
+        assert got == delivered_to_n, n
+
+
+def _heartbeats_sent(agent_stats: dict) -> int:
+    return agent_stats["links"]["radio"]["by_type_out"].get("HEARTBEAT", 0)
+
+
+def test_summary_has_the_schema_of_cotrack_run(mission):
+    from missions.runner import SUMMARY_KEYS, run_mission
+
+    s = mission["summary"]
+    assert set(SUMMARY_KEYS) <= set(s) and set(svc.SUMMARY_SCHEMA) <= set(s)
+    ref = run_mission(load_scenario(SCENARIO, {"mission.duration_s": 2.0}), None, figures=False)
+    assert set(ref) <= set(s)
+    for k in ("per_target", "agents", "planner_ms", "component_s", "link_probability"):
+        assert set(map(str, ref[k])) == set(map(str, s[k])), k
+    assert set(ref["rejected"]) == set(s["rejected"])
+
+
+def test_sigterm_stops_everything_without_orphans(tmp_path):
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 37)
+    launcher = _launch(tmp_path, base, "--duration", "600", "--speedup", "2", "--no-forward", "--no-figures",
+                       "--quiet")
+    try:
+        _wait_clock(tmp_path, launcher)
+        pids = json.loads((tmp_path / "processes.json").read_text())["children"]
+        assert all(_alive(p) for p in pids.values())
+        launcher.send_signal(signal.SIGTERM)
+        _stdout, stderr = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 128 + signal.SIGTERM
+    assert "SIGTERM" in stderr
+    t_end = time.monotonic() + 5
+    while any(_alive(p) for p in pids.values()) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in pids.values())
+    plan = svc.PortPlan(base, tuple(range(1, N_UAV + 1)))
+    assert all(port_is_free(p) for p in plan.bound_ports())
+    # Each child stopped cleanly: its statistics written and its tlog flushed.
+    for name in pids:
+        st = json.loads((tmp_path / f"{name}.stats.json").read_text())
+        assert st["exit_reason"] == "SIGTERM", name
+        assert (tmp_path / f"{name}.tlog").stat().st_size > 0
+
+
+def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 61)
+    launcher = _launch(tmp_path, base, "--duration", "600", "--speedup", "2", "--no-forward", "--no-figures",
+                       "--quiet")
+    try:
+        _wait_clock(tmp_path, launcher)
+        pids = json.loads((tmp_path / "processes.json").read_text())["children"]
+        os.kill(pids["uav_agent.2"], signal.SIGKILL)
+        _stdout, stderr = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 1
+    assert "uav_agent.2 exited with code -9" in stderr
+    assert "agent of UAV 2" in stderr  # the tail of its log
+    assert not any(_alive(p) for p in pids.values())
+
+
+def test_startup_timeout_names_who_is_missing(tmp_path):
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 83)
+    r = subprocess.run([sys.executable, "-m", "missions.sitl", SCENARIO, "--out", str(tmp_path), "--base-port",
+                        str(base), "--startup-timeout", "0.2", "--no-forward", "--quiet"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert "not up after 0.2 s" in r.stderr
+    assert all(name in r.stderr for name in ("sim_bridge", "gcs", "uav_agent.1", "uav_agent.2"))
+    plan = svc.PortPlan(base, tuple(range(1, N_UAV + 1)))
+    assert all(port_is_free(p) for p in plan.bound_ports())
+
+
+def test_launcher_refuses_a_port_in_use(tmp_path):
+    from cotrack.mavlink.transport import UdpListener
+
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 97)
+    blocker = UdpListener(base + 2)
+    try:
+        r = subprocess.run([sys.executable, "-m", "missions.sitl", SCENARIO, "--out", str(tmp_path),
+                            "--base-port", str(base), "--quiet"], capture_output=True, text=True, timeout=60)
+    finally:
+        blocker.close()
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and str(base + 2) in r.stderr
+
+
+# ------------------------------------------------------------------ pure helpers
+
+
+def test_port_plan():
+    plan = svc.PortPlan(14600, (1, 2, 3))
+    assert (plan.radio, plan.vehicle(3), plan.monitor) == (14600, 14603, 14699)
+    assert plan.bound_ports() == [14600, 14601, 14602, 14603, 14699]
+    text = "\n".join(plan.lines())
+    assert "udpout:127.0.0.1:14602" in text and "14550" in text
+    with pytest.raises(ValueError):
+        svc.PortPlan(14600, (99,))  # would take the monitor's port
+    with pytest.raises(ValueError):
+        svc.PortPlan(65500, (1,))
+    assert svc.parse_hostport("10.0.0.2:14551") == ("10.0.0.2", 14551)
+    assert svc.parse_hostport("14551") == ("127.0.0.1", 14551)
+    with pytest.raises(ValueError):
+        svc.parse_hostport("host:port")
+
+
+def test_free_base_port_block_is_free():
+    from cotrack.mavlink.transport import UdpListener
+
+    b = svc.free_base_port(3, start=11)
+    assert all(port_is_free(p) for p in (b, b + 1, b + 2, b + 3, b + 99))
+    blocker = UdpListener(b + 2)  # a taken port moves the choice to another block
+    try:
+        b2 = svc.free_base_port(3, start=11)
+        assert b2 != b and b2 % 100 == b % 100
+    finally:
+        blocker.close()
+
+
+class _Msg:
+    def __init__(self, **f):
+        self.__dict__.update(f)
+
+
+def test_stamp_clock_ticks_every_frame_in_order_even_with_a_backlog():
+    clock = svc.StampClock()
+    ticks = []
+    # A backlog of three frames drained at once: 0.0 (two messages), 0.1, 0.2.
+    for m in (_Msg(time_boot_ms=0), _Msg(time_usec=0), _Msg(time_boot_ms=100), _Msg(), _Msg(time_usec=200000)):
+        due = clock.observe(m)
+        if due is not None:
+            ticks.append(due)
+            clock.ticked = due
+    due = clock.due()
+    ticks.append(due)
+    clock.ticked = due
+    assert ticks == [0.0, 0.1, 0.2]
+    assert clock.due() is None
+    assert clock.observe(_Msg(time_boot_ms=150)) is None and clock.now == 0.2  # late message: now kept
+    assert svc.sim_stamp(_Msg(time_usec=300000)) == svc.sim_stamp(_Msg(time_boot_ms=300)) == 0.3
+
+
+def test_merge_summary_fills_the_other_processes_figures():
+    gcs = {"planner_ms": {"median": None, "p95": None}, "failsafe_entries": None,
+           "rejected": {"sim": {}, "gcs": {"x": 1}}, "component_s": {"routing": 0.5}, "sitl": {"complete": True}}
+    rng = np.random.default_rng(7)
+    samples = [rng.uniform(0.001, 0.02, 40), rng.uniform(0.001, 0.02, 30)]
+    stats = {
+        "sim_bridge": {"failsafe_entries": 2, "busy_s": 1.5, "core": {"rejected": {"nan": 3}}, "pid": 1,
+                       "achieved_speedup": 7.9},
+        "uav_agent.1": {"uav_id": 1, "planner_s": list(samples[0]), "busy_s": 2.0, "core": {"rejected": {}}},
+        "uav_agent.2": {"uav_id": 2, "planner_s": list(samples[1]), "busy_s": 1.0, "core": {"rejected": {"a": 1}}},
+        "gcs": {"pid": 4},
+    }
+    m = merge_summary(gcs, stats, exit_codes={"sim_bridge": 0}, wall_s=12.3456)
+    allms = np.concatenate(samples) * 1e3
+    assert m["planner_ms"]["median"] == pytest.approx(np.median(allms))
+    assert m["planner_ms"]["p95"] == pytest.approx(np.percentile(allms, 95))
+    assert m["failsafe_entries"] == 2
+    assert m["rejected"] == {"sim": {"nan": 3}, "gcs": {"x": 1}, "agent1": {}, "agent2": {"a": 1}}
+    assert m["component_s"]["planning"] == pytest.approx(allms.sum() / 1e3, abs=1e-6)
+    assert m["component_s"]["estimation"] == pytest.approx(3.0 - allms.sum() / 1e3, abs=1e-6)
+    assert m["component_s"]["sim"] == 1.5 and m["component_s"]["routing"] == 0.5
+    assert m["processes"]["sim_bridge"]["exit_code"] == 0 and m["wall_s"] == 12.346
