@@ -35,6 +35,7 @@ arguments (``(...)``) together under numpy rules: pass ``p_uav[:, None]``,
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import numpy as np
@@ -50,6 +51,7 @@ __all__ = [
     "R_CAM_FROM_GIMBAL",
     "cam_from_ned_matrix",
     "body_from_ned_matrix",
+    "gimbal_from_body_matrix",
     "focal_px",
     "project",
     "pixels_to_los_ned",
@@ -129,15 +131,131 @@ def R_gimbal_from_body(az: ArrayLike, el: ArrayLike) -> Rotation:
 R_CAM_FROM_GIMBAL: Rotation = Rotation.from_matrix(
     np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 )
+_Q_CAM_FROM_GIMBAL: tuple[float, float, float, float] = tuple(
+    float(v) for v in R_CAM_FROM_GIMBAL.as_quat(canonical=False))
+
+
+# Closed forms of the same rotations for the hot paths (simulator, agents).
+#
+# scipy builds a Rotation from Euler angles by composing elementary
+# quaternions; ``inv`` conjugates, ``*`` composes and normalises, and
+# ``as_matrix`` expands the quaternion.  Constructing a Rotation costs ~50 us
+# per call, far more than the arithmetic, so the functions below carry out
+# exactly those floating-point operations, in the same order, on plain floats
+# (one attitude: pure Python) or on numpy arrays (many attitudes).  The
+# matrices are the Rotation ones to the last bit with scipy 1.17 (tested to
+# 1e-15 against the Rotation objects above, which stay the definition).
+# Quaternions are scipy's scalar-last ``(x, y, z, w)`` 4-tuples of floats or
+# arrays; products with the elementary quaternions' zeros are kept so that
+# even the signs of zero entries match.
+
+#: Below this many attitudes a Python loop over floats beats numpy's per-call overhead.
+_SCALAR_LOOP_MAX = 16
+
+_Q = tuple  # (x, y, z, w), floats or arrays
+
+
+def _q_elementary(axis: int, angle, sin: Callable, cos: Callable) -> _Q:
+    """Quaternion of a rotation by ``angle`` about coordinate axis ``axis`` (0 x, 1 y, 2 z)."""
+    s, c = sin(angle / 2.0), cos(angle / 2.0)
+    return (s if axis == 0 else 0.0, s if axis == 1 else 0.0, s if axis == 2 else 0.0, c)
+
+
+def _q_compose(p: _Q, q: _Q) -> _Q:
+    """Hamilton product ``p q`` (the rotation ``q`` first), scipy's arithmetic order."""
+    p0, p1, p2, p3 = p
+    q0, q1, q2, q3 = q
+    return (p3 * q0 + q3 * p0 + (p1 * q2 - p2 * q1),
+            p3 * q1 + q3 * p1 + (p2 * q0 - p0 * q2),
+            p3 * q2 + q3 * p2 + (p0 * q1 - p1 * q0),
+            p3 * q3 - p0 * q0 - p1 * q1 - p2 * q2)
+
+
+def _q_normalised(q: _Q, sqrt: Callable) -> _Q:
+    x, y, z, w = q
+    n = sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
+
+
+def _q_conj(q: _Q) -> _Q:
+    x, y, z, w = q
+    return (-x, -y, -z, w)
+
+
+def _q_matrix(q: _Q) -> tuple:
+    """The nine entries (row-major) of the rotation matrix of a unit quaternion."""
+    x, y, z, w = q
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return (x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw),
+            2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw),
+            2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2)
+
+
+def _q_body_from_ned(roll, pitch, yaw, sin: Callable, cos: Callable) -> _Q:
+    """Quaternion of :func:`R_body_from_ned` (eq 12 corrected): ``from_euler("ZYX").inv()``."""
+    q = _q_compose(_q_elementary(2, yaw, sin, cos), _q_elementary(1, pitch, sin, cos))
+    return _q_conj(_q_compose(q, _q_elementary(0, roll, sin, cos)))
+
+
+def _q_gimbal_from_body(az, el, sin: Callable, cos: Callable) -> _Q:
+    """Quaternion of :func:`R_gimbal_from_body` (eq 11 corrected): ``from_euler("ZY", [az, -el]).inv()``."""
+    return _q_conj(_q_compose(_q_elementary(2, az, sin, cos), _q_elementary(1, -el, sin, cos)))
+
+
+def _q_cam_from_ned(roll, pitch, yaw, az, el, sin: Callable, cos: Callable, sqrt: Callable) -> _Q:
+    """Quaternion of ``R_CAM_FROM_GIMBAL * R_gimbal_from_body * R_body_from_ned`` (eq 14).
+
+    Evaluated left to right like the Rotation product, normalising after each
+    composition as ``Rotation.__mul__`` does.
+    """
+    q = _q_normalised(_q_compose(_Q_CAM_FROM_GIMBAL, _q_gimbal_from_body(az, el, sin, cos)), sqrt)
+    return _q_normalised(_q_compose(q, _q_body_from_ned(roll, pitch, yaw, sin, cos)), sqrt)
+
+
+def _matrices(quat: Callable[..., _Q], angles: tuple[ArrayLike, ...]) -> NDArray[np.float64]:
+    """Matrices of ``quat(*angles)``, shape ``broadcast(*angles).shape + (3, 3)``."""
+    if all(isinstance(a, (float, int)) for a in angles):  # one attitude: no numpy at all
+        return np.array(_q_matrix(quat(*(float(a) for a in angles), math.sin, math.cos, math.sqrt)),
+                        dtype=float).reshape(3, 3)
+    arrs = [np.asarray(a, dtype=float) for a in angles]
+    shape = arrs[0].shape
+    if any(a.shape != shape for a in arrs):
+        shape = np.broadcast_shapes(*(a.shape for a in arrs))
+    flat = [np.broadcast_to(a, shape).reshape(-1) for a in arrs]
+    n = flat[0].shape[0]
+    if n == 0:
+        return np.empty(shape + (3, 3))
+    if n <= _SCALAR_LOOP_MAX:
+        rows = [_q_matrix(quat(*a, math.sin, math.cos, math.sqrt)) for a in zip(*(x.tolist() for x in flat))]
+        return np.array(rows, dtype=float).reshape(shape + (3, 3))
+    m = _q_matrix(quat(*flat, np.sin, np.cos, np.sqrt))
+    return np.stack([np.broadcast_to(v, (n,)) for v in m], axis=-1).reshape(shape + (3, 3))
+
+
+def _q_body_from_ned_any(roll, pitch, yaw, sin: Callable, cos: Callable, sqrt: Callable) -> _Q:
+    return _q_body_from_ned(roll, pitch, yaw, sin, cos)
+
+
+def _q_gimbal_from_body_any(az, el, sin: Callable, cos: Callable, sqrt: Callable) -> _Q:
+    return _q_gimbal_from_body(az, el, sin, cos)
 
 
 def body_from_ned_matrix(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> NDArray[np.float64]:
-    """``R_i^b`` (eq 12 corrected) as an array of shape ``broadcast(roll, pitch, yaw).shape + (3, 3)``."""
-    shape, ang = _euler_rows(roll, pitch, yaw)
-    if ang.shape[0] == 0:
-        return np.empty(shape + (3, 3))
-    r = R_body_from_ned(ang[:, 0], ang[:, 1], ang[:, 2])
-    return r.as_matrix().reshape(shape + (3, 3))
+    """``R_i^b`` (eq 12 corrected) as an array of shape ``broadcast(roll, pitch, yaw).shape + (3, 3)``.
+
+    Equal to ``R_body_from_ned(roll, pitch, yaw).as_matrix()``, without
+    building a Rotation (closed form, see above).
+    """
+    return _matrices(_q_body_from_ned_any, (roll, pitch, yaw))
+
+
+def gimbal_from_body_matrix(az: ArrayLike, el: ArrayLike) -> NDArray[np.float64]:
+    """``R_b^g`` (eq 11 corrected) as an array of shape ``broadcast(az, el).shape + (3, 3)``.
+
+    Equal to ``R_gimbal_from_body(az, el).as_matrix()`` (closed form).
+    """
+    return _matrices(_q_gimbal_from_body_any, (az, el))
 
 
 def cam_from_ned_matrix(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
@@ -145,15 +263,11 @@ def cam_from_ned_matrix(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
     """``R_g^c R_b^g R_i^b`` (eq 14) as an array of shape ``(..., 3, 3)``.
 
     The leading shape is the broadcast shape of the five angles, so a table
-    of positions can share one matrix per attitude.
+    of positions can share one matrix per attitude.  Equal to
+    ``(R_CAM_FROM_GIMBAL * R_gimbal_from_body(az, el) * R_body_from_ned(roll,
+    pitch, yaw)).as_matrix()`` (closed form).
     """
-    shape, ang = _euler_rows(roll, pitch, yaw, gimbal_az, gimbal_el)
-    if ang.shape[0] == 0:
-        return np.empty(shape + (3, 3))
-    r = (R_CAM_FROM_GIMBAL
-         * R_gimbal_from_body(ang[:, 3], ang[:, 4])
-         * R_body_from_ned(ang[:, 0], ang[:, 1], ang[:, 2]))
-    return r.as_matrix().reshape(shape + (3, 3))
+    return _matrices(_q_cam_from_ned, (roll, pitch, yaw, gimbal_az, gimbal_el))
 
 
 # ------------------------------------------------------------------ projection

@@ -230,6 +230,13 @@ class EstimatorConfig:
     init_sigma_vel_mps: float = _f(5.0, lo=0.01, hi=1e3, doc="prior velocity std")
     late_window_s: float = _f(3.0, lo=0.0, hi=60.0,
                               doc="bearings older than this behind the newest are dropped")
+    road_aware: bool = _f(True, doc="predict road targets (targets.motion = 'roads') on the known road "
+                                    "grid: forward / left / right moment-matched at each intersection, "
+                                    "never off the map (cotrack.estimation.RoadGrid)")
+    road_gate_sigma: float = _f(2.0, lo=0.0, hi=10.0,
+                                doc="k: an intersection branches the estimate only if its speed along "
+                                    "the road exceeds k velocity stds and it lies within the road's "
+                                    "half width + k position stds of the road (else constant velocity)")
 
 
 @dataclass(frozen=True)

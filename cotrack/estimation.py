@@ -64,6 +64,9 @@ __all__ = [
     "transition",
     "process_noise",
     "predict_arrays",
+    "RoadGrid",
+    "road_grid",
+    "predict_roads",
     "bearing_model",
     "bearing_jacobian",
     "bearing_noise_cov",
@@ -188,6 +191,294 @@ def predict_arrays(x: _F64, P: _F64, dt: float, q: float) -> tuple[_F64, _F64]:
     Pp = P.reshape(T, 16) @ m[:256].reshape(16, 16)
     Pp += m[256:272]
     return xp, Pp.reshape(T, 4, 4)
+
+
+# ------------------------------------------------------------ road-grid motion
+
+_ROAD_TOL_M: float = 1e-7
+"""A grid line closer than this ahead of the mean counts as already reached (m)."""
+_ROAD_HEADING_TAN: float = math.tan(math.radians(30.0))
+"""The mean velocity must point within 30 deg of the road for the estimate to branch."""
+_ROAD_MAX_EVENTS: int = 64
+"""Safety bound on intersection and boundary events within one prediction."""
+
+
+@dataclass(frozen=True)
+class RoadGrid:
+    """The city's known road grid, for road-aware prediction (thesis section 2.1: the map is known).
+
+    Road centre lines every ``spacing_m`` in north and east inside
+    ``[0, size_m]^2`` (:func:`cotrack.world.build_city`), roads
+    ``2 half_width_m`` wide.  Road targets (:class:`cotrack.world.RoadTargets`)
+    drive on the centre lines and, at each intersection, go forward, left or
+    right with equal probability among the ways that stay on the map.
+
+    Attributes
+    ----------
+    size_m, spacing_m, half_width_m : float
+    gate_sigma : float
+        ``k`` of the branching gate (:attr:`EstimatorConfig.road_gate_sigma`).
+    """
+
+    size_m: float
+    spacing_m: float
+    half_width_m: float = 0.0
+    gate_sigma: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (self.size_m > 0.0 and self.spacing_m > 0.0 and self.half_width_m >= 0.0
+                and self.gate_sigma >= 0.0 and math.isfinite(self.size_m)):
+            raise ValueError(f"invalid road grid {self}")
+        n = self.size_m / self.spacing_m
+        if abs(n - round(n)) > 1e-9 or round(n) < 1:
+            raise ValueError("spacing_m must divide size_m")
+
+    @property
+    def n_blocks(self) -> int:
+        """Blocks per side (road lines per side minus one)."""
+        return int(round(self.size_m / self.spacing_m))
+
+    @classmethod
+    def from_scenario(cls, s: Any) -> "RoadGrid":
+        """The grid of ``s.map`` with the gate of ``s.estimator``."""
+        return cls(float(s.map.size_m), float(s.map.road_spacing_m), float(s.map.road_half_width_m),
+                   float(s.estimator.road_gate_sigma))
+
+
+def road_grid(s: Any) -> RoadGrid | None:
+    """The :class:`RoadGrid` a scenario's filters should use, or None for plain constant velocity.
+
+    On when ``s.estimator.road_aware`` and the targets are road targets
+    (``s.targets.motion == "roads"``): the filter's motion model follows the
+    declared target class, as the thesis' known map and ground vehicles.
+    Callers: ``TrackEstimator(s.estimator, t0, roads=road_grid(s))``.
+    """
+    if s.estimator.road_aware and s.targets.motion == "roads":
+        return RoadGrid.from_scenario(s)
+    return None
+
+
+def _cv_row(x: _F64, P: _F64, dt: float, q: float) -> tuple[_F64, _F64]:
+    """Constant-velocity prediction of one target (eqs 36, 38)."""
+    if dt <= 0.0:
+        return x, P
+    F = transition(dt)
+    return F @ x, F @ P @ F.T + process_noise(dt, q)
+
+
+def _project_on_map(x: _F64, size: float) -> None:
+    """Estimate projection onto the map, in place: targets never leave the city.
+
+    Each position component is clamped to ``[0, size]``; a mean on the
+    boundary moving outward has that velocity component set to 0 (a road
+    target on the edge road moves along it or turns inward).  The covariance
+    is kept (projection of the mean only, identity weighting).
+    """
+    for ip, iv in ((0, 1), (2, 3)):
+        if x[ip] <= 0.0:
+            x[ip] = 0.0
+            if x[iv] < 0.0:
+                x[iv] = 0.0
+        elif x[ip] >= size:
+            x[ip] = size
+            if x[iv] > 0.0:
+                x[iv] = 0.0
+
+
+def _next_road_event(x: _F64, r: float, g: RoadGrid) -> tuple[float, int, int, float] | None:
+    """The first event of the mean's straight motion within ``r`` seconds.
+
+    ``(t, kind, axis, line)``: kind 0 the mean reaches the next road line
+    across its dominant direction of motion (a candidate intersection), kind
+    1 it reaches the map boundary moving outward.  A line less than
+    :data:`_ROAD_TOL_M` ahead counts as passed, one within ``_ROAD_TOL_M``
+    beyond the end of the interval as reached: every line is met exactly
+    once whatever the partition of time into steps.  Ties go to kind 0.
+    """
+    sp, size, tol = g.spacing_m, g.size_m, _ROAD_TOL_M
+    best: tuple[float, int, int, float] | None = None
+    a = 0 if abs(x[1]) >= abs(x[3]) else 1
+    v = x[2 * a + 1]
+    if v != 0.0:
+        s = x[2 * a]
+        k = math.floor((s + tol) / sp) + 1 if v > 0.0 else math.ceil((s - tol) / sp) - 1
+        if 0 <= k <= g.n_blocks:
+            line = k * sp
+            dist = abs(line - s)
+            if dist <= abs(v) * r + tol:
+                best = (min(dist / abs(v), r), 0, a, line)
+    for b in (0, 1):
+        vb = x[2 * b + 1]
+        if vb == 0.0:
+            continue
+        bound = size if vb > 0.0 else 0.0
+        dist = max((bound - x[2 * b]) / vb, 0.0) * abs(vb)
+        if dist <= abs(vb) * r + tol:
+            t = min(dist / abs(vb), r)
+            if best is None or t < best[0]:
+                best = (t, 1, b, bound)
+    return best
+
+
+def _rotation_jacobian(R: _F64) -> _F64:
+    """The 4x4 map rotating both the position and the velocity pair by the 2x2 ``R``."""
+    J = np.zeros((4, 4))
+    J[0::2, 0::2] = R
+    J[1::2, 1::2] = R
+    return J
+
+
+_ROT_POS90 = np.array([[0.0, -1.0], [1.0, 0.0]])   # [n, e]: north -> east, east -> -north
+_ROT_NEG90 = np.array([[0.0, 1.0], [-1.0, 0.0]])   # north -> west, east -> north
+_J_POS90 = _rotation_jacobian(_ROT_POS90)
+_J_NEG90 = _rotation_jacobian(_ROT_NEG90)
+
+
+def _road_gate(x: _F64, P: _F64, a: int, g: RoadGrid) -> int | None:
+    """Road index across the motion if the estimate is confidently on a road moving along it, else None.
+
+    At the moment the mean reaches a road line across its direction of motion
+    (axis ``a``): the mean velocity points within 30 deg of the road
+    (``|v_b| <= tan(30 deg) |v_a|``), the speed along it exceeds ``k`` of its
+    stds (``|v_a| >= k sqrt(P_va)``: it is moving this way, not at rest or
+    on the crossing road), and its position across the road is within the
+    road's half width plus ``k`` stds of the nearest parallel centre line,
+    with ``k`` stds under half a block (the road is identified).
+    """
+    b = 1 - a
+    va, vb = x[2 * a + 1], x[2 * b + 1]
+    k = g.gate_sigma
+    if not abs(vb) <= _ROAD_HEADING_TAN * abs(va):
+        return None
+    if not abs(va) >= k * math.sqrt(max(P[2 * a + 1, 2 * a + 1], 0.0)):
+        return None
+    sb = math.sqrt(max(P[2 * b, 2 * b], 0.0))
+    j = min(max(round(x[2 * b] / g.spacing_m), 0), g.n_blocks)
+    off = abs(x[2 * b] - j * g.spacing_m)
+    if not (off <= g.half_width_m + k * sb and k * sb < 0.5 * g.spacing_m):
+        return None
+    return j
+
+
+def _branch_at_intersection(x: _F64, P: _F64, a: int, line: float, j: int,
+                            g: RoadGrid) -> tuple[_F64, _F64]:
+    """Moment-matched Gaussian of the forward / left / right branches at an intersection.
+
+    The mean is projected onto the intersection ``c`` (``line`` along axis
+    ``a``, road ``j`` across); branch ``k`` rotates the state about ``c`` by
+    ``R_k`` (0, +90 or -90 deg; position error and velocity alike, which is
+    exact for a target on the road: an along-track error becomes an
+    along-track error of the new road), ``x_k = [c, R_k v]``, ``P_k = J_k P
+    J_k^T``.  Only the ways that stay on the map take part, with equal
+    weights (the truth's rule, :class:`cotrack.world.RoadTargets`); the
+    result is the mixture's mean and covariance, ``sum w_k (P_k + (x_k -
+    x_bar)(x_k - x_bar)^T)``.  Rotations commute with the constant-velocity
+    prediction and leave the isotropic ``Q`` unchanged, so branching at the
+    crossing time and predicting on equals predicting the branches.
+    """
+    b = 1 - a
+    n = g.n_blocks
+    sa = 1 if x[2 * a + 1] > 0.0 else -1
+    i = int(round(line / g.spacing_m))
+    c = x.copy()
+    c[2 * a] = line
+    c[2 * b] = j * g.spacing_m
+    Js: list[_F64] = []
+    if 0 <= i + sa <= n:
+        Js.append(np.eye(4))
+    # +90 deg maps the motion sa e_a to s90 e_b (north -> east, east -> -north)
+    s90 = sa if a == 0 else -sa
+    for tb in (1, -1):
+        if 0 <= j + tb <= n:
+            Js.append(_J_POS90 if tb == s90 else _J_NEG90)
+    def branch_mean(J: _F64) -> _F64:
+        xk = c.copy()  # the rotation is about c: position c, velocity rotated
+        xk[1::2] = J[1::2, 1::2] @ c[1::2]
+        return xk
+
+    if len(Js) == 1:
+        J = Js[0]
+        return branch_mean(J), _sym(J @ P @ J.T)
+    xs = np.stack([branch_mean(J) for J in Js])
+    Ps = np.stack([J @ P @ J.T for J in Js])
+    xm = xs.mean(axis=0)
+    d = xs - xm
+    Pm = Ps.mean(axis=0) + np.einsum("ki,kj->ij", d, d) / len(Js)
+    return xm, _sym(Pm)
+
+
+def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tuple[_F64, _F64]:
+    """Road-aware prediction of one target over ``dt`` (event-driven, continuous time)."""
+    x = np.array(x, dtype=float)
+    P = np.array(P, dtype=float)
+    _project_on_map(x, g.size_m)
+    r = float(dt)
+    for _ in range(_ROAD_MAX_EVENTS):
+        ev = _next_road_event(x, r, g)
+        if ev is None:
+            break
+        t, kind, axis, line = ev
+        x, P = _cv_row(x, P, t, q)
+        r = max(r - t, 0.0)
+        x[2 * axis] = line  # exactly on the line: rounding never re-meets it
+        if kind == 0:
+            j = _road_gate(x, P, axis, g)
+            if j is not None:
+                x, P = _branch_at_intersection(x, P, axis, line, j, g)
+        elif x[2 * axis + 1] * (1.0 if line > 0.0 else -1.0) > 0.0:
+            x[2 * axis + 1] = 0.0  # on the boundary, moving outward: stop that component
+    return _cv_row(x, P, r, q)
+
+
+def predict_roads(x: _F64, P: _F64, dt: float, q: float, grid: RoadGrid) -> tuple[_F64, _F64]:
+    """Batched road-aware prediction: constant velocity between road events (eqs 36, 38 extended).
+
+    The thesis' constant-velocity model (eq 8) keeps extrapolating a target
+    straight through the intersections where road targets turn, and off the
+    map; the thesis names a road-constrained or IMM filter as future work.
+    This is a one-Gaussian relative of both: between events the prediction
+    is :func:`predict_arrays`; when the mean's straight motion reaches a road
+    line across its direction of travel while the estimate is confidently on
+    a road moving along it (:func:`_road_gate`), the state is replaced by the
+    moment-matched Gaussian of the forward / left / right branches
+    (:func:`_branch_at_intersection`): the mean slows down (to a third of the
+    speed inside the city) and the covariance spreads along the roads the
+    target may have taken.  When the mean reaches the map boundary moving
+    outward, that velocity component stops (:func:`_project_on_map`).
+
+    Events are found in continuous time (at the crossing instant, not at
+    step ends), so predicting ``a + b`` in one step or two gives the same
+    result to rounding, like :func:`predict_arrays`; rows with no road line
+    within reach are predicted in the batch without any extra work.
+
+    Parameters
+    ----------
+    x : ndarray, shape (T, 4)
+    P : ndarray, shape (T, 4, 4)
+    dt : float
+        Seconds ahead; 0 returns the inputs unchanged (no projection).
+    q : float
+    grid : RoadGrid
+
+    Returns
+    -------
+    x_pred : ndarray, shape (T, 4)
+    P_pred : ndarray, shape (T, 4, 4)
+    """
+    xp, Pp = predict_arrays(x, P, dt, q)
+    if not dt > 0.0 or x.shape[0] == 0:
+        return xp, Pp
+    sp, size, tol = grid.spacing_m, grid.size_m, _ROAD_TOL_M
+    p0 = x[:, 0::2]
+    p1 = xp[:, 0::2]
+    lo = np.minimum(p0, p1) - tol
+    hi = np.maximum(p0, p1) + tol
+    # a moving axis whose swept interval touches a road line (the boundaries are road lines)
+    touch = (x[:, 1::2] != 0.0) & (np.ceil(lo / sp) <= np.floor(hi / sp))
+    rows = np.flatnonzero(touch.any(axis=1) | (p0 < 0.0).any(axis=1) | (p0 > size).any(axis=1))
+    for i in rows:
+        xp[i], Pp[i] = _road_predict_row(x[i], P[i], dt, q, grid)
+    return xp, Pp
 
 
 # -------------------------------------------------------------- bearing model
@@ -392,9 +683,10 @@ class Bearing:
 
 @dataclass(frozen=True, eq=False)
 class TraceStart:
-    """Trace record: the estimator was created at ``t0`` with ``cfg``."""
+    """Trace record: the estimator was created at ``t0`` with ``cfg`` (and road grid ``roads``)."""
     t0: float
     cfg: EstimatorConfig
+    roads: RoadGrid | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -593,6 +885,12 @@ class TrackEstimator:
         :class:`TraceInit`, :class:`TraceBearing`, :class:`TraceUpdate` and
         :class:`TraceUnfuse` records from which :func:`replay` rebuilds the
         estimates.
+    roads : RoadGrid, optional
+        Predict with :func:`predict_roads` on this grid (road targets on the
+        known map; :func:`road_grid` gives the scenario's); None: constant
+        velocity (:func:`predict_arrays`).  Either way every prediction is
+        independent of how time is split into steps, so the late-bearing
+        re-run stays exact.
 
     Attributes
     ----------
@@ -607,13 +905,15 @@ class TrackEstimator:
     trace : list or None
     """
 
-    def __init__(self, cfg: EstimatorConfig, t0: float, *, record: bool = False) -> None:
+    def __init__(self, cfg: EstimatorConfig, t0: float, *, record: bool = False,
+                 roads: RoadGrid | None = None) -> None:
         self.cfg = cfg
         self.q = float(cfg.process_noise_q)
         self.window = float(cfg.late_window_s)
+        self.roads = roads
         self.rejected: collections.Counter[str] = collections.Counter()
         self.accepted = 0
-        self.trace: list[Any] | None = [TraceStart(float(t0), cfg)] if record else None
+        self.trace: list[Any] | None = [TraceStart(float(t0), cfg, roads)] if record else None
         self._ids: list[int] = []
         self._row: dict[int, int] = {}
         self._birth_t: list[float] = []
@@ -621,6 +921,12 @@ class TrackEstimator:
         self._last_birth_t = -math.inf
         self._epochs: list[_Epoch] = [_Epoch(float(t0), np.zeros((0, 4)), np.zeros((0, 4, 4)), False)]
         self._times: list[float] = [float(t0)]
+
+    def _predict(self, x: _F64, P: _F64, dt: float) -> tuple[_F64, _F64]:
+        """The motion model: :func:`predict_roads` with a road grid, else :func:`predict_arrays`."""
+        if self.roads is None:
+            return predict_arrays(x, P, dt, self.q)
+        return predict_roads(x, P, dt, self.q, self.roads)
 
     # ------------------------------------------------------------ properties
 
@@ -666,7 +972,7 @@ class TrackEstimator:
         if t > self.time + TIME_TOL_S:
             self.predict_to(t)
         elif t < self.time:
-            xs, Ps = predict_arrays(x0[None], P0[None], self.time - t, self.q)
+            xs, Ps = self._predict(x0[None], P0[None], self.time - t)
             x0, P0 = xs[0], _sym(Ps[0])
         t_b = self.time
         self._row[target_id] = len(self._ids)
@@ -855,7 +1161,7 @@ class TrackEstimator:
             ep = eps[k]
             if k > start or ep.stale:
                 prev = eps[k - 1]
-                ep.x0, ep.P0 = predict_arrays(prev.x, prev.P, ep.t - prev.t, self.q)
+                ep.x0, ep.P0 = self._predict(prev.x, prev.P, ep.t - prev.t)
                 if self._last_birth_t >= ep.t - TIME_TOL_S:  # a target may be born here
                     for row, tb in enumerate(self._birth_t):
                         if abs(tb - ep.t) <= TIME_TOL_S:
@@ -955,7 +1261,7 @@ class TrackEstimator:
         if not (math.isfinite(t) and t > self.time + TIME_TOL_S):
             return
         last = self._epochs[-1]
-        x0, P0 = predict_arrays(last.x, last.P, t - last.t, self.q)
+        x0, P0 = self._predict(last.x, last.P, t - last.t)
         self._epochs.append(_Epoch(t, x0, P0, False))
         self._times.append(t)
         self._trim()
@@ -981,7 +1287,7 @@ class TrackEstimator:
             if not t >= self._times[0] - TIME_TOL_S:
                 raise ValueError(f"t={t} is older than the kept history (from {self._times[0]})")
             ep = self._epochs[bisect.bisect_right(self._times, t + TIME_TOL_S) - 1]
-            x, P = predict_arrays(ep.x, ep.P, max(t - ep.t, 0.0), self.q)
+            x, P = self._predict(ep.x, ep.P, max(t - ep.t, 0.0))
         idx = [i for i, tb in enumerate(self._birth_t) if tb <= t + TIME_TOL_S]
         return [self._ids[i] for i in idx], x[idx], _sym(P[idx])
 
@@ -1016,7 +1322,8 @@ def replay(records: Iterable[Any], cfg: EstimatorConfig | None = None,
     records : iterable
         Trace records.
     cfg, t0 : optional
-        Default to the :class:`TraceStart` record's.
+        Default to the :class:`TraceStart` record's.  The road grid is
+        always the :class:`TraceStart` record's (None without one).
     """
     records = list(records)
     start = next((r for r in records if isinstance(r, TraceStart)), None)
@@ -1032,7 +1339,7 @@ def replay(records: Iterable[Any], cfg: EstimatorConfig | None = None,
         t0 = start.t0 if start is not None else min(times, default=0.0)
     # Everything is replayed in time order, so the late window never bites;
     # a birth sorts just ahead of bearings within TIME_TOL_S of it.
-    est = TrackEstimator(cfg, t0, record=True)
+    est = TrackEstimator(cfg, t0, record=True, roads=start.roads if start is not None else None)
     events = sorted([(r.t - 2.0 * TIME_TOL_S, 0, i) for i, r in enumerate(inits)]
                     + [(float(b.t), 1, i) for i, b in enumerate(bears)])
     batch: list[Bearing] = []

@@ -129,7 +129,7 @@ def cmd_install_dialect(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission")
+BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission", "sweep")
 
 
 def _print_summary(summary: dict[str, Any], out: str | None) -> None:
@@ -244,6 +244,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator, sweep)")
     p.add_argument("--duration", type=float, help="simulated seconds (mission)")
     p.set_defaults(func=cmd_bench)
+
+    # Subcommands that live beside the code they drive.
+    from missions import sitl, sweep
+
+    sitl.register(sub)
+    sweep.register(sub)
 
     p = sub.add_parser("mavlink", help="MAVLink tooling", description="MAVLink tooling.")
     msub = p.add_subparsers(dest="mavlink_command", metavar="ACTION", required=True)

@@ -56,13 +56,14 @@ import importlib
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
 import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -792,6 +793,7 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         pending = [t for t in tasks if t.key not in done]
         result = _execute(executor, pending, out_dir, runner, progress, len(tasks), len(tasks) - len(pending),
                           name)
+        n_workers, described = executor.workers, executor.describe()
     finally:
         if own_executor:
             executor.close()
@@ -800,9 +802,9 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
     wall = result["wall_s"]
     n_run = result["missions_run"]
     table.update({
-        "wall_s": round(wall, 3), "workers": executor.workers, "executor": executor.describe(),
+        "wall_s": round(wall, 3), "workers": n_workers, "executor": described,
         "missions": len(tasks), "missions_run": n_run,
-        "runs_per_min_per_worker": round(n_run / (wall / 60.0) / executor.workers, 4) if wall > 0 and n_run
+        "runs_per_min_per_worker": round(n_run / (wall / 60.0) / n_workers, 4) if wall > 0 and n_run
         else None,
         "mission_wall_s_median": result["mission_wall_s_median"],
         "out_dir": str(out_dir),
@@ -905,8 +907,24 @@ def _print_table(table: dict[str, Any]) -> None:
             print(f"  report: {f}")
 
 
+def _sigterm_as_interrupt() -> Callable[[], None]:
+    """While a sweep runs from the command line, SIGTERM stops it like Ctrl-C (cancel, keep runs.jsonl).
+
+    Returns the function that restores the previous handler (a no-op off the main thread).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run ``cotrack sweep``; returns the exit code (2 for a bad request, 130 interrupted, 1 with error runs)."""
+    restore = _sigterm_as_interrupt()
     try:
         table = run_sweep(args.name, runs=args.runs, workers=args.workers, scheduler=args.scheduler,
                           out=args.out, resume=args.resume, duration=args.duration,
@@ -920,6 +938,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
         return 130
+    finally:
+        restore()
     if args.json:
         print(json.dumps(_table_json(table), indent=2))
     else:

@@ -106,6 +106,7 @@ class SimService(svc.Service):
         self.lateness = svc.Series()    # wall seconds a frame started after its schedule
         self.tick_wall = svc.Series()   # wall seconds of core.tick per frame
         self.command_lag = {n: svc.Series() for n in self.uav_ids}  # sim seconds: now - command stamp
+        self.late_commands: list[tuple[float, int, str, float]] = []  # the first few, for diagnosis
         self.trace = (_TraceWriter(Path(args.trace), self.uav_ids, [int(t) for t in self.initial.target_ids])
                       if args.trace else None)
 
@@ -170,7 +171,10 @@ class SimService(svc.Service):
         if 101 <= src <= 100 + codec.MAX_UAVS and (src - 100) in self.command_lag:
             t = svc.sim_stamp(msg)
             if t is not None and self.clock_started:
-                self.command_lag[src - 100].add(self.now - t)
+                lag = self.now - t
+                self.command_lag[src - 100].add(lag)
+                if lag > 1e-9 and len(self.late_commands) < 50:
+                    self.late_commands.append((round(self.now, 3), src - 100, mtype, round(lag, 3)))
         self.route(self.core.handle(msg, self.now))
 
     def _on_keepalive(self, link: MavLink, msg: Any, src: int) -> None:
@@ -321,6 +325,7 @@ class SimService(svc.Service):
             "tick_wall_ms": self.tick_wall.summary(1e3, 3),
             "busy_s": round(math.fsum(self.tick_wall.values), 6),
             "command_lag_s": {str(n): s.summary() for n, s in self.command_lag.items()},
+            "late_commands": self.late_commands,
             "core": {"counters": counters, "rejected": dict(self.core.rejected), "ignored": dict(self.core.ignored)},
             "failsafe_entries": int(counters.get("failsafe_entries", 0)),
         }

@@ -219,16 +219,17 @@ def test_worker_count_does_not_change_results(reference: dict[str, Any], tmp_pat
 
 
 def test_dask_local_cluster_gives_the_local_results(reference: dict[str, Any], tmp_path: Path) -> None:
+    """The same sweep through ``--scheduler ADDRESS`` (a client opened and closed by the sweep)."""
     distributed = pytest.importorskip("distributed")
     # In-process workers (threads): no process start-up; two run at once, so this also checks that
     # concurrent missions in one process do not share state.
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None,
                                   silence_logs=40) as cluster:
         with DaskExecutor(cluster, connect_timeout=20.0) as ex:
-            assert ex.workers == 2
-            table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, executor=ex, out=tmp_path,
-                                    cases=CASES_1, figures=False)
-    assert table["executor"].startswith("dask")
+            assert ex.workers == 2 and ex.describe().startswith("dask")
+        table = sweep.run_sweep("scenario-1", runs=RUNS, duration=DURATION, scheduler=cluster.scheduler_address,
+                                connect_timeout=20.0, out=tmp_path, cases=CASES_1, figures=False)
+    assert table["executor"].startswith("dask") and table["workers"] == 2
     assert comparable(table) == comparable(reference["table"])
 
 
@@ -257,9 +258,10 @@ def test_resume_after_a_kill_mid_write(reference: dict[str, Any], pool: LocalExe
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str, Any], pool: LocalExecutor,
-                                                             tmp_path: Path) -> None:
-    """Ctrl-C a real `python -m missions.sweep` after its first run: exit 130, no table; --resume completes it."""
+                                                             tmp_path: Path, sig: signal.Signals) -> None:
+    """Stop a real `python -m missions.sweep` after its first run: exit 130, no table; --resume completes it."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "missions.sweep", "scenario-1", "--runs", str(RUNS), "--duration",
            str(DURATION), "--workers", "1", "--cases", ",".join(CASES_1), "--out", str(tmp_path)]
@@ -273,7 +275,7 @@ def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str
                 break
             time.sleep(0.02)
         assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -307,6 +309,15 @@ def test_error_rows_are_recorded_reported_and_retried(reference: dict[str, Any],
                             out=tmp_path, cases=CASES_1, resume=True, figures=False)
     assert fixed["missions_run"] == 1 and fixed["errors"] == 0
     assert comparable(fixed) == comparable(reference["table"])
+
+
+def test_keep_runs_writes_each_run_directory(pool: LocalExecutor, tmp_path: Path) -> None:
+    table = sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=pool, out=tmp_path,
+                            cases=["range300-j1"], keep_runs=True, figures=False)
+    run_dir = tmp_path / "runs" / "range300-j1" / "seed-0"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["seed"] == 0 and summary["success"] == table["cases"][0]["successes"]
+    assert (run_dir / "trace.csv").is_file() and not list(run_dir.glob("*.png"))
 
 
 def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_path: Path) -> None:

@@ -13,7 +13,9 @@ vehicle's messages, never the wall clock; the core is ticked whenever it
 advances (see :class:`missions.service.StampClock`). HEARTBEAT at 1 Hz wall
 on both links (MAV_TYPE_ONBOARD_CONTROLLER); MAV_STATE_CRITICAL after
 ``--peer-timeout`` wall seconds without the vehicle. On the simulator's
-"mission complete" the agent writes its statistics (``--stats``) and exits 0.
+"mission complete" the agent keeps receiving for ``--drain`` wall seconds
+(the radio's last deliveries), writes its statistics (``--stats``) and
+exits 0.
 """
 
 from __future__ import annotations
@@ -127,7 +129,16 @@ class AgentService(svc.Service):
                 self._tick(due)
             self._housekeeping()
         if self.complete:
-            self.log.info("mission complete at t=%.3f s", self.clock.now)
+            self.log.info("mission complete at t=%.3f s: draining %.2f s", self.clock.now, self.args.drain)
+            # The radio's deliveries of the last frame may still be on their way: take them
+            # (handled at the final time, no further tick), so nothing sent to us is lost.
+            t_end = time.monotonic() + self.args.drain
+            while self.stop_reason is None and time.monotonic() < t_end:
+                for link in self.poller.wait(max(0.0, min(0.05, t_end - time.monotonic()))):
+                    for msg, _addr in link.poll():
+                        if msg.get_type() == "HEARTBEAT" or svc.is_mission_complete(msg):
+                            continue
+                        self.route(self.core.handle(msg, self.clock.now))
             self.write_status("done", force=True, sim_t=round(self.clock.now, 3))
         else:
             self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
@@ -154,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
         "Run the agent of one UAV (estimation, allocation, planning) as a SITL process over MAVLink 2 / UDP.",
         epilog="Starts with the other services (see `cotrack sitl`); its clock is the simulator's stamps.")
     p.add_argument("--id", type=int, required=True, metavar="N", help="UAV number N (1-based, system id 100+N)")
+    p.add_argument("--drain", type=float, default=0.5, metavar="S",
+                   help="wall seconds to keep receiving after the mission ends (default 0.5)")
     return p
 
 

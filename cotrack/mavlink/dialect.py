@@ -33,6 +33,7 @@ import re
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from types import ModuleType
@@ -271,7 +272,9 @@ def import_generated(path: Path | str, module_name: str = MODULE_NAME) -> Module
     return module
 
 
-@functools.cache
+_LOAD_LOCK = threading.Lock()
+
+
 def load_dialect() -> ModuleType:
     """The generated cotrack dialect module (common.xml + cotrack.xml), loaded once per process.
 
@@ -284,6 +287,14 @@ def load_dialect() -> ModuleType:
         pymavlink-style dialect module: ``MAVLink`` class, ``MAVLink_*_message``
         classes, ``MAVLINK_MSG_ID_*`` and enum constants.
     """
+    # Two threads importing the module for the first time at once would see a
+    # half-initialised module (sys.modules holds it before it has run).
+    with _LOAD_LOCK:
+        return _load_dialect_once()
+
+
+@functools.cache
+def _load_dialect_once() -> ModuleType:
     path = ensure_generated()
     try:
         return import_generated(path)
