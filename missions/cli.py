@@ -129,6 +129,19 @@ def cmd_install_dialect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from cotrack.mavlink.codec import write_signing_key
+
+    try:
+        path = write_signing_key(args.file, overwrite=args.force)
+    except FileExistsError:
+        raise UserError(f"{args.file}: exists (use --force to replace it)") from None
+    except OSError as exc:
+        raise UserError(f"{args.file}: cannot write: {exc.strerror}") from None
+    print(f"wrote a MAVLink 2 signing key to {path} (mode 0600); pass it with --signing-key {path}")
+    return 0
+
+
 BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission", "sweep")
 
 
@@ -250,6 +263,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     sitl.register(sub)
     sweep.register(sub)
+
+    p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file",
+                       description="Write a random 32-byte MAVLink 2 signing key (64 hex digits) to FILE, "
+                                   "readable by its owner only (mode 0600).")
+    p.add_argument("file", help="key file to create")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+    p.set_defaults(func=cmd_keygen)
 
     p = sub.add_parser("mavlink", help="MAVLink tooling", description="MAVLink tooling.")
     msub = p.add_subparsers(dest="mavlink_command", metavar="ACTION", required=True)

@@ -185,6 +185,32 @@ def load_signing_key(path: str | Path) -> bytes:
     return key if len(key) == 32 else signing_key_from_passphrase(text)
 
 
+def write_signing_key(path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write a new random 32-byte signing key as 64 hex digits, readable by its owner only.
+
+    The file is created with mode 0600 (never world- or group-readable, even
+    for an instant: it is opened with those permissions, not chmod-ed later).
+
+    Raises
+    ------
+    FileExistsError
+        When ``path`` exists and ``overwrite`` is false (a key in use is never
+        replaced by accident).
+    """
+    import os
+    import secrets
+
+    p = Path(path)
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    fd = os.open(p, flags, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, (secrets.token_bytes(32).hex() + "\n").encode())
+    finally:
+        os.close(fd)
+    return p
+
+
 def signing_timestamp_now() -> int:
     """The current MAVLink signing timestamp: 10 us units since 2015-01-01 (wall clock)."""
     return int(max(time.time() - _SIGNING_EPOCH, 0.0) * 100_000)
