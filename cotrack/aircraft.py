@@ -29,6 +29,7 @@ altitude positive up; yaw equals course and pitch is 0 (no wind).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -99,7 +100,9 @@ class AircraftState:
     @property
     def p_ned(self) -> NDArray[np.float64]:
         """Positions ``[n, e, -alt]``, shape ``(U, 3)``."""
-        n, e, alt = np.broadcast_arrays(self.n, self.e, self.alt)
+        n, e, alt = self.n, self.e, self.alt
+        if not (n.shape == e.shape == alt.shape):
+            n, e, alt = np.broadcast_arrays(n, e, alt)
         return np.stack([n, e, -alt], axis=-1)
 
     def copy(self) -> "AircraftState":
@@ -117,6 +120,29 @@ def turn_radius(speed: ArrayLike, roll: ArrayLike) -> NDArray[np.float64]:
         return np.where(t == 0.0, np.inf, _f(speed) ** 2 / (G * np.where(t == 0.0, 1.0, t)))
 
 
+#: Quadrature weights of the mean course offset over a sub-step (see _propagate).
+_GL_W_MEAN = _GL_W * (1.0 - _GL_X)
+
+
+@functools.lru_cache(maxsize=64)
+def _decay(duration: float, n_sub: int, roll_gain: float,
+           ) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Sub-step ``h`` and the roll response's ``exp(-k t)`` at the quadrature nodes and sub-step ends.
+
+    They depend only on the step and the gain, and the simulator and the
+    planner integrate with a handful of (duration, sub-steps) pairs, so they
+    are computed once (the same expressions, so the same numbers).
+    """
+    h = duration / n_sub
+    t0 = h * np.arange(n_sub)                        # sub-step start times
+    s = t0[:, None] + h * _GL_X[None, :]             # (n_sub, 3) quadrature times
+    nodes = np.exp(-roll_gain * s)
+    end = np.exp(-roll_gain * (t0 + h))
+    nodes.setflags(write=False)
+    end.setflags(write=False)
+    return h, nodes, end
+
+
 def _propagate(n: NDArray[np.float64], e: NDArray[np.float64], chi: NDArray[np.float64],
                roll: NDArray[np.float64], u: NDArray[np.float64], duration: float, n_sub: int,
                speed: float, roll_gain: float, roll_limit: float,
@@ -128,23 +154,23 @@ def _propagate(n: NDArray[np.float64], e: NDArray[np.float64], chi: NDArray[np.f
     end of each of the ``n_sub`` equal sub-steps, shape ``(..., n_sub)``;
     the course is not wrapped.
     """
-    n, e, chi, roll, u = np.broadcast_arrays(n, e, chi, roll, u)
-    h = duration / n_sub
-    t0 = h * np.arange(n_sub)                        # sub-step start times
-    s = t0[:, None] + h * _GL_X[None, :]             # (n_sub, 3) quadrature times
+    n, e, chi, roll, u = (np.asarray(a) for a in (n, e, chi, roll, u))
+    if not (n.shape == e.shape == chi.shape == roll.shape == u.shape):  # usually they agree already
+        n, e, chi, roll, u = np.broadcast_arrays(n, e, chi, roll, u)
+    h, decay_nodes, decay_end = _decay(float(duration), int(n_sub), float(roll_gain))
     du = (roll - u)[..., None, None]
-    r_nodes = u[..., None, None] + du * np.exp(-roll_gain * s)
+    r_nodes = u[..., None, None] + du * decay_nodes
     rate = (G / speed) * np.tan(r_nodes)             # eq 3 corrected at the nodes
     dchi = h * (rate @ _GL_W)                        # course increment per sub-step
     # Mean course offset over the sub-step, (1/h) int_0^h (h - s) chi_dot(s) ds:
     # the chord direction of a turn whose rate varies (dchi / 2 if constant).
-    moff = h * (rate @ (_GL_W * (1.0 - _GL_X)))
+    moff = h * (rate @ _GL_W_MEAN)
     chi_start = chi[..., None] + np.cumsum(dchi, axis=-1) - dchi
     chord = speed * h * np.sinc(dchi / (2.0 * np.pi))  # np.sinc(x) = sin(pi x) / (pi x)
     heading = chi_start + moff
     n_s = n[..., None] + np.cumsum(chord * np.cos(heading), axis=-1)
     e_s = e[..., None] + np.cumsum(chord * np.sin(heading), axis=-1)
-    roll_s = u[..., None] + (roll - u)[..., None] * np.exp(-roll_gain * (t0 + h))
+    roll_s = u[..., None] + (roll - u)[..., None] * decay_end
     # A convex combination of in-limit values; the clip only removes rounding.
     roll_s = np.clip(roll_s, -roll_limit, roll_limit)
     return n_s, e_s, chi_start + dchi, roll_s

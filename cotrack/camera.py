@@ -35,6 +35,7 @@ arguments (``(...)``) together under numpy rules: pass ``p_uav[:, None]``,
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Callable
 
@@ -219,16 +220,18 @@ def _matrices(quat: Callable[..., _Q], angles: tuple[ArrayLike, ...]) -> NDArray
         return np.array(_q_matrix(quat(*(float(a) for a in angles), math.sin, math.cos, math.sqrt)),
                         dtype=float).reshape(3, 3)
     arrs = [np.asarray(a, dtype=float) for a in angles]
-    shape = arrs[0].shape
-    if any(a.shape != shape for a in arrs):
-        shape = np.broadcast_shapes(*(a.shape for a in arrs))
-    flat = [np.broadcast_to(a, shape).reshape(-1) for a in arrs]
-    n = flat[0].shape[0]
+    shapes = {a.shape for a in arrs if a.shape != ()}
+    shape = shapes.pop() if len(shapes) == 1 else np.broadcast_shapes(*(a.shape for a in arrs))
+    n = math.prod(shape)
     if n == 0:
         return np.empty(shape + (3, 3))
     if n <= _SCALAR_LOOP_MAX:
-        rows = [_q_matrix(quat(*a, math.sin, math.cos, math.sqrt)) for a in zip(*(x.tolist() for x in flat))]
+        # One list per angle; a scalar angle repeats (no numpy broadcasting).
+        cols = [itertools.repeat(float(a), n) if a.shape == () else
+                (a if a.shape == shape else np.broadcast_to(a, shape)).ravel().tolist() for a in arrs]
+        rows = [_q_matrix(quat(*a, math.sin, math.cos, math.sqrt)) for a in zip(*cols)]
         return np.array(rows, dtype=float).reshape(shape + (3, 3))
+    flat = [np.broadcast_to(a, shape).reshape(-1) for a in arrs]
     m = _q_matrix(quat(*flat, np.sin, np.cos, np.sqrt))
     return np.stack([np.broadcast_to(v, (n,)) for v in m], axis=-1).reshape(shape + (3, 3))
 
@@ -384,11 +387,22 @@ def _perpendicular_basis(l: NDArray[np.float64]) -> tuple[NDArray[np.float64], N
     """Two unit vectors ``u1, u2`` with ``(u1, u2, l)`` a right-handed orthonormal triad."""
     # Cross with the coordinate axis least aligned with l: never degenerate.
     axis = np.argmin(np.abs(l), axis=-1)
-    helper = np.eye(3)[axis]
-    u1 = np.cross(l, helper)
+    helper = _EYE3[axis]
+    u1 = _cross(l, helper)
     u1 /= np.linalg.norm(u1, axis=-1, keepdims=True)
-    u2 = np.cross(l, u1)
+    u2 = _cross(l, u1)
     return u1, u2
+
+
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
+
+
+def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``numpy.cross`` of (..., 3) stacks, the same products and differences without its overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def noisy_los(los_unit: ArrayLike, sigma: ArrayLike, rng: np.random.Generator) -> NDArray[np.float64]:
@@ -450,8 +464,60 @@ def noisy_pixels(px: ArrayLike, cfg: CameraConfig, rng: np.random.Generator,
     """
     f = focal_px(cfg)
     s = cfg.noise_rad if sigma is None else sigma
+    px = np.asarray(px, dtype=float)
+    if px.ndim == 2 and 0 < px.shape[0] <= _FEW_RAYS and np.ndim(s) == 0:
+        return _noisy_pixels_few(px, float(f), float(s), rng)
     l_c = noisy_los(_cam_unit_from_pixels(px, f), s, rng)
     return _pixels_from_cam(l_c, f)
+
+
+#: Up to this many rays noisy_pixels works on plain floats (a camera frame's few detections).
+_FEW_RAYS = 16
+
+
+def _noisy_pixels_few(px: NDArray[np.float64], f: float, s: float,
+                      rng: np.random.Generator) -> NDArray[np.float64]:
+    """:func:`noisy_pixels` of ``(K, 2)`` pixels, the same operations one ray at a time.
+
+    Eq 16's unit ray, :func:`noisy_los` (normalise, perpendicular basis,
+    ``2 K`` standard normals drawn exactly as there, turn by ``sigma r``)
+    and eq 15, on Python floats: each step is the same IEEE operation in the
+    same order as the array code (norms sum the squares left to right, as
+    numpy's three-element reductions do; the cosines and sines come from
+    numpy), so the pixels are the array code's, at a fraction of the ~35
+    numpy calls for a handful of rays.
+    """
+    k = px.shape[0]
+    ab = rng.standard_normal((2, k)).tolist()
+    rays = []
+    for (ex, ey), a, b in zip(px.tolist(), ab[0], ab[1]):
+        n = math.sqrt(ex * ex + ey * ey + f * f)  # eq 16
+        l0, l1, l2 = ex / n, ey / n, f / n
+        n = math.sqrt(l0 * l0 + l1 * l1 + l2 * l2)  # noisy_los normalises again
+        l0, l1, l2 = l0 / n, l1 / n, l2 / n
+        # _perpendicular_basis: cross with the axis least aligned with l (first minimum).
+        m0, m1, m2 = abs(l0), abs(l1), abs(l2)
+        h0, h1, h2 = (1.0, 0.0, 0.0) if (m0 <= m1 and m0 <= m2) else ((0.0, 1.0, 0.0) if m1 <= m2 else (0.0, 0.0, 1.0))
+        u0, u1, u2 = l1 * h2 - l2 * h1, l2 * h0 - l0 * h2, l0 * h1 - l1 * h0
+        n = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        u0, u1, u2 = u0 / n, u1 / n, u2 / n
+        v0, v1, v2 = l1 * u2 - l2 * u1, l2 * u0 - l0 * u2, l0 * u1 - l1 * u0
+        d0, d1, d2 = a * u0 + b * v0, a * u1 + b * v1, a * u2 + b * v2
+        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        q = r if r > 0.0 else 1.0
+        rays.append((l0, l1, l2, d0 / q, d1 / q, d2 / q, s * r))
+    theta = np.array([ray[6] for ray in rays])
+    cos, sin = np.cos(theta).tolist(), np.sin(theta).tolist()
+    out = np.empty((k, 2))
+    for j, ((l0, l1, l2, d0, d1, d2, _), c, sn) in enumerate(zip(rays, cos, sin)):
+        o0, o1, o2 = l0 * c + d0 * sn, l1 * c + d1 * sn, l2 * c + d2 * sn
+        n = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        o0, o1, o2 = o0 / n, o1 / n, o2 / n
+        if o2 > 0.0:  # eq 15; a ray turned to or behind the image plane has no pixels
+            out[j, 0], out[j, 1] = f * o0 / o2, f * o1 / o2
+        else:
+            out[j] = np.nan
+    return out
 
 
 # ------------------------------------------------------------------ detection
@@ -502,4 +568,7 @@ def detect(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLi
     noisy = noisy_pixels(px[ui, ti], cfg, rng) if ui.size else np.empty((0, 2))
     ok = np.all(np.isfinite(noisy), axis=-1)
     ui, ti, noisy = ui[ok], ti[ok], noisy[ok]
-    return [(ti[ui == u].astype(np.int64), noisy[ui == u]) for u in range(n_uav)]
+    # ui is sorted (UAV-major): each UAV's detections are one slice.
+    bounds = np.searchsorted(ui, np.arange(n_uav + 1)).tolist()
+    ti = ti.astype(np.int64)
+    return [(ti[b0:b1].copy(), noisy[b0:b1].copy()) for b0, b1 in zip(bounds[:-1], bounds[1:])]

@@ -14,7 +14,7 @@ ground station (eq 32) is the shortest path under the additive edge cost
 Two routing entry points compute the same probabilities:
 
 * :func:`best_paths` for one set of positions, with the paths themselves
-  (networkx Dijkstra; the radio calls it once per time step);
+  (Dijkstra with networkx's tie-breaking; the radio calls it once per time step);
 * :func:`path_probability_batch` for many sets at once (a min-plus
   Bellman-Ford in numpy over arbitrary leading axes; the planner's beta for
   every candidate and horizon step).
@@ -28,11 +28,13 @@ Randomness only through a :class:`numpy.random.Generator` passed in.
 
 from __future__ import annotations
 
+import functools
+import heapq
+import itertools
 import math
 from collections.abc import Sequence
 from pathlib import Path
 
-import networkx as nx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -42,6 +44,7 @@ __all__ = [
     "link_probability",
     "link_matrix",
     "best_paths",
+    "dijkstra_dense",
     "path_probability_batch",
     "hop_probabilities",
     "sample_delivery",
@@ -159,8 +162,10 @@ def best_paths(positions: ArrayLike, cfg: ChannelConfig,
                gs_index: int = 0) -> tuple[NDArray[np.float64], list[list[int]]]:
     """Most probable path from every node to the ground station (thesis, eqs 31-33).
 
-    Dijkstra (networkx) from the ground station on the complete graph with
-    edge weight ``-ln P`` (eq 33); edges with ``P = 0`` are left out.
+    Dijkstra from the ground station on the complete graph with edge weight
+    ``-ln P`` (eq 33); edges with ``P = 0`` are left out.  The search is
+    :func:`dijkstra_dense`, networkx's algorithm and tie-breaking on the
+    dense cost matrix.
 
     Parameters
     ----------
@@ -187,18 +192,81 @@ def best_paths(positions: ArrayLike, cfg: ChannelConfig,
     if not 0 <= gs_index < n:
         raise ValueError(f"gs_index {gs_index} out of range for {n} nodes")
     w = _cost_from_sq_dist(_sq_dist_matrix(p), cfg)
-    iu, ju = np.triu_indices(n, k=1)
-    keep = np.isfinite(w[iu, ju])
-    graph = nx.Graph()
-    graph.add_nodes_from(range(n))
-    graph.add_weighted_edges_from(zip(iu[keep].tolist(), ju[keep].tolist(), w[iu, ju][keep].tolist()))
-    dist, routes = nx.single_source_dijkstra(graph, gs_index, weight="weight")
+    il = lower_triangle(n)
+    w[il] = w.T[il]  # one weight per undirected edge: the upper triangle's
+    dist, routes = dijkstra_dense(w.tolist(), gs_index)
     prob = np.zeros(n)
     paths: list[list[int]] = [[] for _ in range(n)]
     for node, cost in dist.items():
         prob[node] = math.exp(-cost)
         paths[node] = routes[node][::-1]  # Dijkstra's paths start at the ground station
     return prob, paths
+
+
+@functools.lru_cache(maxsize=32)
+def lower_triangle(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """``numpy.tril_indices(n, k=-1)``, cached (read-only): it costs more than the routing it serves."""
+    il = np.tril_indices(n, k=-1)
+    for a in il:
+        a.setflags(write=False)
+    return il
+
+
+def dijkstra_dense(cost: Sequence[Sequence[float]], source: int,
+                   ) -> tuple[dict[int, float], dict[int, list[int]]]:
+    """Single-source Dijkstra on a small dense cost matrix (eq 33's shortest paths).
+
+    The same search, arithmetic and tie-breaking as
+    ``networkx.single_source_dijkstra`` on the graph with nodes ``0..N-1``
+    and an edge ``i - j`` of weight ``cost[i][j]`` for every finite entry
+    (``i != j``), edges added in ascending order (so each node's neighbours
+    are scanned in ascending index order): a node keeps the first path that
+    reaches it with the smallest distance, heap ties go to the node pushed
+    first.  On the radio's 2-10 nodes this is ~10x faster than building a
+    networkx graph every time step (tested equal to networkx, ties included).
+
+    Parameters
+    ----------
+    cost : sequence of sequence of float, shape (N, N)
+        Non-negative edge costs; ``inf`` (or NaN) where there is no edge;
+        the diagonal is ignored.
+    source : int
+
+    Returns
+    -------
+    dist : dict of int to float
+        Distance of every reachable node, in the order settled (the source
+        first, with distance 0).
+    paths : dict of int to list of int
+        Node path from ``source`` to each reachable node.
+    """
+    n = len(cost)
+    dist: dict[int, float] = {}
+    seen: dict[int, float] = {source: 0}
+    pred: dict[int, int] = {}
+    counter = itertools.count()
+    fringe: list[tuple[float, int, int]] = [(0, next(counter), source)]
+    while fringe:
+        d_v, _, v = heapq.heappop(fringe)
+        if v in dist:
+            continue
+        dist[v] = d_v
+        row = cost[v]
+        for u in range(n):
+            w = row[u]
+            if u == v or not w < math.inf:  # no self loop, no edge
+                continue
+            if u in dist:
+                continue
+            vu = d_v + w
+            if u not in seen or vu < seen[u]:
+                seen[u] = vu
+                heapq.heappush(fringe, (vu, next(counter), u))
+                pred[u] = v
+    paths: dict[int, list[int]] = {source: [source]}
+    for v in itertools.islice(dist, 1, None):
+        paths[v] = paths[pred[v]] + [v]
+    return dist, paths
 
 
 def path_probability_batch(positions: ArrayLike, cfg: ChannelConfig, gs_index: int = 0) -> NDArray[np.float64]:

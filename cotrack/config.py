@@ -233,6 +233,10 @@ class EstimatorConfig:
     road_aware: bool = _f(True, doc="predict road targets (targets.motion = 'roads') on the known road "
                                     "grid: forward / left / right moment-matched at each intersection, "
                                     "never off the map (cotrack.estimation.RoadGrid)")
+    road_process_noise_q: float = _f(0.25, lo=0.0, hi=1e4,
+                                     doc="q [m^2/s^3] of the road-aware filter: the road model explains "
+                                         "the turns, so less white acceleration is needed than for the "
+                                         "constant-velocity filter (missions/benchmarks/estimator.py road_study)")
     road_gate_sigma: float = _f(2.0, lo=0.0, hi=10.0,
                                 doc="k: an intersection branches the estimate only if its speed along "
                                     "the road exceeds k velocity stds and it lies within the road's "

@@ -67,6 +67,8 @@ __all__ = [
     "RoadGrid",
     "road_grid",
     "predict_roads",
+    "road_constrain",
+    "road_posterior_crossing",
     "bearing_model",
     "bearing_jacobian",
     "bearing_noise_cov",
@@ -201,6 +203,8 @@ _ROAD_HEADING_TAN: float = math.tan(math.radians(30.0))
 """The mean velocity must point within 30 deg of the road for the estimate to branch."""
 _ROAD_MAX_EVENTS: int = 64
 """Safety bound on intersection and boundary events within one prediction."""
+_ROAD_LATERAL_SPEED_SIGMA: float = 0.2
+"""Std of the road pseudo-measurement "no speed across the road" [m/s]."""
 
 
 @dataclass(frozen=True)
@@ -360,16 +364,87 @@ def _road_gate(x: _F64, P: _F64, a: int, g: RoadGrid) -> int | None:
     return j
 
 
+def _scalar_update(x: list[float], P: list[list[float]], i: int, z: float,
+                   r: float) -> tuple[list[float], list[list[float]]]:
+    """Kalman update of ``x, P`` (lists) by a direct measurement ``z`` of component ``i`` with variance ``r``.
+
+    The result is exactly symmetric (upper triangle computed, mirrored).
+    """
+    s = P[i][i] + r
+    Pi = P[i]
+    K = [P[m][i] / s for m in range(4)]
+    nu = z - x[i]
+    xn = [x[m] + K[m] * nu for m in range(4)]
+    Pn = [[0.0] * 4 for _ in range(4)]
+    for m in range(4):
+        for n in range(m, 4):
+            Pn[m][n] = Pn[n][m] = P[m][n] - K[m] * Pi[n]
+    return xn, Pn
+
+
+def road_constrain(x: Sequence[float], P: Sequence[Sequence[float]],
+                   grid: RoadGrid) -> tuple[list[float], list[list[float]]]:
+    """Road pseudo-measurements on a posterior that is confidently on a road segment (soft constraint).
+
+    A road target drives along the centre line of its road: no speed across
+    it and its position across it at the centre line.  When the estimate is
+    confidently on a road moving along it (the tests of :func:`_road_gate`,
+    and in addition the speed across the road known to within ``|v_a| / k``:
+    the branch taken at the last intersection is resolved), these facts are
+    fused as two scalar pseudo-measurements (Simon, *Kalman filtering with
+    state constraints*, IET CTA 2010, soft constraints): ``v_b = 0`` with
+    std :data:`_ROAD_LATERAL_SPEED_SIGMA` and ``p_b = j spacing`` with the
+    std ``w / sqrt(3)`` of a position uniform across the road's width ``2 w``
+    (at least 1 m).  Otherwise the state is returned unchanged.  Applied to
+    every posterior (after the bearings of a time stamp), never in the
+    prediction, so empty time stamps change nothing and the late-bearing
+    re-run stays exact.
+
+    Parameters
+    ----------
+    x : sequence, shape (4,)
+    P : sequence, shape (4, 4)
+    grid : RoadGrid
+
+    Returns
+    -------
+    x, P : lists
+    """
+    x = [float(v) for v in x]
+    P = [[float(v) for v in row] for row in P]
+    a = 0 if abs(x[1]) >= abs(x[3]) else 1
+    b = 1 - a
+    xa = np.array(x)
+    Pa = np.array(P)
+    j = _road_gate(xa, Pa, a, grid)
+    if j is None:
+        return x, P
+    k = grid.gate_sigma
+    if not k * math.sqrt(max(P[2 * b + 1][2 * b + 1], 0.0)) <= abs(x[2 * a + 1]):
+        return x, P
+    # mid-block only: near an intersection the target may be turning onto the crossing road
+    sa = x[2 * a]
+    d = abs(sa - round(sa / grid.spacing_m) * grid.spacing_m)
+    if not d > grid.half_width_m + k * math.sqrt(max(P[2 * a][2 * a], 0.0)):
+        return x, P
+    x, P = _scalar_update(x, P, 2 * b + 1, 0.0, _ROAD_LATERAL_SPEED_SIGMA ** 2)
+    sp = max(grid.half_width_m / math.sqrt(3.0), 1.0)
+    return _scalar_update(x, P, 2 * b, j * grid.spacing_m, sp * sp)
+
+
 def _branch_at_intersection(x: _F64, P: _F64, a: int, line: float, j: int,
                             g: RoadGrid) -> tuple[_F64, _F64]:
     """Moment-matched Gaussian of the forward / left / right branches at an intersection.
 
-    The mean is projected onto the intersection ``c`` (``line`` along axis
-    ``a``, road ``j`` across); branch ``k`` rotates the state about ``c`` by
-    ``R_k`` (0, +90 or -90 deg; position error and velocity alike, which is
-    exact for a target on the road: an along-track error becomes an
-    along-track error of the new road), ``x_k = [c, R_k v]``, ``P_k = J_k P
-    J_k^T``.  Only the ways that stay on the map take part, with equal
+    The mean is projected onto road ``j`` (its position across the road set
+    to the centre line); branch ``k`` rotates the state about the
+    intersection ``c`` (``line`` along axis ``a``, road ``j`` across) by
+    ``R_k`` (0, +90 or -90 deg; position offset, position error and velocity
+    alike, which is exact for a target on the road: an along-track error
+    becomes an along-track error of the new road), ``x_k = [c + R_k (p -
+    c), R_k v]``, ``P_k = J_k P J_k^T``.  In the prediction the mean is on
+    the line (``p = c``); a posterior that jumped past the line is ``p - c``
+    along the road beyond it.  Only the ways that stay on the map take part, with equal
     weights (the truth's rule, :class:`cotrack.world.RoadTargets`); the
     result is the mixture's mean and covariance, ``sum w_k (P_k + (x_k -
     x_bar)(x_k - x_bar)^T)``.  Rotations commute with the constant-velocity
@@ -391,9 +466,14 @@ def _branch_at_intersection(x: _F64, P: _F64, a: int, line: float, j: int,
     for tb in (1, -1):
         if 0 <= j + tb <= n:
             Js.append(_J_POS90 if tb == s90 else _J_NEG90)
+    off = np.zeros(2)
+    off[a] = x[2 * a] - line  # the projected mean's offset from c, along the road
+
     def branch_mean(J: _F64) -> _F64:
-        xk = c.copy()  # the rotation is about c: position c, velocity rotated
-        xk[1::2] = J[1::2, 1::2] @ c[1::2]
+        R = J[1::2, 1::2]
+        xk = c.copy()  # the rotation is about c
+        xk[0::2] = c[0::2] + R @ off
+        xk[1::2] = R @ c[1::2]
         return xk
 
     if len(Js) == 1:
@@ -405,6 +485,39 @@ def _branch_at_intersection(x: _F64, P: _F64, a: int, line: float, j: int,
     d = xs - xm
     Pm = Ps.mean(axis=0) + np.einsum("ki,kj->ij", d, d) / len(Js)
     return xm, _sym(Pm)
+
+
+def road_posterior_crossing(x0: Sequence[float], x: Sequence[float], P: Sequence[Sequence[float]],
+                            grid: RoadGrid) -> tuple[list[float], list[list[float]]]:
+    """Branch a posterior whose update carried the mean across an intersection line.
+
+    The prediction branches when the mean's motion reaches a road line
+    (:func:`predict_roads`); a bearing update can also move the mean from
+    before a line (prior ``x0``) to beyond it (posterior ``x``) in the
+    direction of travel, and that intersection must not be skipped.  Then,
+    if the posterior passes :func:`_road_gate`, it is replaced by the
+    moment-matched branches about that intersection
+    (:func:`_branch_at_intersection`), its offset past the line carried along
+    each branch.  Otherwise ``x, P`` are returned unchanged (as lists).
+    """
+    x = [float(v) for v in x]
+    P = [[float(v) for v in row] for row in P]
+    a = 0 if abs(x[1]) >= abs(x[3]) else 1
+    v = x[2 * a + 1]
+    if v == 0.0:
+        return x, P
+    sp, tol = grid.spacing_m, _ROAD_TOL_M
+    s0, s1 = float(x0[2 * a]), x[2 * a]
+    k = math.floor((s1 + tol) / sp) if v > 0.0 else math.ceil((s1 - tol) / sp)
+    line = k * sp
+    if not (0 <= k <= grid.n_blocks and (line - s0) * v > tol * abs(v) and (s1 - line) * v >= -tol * abs(v)):
+        return x, P
+    xa, Pa = np.array(x), np.array(P)
+    j = _road_gate(xa, Pa, a, grid)
+    if j is None:
+        return x, P
+    xb, Pb = _branch_at_intersection(xa, Pa, a, line, j, grid)
+    return xb.tolist(), Pb.tolist()
 
 
 def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tuple[_F64, _F64]:
@@ -908,7 +1021,8 @@ class TrackEstimator:
     def __init__(self, cfg: EstimatorConfig, t0: float, *, record: bool = False,
                  roads: RoadGrid | None = None) -> None:
         self.cfg = cfg
-        self.q = float(cfg.process_noise_q)
+        # with the road model the turns are explained: its own, smaller, white acceleration
+        self.q = float(cfg.process_noise_q if roads is None else cfg.road_process_noise_q)
         self.window = float(cfg.late_window_s)
         self.roads = roads
         self.rejected: collections.Counter[str] = collections.Counter()
@@ -1209,6 +1323,9 @@ class TrackEstimator:
             if post is None or not _chol_ok(post[1]):
                 post = self._rebuild_row(ep, row, x0l[row], P0r)
             xn, Pn = post
+            if self.roads is not None:
+                xn, Pn = road_posterior_crossing(x0l[row], xn, Pn, self.roads)
+                xn, Pn = road_constrain(xn, Pn, self.roads)
             ep.x[row] = xn
             ep.P[row] = Pn
             if self.trace is not None:

@@ -63,6 +63,10 @@ _CHUNK_CELLS_TABLE = 1 << 18
 _CHUNK_CELLS_BOXES = 1 << 16
 # Largest scratch buffer kept between calls (8 MB of float64).
 _SCRATCH_MAX_ELEMENTS = 1 << 20
+# Up to this many segments line_of_sight tests each one in plain Python (the
+# simulator's handful of camera-target pairs per frame): ~40 numpy calls cost
+# more than the arithmetic of a few segments.
+_SMALL_RAYS = 12
 
 
 # ------------------------------------------------------------------- the city
@@ -115,6 +119,8 @@ class City:
     _extent: tuple[float, float, float, float, float] = field(init=False, default=(0.0,) * 5, repr=False)
     # Per-thread scratch buffers of line_of_sight (a cache, not state).
     _scratch: threading.local = field(init=False, default_factory=threading.local, repr=False)
+    # The building table as Python lists per tolerance, for the few-segment path.
+    _small: dict = field(init=False, default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         b = np.array(self.buildings, dtype=float).reshape(-1, 5)
@@ -256,6 +262,12 @@ def line_of_sight(city: City, p_from_ned: ArrayLike, p_to_ned: ArrayLike, *,
     n_rays = math.prod(shape)
     if len(city.buildings) == 0 or n_rays == 0:
         return np.ones(shape, dtype=bool)
+    if n_rays <= _SMALL_RAYS and city._table is not None:
+        if a.shape != b.shape:
+            a, b = np.broadcast_arrays(a, b)
+        out = [_segment_clear(*pa, *pb, _small_table(city, tol), city._extent, tol)
+               for pa, pb in zip(a.reshape(-1, 3).tolist(), b.reshape(-1, 3).tolist())]
+        return np.array(out, dtype=bool).reshape(shape)
     ws = _workspace(city)
 
     # (3, R) copies in scratch buffers: rays on the last axis, so that every
@@ -313,6 +325,77 @@ def line_of_sight(city: City, p_from_ned: ArrayLike, p_to_ned: ArrayLike, *,
             blocked[sl] = kernel(top[:, sl], d[:, sl])
     clear[idx] |= ~blocked
     return clear.reshape(shape)
+
+
+# ------------------------------------------- line of sight, few segments
+
+
+def _np_min(x: float, y: float) -> float:
+    """``numpy.minimum`` of two floats (a NaN in either gives NaN)."""
+    return x if (x < y or x != x) else y
+
+
+def _np_max(x: float, y: float) -> float:
+    """``numpy.maximum`` of two floats (a NaN in either gives NaN)."""
+    return x if (x > y or x != x) else y
+
+
+def _inv_clipped(d: float) -> float:
+    """``clip(1 / d, -_BIG, _BIG)`` as numpy computes it (``1 / +-0 = +-inf``)."""
+    inv = 1.0 / d if d != 0.0 else math.copysign(math.inf, d)
+    return _np_min(_np_max(inv, -_BIG), _BIG)
+
+
+def _small_table(city: City, tol: float) -> tuple[list[float], list[float], list[float], list[float],
+                                                   list[list[float]]]:
+    """North and east slab bounds shrunk by ``tol`` and the shrunk roofs, as lists (cached per city)."""
+    hit = city._small.get(tol)
+    if hit is None:
+        n_iv, e_iv, h = city._table
+        hit = ((n_iv[:, 0] + tol).tolist(), (n_iv[:, 1] - tol).tolist(),
+               (e_iv[:, 0] + tol).tolist(), (e_iv[:, 1] - tol).tolist(), _roofs(h, tol).tolist())
+        city._small[tol] = hit
+    return hit
+
+
+def _segment_clear(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float,
+                   table: tuple, extent: tuple[float, float, float, float, float], tol: float) -> bool:
+    """:func:`line_of_sight` of one segment on the building table, in plain floats.
+
+    The same floating-point operations as the vectorised path (orientation,
+    pre-filter, :func:`_ray_params`, :func:`_slab`, :func:`_blocked_table`),
+    one segment at a time, stopping at the first building it enters; so the
+    answer is the vectorised one (tested on random and boundary segments).
+    """
+    # Orient downwards (d_down >= 0, +0 included).
+    d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
+    if math.copysign(1.0, d2) < 0.0:
+        a0, a1, a2 = b0, b1, b2
+        d0, d1, d2 = -d0, -d1, -d2
+    n0, n1, e0, e1, h_top = extent
+    if not ((a2 + d2 > tol - h_top) and (a0 + _np_max(d0, 0.0) > n0 + tol)
+            and (a0 + _np_min(d0, 0.0) < n1 - tol) and (a1 + _np_max(d1, 0.0) > e0 + tol)
+            and (a1 + _np_min(d1, 0.0) < e1 - tol)):
+        return True  # above every roof or clear of the footprint
+    inv0, inv1, inv2 = _inv_clipped(d0), _inv_clipped(d1), _inv_clipped(d2)
+    aa0, aa1, aa2 = a0 * inv0, a1 * inv1, a2 * inv2
+    t_ground = _np_min(inv2 * -tol - aa2, 1.0)
+    n_lo, n_hi, e_lo, e_hi, roofs = table
+    rows = []
+    for lo, hi in zip(n_lo, n_hi):
+        t0, t1 = lo * inv0 - aa0, hi * inv0 - aa0
+        te, tx = _np_min(t0, t1), _np_min(_np_max(t0, t1), t_ground)
+        rows.append((math.inf if te >= tx else te, tx, tx * d2 + a2))
+    cols = []
+    for lo, hi in zip(e_lo, e_hi):
+        t0, t1 = lo * inv1 - aa1, hi * inv1 - aa1
+        te, tx = _np_max(_np_min(t0, t1), 0.0), _np_max(t0, t1)
+        cols.append((math.inf if te >= tx else te, tx, tx * d2 + a2))
+    for (ten, txn, dn), roof_row in zip(rows, roofs):
+        for (tee, txe, de), roof in zip(cols, roof_row):
+            if ten < txe and tee < txn and roof < dn and roof < de:
+                return False
+    return True
 
 
 class _Scratch:

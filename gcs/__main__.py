@@ -66,6 +66,8 @@ class GcsService(svc.Service):
         self.sim_addrs: set[tuple[str, int]] = set()
         self.heard_sim: float | None = None
         self.clock = svc.StampClock()
+        self.agent_synced: dict[int, float] = {}
+        self._pending_since: float | None = None
         self.lost = False
         self.complete = False
         self.tick_wall = svc.Series()
@@ -123,11 +125,33 @@ class GcsService(svc.Service):
 
     # ------------------------------------------------------------ loop
 
+    def _may_tick(self, t: float) -> bool:
+        """``--lockstep``: tick ``t`` only once every agent has reported ticking it (the in-process order:
+        the agents tick before the radio), or after ``--lockstep-timeout`` wall seconds."""
+        if not self.args.lockstep:
+            return True
+        if all(self.agent_synced.get(n, -1.0) >= t - 1e-6 for n in self.uav_ids):
+            return True
+        wall = time.monotonic()
+        if self._pending_since is None:
+            self._pending_since = wall
+        elif wall - self._pending_since > self.args.lockstep_timeout:
+            self.counts["lockstep_timeouts"] += 1
+            self.log.warning("lockstep: agents silent at t=%.3f s for %.1f s: ticking", t,
+                             self.args.lockstep_timeout)
+            return True
+        return False
+
     def _tick(self, now: float) -> None:
+        self._pending_since = None
         t0 = time.perf_counter()
         self.route(self.core.tick(now))
         self.tick_wall.add(time.perf_counter() - t0)
         self.clock.ticked = now
+        frame = self.time_report(now)
+        if frame is not None:
+            for addr in self.sim_addrs:
+                self.radio.send_frame(frame, addr)
 
     def _record_truth(self, msg: Any, mtype: str, src: int) -> None:
         if mtype == "LOCAL_POSITION_NED" and src in self.uav_ids:
@@ -157,6 +181,9 @@ class GcsService(svc.Service):
                 self.agent_heard[n] = time.monotonic()
             if mtype == "HEARTBEAT":
                 return  # keep-alive
+            if mtype == "SYSTEM_TIME":  # the agent has ticked this time (runner-level)
+                self.agent_synced[n] = max(self.agent_synced.get(n, -1.0), int(msg.time_boot_ms) / 1e3)
+                return
             self.counts[f"from_agent:{n}"] += 1
             self.route(self.core.handle(msg, self.clock.now))
             return
@@ -242,7 +269,7 @@ class GcsService(svc.Service):
                 n = len(link.sock.recv())
                 self.counts["relay_echo"] += n
         due = self.clock.due()
-        if due is not None:
+        if due is not None and self._may_tick(due):
             self._tick(due)
 
     # ------------------------------------------------------------ results
@@ -265,6 +292,9 @@ class GcsService(svc.Service):
                                speedup=self.speedup)
         summary["processes"] = {self.name: {k: stats[k] for k in _PROCESS_KEYS}}
         svc.write_json(out / "summary.json", summary)
+        if not complete:  # stopped early (SIGTERM): the summary so far, and out quickly
+            self.log.info("partial summary written to %s", out / "summary.json")
+            return
         try:
             from missions.replay import write_estimator_trace
 
@@ -397,6 +427,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the PNG figures into --out (default on)")
     p.add_argument("--drain", type=float, default=0.5, metavar="S",
                    help="wall seconds to keep receiving after the mission ends (default 0.5)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="tick each frame only after every agent has reported ticking it (with the "
+                        "sim_bridge's --lockstep: the in-process order of events)")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="wall seconds a lockstep tick waits for silent agents (default 5)")
     return p
 
 

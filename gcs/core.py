@@ -140,8 +140,8 @@ class GcsCore:
             self.rejected["unknown_uav"] += 1
             return []
         if kind == "LOCAL_POSITION_NED":
-            p = np.array([msg.x, msg.y, msg.z], dtype=float)
-            if not np.all(np.isfinite(p)):
+            p = (float(msg.x), float(msg.y), float(msg.z))
+            if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
                 self.rejected["bad_position"] += 1
                 return []
             self.radio.update_positions(now, {n: p})

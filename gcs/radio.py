@@ -28,7 +28,8 @@ Model (the implementer's choices on the thesis' open points)
   the packet is sent, with the positions of that moment: during a 20 ms
   hop a UAV moves 0.3 m, far below any distance the channel resolves.
 * Routes are computed at most once per position update (lazily, on the
-  first packet or query after it), not once per packet.
+  first packet or query after it), not once per packet; with a lossless
+  channel (every ``P = 1``) only when a node is positioned for the first time.
 * ``channel.lossless``: every hop succeeds (still with latency).
 
 Counters
@@ -44,11 +45,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Hashable
+from typing import Any, Hashable, NamedTuple
 
-import networkx as nx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -111,6 +112,17 @@ class Delivery:
     seq: int
 
 
+class _Fanout(NamedTuple):
+    """One cached fan-out (a source to its recipients) at the current positions."""
+
+    paths: list[list[int]]                  # node-index path per recipient ([] unreachable)
+    n_hops: list[int]                       # hops per recipient
+    shape: tuple[int, int]                  # (K, H): recipients, longest path's hops (>= 1)
+    q_rows: list[list[float]]               # (K, H) hop probabilities, padded with 1
+    flow_keys: list[tuple[Node, Node]]      # (source, recipient) labels
+    link_keys: list[list[tuple[Node, Node]]]  # directed link labels along each path
+
+
 def truncated_normal(mean: float, std: float, shape: tuple[int, ...],
                      rng: np.random.Generator) -> NDArray[np.float64]:
     """Normal samples truncated to ``>= 0`` by redrawing the negative ones.
@@ -171,14 +183,18 @@ class Radio:
         self._routes_valid = False
         self._gs_prob = np.zeros(len(self.labels))
         self._gs_paths: list[list[int]] = [[] for _ in self.labels]
-        self._graph: nx.Graph | None = None
+        self._known_nodes: list[int] = []
+        self._known_pos: dict[int, int] = {}
+        self._cost: list[list[float]] = []
+        self._hop_rows: list[list[float]] = []
         self._pair_paths: dict[int, dict[int, list[int]]] = {}
-        self._fanout_cache: dict[tuple[int, tuple[int, ...]], tuple[Any, Any, Any]] = {}
+        self._fanout_cache: dict[tuple[int, tuple[int, ...]], _Fanout] = {}
         #: Number of times the routes were recomputed (once per position update at most).
         self.route_computations = 0
         self.link_counts: dict[tuple[Node, Node], LinkCounter] = {}
         self.flow_counts: dict[tuple[int, Node], FlowCounter] = {}
-        self._queue: list[tuple[float, int, Delivery]] = []
+        # (t_due, seq, t_sent, source, recipient, msg, hops): a heap on arrival time, then seq.
+        self._queue: list[tuple[Any, ...]] = []
         self._seq = itertools.count()
 
     # ----------------------------------------------------------- positions
@@ -199,12 +215,16 @@ class Radio:
             i = None if isinstance(uav, str) else self._index.get(int(uav))
             if not i:  # None (unknown) or 0 (the station is not positioned by the feed)
                 raise KeyError(f"not a UAV id: {uav!r}")
-            q = np.asarray(p, dtype=float).reshape(3)
-            if not np.all(np.isfinite(q)):
+            q = np.asarray(p, dtype=float).reshape(3).tolist()
+            if not (math.isfinite(q[0]) and math.isfinite(q[1]) and math.isfinite(q[2])):
                 raise ValueError(f"non-finite position for UAV {uav}: {q}")
-            if not np.array_equal(q, self._pos[i]):
+            old = self._pos[i].tolist()
+            if q != old:
+                # With a lossless channel every link has P = 1 whatever the
+                # distances, so the routes change only when a node joins.
+                if not self.cfg.lossless or math.isnan(old[0]):
+                    changed = True
                 self._pos[i] = q
-                changed = True
         if self.positions_time is None or now != self.positions_time:
             self.positions_time = float(now)
         if changed:
@@ -235,17 +255,25 @@ class Radio:
             self._gs_paths[node] = [int(known[h]) for h in paths[k]]
         # UAV-to-UAV: the same -ln P costs (eq 33) on the same graph; edges
         # whose probability underflows to 0 are left out, as in best_paths.
+        # Costs in the known nodes' index space, one value per undirected
+        # edge (the upper triangle's), inf for a missing edge.
         pmat = channel.link_matrix(sub, self.cfg)
-        graph = nx.Graph()
-        graph.add_nodes_from(known.tolist())
-        iu, ju = np.triu_indices(len(known), k=1)
-        pe = pmat[iu, ju]
-        keep = pe > 0.0
+        il = channel.lower_triangle(len(known))
+        pmat[il] = pmat.T[il]
         with np.errstate(divide="ignore"):
-            cost = -np.log(pe[keep])
-        graph.add_weighted_edges_from(
-            zip(known[iu[keep]].tolist(), known[ju[keep]].tolist(), np.maximum(cost, 0.0).tolist()))
-        self._graph = graph
+            cost = np.where(pmat > 0.0, np.maximum(-np.log(pmat), 0.0), np.inf)
+        nodes = known.tolist()
+        self._known_nodes = nodes
+        self._known_pos = {node: k for k, node in enumerate(nodes)}
+        self._cost = cost.tolist()
+        # Hop probabilities between node indices (eq 30), for the fan-outs:
+        # the same numbers channel.hop_probabilities gives for each hop.
+        n_lab = len(self.labels)
+        rows = [[math.nan] * n_lab for _ in range(n_lab)]
+        for k, row in zip(nodes, pmat.tolist()):
+            for j, v in zip(nodes, row):
+                rows[k][j] = v
+        self._hop_rows = rows
         self._pair_paths = {}  # per source, filled lazily by _path_indices
         self._fanout_cache = {}
         self._routes_valid = True
@@ -258,16 +286,19 @@ class Radio:
             return list(self._gs_paths[src])
         if src == 0:
             return list(self._gs_paths[dst][::-1])
-        if self._graph is None or src not in self._graph:
-            return []
-        if src not in self._pair_paths:
-            _, routes = nx.single_source_dijkstra(self._graph, src, weight="weight")
+        routes = self._pair_paths.get(src)
+        if routes is None:
+            k = self._known_pos.get(src)
+            if k is None:  # not positioned: not in the network
+                return []
+            nodes = self._known_nodes
+            _, sub_routes = channel.dijkstra_dense(self._cost, k)
+            routes = {nodes[j]: [nodes[h] for h in path] for j, path in sub_routes.items()}
             self._pair_paths[src] = routes
-        return list(self._pair_paths[src].get(dst, []))
+        return list(routes.get(dst, []))
 
-    def _fanout(self, src: int, dests: tuple[int, ...]) -> tuple[list[list[int]], NDArray[np.int64],
-                                                                    NDArray[np.float64]]:
-        """Paths, hop counts and per-hop probabilities ``(K, H)`` (padded with 1) of one fan-out.
+    def _fanout(self, src: int, dests: tuple[int, ...]) -> _Fanout:
+        """Paths, hop counts, per-hop probabilities ``(K, H)`` (padded with 1) and counter keys of one fan-out.
 
         Cached until the positions change: every UAV broadcasts each frame
         to the same recipients.
@@ -278,15 +309,17 @@ class Radio:
         if hit is not None:
             return hit
         paths = [self._path_indices(src, d) for d in dests]
-        hops = np.array([max(len(p) - 1, 0) for p in paths], dtype=np.int64)
-        width = int(hops.max(initial=0))
+        n_hops = [max(len(p) - 1, 0) for p in paths]
+        width = max(1, max(n_hops, default=0))
         # A hop that always succeeds pads the shorter paths.
-        q = np.ones((len(dests), max(width, 1)))
-        for k, p in enumerate(paths):
-            if len(p) >= 2:
-                q[k, : len(p) - 1] = channel.hop_probabilities(p, self._pos, self.cfg)
-        q.setflags(write=False)
-        hit = (paths, hops, q)
+        hop_p = self._hop_rows
+        q_rows = [[hop_p[p[h]][p[h + 1]] for h in range(len(p) - 1)] + [1.0] * (width - max(len(p) - 1, 0))
+                  for p in paths]
+        labels = self.labels
+        src_label = labels[src]
+        hit = _Fanout(paths, n_hops, (len(dests), width), q_rows,
+                      [(src_label, labels[d]) for d in dests],
+                      [[(labels[p[h]], labels[p[h + 1]]) for h in range(len(p) - 1)] for p in paths])
         self._fanout_cache[key] = hit
         return hit
 
@@ -350,28 +383,36 @@ class Radio:
             dests = list(dict.fromkeys(d for d in dests if d != src))
         if not dests:
             return 0
-        paths, hops, q = self._fanout(src, tuple(dests))
-        lost = channel.sample_deliveries(q, self.rng).tolist()
-        lat = truncated_normal(self.cfg.latency_s, self.cfg.jitter_s, q.shape, self.rng)
-        lat[np.arange(q.shape[1])[None, :] >= hops[:, None]] = 0.0
-        arrival = (now + lat.sum(axis=1)).tolist()
-        n_hops = hops.tolist()
+        fan = self._fanout(src, tuple(dests))
+        shape = fan.shape
+        # The draws of channel.sample_deliveries (one uniform per hop, padding
+        # included) and of truncated_normal, in that order, on plain floats:
+        # numpy's per-call overhead dominated this per-packet path.
+        u = self.rng.random(shape).tolist()
+        lat = truncated_normal(self.cfg.latency_s, self.cfg.jitter_s, shape, self.rng).tolist()
+        t_sent = float(now)
         labels = self.labels
         src_label = labels[src]
-        t_sent = float(now)
+        flows, links, n_hops, q_rows = self.flow_counts, self.link_counts, fan.n_hops, fan.q_rows
         put = 0
-        # Plain Python ints from here: numpy scalars make this per-recipient loop 3x slower.
         for k, d in enumerate(dests):
-            p = paths[k]
-            flow = self.flow_counts.setdefault((src_label, labels[d]), FlowCounter())
+            flow = flows.get(fan.flow_keys[k])
+            if flow is None:
+                flow = flows[fan.flow_keys[k]] = FlowCounter()
             flow.sent += 1
-            if len(p) < 2:  # no route (an unpositioned node): lost at the source
+            hops = n_hops[k]
+            if hops == 0:  # no route (an unpositioned node): lost at the source
                 flow.dropped += 1
                 continue
-            lost_at = lost[k]
-            n_tx = n_hops[k] if lost_at < 0 else lost_at + 1
+            u_k, q_k = u[k], q_rows[k]
+            # Index of the first hop whose uniform fails it (u >= P), as sample_deliveries.
+            lost_at = next((h for h in range(len(q_k)) if u_k[h] >= q_k[h]), -1)
+            n_tx = hops if lost_at < 0 else lost_at + 1
+            link_keys = fan.link_keys[k]
             for h in range(n_tx):
-                link = self.link_counts.setdefault((labels[p[h]], labels[p[h + 1]]), LinkCounter())
+                link = links.get(link_keys[h])
+                if link is None:
+                    link = links[link_keys[h]] = LinkCounter()
                 link.sent += 1
                 if h == lost_at:
                     link.dropped += 1
@@ -382,25 +423,35 @@ class Radio:
                 continue
             flow.in_flight += 1
             seq = next(self._seq)
-            item = Delivery(t_sent, arrival[k], src_label, labels[d], msg, n_hops[k], seq)
-            heapq.heappush(self._queue, (item.t_due, seq, item))
+            lat_k = lat[k]
+            total = lat_k[0]
+            for h in range(1, hops):  # the hops' latencies summed in order (padding adds 0)
+                total += lat_k[h]
+            # A plain tuple in the queue; release() builds the Delivery.
+            heapq.heappush(self._queue, (t_sent + total, seq, t_sent, src_label, labels[d], msg, hops))
             put += 1
         return put
 
     def release(self, now: float) -> list[Delivery]:
         """Pop every packet due at or before ``now``, in arrival order."""
-        out: list[Delivery] = []
-        while self._queue and self._queue[0][0] <= now:
-            _, _, item = heapq.heappop(self._queue)
-            flow = self.flow_counts[(item.source, item.recipient)]
+        return [Delivery(t_sent, t_due, source, recipient, msg, hops, seq)
+                for t_due, seq, t_sent, source, recipient, msg, hops in self._pop_due(now)]
+
+    def deliveries(self, now: float) -> list[tuple[Node, Any]]:
+        """``(recipient, msg)`` of every packet due by ``now``; recipient is a UAV id or :data:`STATION`."""
+        return [(item[4], item[5]) for item in self._pop_due(now)]
+
+    def _pop_due(self, now: float) -> list[tuple[Any, ...]]:
+        """Queue entries due by ``now`` in arrival order, counted as delivered."""
+        out = []
+        queue, flows = self._queue, self.flow_counts
+        while queue and queue[0][0] <= now:
+            item = heapq.heappop(queue)
+            flow = flows[(item[3], item[4])]
             flow.in_flight -= 1
             flow.delivered += 1
             out.append(item)
         return out
-
-    def deliveries(self, now: float) -> list[tuple[Node, Any]]:
-        """``(recipient, msg)`` of every packet due by ``now``; recipient is a UAV id or :data:`STATION`."""
-        return [(d.recipient, d.msg) for d in self.release(now)]
 
     @property
     def in_flight(self) -> int:

@@ -275,10 +275,12 @@ class Station:
         self._t: list[float] = []
         self._truth_rows: list[_F64] = []
         self._station = _Series()
-        self._agents_best = _Series()
-        self._agents_each: list[_F64] = []   # (U, T) uncertainty per sample
-        self._agents_err2: list[_F64] = []   # (U, T)
-        self._agents_nees: list[_F64] = []   # (U, T)
+        # Per sample, the agents' latest own estimates (time (U, T), x (U, T, 4),
+        # P (U, T, 4, 4)) as they stood: one shared snapshot until one changes.
+        self._ag_rows: list[tuple[_F64, _F64, _F64]] = []
+        self._ag_snapshot: tuple[_F64, _F64, _F64] | None = None
+        self._rows_version = 0
+        self._ag_cache: tuple[int, dict[str, _F64]] | None = None
         # Agents' latest own estimates (metric tap): time, state, covariance per (uav, target).
         self._ag_t = np.full((n_u, n_t), np.nan)
         self._ag_x = np.zeros((n_u, n_t, 4))
@@ -365,6 +367,7 @@ class Station:
             self.rejected["stale_estimate"] += 1
             return
         self._ag_t[i, j], self._ag_x[i, j], self._ag_P[i, j] = t, x, P
+        self._ag_snapshot = None  # the next sample keeps a new copy
 
     def record_plan(self, uav: int, t: float, cluster_id: int, w2: float) -> None:
         """Keep agent ``uav``'s plan summary: its cluster and J2 weight (eq 53) at ``t``."""
@@ -442,37 +445,75 @@ class Station:
         return x, P
 
     def _sample(self, t: float) -> None:
+        """One sample row at truth time ``t``: the truth, the station's estimate, the agents' estimates.
+
+        The station's estimate is taken now (its filter moves on); the
+        agents' latest own estimates are kept as they stand (the arrays are
+        shared between samples until one changes) and predicted to their
+        sample times and scored in one batch when the series are read
+        (:meth:`_agents_series`): the same numbers as scoring them here,
+        without ~30 small numpy calls per frame.
+        """
         truth = self._truth.copy()
         x, P = self._station_estimate(t)
-        xa, Pa = self._agents_estimate(t)
-        ua = uncertainty_m(Pa)  # (U, T), NaN where an agent has no estimate
-        # The fleet's best knowledge of each target: the agent with the smallest uncertainty.
-        n_t = len(self.target_ids)
-        xb = np.full((n_t, 4), np.nan)
-        Pb = np.full((n_t, 4, 4), np.nan)
-        for j in range(n_t):
-            col = ua[:, j]
-            if np.any(~np.isnan(col)):
-                i = int(np.nanargmin(col))
-                xb[j], Pb[j] = xa[i, j], Pa[i, j]
-        err2_a = (xa[..., 0] - truth[None, :, 0]) ** 2 + (xa[..., 2] - truth[None, :, 2]) ** 2
-        nees_a = nees(xa, Pa, np.broadcast_to(truth, xa.shape))
+        if self._ag_snapshot is None:
+            self._ag_snapshot = (self._ag_t.copy(), self._ag_x.copy(), self._ag_P.copy())
         if self._t and self._t[-1] == t:  # the same truth time split over messages: overwrite the row
             self._pop_row()
         self._t.append(t)
         self._truth_rows.append(truth)
         self._station.x.append(x)
         self._station.P.append(P)
-        self._agents_best.x.append(xb)
-        self._agents_best.P.append(Pb)
-        self._agents_each.append(ua)
-        self._agents_err2.append(err2_a)
-        self._agents_nees.append(nees_a)
+        self._ag_rows.append(self._ag_snapshot)
+        self._rows_version += 1
 
     def _pop_row(self) -> None:
-        for lst in (self._t, self._truth_rows, self._station.x, self._station.P, self._agents_best.x,
-                    self._agents_best.P, self._agents_each, self._agents_err2, self._agents_nees):
+        for lst in (self._t, self._truth_rows, self._station.x, self._station.P, self._ag_rows):
             lst.pop()
+        self._rows_version += 1
+
+    def _agents_series(self) -> dict[str, _F64]:
+        """The agents' figures at every sample (cached until a sample is added).
+
+        Per sample ``k`` and (agent, target): the agent's latest own estimate
+        at the sample, predicted to ``t_k`` (never backwards), its
+        uncertainty ``(K, U, T)``, squared horizontal error and NEES against
+        the truth; and per target the estimate of the agent with the
+        smallest uncertainty (``x_agents (K, T, 4)``, ``P_agents``; NaN
+        where no agent has one).
+        """
+        if self._ag_cache is not None and self._ag_cache[0] == self._rows_version:
+            return self._ag_cache[1]
+        n_t, n_u = len(self.target_ids), len(self.uav_ids)
+        k = len(self._t)
+        x = np.full((k, n_u, n_t, 4), np.nan)
+        P = np.full((k, n_u, n_t, 4, 4), np.nan)
+        truth = np.stack(self._truth_rows) if k else np.zeros((0, n_t, 4))
+        if k:
+            ag_t = np.stack([r[0] for r in self._ag_rows])
+            have = ~np.isnan(ag_t)
+            if have.any():
+                # An estimate newer than the truth sample is used as is (no backward prediction).
+                dt = np.maximum(np.array(self._t, dtype=float)[:, None, None] - ag_t, 0.0)[have]
+                ag_x = np.stack([r[1] for r in self._ag_rows])[have]
+                ag_P = np.stack([r[2] for r in self._ag_rows])[have]
+                x[have], P[have] = _predict_each(ag_x, ag_P, dt, self.q)
+        ua = uncertainty_m(P)  # (K, U, T), NaN where an agent has no estimate
+        # The fleet's best knowledge of each target: the agent with the smallest
+        # uncertainty (numpy.nanargmin over the agents is argmin with NaN read as
+        # +inf; a target no agent has an estimate of stays NaN).
+        missing = np.isnan(ua)
+        best = np.argmin(np.where(missing, np.inf, ua), axis=1)  # (K, T)
+        xb = np.take_along_axis(x, best[:, None, :, None], axis=1)[:, 0]
+        Pb = np.take_along_axis(P, best[:, None, :, None, None], axis=1)[:, 0]
+        none = missing.all(axis=1)
+        if none.any():
+            xb[none], Pb[none] = np.nan, np.nan
+        err2 = (x[..., 0] - truth[:, None, :, 0]) ** 2 + (x[..., 2] - truth[:, None, :, 2]) ** 2
+        out = {"x_agents": xb, "P_agents": Pb, "u_each": ua, "e2_each": err2,
+               "n_each": nees(x, P, np.broadcast_to(truth[:, None], x.shape))}
+        self._ag_cache = (self._rows_version, out)
+        return out
 
     def tick(self, now: float) -> None:
         """Advance to ``now``: add the Fisher information of every control period passed (Figure 25)."""
@@ -496,18 +537,11 @@ class Station:
         return self._fim_total
 
     def _arrays(self) -> dict[str, _F64]:
-        n_t, n_u = len(self.target_ids), len(self.uav_ids)
+        n_t = len(self.target_ids)
         t = np.array(self._t, dtype=float)
         x, P = self._station.arrays(n_t)
-        xb, Pb = self._agents_best.arrays(n_t)
         truth = np.stack(self._truth_rows) if self._truth_rows else np.zeros((0, n_t, 4))
-        shape_u = (0, n_u, n_t)
-        return {
-            "t": t, "x": x, "P": P, "truth": truth, "x_agents": xb, "P_agents": Pb,
-            "u_each": np.stack(self._agents_each) if self._agents_each else np.zeros(shape_u),
-            "e2_each": np.stack(self._agents_err2) if self._agents_err2 else np.zeros(shape_u),
-            "n_each": np.stack(self._agents_nees) if self._agents_nees else np.zeros(shape_u),
-        }
+        return {"t": t, "x": x, "P": P, "truth": truth, **self._agents_series()}
 
     def time_series(self) -> dict[str, Any]:
         """Per-step arrays for the trace.

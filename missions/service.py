@@ -28,18 +28,25 @@ Port plan (one base port ``B``, default 14600)
                        are relayed, as received, to the vehicle port ``B + N``.
 =====================  ======================================================
 
-Keep-alives and readiness
--------------------------
-HEARTBEATs between the services (agents 100 + N as
-MAV_TYPE_ONBOARD_CONTROLLER, gcs 200 as MAV_TYPE_GCS, 1 Hz wall) are link
-keep-alives handled by the runners and never handed to a core, so the
-in-process and UDP paths give the cores the same traffic. A service's
-``system_status`` is MAV_STATE_BOOT while it waits for its peers,
-MAV_STATE_STANDBY once it has heard them (ready), MAV_STATE_ACTIVE while
-the mission clock runs and MAV_STATE_CRITICAL when the simulator has been
-silent for ``--peer-timeout`` seconds of wall time (it keeps running). The
-simulator starts the mission clock once every agent and the gcs report
-ready.
+Runner-level messages
+---------------------
+Three kinds of message belong to the runners and are never handed to a
+core, so the in-process and UDP paths give the cores the same traffic:
+
+* HEARTBEATs between the services (agents 100 + N as
+  MAV_TYPE_ONBOARD_CONTROLLER, gcs 200 as MAV_TYPE_GCS, 1 Hz wall and at
+  every state change): keep-alives whose ``system_status`` is
+  MAV_STATE_BOOT while the service waits for its peers, MAV_STATE_STANDBY
+  once it has heard them (ready), MAV_STATE_ACTIVE while the mission clock
+  runs and MAV_STATE_CRITICAL when the simulator has been silent for
+  ``--peer-timeout`` seconds of wall time (it keeps running). The
+  simulator starts the mission clock once every agent and the gcs report
+  ready.
+* SYSTEM_TIME from an agent (to the simulator and the gcs) or the gcs (to
+  the simulator) after each tick, ``time_boot_ms`` the simulated time
+  ticked: how far each service trails the simulator, and the pacing of
+  ``--lockstep``.
+* The simulator's STATUSTEXT "mission complete" (system 210) at the end.
 """
 
 from __future__ import annotations
@@ -51,7 +58,6 @@ import math
 import os
 import resource
 import signal
-import socket
 import sys
 import time
 from collections import Counter
@@ -73,7 +79,7 @@ __all__ = [
     "DEFAULT_BASE_PORT", "DEFAULT_FORWARD", "MONITOR_OFFSET", "MAX_SITL_UAVS", "PEER_TIMEOUT_S",
     "HEARTBEAT_PERIOD_S", "MISSION_COMPLETE", "EXIT_OK", "EXIT_ERROR", "EXIT_USAGE",
     "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
-    "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
+    "READY_STATES", "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
     "write_json", "SUMMARY_SCHEMA",
 ]
 
@@ -100,7 +106,7 @@ SUMMARY_SCHEMA = ("scenario", "seed", "success", "failure_time_s", "uncertainty_
 MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 1, 3, 4, 5
 MAV_TYPE_FIXED_WING, MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER = 1, 6, 18
 MAV_AUTOPILOT_GENERIC, MAV_AUTOPILOT_INVALID = 0, 8
-_READY_STATES = frozenset({MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL})
+READY_STATES = frozenset({MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL})
 
 
 # --------------------------------------------------------------------------
@@ -337,11 +343,13 @@ class Series:
         self.values.append(float(v))
 
     def summary(self, scale: float = 1.0, digits: int = 6) -> dict[str, float | int | None]:
+        """``count``, ``median``, ``p95``, ``max`` (scaled), and ``zero``: the share of samples that are 0."""
         a = np.asarray(self.values, dtype=float) * scale
         if a.size == 0:
-            return {"count": 0, "median": None, "p95": None, "max": None}
+            return {"count": 0, "median": None, "p95": None, "max": None, "zero": None}
         return {"count": int(a.size), "median": round(float(np.median(a)), digits),
-                "p95": round(float(np.percentile(a, 95)), digits), "max": round(float(a.max()), digits)}
+                "p95": round(float(np.percentile(a, 95)), digits), "max": round(float(a.max()), digits),
+                "zero": round(float(np.mean(np.abs(a) < 1e-9)), 4)}
 
 
 class StampClock:
@@ -484,8 +492,12 @@ class Service:
                 if key not in b[3]:
                     b[3].add(key)
                     b[2].append(frame)
-        for link, addr, fs, _keys in batches.values():
+        for link, addr, fs, _keys in sorted(batches.values(), key=lambda b: self.send_order(b[0])):
             link.send_frames(fs, addr)
+
+    def send_order(self, link: MavLink) -> int:
+        """Sort key of a link's datagram within one :meth:`route` call (lower goes first)."""
+        return 0
 
     # ------------------------------------------------------------ keep-alives
 
@@ -511,6 +523,19 @@ class Service:
             return
         for link, addr in self.heartbeat_links():
             link.send_frame(frame, addr)
+
+    def time_report(self, t: float) -> bytes | None:
+        """SYSTEM_TIME with ``time_boot_ms`` = the simulated time this service has just ticked.
+
+        Sent after every tick, after the tick's own output, to the simulator
+        (an agent's also to the gcs): it measures how far behind the service
+        runs and paces ``--lockstep``. A runner-level message: the runners
+        consume it, no core sees it.
+        """
+        from cotrack.nodes import stamp
+
+        msg = self.d.MAVLink_system_time_message(int(time.time() * 1e6), int(round(t * 1e3)) & 0xFFFFFFFF)
+        return self.pool.frame(stamp(msg, self.sysid, self.compid))
 
     def set_mav_state(self, state: int) -> None:
         """Change the advertised MAV_STATE and tell the peers at once."""
@@ -553,7 +578,10 @@ class Service:
             pass
 
     def check_parent(self) -> None:
-        """With ``--exit-with-parent``, stop when the launcher is gone (we were re-parented)."""
+        """Periodic chores: flush the tlog when due; with ``--exit-with-parent``, stop when the launcher
+        is gone (we were re-parented)."""
+        if self.tlog is not None:
+            self.tlog.flush_if_due()
         if self._parent is None:
             return
         t = time.monotonic()

@@ -116,7 +116,7 @@ def _child_argv(module: str, scenario: str, common: list[str], extra: list[str],
 
 def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, speedup: float, seed: int | None,
                   duration: float | None, forward: tuple[str, int] | None, log_level: str,
-                  signing_key: str | None = None, figures: bool = True) -> list[Child]:
+                  signing_key: str | None = None, figures: bool = True, lockstep: bool = False) -> list[Child]:
     """The command lines of the SITL's processes: sim_bridge, gcs, then the agents."""
     common = ["--base-port", str(base_port), "--speedup", repr(float(speedup)), "--log-level", log_level]
     if seed is not None:
@@ -125,9 +125,11 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
         common += ["--duration", repr(float(duration))]
     if signing_key:
         common += ["--signing-key", str(signing_key)]
-    children = [Child("sim_bridge", _child_argv("sim_bridge", scenario, common,
-                                                ["--trace", str(out / "sim_trace.csv")], out, "sim_bridge"), out)]
+    sim_extra = ["--trace", str(out / "sim_trace.csv")] + (["--lockstep"] if lockstep else [])
+    children = [Child("sim_bridge", _child_argv("sim_bridge", scenario, common, sim_extra, out, "sim_bridge"), out)]
     gcs_extra = ["--out", str(out)] + (["--forward", f"{forward[0]}:{forward[1]}"] if forward else ["--no-forward"])
+    if lockstep:
+        gcs_extra.append("--lockstep")
     if not figures:
         gcs_extra.append("--no-figures")
     children.append(Child("gcs", _child_argv("gcs", scenario, common, gcs_extra, out, "gcs"), out))
@@ -195,9 +197,8 @@ def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]],
     out["processes"] = procs
     sitl = dict(out.get("sitl", {}))
     if sim:
-        sitl.update({"achieved_speedup": sim.get("achieved_speedup"),
-                     "frame_lateness_ms": sim.get("frame_lateness_ms"),
-                     "command_lag_s": sim.get("command_lag_s")})
+        sitl.update({k: sim.get(k) for k in ("achieved_speedup", "lockstep", "lockstep_timeouts",
+                                              "frame_lateness_ms", "tick_lag_s", "command_lag_s")})
     out["sitl"] = sitl
     return out
 
@@ -260,8 +261,8 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
              seed: int | None = None, base_port: int = svc.DEFAULT_BASE_PORT,
              forward: tuple[str, int] | None = svc.DEFAULT_FORWARD, startup_timeout: float = 60.0,
              finish_timeout: float = 60.0, grace_s: float = 5.0, log_level: str = "INFO",
-             signing_key: str | None = None, figures: bool = True, progress: bool = False,
-             echo: Any = None) -> dict[str, Any]:
+             signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
+             progress: bool = False, echo: Any = None) -> dict[str, Any]:
     """Run one SITL mission and return its merged summary (also in ``DIR/summary.json``).
 
     Parameters
@@ -283,6 +284,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         and for the services to finish after the simulator did.
     grace_s : float
         Wall seconds between SIGTERM and SIGKILL when stopping.
+    lockstep : bool
+        The simulator holds each frame until every service has ticked the
+        previous one: deterministic like ``cotrack run``, ``speedup`` a maximum.
     progress : bool
         Show the simulated time with a rich progress bar on stderr.
     echo : callable, optional
@@ -314,7 +318,10 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     if n > svc.MAX_SITL_UAVS:
         raise SitlError(f"the SITL port plan fits {svc.MAX_SITL_UAVS} UAVs (scenario has {n})", 2)
     if base_port == 0:
-        base_port = svc.free_base_port(n)
+        try:
+            base_port = svc.free_base_port(n)
+        except OSError as exc:
+            raise SitlError(str(exc), 2) from None
     plan = svc.PortPlan(base_port, tuple(range(1, n + 1)), forward=forward)
     for p in plan.bound_ports():
         if not port_is_free(p, plan.host):
@@ -325,7 +332,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
     children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
                              duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
-                             figures=figures)
+                             figures=figures, lockstep=lockstep)
     for c in children:
         for p in (c.status_path, c.stats):
             p.unlink(missing_ok=True)
@@ -471,6 +478,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "mavproxy.py --master udpin:127.0.0.1:14550)")
     p.add_argument("--no-forward", action="store_true", help="no telemetry forward")
     p.add_argument("--signing-key", metavar="FILE", help="sign every link with this MAVLink 2 key file")
+    p.add_argument("--lockstep", action="store_true",
+                   help="hold each simulator frame until every service has ticked the previous one: the same "
+                        "mission as `cotrack run` whatever the machine's speed (--speedup becomes a maximum)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="wall seconds for every service to come up (default 60)")
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
@@ -500,6 +510,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         summary = run_sitl(args.scenario, speedup=args.speedup, duration=args.duration, out=args.out, seed=args.seed,
                            base_port=args.base_port, forward=forward, startup_timeout=args.startup_timeout,
                            log_level=args.log_level, signing_key=args.signing_key, figures=not args.no_figures,
+                           lockstep=args.lockstep,
                            progress=not quiet and sys.stderr.isatty(), echo=echo)
     except SitlError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
@@ -562,21 +573,26 @@ def main(argv: Sequence[str] | None = None) -> int:
 # --------------------------------------------------------------------------
 
 
-def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 5.0, 10.0, 20.0),
-              duration: float = 30.0, out: str | Path | None = None, lag_frames: float = 2.0) -> dict[str, Any]:
-    """How fast the SITL can run: one mission per speedup, and each process's CPU and memory.
+def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 5.0, 10.0, 15.0, 20.0, 30.0),
+              duration: float = 30.0, out: str | Path | None = None, lockstep_speedup: float | None = 1000.0
+              ) -> dict[str, Any]:
+    """How fast the SITL runs on this machine: one real-time mission per speedup, plus one in lockstep.
 
-    "Keeps up" means: the simulator hit its wall schedule (95th-percentile
-    frame lateness under one frame period) and the agents' commands reached
-    it within ``lag_frames`` frames of simulated time (95th percentile of
-    ``now - command stamp``), with no datagram dropped.
+    A real-time run *keeps up* when the simulator met its wall schedule
+    (95th-percentile frame lateness under one frame period of wall time),
+    every service's tick trailed the simulator by at most one frame (95th
+    percentile of the tick lag, simulated time) and no datagram was lost.
+    ``on_time`` is the share of the services' ticks done within the frame
+    (lag 0, as in-process). A lockstep run at ``lockstep_speedup`` measures
+    the throughput of the whole pipeline (the SITL's "as fast as possible").
 
     Returns
     -------
     dict
         ``cores``, ``scenario``, ``duration_s``, ``runs`` (per speedup:
-        achieved speedup, lateness, command lag, drops, per-process CPU and
-        peak RSS), ``max_speedup_keeping_up``.
+        achieved speedup, frame lateness, tick lag, on-time share, drops,
+        per-process CPU seconds and peak RSS), ``max_speedup_keeping_up``,
+        ``lockstep`` (achieved speedup, CPU, memory) when asked.
     """
     import tempfile
 
@@ -585,28 +601,37 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
     name = scenario or "urban-2x3"
     s = load_scenario(name)
     frame = 1.0 / s.camera.rate_hz
+
+    def one(d: Path, sp: float, lockstep: bool) -> dict[str, Any]:
+        summary = run_sitl(name, speedup=sp, duration=duration, out=d, base_port=0, forward=None, figures=False,
+                           log_level="WARNING", lockstep=lockstep)
+        sitl = summary["sitl"]
+        lags = sitl.get("tick_lag_s") or {}
+        lag_p95 = max((v["p95"] for v in lags.values() if v["p95"] is not None), default=None)
+        on_time = min((v["zero"] for v in lags.values() if v["zero"] is not None), default=None)
+        late = sitl["frame_lateness_ms"]["p95"] or 0.0
+        drops = sum(p.get("dropped_total") or 0 for p in summary["processes"].values())
+        keeps = late / 1e3 < frame / sp and lag_p95 is not None and lag_p95 <= frame + 1e-9 and drops == 0
+        return {"speedup": sp, "lockstep": lockstep, "achieved_speedup": sitl["achieved_speedup"],
+                "frame_lateness_p95_ms": late, "tick_lag_p95_s": lag_p95, "on_time": on_time, "dropped": drops,
+                "keeps_up": bool(keeps), "rmse_m": summary["rmse_m"],
+                "processes": {k: {"cpu_s": v.get("cpu_s"), "peak_rss_mb": v.get("peak_rss_mb")}
+                              for k, v in summary["processes"].items()}}
+
     runs = []
     best = None
+    result: dict[str, Any] = {"cores": os.cpu_count(), "scenario": name, "duration_s": duration}
     with tempfile.TemporaryDirectory(prefix="cotrack-sitl-bench-") as tmp:
+        root = Path(out) if out is not None else Path(tmp)
         for sp in speedups:
-            d = Path(out) / f"x{sp:g}" if out is not None else Path(tmp) / f"x{sp:g}"
-            summary = run_sitl(name, speedup=sp, duration=duration, out=d, base_port=0, forward=None, figures=False,
-                               log_level="WARNING")
-            sitl = summary["sitl"]
-            late = sitl["frame_lateness_ms"]["p95"] or 0.0
-            lags = [v["p95"] for v in sitl["command_lag_s"].values() if v["p95"] is not None]
-            lag = max(lags) if lags else None
-            drops = sum(p.get("dropped_total") or 0 for p in summary["processes"].values())
-            keeps = late / 1e3 < frame / sp and lag is not None and lag <= lag_frames * frame + 1e-9 and drops == 0
-            runs.append({"speedup": sp, "achieved_speedup": sitl["achieved_speedup"],
-                         "frame_lateness_p95_ms": late, "command_lag_p95_s": lag, "dropped": drops,
-                         "keeps_up": bool(keeps), "rmse_m": summary["rmse_m"],
-                         "processes": {k: {"cpu_s": v.get("cpu_s"), "peak_rss_mb": v.get("peak_rss_mb")}
-                                       for k, v in summary["processes"].items()}})
-            if keeps:
+            r = one(root / f"x{sp:g}", sp, False)
+            runs.append(r)
+            if r["keeps_up"] and (best is None or sp > best):
                 best = sp
-    return {"cores": os.cpu_count(), "scenario": name, "duration_s": duration, "runs": runs,
-            "max_speedup_keeping_up": best}
+        if lockstep_speedup:
+            result["lockstep"] = one(root / "lockstep", lockstep_speedup, True)
+    result.update({"runs": runs, "max_speedup_keeping_up": best})
+    return result
 
 
 if __name__ == "__main__":

@@ -7,20 +7,25 @@ The runner around :class:`sim_bridge.core.SimBridgeCore`:
   any client connected with ``udpout:127.0.0.1:B+N``); everything received
   there is handed to the core, which acts only on its own target systems;
 * one udpout socket to the gcs's radio port ``B``: the truth feed (``gcs``)
-  and the vehicle telemetry for external ground stations (``ground``),
-  which the gcs forwards. The telemetry copy of LOCAL_POSITION_NED is left
-  out: the gcs takes vehicles' LOCAL_POSITION_NED as the truth feed (it
-  gets that at the camera rate, addressed to it) and never forwards it.
+  and the vehicle telemetry and replies for external ground stations
+  (``ground``), which the gcs forwards. ``ground`` also goes to the
+  vehicle's own port (stations connected there); the telemetry copy of
+  LOCAL_POSITION_NED is not sent to the gcs, which takes vehicles'
+  LOCAL_POSITION_NED as the truth feed (addressed to it, at the camera
+  rate) and never forwards it.
 
 Clock: frame ``k`` is at simulated ``t = k / camera.rate_hz``; the runner
-sleeps until ``wall0 + t / speedup``, ticks the core and sends, and between
-frames hands every received message to the core at the current simulated
-time. Before the mission clock starts it sends each vehicle's HEARTBEAT at
-1 Hz wall (MAV_STATE_STANDBY) and waits until every agent and the gcs
-report ready (their HEARTBEAT's system_status, see :mod:`missions.service`);
-then it logs "mission clock started". At ``t >= duration`` it sends the
-STATUSTEXT "mission complete" (system 210) to every peer, writes its
-statistics and exits 0.
+sleeps until ``wall0 + t / speedup``, ticks the core and sends (the gcs's
+datagram first, then the agents'), and between frames hands every received
+message to the core at the current simulated time. Before the mission clock
+starts it sends each vehicle's HEARTBEAT at 1 Hz wall (MAV_STATE_STANDBY)
+and waits until every agent and the gcs report ready (their HEARTBEAT's
+system_status, see :mod:`missions.service`); then it logs "mission clock
+started". The services' SYSTEM_TIME tick reports give the tick-lag
+statistics and, with ``--lockstep``, hold each frame until every service
+has ticked the previous one. At ``t >= duration`` it sends the STATUSTEXT
+"mission complete" (system 210) to every peer, writes its statistics and
+exits 0.
 """
 
 from __future__ import annotations
@@ -107,6 +112,10 @@ class SimService(svc.Service):
         self.tick_wall = svc.Series()   # wall seconds of core.tick per frame
         self.command_lag = {n: svc.Series() for n in self.uav_ids}  # sim seconds: now - command stamp
         self.late_commands: list[tuple[float, int, str, float]] = []  # the first few, for diagnosis
+        self.synced: dict[str, float] = {}          # service -> latest simulated time it reported ticking
+        self.sync_lag: dict[str, svc.Series] = {}   # sim seconds the services' ticks trail the simulator
+        self.lockstep = bool(args.lockstep)
+        self.lockstep_timeouts = 0
         self.trace = (_TraceWriter(Path(args.trace), self.uav_ids, [int(t) for t in self.initial.target_ids])
                       if args.trace else None)
 
@@ -142,6 +151,11 @@ class SimService(svc.Service):
     def heartbeat_links(self) -> list[tuple[MavLink, Any]]:
         return []  # the vehicles' own HEARTBEATs stand for the simulator
 
+    def send_order(self, link: MavLink) -> int:
+        # The truth feed before the agents' frames: an agent's reply to a frame must
+        # never reach the gcs before the frame's own truth feed (its clock).
+        return -1 if link is self.gcs_link else 0
+
     def _vehicle_heartbeats(self) -> None:
         """Each vehicle's HEARTBEAT while the clock waits (the core's own once it runs)."""
         d = self.d
@@ -165,8 +179,12 @@ class SimService(svc.Service):
     def _on_message(self, link: MavLink, msg: Any) -> None:
         src = msg.get_srcSystem()
         mtype = msg.get_type()
-        if mtype == "HEARTBEAT" and (src == codec.GCS_SYSID or 101 <= src <= 100 + codec.MAX_UAVS):
+        service = src == codec.GCS_SYSID or 101 <= src <= 100 + codec.MAX_UAVS
+        if service and mtype == "HEARTBEAT":
             self._on_keepalive(link, msg, src)
+            return
+        if service and mtype == "SYSTEM_TIME":
+            self._on_time_report(msg, src)
             return
         if 101 <= src <= 100 + codec.MAX_UAVS and (src - 100) in self.command_lag:
             t = svc.sim_stamp(msg)
@@ -176,6 +194,21 @@ class SimService(svc.Service):
                 if lag > 1e-9 and len(self.late_commands) < 50:
                     self.late_commands.append((round(self.now, 3), src - 100, mtype, round(lag, 3)))
         self.route(self.core.handle(msg, self.now))
+
+    def _on_time_report(self, msg: Any, src: int) -> None:
+        """A service has ticked up to ``time_boot_ms`` (see :meth:`missions.service.Service.time_report`)."""
+        t = int(msg.time_boot_ms) / 1e3
+        name = "gcs" if src == codec.GCS_SYSID else f"agent{src - 100}"
+        if t > self.synced.get(name, -1.0):
+            self.synced[name] = t
+        if self.clock_started:
+            self.sync_lag.setdefault(name, svc.Series()).add(max(0.0, self.now - t))
+
+    def _in_step(self, t: float) -> bool:
+        """Every agent and the gcs have reported ticking ``t`` (lockstep)."""
+        eps = 1e-6
+        return all(self.synced.get(f"agent{n}", -1.0) >= t - eps for n in self.uav_ids) and \
+            self.synced.get("gcs", -1.0) >= t - eps
 
     def _on_keepalive(self, link: MavLink, msg: Any, src: int) -> None:
         t = time.monotonic()
@@ -195,8 +228,8 @@ class SimService(svc.Service):
         self.agent_state[n], self.agent_heard[n] = int(msg.system_status), t
 
     def _missing(self) -> list[str]:
-        missing = [f"uav_agent {n}" for n in self.uav_ids if self.agent_state.get(n) not in svc._READY_STATES]
-        if self.gcs_state not in svc._READY_STATES:
+        missing = [f"uav_agent {n}" for n in self.uav_ids if self.agent_state.get(n) not in svc.READY_STATES]
+        if self.gcs_state not in svc.READY_STATES:
             missing.append("gcs")
         return missing
 
@@ -247,6 +280,19 @@ class SimService(svc.Service):
             self.write_status("waiting", sim_t=0.0, clock_started=False, missing=missing)
         return False
 
+    def _wait_in_step(self, t: float) -> None:
+        """``--lockstep``: hold the next frame until every service has ticked ``t`` (bounded wait)."""
+        limit = time.monotonic() + self.args.lockstep_timeout
+        while self.stop_reason is None and not self._in_step(t):
+            if time.monotonic() > limit:
+                self.lockstep_timeouts += 1
+                self.log.warning("lockstep: no tick report for t=%.3f s within %.1f s from %s", t,
+                                 self.args.lockstep_timeout,
+                                 ", ".join(k for k in [*(f"agent{n}" for n in self.uav_ids), "gcs"]
+                                           if self.synced.get(k, -1.0) < t - 1e-6))
+                return
+            self._drain(self.poller.wait(0.05))
+
     def _frame(self, k: int) -> None:
         self.now = k * self.frame_dt
         t0 = time.perf_counter()
@@ -263,7 +309,7 @@ class SimService(svc.Service):
             self.write_stats(self._extra_stats(False))
             return svc.EXIT_OK
         self.clock_started = True
-        wall0 = time.monotonic()
+        wall0 = wall_start = time.monotonic()  # wall0: the schedule's origin (lockstep moves it)
         self.log.info("mission clock started")
         self.write_status("running", force=True, sim_t=0.0, clock_started=True, wall0_unix=time.time(),
                           duration_s=self.duration, missing=[])
@@ -278,16 +324,23 @@ class SimService(svc.Service):
                     break
                 self._drain(self.poller.wait(min(remaining, 0.1)))
             self._drain(self.poller.wait(0.0))
+            if self.lockstep and k > 0:
+                self._wait_in_step(self.now)
+                # The schedule restarts from here: lockstep runs at most `speedup` times wall.
+                late = time.monotonic() - due
+                if late > 0:
+                    wall0 += late
+                    due += late
             self.lateness.add(max(0.0, time.monotonic() - due))
             self._frame(k)
             self._housekeeping()
             self.write_status("running", sim_t=round(self.now, 3))
             if self.now >= next_progress - 1e-9:
                 self.log.info("sim time %.1f s of %.1f s (%.2fx wall)", self.now, self.duration,
-                              self.now / max(time.monotonic() - wall0, 1e-9))
+                              self.now / max(time.monotonic() - wall_start, 1e-9))
                 next_progress += 10.0
             k += 1
-        wall_run = time.monotonic() - wall0
+        wall_run = time.monotonic() - wall_start
         complete = k > self.n_frames
         if complete:
             self.log.info("mission complete at t=%.3f s after %.2f s wall (%.2fx)", self.now, wall_run,
@@ -326,6 +379,9 @@ class SimService(svc.Service):
             "busy_s": round(math.fsum(self.tick_wall.values), 6),
             "command_lag_s": {str(n): s.summary() for n, s in self.command_lag.items()},
             "late_commands": self.late_commands,
+            "tick_lag_s": {k: v.summary() for k, v in sorted(self.sync_lag.items())},
+            "lockstep": self.lockstep,
+            "lockstep_timeouts": self.lockstep_timeouts,
             "core": {"counters": counters, "rejected": dict(self.core.rejected), "ignored": dict(self.core.ignored)},
             "failsafe_entries": int(counters.get("failsafe_entries", 0)),
         }
@@ -342,6 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
         "Run the simulator (truth, physics, cameras; N fixed-wing MAVLink vehicles) as a SITL process. "
         "It owns the mission clock and starts it once every agent and the gcs are up.",
         epilog="MAVProxy can fly along: mavproxy.py --master udpout:127.0.0.1:<B+N> (vehicle N).")
+    p.add_argument("--lockstep", action="store_true",
+                   help="hold each frame until every agent and the gcs have reported ticking the previous one "
+                        "(deterministic, as the in-process run; --speedup becomes a maximum)")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="wall seconds a lockstep frame waits for a silent service before going on (default 5)")
     p.add_argument("--trace", metavar="FILE", help="write the truth of every frame (UAV states, roll commands, "
                                                    "failsafe, targets) as CSV")
     return p

@@ -31,9 +31,9 @@ vehicle.  Every time field is simulated time since mission start
 (``time_boot_ms``, ``time_usec``).  The local frame of LOCAL_POSITION_NED
 and of the cotrack messages is the scenario's NED frame, whose geodetic
 origin (ground level, ``down = 0``) is ``scenario.origin``;
-GLOBAL_POSITION_INT converts with :func:`pymap3d.ned2geodetic` (``alt`` is
-the ellipsoidal height, taken as MSL; ``relative_alt`` the height above the
-ground).
+GLOBAL_POSITION_INT converts with :func:`pymap3d.ned2geodetic`'s algorithm
+(:class:`LocalGeodetic`, origin precomputed; ``alt`` is the ellipsoidal
+height, taken as MSL; ``relative_alt`` the height above the ground).
 
 Inputs (``handle``)
 -------------------
@@ -92,7 +92,6 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
@@ -114,6 +113,7 @@ __all__ = [
     "NOMINAL_PHYSICS_DT",
     "ParamSpec",
     "PARAMS",
+    "LocalGeodetic",
     "SimBridgeCore",
 ]
 
@@ -295,6 +295,8 @@ class SimBridgeCore:
         self._motion_rng = rng_stream(s.mission.seed, "motion")
         self._camera_rng = rng_stream(s.mission.seed, "camera")
         self._los = functools.partial(world.line_of_sight, self.city)
+        o = s.origin
+        self._geodetic = LocalGeodetic(o.latitude_deg, o.longitude_deg, o.altitude_m)
 
         # Per-vehicle autopilot state.
         self.mode = np.full(n_uav, MODE_GUIDED, dtype=np.int64)
@@ -372,7 +374,8 @@ class SimBridgeCore:
     def _roll_commands(self) -> NDArray[np.float64]:
         """Roll command per UAV: the agent's in GUIDED, the orbit guidance otherwise."""
         auto = (self.mode != MODE_GUIDED) | self.failsafe
-        u = np.clip(self.roll_cmd, -self.s.uavs.roll_limit_rad, self.s.uavs.roll_limit_rad)
+        lim = self.s.uavs.roll_limit_rad
+        u = np.minimum(np.maximum(self.roll_cmd, -lim), lim)  # numpy.clip, without its wrapper's cost
         if auto.any():
             radius = np.array([p["WP_LOITER_RAD"] for p in self.params])
             orbit = orbit_roll_command(self.uav.n, self.uav.e, self.uav.chi, self.orbit_centre, radius,
@@ -486,35 +489,34 @@ class SimBridgeCore:
         d, s, st = self.d, self.s, self.uav
         v = s.uavs.speed_mps
         ms = _ms(t)
-        vn, ve = v * np.cos(st.chi), v * np.sin(st.chi)
-        yaw_rate = (G / v) * np.tan(st.roll)  # eq 3 corrected
-        roll_rate = s.uavs.roll_gain * (self._roll_commands() - st.roll)  # eq 4
-        lat, lon, h = pymap3d.ned2geodetic(st.n, st.e, -st.alt, s.origin.latitude_deg,
-                                           s.origin.longitude_deg, s.origin.altitude_m)
-        lat, lon, h = np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(h)
-        hdg = np.round(np.degrees(np.mod(st.chi, 2.0 * np.pi)) * 100.0).astype(int) % 36000
+        chi, roll, alt = st.chi.tolist(), st.roll.tolist(), st.alt.tolist()
+        north, east = st.n.tolist(), st.e.tolist()
+        vn, ve = (v * np.cos(st.chi)).tolist(), (v * np.sin(st.chi)).tolist()
+        yaw_rate = ((G / v) * np.tan(st.roll)).tolist()  # eq 3 corrected
+        roll_rate = (s.uavs.roll_gain * (self._roll_commands() - st.roll)).tolist()  # eq 4
+        hdg = (np.round(np.degrees(np.mod(st.chi, 2.0 * np.pi)) * 100.0).astype(int) % 36000).tolist()
         q = self._gimbal_quaternions()
         flags = d.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME
+        lock = d.GIMBAL_DEVICE_FLAGS_YAW_LOCK
+        frames = self._gimbal_frame.tolist()
         out: list[Outgoing] = []
         for i in range(len(self.uav_ids)):
-            g_flags = flags | (d.GIMBAL_DEVICE_FLAGS_YAW_LOCK if self._gimbal_frame[i] == _GIMBAL_EARTH else 0)
+            lat, lon, h = self._geodetic(north[i], east[i], -alt[i])
+            g_flags = flags | (lock if frames[i] == _GIMBAL_EARTH else 0)
             msgs = (
-                d.MAVLink_attitude_message(ms, float(st.roll[i]), 0.0, float(st.chi[i]),
-                                           float(roll_rate[i]), 0.0, float(yaw_rate[i])),
+                d.MAVLink_attitude_message(ms, roll[i], 0.0, chi[i], roll_rate[i], 0.0, yaw_rate[i]),
                 d.MAVLink_global_position_int_message(
-                    ms, int(round(lat[i] * 1e7)), int(round(lon[i] * 1e7)), int(round(h[i] * 1e3)),
-                    int(round(st.alt[i] * 1e3)), _cm(vn[i]), _cm(ve[i]), 0, int(hdg[i])),
-                d.MAVLink_local_position_ned_message(ms, float(st.n[i]), float(st.e[i]), float(-st.alt[i]),
-                                                     float(vn[i]), float(ve[i]), 0.0),
+                    ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(h * 1e3)),
+                    int(round(alt[i] * 1e3)), _cm(vn[i]), _cm(ve[i]), 0, hdg[i]),
+                d.MAVLink_local_position_ned_message(ms, north[i], east[i], -alt[i], vn[i], ve[i], 0.0),
                 d.MAVLink_gimbal_device_attitude_status_message(
-                    0, 0, ms, g_flags, [float(x) for x in q[i]], math.nan, math.nan, math.nan, 0,
-                    float(st.chi[i]), float(yaw_rate[i]), 1),
+                    0, 0, ms, g_flags, q[i], math.nan, math.nan, math.nan, 0, chi[i], yaw_rate[i], 1),
             )
             for m in msgs:
                 out.extend(self._both(i, m))
         return out
 
-    def _gimbal_quaternions(self) -> NDArray[np.float64]:
+    def _gimbal_quaternions(self) -> list[list[float]]:
         """Earth-frame attitude of each camera (gimbal frame, x = optical axis) as ``[w, x, y, z]``.
 
         The gimbal axes in NED are ``R_ned_from_body R_body_from_gimbal =
@@ -523,10 +525,16 @@ class SimBridgeCore:
         ``qz(chi) qx(roll) qz(az) qy(-el)``.  Its 3-2-1 Euler angles are the
         camera's yaw from north and pitch (positive up) in MAVLink's sense.
         """
-        q = _q_axis(self.uav.chi, 3)
-        for angle, axis in ((self.uav.roll, 1), (self.gimbal.az, 3), (-self.gimbal.el, 2)):
-            q = _q_mul(q, _q_axis(angle, axis))
-        return q
+        out = []
+        for chi, roll, az, el in zip(self.uav.chi.tolist(), self.uav.roll.tolist(), self.gimbal.az.tolist(),
+                                     self.gimbal.el.tolist()):
+            # Plain floats, the operations of _q_axis / _q_mul (five UAVs: numpy's
+            # per-call overhead was most of the telemetry's cost).
+            q = _q_axis_f(chi, 3)
+            for angle, axis in ((roll, 1), (az, 3), (-el, 2)):
+                q = _q_mul_f(q, _q_axis_f(angle, axis))
+            out.append(list(q))
+        return out
 
     def _camera_frame(self, t: float) -> list[Outgoing]:
         """One frame of every camera: COTRACK_TARGET_DETECTION to each agent (eqs 10-18)."""
@@ -664,18 +672,38 @@ class SimBridgeCore:
         self._gimbal_pitch[i] = float(pitch)
         self._gimbal_yaw[i] = float(yaw)
         self._count["gimbal_commands"] += 1
-        # Count a command the limits keep the camera axis from reaching.
-        idx = np.array([i])
-        az_c, el_c = self._direction_to_body(idx)
-        # The optical axis in the body frame (camera.R_gimbal_from_body), then in NED.
-        ce = math.cos(float(el_c[0]))
-        axis_b = np.array([ce * math.cos(float(az_c[0])), ce * math.sin(float(az_c[0])), math.sin(float(el_c[0]))])
-        axis = camera.body_from_ned_matrix(self.uav.roll[i], 0.0, self.uav.chi[i]).T @ axis_b
-        yaw_e = float(yaw) + (float(self.uav.chi[i]) if frame == _GIMBAL_VEHICLE else 0.0)
-        want = az_el_to_unit(yaw_e, -float(pitch))
-        if math.acos(min(1.0, float(axis @ want))) > _GIMBAL_CLAMP_TOL:
+        if self._gimbal_clamp_error(i) > _GIMBAL_CLAMP_TOL:
             self._count["gimbal_clamped"] += 1
         return []
+
+    def _gimbal_clamp_error(self, i: int) -> float:
+        """Angle [rad] between the held direction of UAV ``i`` and the camera axis the limits allow.
+
+        Scalar closed form of :func:`cotrack.aircraft.gimbal_command` for
+        pitch 0: the direction in NED rotated into the body frame (eq 12
+        corrected: about down by the course, then about the nose by the
+        roll), its azimuth and elevation clamped, and the angle measured in
+        the body frame (a rotation keeps angles), without building matrices
+        for one vector.
+        """
+        cfg = self.s.gimbal
+        chi, roll = float(self.uav.chi[i]), float(self.uav.roll[i])
+        yaw = float(self._gimbal_yaw[i]) + (chi if self._gimbal_frame[i] == _GIMBAL_VEHICLE else 0.0)
+        el_ned = -float(self._gimbal_pitch[i])  # MAVLink pitch is positive up
+        ce = math.cos(el_ned)
+        ln, le, ld = ce * math.cos(yaw), ce * math.sin(yaw), math.sin(el_ned)
+        cy, sy, cr, sr = math.cos(chi), math.sin(chi), math.cos(roll), math.sin(roll)
+        x1, y1 = cy * ln + sy * le, -sy * ln + cy * le
+        lb = (x1, cr * y1 + sr * ld, -sr * y1 + cr * ld)
+        az = math.atan2(lb[1], lb[0])
+        el = math.asin(min(1.0, max(-1.0, lb[2])))
+        if cfg.az_limit_rad < math.pi - 1e-12:  # else the azimuth turns all the way round
+            az = min(max(az, -cfg.az_limit_rad), cfg.az_limit_rad)
+        lo, hi = cfg.el_limits_rad
+        el = min(max(el, lo), hi)
+        c = math.cos(el)
+        dot = c * math.cos(az) * lb[0] + c * math.sin(az) * lb[1] + math.sin(el) * lb[2]
+        return math.acos(max(-1.0, min(1.0, dot)))
 
     # -- modes
 
@@ -763,9 +791,8 @@ class SimBridgeCore:
                                                    int(self.uav_ids[i]))
 
     def _home_position(self, i: int) -> Any:
-        o = self.s.origin
         hn, he = (float(v) for v in self.home[i])
-        lat, lon, h = pymap3d.ned2geodetic(hn, he, 0.0, o.latitude_deg, o.longitude_deg, o.altitude_m)
+        lat, lon, h = self._geodetic(hn, he, 0.0)
         return self.d.MAVLink_home_position_message(
             int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), int(round(float(h) * 1e3)),
             hn, he, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(self.time))
@@ -892,6 +919,22 @@ def _q_mul(p: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64
                      pw * qz + px * qy - py * qx + pz * qw], axis=-1)
 
 
+def _q_axis_f(angle: float, axis: int) -> tuple[float, float, float, float]:
+    """:func:`_q_axis` of one angle, as a tuple of floats."""
+    s = math.sin(angle / 2.0)
+    return (math.cos(angle / 2.0), s if axis == 1 else 0.0, s if axis == 2 else 0.0, s if axis == 3 else 0.0)
+
+
+def _q_mul_f(p: tuple[float, ...], q: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """:func:`_q_mul` of one pair of quaternions, as a tuple of floats."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw)
+
+
 def _ms(t: float) -> int:
     """Simulated milliseconds (time_boot_ms, uint32)."""
     return int(round(t * 1e3)) & 0xFFFFFFFF
@@ -905,3 +948,64 @@ def _us(t: float) -> int:
 def _cm(v: float) -> int:
     """m/s to the int16 cm/s of GLOBAL_POSITION_INT."""
     return int(max(-32768, min(32767, round(v * 100.0))))
+
+
+class LocalGeodetic:
+    """NED offsets from a fixed geodetic origin to WGS-84 latitude, longitude and height.
+
+    :func:`pymap3d.ned2geodetic` (``enu2ecef`` then ``ecef2geodetic``, the
+    closed form with one Newton-like correction of the reduced latitude) on
+    plain floats, with the origin's ECEF position and trigonometry computed
+    once: pymap3d recomputes them and goes through numpy on every call, which
+    made GLOBAL_POSITION_INT the simulator's most expensive message.  Equal
+    to pymap3d to rounding (tested to 1e-11 deg and 1e-6 m over the city).
+
+    Parameters
+    ----------
+    lat0_deg, lon0_deg, h0 : float
+        Origin (ground level of the local frame, ``down = 0``): degrees,
+        degrees, metres above the ellipsoid.
+    """
+
+    A = 6378137.0            # WGS-84 semi-major axis [m] (pymap3d's "wgs84")
+    B = 6356752.31424518     # semi-minor axis [m]
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, h0: float) -> None:
+        a, b = self.A, self.B
+        lat0, lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
+        self._sl, self._cl = math.sin(lat0), math.cos(lat0)
+        self._so, self._co = math.sin(lon0), math.cos(lon0)
+        # geodetic2ecef of the origin (radius of curvature of the prime vertical).
+        n_prime = a ** 2 / math.hypot(a * self._cl, b * self._sl)
+        self._x0 = (n_prime + h0) * self._cl * self._co
+        self._y0 = (n_prime + h0) * self._cl * self._so
+        self._z0 = (n_prime * (b / a) ** 2 + h0) * self._sl
+        self._e = math.sqrt(a ** 2 - b ** 2)  # linear eccentricity
+        self._lim = math.pi / 2 - np.finfo(float).eps
+
+    def __call__(self, north: float, east: float, down: float) -> tuple[float, float, float]:
+        """``(lat_deg, lon_deg, h_m)`` of the point ``[north, east, down]`` of the local frame."""
+        up = -down
+        t = self._cl * up - self._sl * north          # enu2uvw
+        w = self._sl * up + self._cl * north
+        x = self._x0 + self._co * t - self._so * east
+        y = self._y0 + self._so * t + self._co * east
+        z = self._z0 + w
+        a, b, e = self.A, self.B, self._e
+        r2 = x * x + y * y + z * z
+        u = math.sqrt(0.5 * (r2 - e * e) + 0.5 * math.hypot(r2 - e * e, 2.0 * e * z))
+        hxy = math.hypot(x, y)
+        hue = math.hypot(u, e)
+        if abs(u) <= 1e-8 or hxy <= 1e-8:  # on the axis or at the centre (numpy.isclose(., 0))
+            beta = 0.0 if abs(z) <= 1e-8 else math.copysign(math.pi / 2, z)
+        else:
+            beta = math.atan(hue / u * z / hxy)
+            beta += ((b * u - a * hue + e * e) * math.sin(beta)) / (a * hue / math.cos(beta) - e * e * math.cos(beta))
+        if beta >= self._lim or beta <= -self._lim:
+            lat, cos_beta = math.copysign(math.pi / 2, beta), 0.0
+        else:
+            lat, cos_beta = math.atan(a / b * math.tan(beta)), math.cos(beta)
+        h = math.hypot(z - b * math.sin(beta), hxy - a * cos_beta)
+        if x * x / a ** 2 + y * y / a ** 2 + z * z / b ** 2 < 1.0:
+            h = -h  # inside the ellipsoid
+        return math.degrees(lat), math.degrees(math.atan2(y, x)), h

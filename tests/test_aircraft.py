@@ -297,3 +297,22 @@ def test_predict_default_substep_is_centimetre_accurate_through_full_reversals()
         ref = _rk4_reference(ref, cmds[:, p], 2.0)
         err = np.hypot(pred.positions[:, p, 0] - ref[0], pred.positions[:, p, 1] - ref[1])
         assert err.max() < 0.02
+
+
+def test_cached_roll_decay_and_broadcasting_give_the_same_step():
+    """The cached exp(-k t) factors are the direct ones; a scalar command broadcasts like a per-UAV one."""
+    from cotrack import aircraft
+
+    h, nodes, end = aircraft._decay(2.0, 4, 1.3)
+    t0 = 0.5 * np.arange(4)
+    np.testing.assert_array_equal(nodes, np.exp(-1.3 * (t0[:, None] + 0.5 * aircraft._GL_X[None, :])))
+    np.testing.assert_array_equal(end, np.exp(-1.3 * (t0 + 0.5)))
+    assert h == 0.5 and not nodes.flags.writeable and not end.flags.writeable
+    st = AircraftState(n=[0.0, 10.0, 20.0], e=[5.0, 0.0, -5.0], chi=[0.1, -2.0, 3.0], roll=[0.2, -0.4, 0.0],
+                       alt=[100.0, 110.0, 120.0])
+    kw = dict(speed=15.0, roll_gain=1.0, roll_limit=math.radians(30.0))
+    a = step_aircraft(st, 0.3, 0.1, **kw)
+    b = step_aircraft(st, np.full(3, 0.3), 0.1, **kw)
+    for f in ("n", "e", "chi", "roll", "alt"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    np.testing.assert_array_equal(st.p_ned, np.column_stack([st.n, st.e, -st.alt]))

@@ -14,9 +14,11 @@ from cotrack.camera import (
     R_CAM_FROM_GIMBAL,
     R_body_from_ned,
     R_gimbal_from_body,
+    body_from_ned_matrix,
     cam_from_ned_matrix,
     detect,
     focal_px,
+    gimbal_from_body_matrix,
     noisy_los,
     noisy_pixels,
     pixels_to_az_el,
@@ -303,3 +305,84 @@ def test_detect_drops_occluded_targets_and_decides_on_true_geometry() -> None:
         again = detect(p_u, *att, p_t, CFG, np.random.default_rng(100 + seed))
         for (idx_a, _), (idx_c, _) in zip(again, clear):
             np.testing.assert_array_equal(idx_a, idx_c)
+
+
+# ------------------------------------------------- closed forms of the hot paths
+
+
+def _rotation_matrices(roll, pitch, yaw, az, el):
+    """The definitions: scipy Rotations of eqs 11, 12 and 14, broadcast and flattened."""
+    r, p, y, a, e = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (roll, pitch, yaw, az, el)))
+    body = R_body_from_ned(r.ravel(), p.ravel(), y.ravel())
+    gimbal = R_gimbal_from_body(a.ravel(), e.ravel())
+    return (body.as_matrix().reshape(r.shape + (3, 3)), gimbal.as_matrix().reshape(r.shape + (3, 3)),
+            (R_CAM_FROM_GIMBAL * gimbal * body).as_matrix().reshape(r.shape + (3, 3)))
+
+
+@pytest.mark.parametrize("shape", [(), (1,), (5,), (16,), (17,), (300,), (3, 4)])
+def test_closed_form_matrices_equal_the_rotation_objects(shape) -> None:
+    """The quaternion closed forms (one attitude in floats, a few in a loop, many in numpy) are the Rotations."""
+    rng = np.random.default_rng(len(shape) * 100 + sum(shape))
+    roll, pitch, yaw, az, el = (rng.uniform(-4.0, 4.0, shape) for _ in range(5))
+    if shape:
+        pitch[..., ::2] = 0.0  # the project's level flight, exact zeros included
+    body, gimbal, cam = _rotation_matrices(roll, pitch, yaw, az, el)
+    tol = dict(rtol=0.0, atol=1e-15)
+    np.testing.assert_allclose(body_from_ned_matrix(roll, pitch, yaw), body, **tol)
+    np.testing.assert_allclose(gimbal_from_body_matrix(az, el), gimbal, **tol)
+    np.testing.assert_allclose(cam_from_ned_matrix(roll, pitch, yaw, az, el), cam, **tol)
+    if shape == ():  # plain Python floats take the no-numpy path
+        args = [float(v) for v in (roll, pitch, yaw, az, el)]
+        np.testing.assert_allclose(cam_from_ned_matrix(*args), cam, **tol)
+        np.testing.assert_allclose(body_from_ned_matrix(*args[:3]), body, **tol)
+
+
+def test_closed_form_matrices_broadcast_like_the_angles() -> None:
+    rng = np.random.default_rng(5)
+    roll, yaw, el = rng.uniform(-1, 1, (4, 1)), rng.uniform(-3, 3, (1, 3)), rng.uniform(0, 1.5, (4, 3))
+    m = cam_from_ned_matrix(roll, 0.0, yaw, 0.3, el)
+    assert m.shape == (4, 3, 3, 3)
+    for i in range(4):
+        for j in range(3):
+            one = cam_from_ned_matrix(float(roll[i, 0]), 0.0, float(yaw[0, j]), 0.3, float(el[i, j]))
+            np.testing.assert_array_equal(m[i, j], one)  # the same operations on the same numbers
+    assert cam_from_ned_matrix(np.zeros(0), 0.0, 0.0, 0.0, 0.0).shape == (0, 3, 3)
+    assert body_from_ned_matrix(np.zeros((2, 0)), 0.0, 0.0).shape == (2, 0, 3, 3)
+
+
+@pytest.mark.parametrize("sigma", [CFG.noise_rad, 1.5])
+def test_noisy_pixels_of_a_few_rays_equal_the_array_code(sigma) -> None:
+    """The per-ray float path draws the same normals and returns the array path's pixels (NaN alike)."""
+    from cotrack import camera
+
+    f = focal_px(CFG)
+    half = CFG.image_px / 2.0
+    n_nan = 0
+    for k in range(1, camera._FEW_RAYS + 1):
+        rng = np.random.default_rng(k)
+        px = rng.uniform(-half, half, (k, 2))
+        px[0] = 0.0 if k % 3 == 0 else px[0]  # the principal point: a tie in the basis choice
+        fast = noisy_pixels(px, CFG, np.random.default_rng(1000 + k), sigma=sigma)
+        ref = camera._pixels_from_cam(camera.noisy_los(camera._cam_unit_from_pixels(px, f), sigma,
+                                                       np.random.default_rng(1000 + k)), f)
+        np.testing.assert_array_equal(np.isnan(fast), np.isnan(ref))
+        np.testing.assert_allclose(fast, ref, rtol=1e-13, atol=1e-9)
+        n_nan += int(np.isnan(fast[:, 0]).sum())
+    if sigma > 1.0:
+        assert n_nan > 0  # the large noise exercises the behind-the-image branch
+    # The generator advanced by exactly the 2 K normals of the array code.
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    noisy_pixels(np.zeros((4, 2)), CFG, a)
+    b.standard_normal((2, 4))
+    assert a.random() == b.random()
+
+
+def test_detect_groups_each_uavs_detections() -> None:
+    rng = np.random.default_rng(41)
+    p_u, att, p_t = _scene(rng)
+    got = detect(p_u, *att, p_t, CFG, np.random.default_rng(3))
+    px, vis = project(p_u[:, None], *(np.asarray(a)[:, None] for a in att), p_t[None], CFG)
+    assert len(got) == len(p_u)
+    for i, (idx, pix) in enumerate(got):
+        np.testing.assert_array_equal(idx, np.flatnonzero(vis[i]))
+        assert idx.dtype == np.int64 and pix.shape == (len(idx), 2)

@@ -243,3 +243,38 @@ def test_plot_link_curve_writes_png(tmp_path):
     out = plot_link_curve(CFG, tmp_path / "sub" / "pd.png")
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_dense_dijkstra_is_networkx_dijkstra_ties_included():
+    """Same distances, settling order and paths as networkx on the same graph (eq 33's search)."""
+    from cotrack.channel import dijkstra_dense, lower_triangle
+
+    rng = np.random.default_rng(33)
+    for trial in range(600):
+        n = int(rng.integers(1, 9))
+        kind = trial % 4
+        if kind == 0:
+            w = rng.uniform(0.0, 3.0, (n, n))  # generic costs
+        elif kind == 1:
+            w = np.zeros((n, n))  # the lossless radio: every path costs 0
+        elif kind == 2:
+            w = rng.integers(0, 3, (n, n)).astype(float)  # many exact ties
+        else:
+            w = rng.uniform(0.0, 1.0, (n, n))
+            w[rng.random((n, n)) < 0.4] = np.inf  # missing edges (P underflowed to 0)
+        w = np.triu(w, 1)
+        w = w + w.T
+        iu, ju = np.triu_indices(n, 1)
+        keep = np.isfinite(w[iu, ju])
+        g = nx.Graph()
+        g.add_nodes_from(range(n))
+        g.add_weighted_edges_from(zip(iu[keep].tolist(), ju[keep].tolist(), w[iu, ju][keep].tolist()))
+        src = int(rng.integers(n))
+        dist_nx, paths_nx = nx.single_source_dijkstra(g, src, weight="weight")
+        dist, paths = dijkstra_dense(w.tolist(), src)
+        assert list(dist.items()) == list(dist_nx.items())
+        assert paths == paths_nx
+    for n in range(1, 7):
+        il = lower_triangle(n)
+        for a, b in zip(il, np.tril_indices(n, k=-1)):
+            np.testing.assert_array_equal(a, b)

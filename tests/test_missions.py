@@ -192,3 +192,32 @@ def test_cli_run_and_bad_scenario(tmp_path):
     r = subprocess.run([sys.executable, "-m", "missions.cli", "run", "demo", "--duration", "-1"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "mission.duration_s" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_bus_resolves_each_address_once_and_follows_route_changes():
+    from cotrack.nodes import Outgoing
+    from missions.bus import InMemoryBus
+
+    class Sink:
+        def __init__(self):
+            self.got = []
+
+        def handle(self, msg, now):
+            self.got.append(msg)
+            return [Outgoing("agent:9", f"re:{msg}")] if msg == "ping" else []
+
+        def tick(self, now):
+            return []
+
+    kind, one = Sink(), Sink()
+    bus = InMemoryBus({"agent": kind, "agent:2": one})
+    bus.deliver([Outgoing("agent:2", "a"), Outgoing("agent:3", "b"), Outgoing("ground", "c")], 0.0)
+    assert one.got == ["a"] and kind.got == ["b"] and bus.undeliverable["ground"] == 1
+    del bus.routes["agent:2"]  # the full address no longer wins over its kind
+    bus.deliver([Outgoing("agent:2", "d")], 0.0)
+    assert kind.got == ["b", "d"]
+    bus.routes["ground"] = one
+    bus.routes.pop("agent")
+    bus.deliver([Outgoing("ground", "ping"), Outgoing("agent:3", "e")], 0.0)
+    assert one.got == ["a", "ping"] and bus.undeliverable["agent:3"] == 1 and bus.undeliverable["agent:9"] == 1
+    assert bus.delivered["agent:2"] == 2 and set(bus.busy_s) == {"agent", "agent:2", "ground"}

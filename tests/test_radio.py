@@ -231,3 +231,40 @@ def test_same_seed_same_outcomes():
 
     assert run(4) == run(4)
     assert run(4) != run(5)
+
+
+def test_lossless_routes_are_recomputed_only_when_a_node_joins():
+    """With P = 1 on every link the routes do not depend on the distances (eqs 30-33)."""
+    r = Radio(_scenario(**{"channel.lossless": True}), [1, 2, 3], np.random.default_rng(0))
+    r.update_positions(0.0, {1: RELAY[1], 2: RELAY[2]})
+    assert r.path_to_station(1) == [1, STATION] and r.path(1, 2) == [1, 2] and r.path_to_station(3) == []
+    assert r.route_computations == 1
+    for k in range(1, 20):  # the UAVs move: nothing to recompute
+        r.update_positions(0.1 * k, {u: np.add(RELAY[u], [3.0 * k, 0.0, 0.0]) for u in (1, 2)})
+        r.send(k, 0.1 * k, 1)
+    assert r.route_computations == 1
+    r.update_positions(2.0, {3: RELAY[3]})  # UAV 3 joins
+    assert r.path(3, 2) == [3, 2] and r.link_probability(3) == 1.0 and r.route_computations == 2
+    assert r.positions_time == 2.0 and r.position(1) is not None
+
+
+def test_fanout_uses_the_channel_hop_probabilities_and_release_matches_deliveries():
+    radio = _radio(seed=5)
+    pos = _node_positions(radio)
+    src = radio._index[2]
+    dests = tuple(i for i in range(len(radio.labels)) if i != src)
+    fan = radio._fanout(src, dests)
+    for path, row, hops in zip(fan.paths, fan.q_rows, fan.n_hops):
+        assert hops == len(path) - 1
+        np.testing.assert_array_equal(row[:hops], channel.hop_probabilities(path, pos, radio.cfg))
+        assert all(v == 1.0 for v in row[hops:])
+    twin = _radio(seed=5)
+    for k in range(40):
+        radio.send(k, 0.01 * k, 1 + k % 3)
+        twin.send(k, 0.01 * k, 1 + k % 3)
+    for t in (0.1, 0.3, math.inf):
+        full = radio.release(t)
+        assert [(d.recipient, d.msg) for d in full] == twin.deliveries(t)
+        assert all(d.t_sent <= d.t_due <= t for d in full)
+        assert [d.t_due for d in full] == sorted(d.t_due for d in full)
+    assert radio.counters() == twin.counters()

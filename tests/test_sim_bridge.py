@@ -663,3 +663,46 @@ def test_garbage_never_raises():
     assert np.all(np.isfinite(sim.uav.n)) and np.all(np.abs(sim.uav.roll) <= sim.s.uavs.roll_limit_rad + 1e-12)
     assert np.all(np.isfinite(sim.gimbal.az)) and np.all(np.isfinite(sim.gimbal.el))
     sim.tick(sim.time + 1.0)  # still runs
+
+
+# ------------------------------------------------------- fast paths of the hot loop
+
+
+@pytest.mark.parametrize("origin", [(47.397742, 8.545594, 488.0), (0.0, 0.0, 0.0), (-33.9, 151.2, 10.0),
+                                    (89.9, -179.9, 3000.0)])
+def test_local_geodetic_is_pymap3d_ned2geodetic(origin):
+    """GLOBAL_POSITION_INT's conversion (origin precomputed, plain floats) equals pymap3d's."""
+    from sim_bridge.core import LocalGeodetic
+
+    lat0, lon0, h0 = origin
+    geo = LocalGeodetic(lat0, lon0, h0)
+    rng = np.random.default_rng(7)
+    # The keep-in box and beyond, ground to well above the UAVs.
+    for n, e, d in rng.uniform([-1000.0, -1000.0, -500.0], [1500.0, 1500.0, 10.0], (300, 3)):
+        lat, lon, h = geo(n, e, d)
+        rlat, rlon, rh = (float(v) for v in pymap3d.ned2geodetic(n, e, d, lat0, lon0, h0))
+        assert abs(lat - rlat) < 1e-11 and abs(wrap_angle(math.radians(lon - rlon))) < 1e-12
+        assert abs(h - rh) < 1e-6
+
+
+def test_gimbal_clamp_check_equals_the_matrix_computation():
+    """The scalar clamp check is the angle between the commanded and the reachable axis (eqs 21-25)."""
+    s = _pointing_scenario()
+    sim = SimBridgeCore(s)
+    rng = np.random.default_rng(12)
+    for k in range(300):
+        sim.uav.roll[0], sim.uav.chi[0] = rng.uniform(-0.6, 0.6), rng.uniform(-math.pi, math.pi)
+        frame = ("earth", "vehicle")[k % 2]
+        flags = D.GIMBAL_MANAGER_FLAGS_YAW_LOCK if frame == "earth" else D.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME
+        pitch, yaw = rng.uniform(-1.6, 0.6), rng.uniform(-math.pi, math.pi)
+        sim.handle(_gimbal_msg(pitch, yaw, flags), sim.time)
+        # Reference: gimbal_command's (clamped) angles, the optical axis back in NED.
+        az_c, el_c = sim._direction_to_body(np.array([0]))
+        axis_b = np.array([math.cos(el_c[0]) * math.cos(az_c[0]), math.cos(el_c[0]) * math.sin(az_c[0]),
+                           math.sin(el_c[0])])
+        axis = camera.body_from_ned_matrix(sim.uav.roll[0], 0.0, sim.uav.chi[0]).T @ axis_b
+        yaw_e = yaw + (sim.uav.chi[0] if frame == "vehicle" else 0.0)
+        want = np.array([math.cos(-pitch) * math.cos(yaw_e), math.cos(-pitch) * math.sin(yaw_e), math.sin(-pitch)])
+        ref = math.acos(min(1.0, float(axis @ want)))
+        assert sim._gimbal_clamp_error(0) == pytest.approx(ref, abs=1e-7)
+    assert 0 < sim.counters()["gimbal_clamped"] < 300  # both outcomes exercised

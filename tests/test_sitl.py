@@ -1,10 +1,15 @@
 """The multi-process SITL: real processes over loopback UDP (missions/sitl.py, missions/service.py, the runners).
 
-One short urban-2x3 mission (24 s simulated at 8x, free ports) runs once for
-the module, with two common-dialect pymavlink clients on the vehicle ports
-(as MAVProxy would connect) and a pymavlink udpin on the gcs's telemetry
-forward; the tests then check what those clients saw, the tlogs, the truth
-trace and the summary. Separate short runs check SIGTERM and a dying child.
+One short urban-2x3 mission (24 s simulated at up to 8x in lockstep, free
+ports) runs once for the module, with two common-dialect pymavlink clients on
+the vehicle ports (as MAVProxy would connect) and a pymavlink udpin on the
+gcs's telemetry forward; the tests then check what those clients saw, the
+tlogs, the truth trace and the summary, and that it is the in-process
+mission. Lockstep makes the mission independent of the machine's load: a
+chaotic closed loop (one roll command a frame late changes which target is
+seen when) would otherwise make the tracking figures a draw. A real-time run
+(no lockstep) checks that the services keep up, and short runs check SIGTERM,
+a dying child, the start-up timeout and a port in use.
 """
 
 from __future__ import annotations
@@ -30,8 +35,9 @@ from missions.sitl import merge_summary
 
 SCENARIO = "urban-2x3"
 DURATION = 24.0
-SPEEDUP = 3.0
-SEED = 7  # in-process RMSE 11.3 m at 24 s (seed 0: 15.3 m); the SITL reproduces it when it keeps up
+SPEEDUP = 8.0
+SEED = 7  # in-process RMSE 11.2 m at 24 s
+REALTIME_SPEEDUP = 5.0
 N_UAV = load_scenario(SCENARIO).uavs.count
 CLIENT_SYSID = 250  # clear of the services (1..99, 101..199, 200, 210) and MAVProxy's 255
 
@@ -97,9 +103,12 @@ def mission(tmp_path_factory):
                                              source_system=CLIENT_SYSID) for n in range(1, N_UAV + 1)}
     for n, c in clients.items():  # targets set explicitly: wait_heartbeat would lock onto any vehicle
         c.target_system, c.target_component = n, 1
-    seen: dict[str, list] = {"hb": [], "pos": [], "att": [], "param": [], "fwd_hb": [], "fwd_param": []}
+    monitor = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + svc.MONITOR_OFFSET}", dialect="common",
+                                         source_system=CLIENT_SYSID + 2)
+    seen: dict[str, list] = {"hb": [], "pos": [], "att": [], "param": [], "fwd_hb": [], "fwd_param": [],
+                             "monitor": []}
     launcher = _launch(out, base, "--duration", str(DURATION), "--speedup", str(SPEEDUP), "--seed", str(SEED),
-                       "--forward", f"127.0.0.1:{fwd_port}", "--quiet")
+                       "--lockstep", "--forward", f"127.0.0.1:{fwd_port}", "--quiet")
     asked = False
     asked_fwd = False
     next_hb = 0.0
@@ -109,7 +118,7 @@ def mission(tmp_path_factory):
             now = time.monotonic()
             if now >= next_hb:
                 next_hb = now + 0.5
-                for c in clients.values():
+                for c in (*clients.values(), monitor):
                     c.mav.heartbeat_send(6, 8, 0, 0, 4)
             for n, c in clients.items():
                 while (m := c.recv_match(blocking=False)) is not None:
@@ -138,13 +147,16 @@ def mission(tmp_path_factory):
                         forward.mav.param_request_read_send(2, 1, b"ROLL_LIMIT_DEG", -1)
                 elif m.get_type() == "PARAM_VALUE":
                     seen["fwd_param"].append((src, m.param_id, m.param_value))
+            while (m := monitor.recv_match(blocking=False)) is not None:
+                # pymavlink leaves the header of an unknown message empty: read the frame's system id.
+                seen["monitor"].append((m.get_msgbuf()[5], m.get_type()))
             # Sleep until a client socket has data (a busy loop would steal the services' CPU).
-            select.select([c.port for c in (*clients.values(), forward)], [], [], 0.05)
+            select.select([c.port for c in (*clients.values(), forward, monitor)], [], [], 0.05)
         stdout, stderr = launcher.communicate(timeout=30)
     finally:
         if launcher.poll() is None:
             launcher.kill()
-        for c in [*clients.values(), forward]:
+        for c in [*clients.values(), forward, monitor]:
             c.close()
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     stats = {}
@@ -176,8 +188,13 @@ def test_outputs_written(mission):
     for name in mission["summary"]["processes"]:
         assert (out / f"{name}.tlog").stat().st_size > 1000
         assert (out / f"{name}.log").exists()
-    for f in ("map.png", "uncertainty.png", "links.png", "bearings.csv", "sim_trace.csv", "processes.json"):
+    for f in ("map.png", "uncertainty.png", "links.png", "w2.png", "bearings.csv", "sim_trace.csv",
+              "processes.json"):
         assert (out / f).exists(), f
+    from missions.replay import replay_dir
+
+    replay = replay_dir(out)  # `cotrack replay` re-runs the gcs's filter from its record
+    assert replay["match"] and replay["bearings"] > 50
 
 
 def test_common_dialect_client_sees_fixed_wing_vehicles_at_the_truth_positions(mission):
@@ -215,6 +232,12 @@ def test_vehicle_answers_on_its_port_and_through_the_forward(mission):
         for src, pid, v in seen["fwd_param"])
     assert {src for src, t in seen["fwd_hb"] if t == 1} == set(range(1, N_UAV + 1))
     assert mission["stats"]["gcs"]["events"].get("relayed_commands", 0) >= 1
+    # The monitor port gets the same `ground` traffic: vehicle telemetry and the station's
+    # COTRACK_LINK_STATUS (58005) and estimates (58003), unknown to the common dialect.
+    mon = seen["monitor"]
+    assert {src for src, kind in mon if kind == "HEARTBEAT"} >= set(range(1, N_UAV + 1))
+    kinds = {(src, kind) for src, kind in mon}
+    assert (200, "UNKNOWN_58005") in kinds and (200, "UNKNOWN_58003") in kinds
 
 
 def test_roll_tracks_the_agents_commands_and_no_failsafe(mission):
@@ -265,6 +288,80 @@ def test_targets_tracked(mission):
     assert s["planner_ms"]["median"] is not None and s["planner_ms"]["median"] > 0
 
 
+class _Wire:
+    """A core behind a codec round trip: what it sends is encoded and decoded, as on the UDP path."""
+
+    def __init__(self, core, pool, decoder) -> None:
+        self.core, self.pool, self.decoder = core, pool, decoder
+
+    def _wire(self, outs):
+        from cotrack.nodes import Outgoing
+
+        return [Outgoing(o.dest, self.decoder.feed(self.pool.frame(o.msg))[0]) for o in outs]
+
+    def handle(self, msg, now):
+        return self._wire(self.core.handle(msg, now))
+
+    def tick(self, now):
+        return self._wire(self.core.tick(now))
+
+
+def _wire_reference(scenario):
+    """The in-process mission with every message through the codec (float32 fields), and its summary."""
+    import missions.runner as runner
+    from cotrack.mavlink.codec import Decoder
+    from cotrack.mavlink.transport import EndpointPool
+
+    m = runner.Mission(scenario, record=False)
+    pool, dec = EndpointPool(), Decoder()
+    m.bus.routes = {k: _Wire(c, pool, dec) for k, c in m.bus.routes.items()}
+    for k in range(int(round(scenario.mission.duration_s / m.dt)) + 1):
+        m.step(k * m.dt)
+    return runner._summary(m, scenario, time.perf_counter()), m.sim.counters()
+
+
+def test_lockstep_sitl_is_the_in_process_mission(mission):
+    """Same cores, same event order: the in-process mission with float32 on the wire, up to radio jitter order.
+
+    (Against the plain in-process run the closed loop is chaotic: float32
+    rounding of the wire format alone changes which frames see a target.)
+    """
+    s = mission["summary"]
+    ref, counters = _wire_reference(load_scenario(SCENARIO, {"mission.duration_s": DURATION, "mission.seed": SEED}))
+    assert s["sitl"]["lockstep"] is True and s["sitl"]["lockstep_timeouts"] == 0
+    sim = mission["stats"]["sim_bridge"]["core"]["counters"]
+    for k in ("frames", "physics_steps", "attitude_commands", "gimbal_commands"):
+        assert sim[k] == counters[k], k
+    assert sim["detections"] == pytest.approx(counters["detections"], rel=0.05)
+    for tid, v in ref["per_target"].items():
+        got = s["per_target"][str(tid)]
+        assert got["rmse_m"] == pytest.approx(v["rmse_m"], abs=1.0), tid
+        assert got["max_uncertainty_m"] == pytest.approx(v["max_uncertainty_m"], rel=0.05), tid
+    assert s["success"] == ref["success"]
+    assert s["failsafe_entries"] == ref["failsafe_entries"] == 0
+    assert s["fim_trace_cumulative"] == pytest.approx(ref["fim_trace_cumulative"], rel=0.05)
+
+
+def test_real_time_mission_keeps_up(tmp_path):
+    """Without lockstep: paced by the wall clock, every service ticks within a frame of the simulator."""
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 13)
+    launcher = _launch(tmp_path, base, "--duration", "20", "--speedup", str(REALTIME_SPEEDUP), "--seed", str(SEED),
+                       "--no-forward", "--no-figures", "--quiet")
+    _out, err = launcher.communicate(timeout=90)
+    assert launcher.returncode == 0, err
+    s = json.loads((tmp_path / "summary.json").read_text())
+    sitl = s["sitl"]
+    frame = 1.0 / load_scenario(SCENARIO).camera.rate_hz
+    assert sitl["lockstep"] is False
+    assert sitl["achieved_speedup"] == pytest.approx(REALTIME_SPEEDUP, rel=0.05)
+    assert sitl["frame_lateness_ms"]["p95"] < 1e3 * frame / REALTIME_SPEEDUP
+    assert set(sitl["tick_lag_s"]) == {"gcs", *(f"agent{n}" for n in range(1, N_UAV + 1))}
+    for name, lag in sitl["tick_lag_s"].items():
+        assert lag["count"] >= 200 and lag["p95"] <= frame + 1e-9, name
+    assert s["success"] is True and s["failsafe_entries"] == 0
+    assert all(p["dropped_total"] == 0 and p["exit_code"] == 0 for p in s["processes"].values())
+
+
 def test_radio_counters_conserved(mission):
     s, stats = mission["summary"], mission["stats"]
     radio = s["radio"]
@@ -276,7 +373,7 @@ def test_radio_counters_conserved(mission):
     for n in range(1, N_UAV + 1):
         agent = stats[f"uav_agent.{n}"]
         radio_link = agent["links"]["radio"]
-        sent_by_agent = radio_link["messages_out"] - _heartbeats_sent(agent)
+        sent_by_agent = radio_link["messages_out"] - _runner_messages_sent(agent)
         heard_by_gcs = gcs["events"][f"from_agent:{n}"]
         assert sent_by_agent == heard_by_gcs, n  # no loss on loopback
         # Every message is broadcast: one copy per other agent and one for the station.
@@ -287,8 +384,10 @@ def test_radio_counters_conserved(mission):
         assert got == delivered_to_n, n
 
 
-def _heartbeats_sent(agent_stats: dict) -> int:
-    return agent_stats["links"]["radio"]["by_type_out"].get("HEARTBEAT", 0)
+def _runner_messages_sent(agent_stats: dict) -> int:
+    """The agent runner's own messages on the radio link (keep-alives and tick reports), not core traffic."""
+    out = agent_stats["links"]["radio"]["by_type_out"]
+    return out.get("HEARTBEAT", 0) + out.get("SYSTEM_TIME", 0)
 
 
 def test_summary_has_the_schema_of_cotrack_run(mission):
@@ -311,6 +410,8 @@ def test_sigterm_stops_everything_without_orphans(tmp_path):
         _wait_clock(tmp_path, launcher)
         pids = json.loads((tmp_path / "processes.json").read_text())["children"]
         assert all(_alive(p) for p in pids.values())
+        # Each child leads its own process group (and session), apart from the launcher's.
+        assert all(os.getpgid(p) == p != os.getpgid(launcher.pid) for p in pids.values())
         launcher.send_signal(signal.SIGTERM)
         _stdout, stderr = launcher.communicate(timeout=30)
     finally:
@@ -347,6 +448,72 @@ def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
     assert "uav_agent.2 exited with code -9" in stderr
     assert "agent of UAV 2" in stderr  # the tail of its log
     assert not any(_alive(p) for p in pids.values())
+
+
+def test_services_report_a_silent_simulator_and_recover(tmp_path):
+    """SIGSTOP the simulator: after 3 s wall the agents and the gcs warn and go MAV_STATE_CRITICAL, keep
+    running, and become ACTIVE again when it resumes; the mission then completes."""
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 29)
+    launcher = _launch(tmp_path, base, "--duration", "12", "--speedup", "4", "--no-forward", "--no-figures",
+                       "--quiet")
+    states: dict[str, set] = {}
+    try:
+        _wait_clock(tmp_path, launcher)
+        pids = json.loads((tmp_path / "processes.json").read_text())["children"]
+        os.kill(pids["sim_bridge"], signal.SIGSTOP)
+        t_end = time.monotonic() + 4.5
+        while time.monotonic() < t_end:
+            for name in pids:
+                try:
+                    states.setdefault(name, set()).add(
+                        json.loads((tmp_path / f"{name}.status.json").read_text())["mav_state"])
+                except (OSError, ValueError, KeyError):
+                    pass
+            time.sleep(0.1)
+        assert all(_alive(p) for p in pids.values())
+        os.kill(pids["sim_bridge"], signal.SIGCONT)
+        _out, err = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            os.kill(pids["sim_bridge"], signal.SIGCONT)
+            launcher.kill()
+    assert launcher.returncode == 0, err
+    for name in ("gcs", *(f"uav_agent.{n}" for n in range(1, N_UAV + 1))):
+        assert svc.MAV_STATE_CRITICAL in states[name], name
+        log = (tmp_path / f"{name}.log").read_text()
+        assert "MAV_STATE_CRITICAL" in log and "heard again" in log, name
+    assert json.loads((tmp_path / "summary.json").read_text())["sitl"]["complete"] is True
+
+
+def test_a_service_stops_cleanly_on_sigint(tmp_path):
+    """A lone gcs (no peers yet): SIGINT flushes its tlog, writes its statistics, frees its ports, exits 0."""
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 71)
+    p = subprocess.Popen([sys.executable, "-m", "gcs", SCENARIO, "--base-port", str(base), "--no-forward",
+                          "--tlog", str(tmp_path / "g.tlog"), "--stats", str(tmp_path / "g.json"),
+                          "--status", str(tmp_path / "g.status")], stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + 30
+        while not (tmp_path / "g.status").exists() and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert not port_is_free(base) and not port_is_free(base + svc.MONITOR_OFFSET)
+        p.send_signal(signal.SIGINT)
+        _out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    st = json.loads((tmp_path / "g.json").read_text())
+    assert st["exit_reason"] == "SIGINT" and st["peak_rss_mb"] > 0 and st["cpu_s"] > 0
+    assert json.loads((tmp_path / "g.status").read_text())["state"] == "stopped"
+    assert (tmp_path / "g.tlog").exists() and "port plan (base" in err
+    assert port_is_free(base) and port_is_free(base + svc.MONITOR_OFFSET)
+
+
+def test_every_service_explains_itself():
+    for mod, words in (("sim_bridge", "--speedup"), ("uav_agent", "--id"), ("gcs", "--forward"),
+                       ("missions.sitl", "--base-port")):
+        r = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and words in r.stdout and "--log-level" in r.stdout, mod
 
 
 def test_startup_timeout_names_who_is_missing(tmp_path):

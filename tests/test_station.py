@@ -390,3 +390,50 @@ def test_core_taps_agent_plans_and_estimates():
     assert summ["plans"][1] == {"count": 1, "last_cluster_id": 0, "w2_mean": pytest.approx(0.45)}
     out = core.tick(3.0)
     assert any(o.dest == nodes.agent(2) and o.msg.get_type() == "COTRACK_PLAN" for o in out)
+
+
+def test_agents_figures_scored_in_one_batch_equal_scoring_every_sample():
+    """The agents' series (predicted to each truth time, best agent per target, NEES) match a per-sample loop."""
+    s = _scenario()
+    initial = worldgen.initial_conditions(s)
+    st = Station(s, initial)
+    rng = np.random.default_rng(8)
+    n_u, n_t = len(st.uav_ids), len(st.target_ids)
+    ref = {"u_each": [], "e2_each": [], "n_each": [], "x_agents": [], "P_agents": []}
+    for k in range(1, 61):
+        t = 0.1 * k
+        # Agents report now and then, one target at a time, sometimes stale (older than the truth).
+        if k % 4 == 1:
+            for _ in range(2):
+                u, j = st.uav_ids[rng.integers(n_u)], int(rng.integers(n_t))
+                A = rng.normal(size=(4, 4))
+                x = _truth(initial, t)[j] + rng.normal(0, 5.0, 4)
+                st.record_agent_estimate(u, st.target_ids[j], t - rng.uniform(0, 0.3), x, A @ A.T + np.eye(4))
+        truth = _truth(initial, t)
+        # Reference: the per-sample computation, straight from the definitions.
+        have = ~np.isnan(st._ag_t)
+        xa, Pa = np.full((n_u, n_t, 4), np.nan), np.full((n_u, n_t, 4, 4), np.nan)
+        if have.any():
+            xa[have], Pa[have] = _predict_each(st._ag_x[have], st._ag_P[have],
+                                               np.maximum(t - st._ag_t[have], 0.0), st.q)
+        ua = uncertainty_m(Pa)
+        xb, Pb = np.full((n_t, 4), np.nan), np.full((n_t, 4, 4), np.nan)
+        for j in range(n_t):
+            if np.any(~np.isnan(ua[:, j])):
+                i = int(np.nanargmin(ua[:, j]))
+                xb[j], Pb[j] = xa[i, j], Pa[i, j]
+        ref["u_each"].append(ua)
+        ref["e2_each"].append((xa[..., 0] - truth[None, :, 0]) ** 2 + (xa[..., 2] - truth[None, :, 2]) ** 2)
+        ref["n_each"].append(nees(xa, Pa, np.broadcast_to(truth, xa.shape)))
+        ref["x_agents"].append(xb)
+        ref["P_agents"].append(Pb)
+        st.record_truth(t, [(tid, *truth[j, [0, 2, 1, 3]]) for j, tid in enumerate(st.target_ids)])
+        if k == 30:  # reading mid-way and sampling on: the cache must follow
+            np.testing.assert_array_equal(st._arrays()["u_each"], np.stack(ref["u_each"]))
+    got = st._arrays()
+    for key, rows in ref.items():
+        np.testing.assert_array_equal(got[key], np.stack(rows), err_msg=key)
+    assert np.isfinite(got["u_each"]).any() and np.isnan(got["u_each"]).any()
+    ts = st.time_series()
+    np.testing.assert_array_equal(ts["agents_uncertainty_each_m"], np.stack(ref["u_each"]))
+    assert st.summary()["agents"]["samples"] == 60

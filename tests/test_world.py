@@ -208,6 +208,25 @@ def test_line_of_sight_grid_and_general_paths_agree(city: City) -> None:
     np.testing.assert_array_equal(line_of_sight(general, p0, p1), line_of_sight(city, p0, p1))
 
 
+def test_line_of_sight_few_segment_path_equals_vectorised_path(city: City, monkeypatch) -> None:
+    """Calls of up to _SMALL_RAYS segments (the simulator's) go through plain floats: same answers."""
+    import cotrack.world as world
+
+    rng = np.random.default_rng(SEED + 5)
+    p0, p1 = _random_rays(city, rng)
+    # Exact touches too: segments ending on roof corners, edges and wall feet.
+    b = city.buildings[rng.integers(0, len(city.buildings), 300)]
+    corner = np.column_stack([b[:, rng.integers(0, 2)], b[:, 2 + rng.integers(0, 2)], -b[:, 4] * rng.integers(0, 2, 300)])
+    above = corner + np.column_stack([rng.uniform(-60, 60, (300, 2)), -rng.uniform(0, 120, 300)])
+    p0, p1 = np.concatenate([p0, above, corner]), np.concatenate([p1, corner, corner])  # zero-length too
+    chunks = [slice(s, s + k) for s, k in zip(range(0, len(p0), 7), rng.integers(1, world._SMALL_RAYS + 1, len(p0)))]
+    few = np.concatenate([line_of_sight(city, p0[c], p1[c]) for c in chunks])
+    covered = np.concatenate([np.arange(len(p0))[c] for c in chunks])
+    monkeypatch.setattr(world, "_SMALL_RAYS", -1)  # everything through the arrays
+    np.testing.assert_array_equal(few, line_of_sight(city, p0[covered], p1[covered]))
+    assert 0.1 < few.mean() < 0.9
+
+
 def _building(city: City, i: int, j: int) -> np.ndarray:
     """The building of block (i, j) (north index i, east index j)."""
     b = city.buildings

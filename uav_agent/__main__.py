@@ -78,6 +78,10 @@ class AgentService(svc.Service):
         self.route(self.core.tick(now))
         self.tick_wall.add(time.perf_counter() - t0)
         self.clock.ticked = now
+        frame = self.time_report(now)
+        if frame is not None:  # to the simulator and to the radio (both pace --lockstep on it)
+            self.vehicle_link.send_frame(frame)
+            self.radio_link.send_frame(frame)
 
     def _on_message(self, link: MavLink, msg: Any) -> None:
         src = msg.get_srcSystem()
@@ -119,7 +123,9 @@ class AgentService(svc.Service):
                       self.plan.host, self.plan.vehicle(self.n), self.plan.host, self.plan.radio)
         self.send_heartbeat(force=True)
         while self.stop_reason is None and not self.complete:
-            for link in self.poller.wait(0.1):
+            # The radio's deliveries first: they were released before the frame now waiting on
+            # the vehicle link (the order of the in-process bus).
+            for link in sorted(self.poller.wait(0.1), key=lambda lk: lk is not self.radio_link):
                 for msg, _addr in link.poll():
                     self._on_message(link, msg)
                     if self.complete:

@@ -26,6 +26,7 @@ COTRACK_PLAN                another agent (radio)  peer table (distributed plan)
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import Counter
@@ -79,6 +80,7 @@ class AgentCore:
             raise ValueError(f"UAV {uav_id} is not in the scenario (UAVs {self.team_ids})")
         self.sysid = codec.AGENT_SYSID(self.uav_id)
         self.compid = codec.AGENT_COMPID
+        self._peer_sysids = frozenset(codec.AGENT_SYSID(u) for u in self.team_ids if u != self.uav_id)
         self.vehicle_addr = vehicle(self.uav_id)
 
         self.estimator = TrackEstimator(scenario.estimator, t0=0.0)
@@ -138,15 +140,15 @@ class AgentCore:
             elif mtype == "HEARTBEAT":
                 self.vehicle_mode = int(msg.custom_mode)
             else:
-                self.counts[f"ignored:{mtype}"] += 1
+                self.counts[_ignored_key(mtype)] += 1
             return []
-        if src in (codec.AGENT_SYSID(u) for u in self.team_ids if u != self.uav_id):
+        if src in self._peer_sysids:
             if mtype == "COTRACK_BEARING":
                 self._on_bearings(msg)
             elif mtype == "COTRACK_PLAN":
                 self._on_plan(msg, now)
             else:
-                self.counts[f"ignored:{mtype}"] += 1
+                self.counts[_ignored_key(mtype)] += 1
             return []
         self.rejected["unknown_source"] += 1
         return []
@@ -234,8 +236,21 @@ class AgentCore:
             out += self._estimates(now)
         return out
 
+    def _estimate_arrays(self, now: float) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """``estimator.estimate_arrays(now)``; at the newest epoch's own time without the prediction.
+
+        ``tick`` has just called ``predict_to(now)``, so ``now`` is usually
+        the newest epoch: a prediction by 0 s multiplies by the identity and
+        adds zeros, which changes no bit, and skipping it saves the matrix
+        products on every frame.
+        """
+        est = self.estimator
+        if now == est.time:
+            return est.estimate_arrays()
+        return est.estimate_arrays(now)
+
     def belief(self, now: float) -> TargetBelief:
-        ids, x, P = self.estimator.estimate_arrays(now)
+        ids, x, P = self._estimate_arrays(now)
         return TargetBelief(ids=np.asarray(ids, dtype=np.int64), x=x, P=P)
 
     def _plan(self, now: float) -> list[Outgoing]:
@@ -283,10 +298,10 @@ class AgentCore:
             return None
         tid = int(plan.gimbal_targets[0])
         if tid >= 0:
-            est = self.estimator.estimate(now).get(tid)
-            if est is not None:
-                x = est[0]
-                return np.array([x[0], x[2], 0.0])
+            ids, x, _ = self._estimate_arrays(now)
+            if tid in ids:
+                row = x[ids.index(tid)]
+                return np.array([row[0], row[2], 0.0])
         pt = np.asarray(plan.gimbal_points_ne[0], dtype=float)
         if not np.all(np.isfinite(pt)):
             return None
@@ -308,8 +323,9 @@ class AgentCore:
     def _estimates(self, now: float) -> list[Outgoing]:
         self._last_estimate_sent = now
         usec = int(round(now * 1e6))
-        return [self._to(GCS, codec.estimate_message(self.d, usec, self.sysid, tid, x, P))
-                for tid, (x, P) in self.estimator.estimate(now).items()]
+        ids, xs, Ps = self._estimate_arrays(now)
+        return [self._to(GCS, codec.estimate_message(self.d, usec, self.sysid, tid, xs[k], Ps[k]))
+                for k, tid in enumerate(ids)]
 
     def _to(self, dest: str, msg: Any) -> Outgoing:
         return Outgoing(dest, stamp(msg, self.sysid, self.compid))
@@ -328,6 +344,12 @@ class AgentCore:
             "peers_rejected": dict(self.peers.rejected),
             "counts": dict(self.counts),
         }
+
+
+@functools.lru_cache(maxsize=None)
+def _ignored_key(mtype: str) -> str:
+    """Counter key of a message type the agent ignores (built once per type, not per message)."""
+    return f"ignored:{mtype}"
 
 
 def _quaternion(roll: float, pitch: float, yaw: float) -> list[float]:

@@ -107,7 +107,7 @@ from numpy.typing import ArrayLike, NDArray
 from cotrack.aircraft import G, predict_positions
 from cotrack.channel import path_probability_batch
 from cotrack.config import ChannelConfig, Scenario
-from cotrack.estimation import position_information, process_noise, transition
+from cotrack.estimation import RoadGrid, position_information, process_noise, road_grid, transition
 from cotrack.world import City, line_of_sight
 from uav_agent.allocation import POS, Assignment
 from uav_agent.peers import PeerForecast
@@ -376,6 +376,24 @@ def _update(P: _F64, i0: _F64, i1: _F64, i2: _F64) -> _F64:
     return P - (k0[:, None] * c0[None] + k2[:, None] * c2[None])
 
 
+def _snap_to_roads(p: _F64, g: RoadGrid) -> _F64:
+    """The nearest point of the road grid's centre lines to each ``[n, e]`` in ``p (..., 2)``.
+
+    Road targets drive on the centre lines; a predicted position a little
+    off the road (estimation error) would put the target inside a block,
+    where every line of sight ends in a building footprint.
+    """
+    sp, size = g.spacing_m, g.size_m
+    q = np.clip(p, 0.0, size)
+    r = np.clip(np.round(q / sp) * sp, 0.0, size)     # nearest road line on each axis
+    d = np.abs(q - r)
+    on_n = d[..., 1] <= d[..., 0]                      # nearer to a north-south road (e = const)
+    out = q.copy()
+    out[..., 1] = np.where(on_n, r[..., 1], q[..., 1])
+    out[..., 0] = np.where(on_n, q[..., 0], r[..., 0])
+    return out
+
+
 def _first_best(score: _F64) -> int:
     """Index of the best score, ties (within ``_TIE_RTOL``) to the lowest index."""
     top = float(np.max(score))
@@ -497,8 +515,11 @@ class Planner:
         self.sigma = max(float(cam.noise_rad), 1e-4)
         # each geometry sample stands for this many camera frames
         self.frames_per_sample = float(cam.rate_hz) * self.period / self.S
+        # road targets on the known map: the filter's road model and its process noise
+        self.roads: RoadGrid | None = road_grid(scenario)
+        q = scenario.estimator.process_noise_q if self.roads is None else scenario.estimator.road_process_noise_q
         self.F = transition(self.period)
-        self.Q = process_noise(self.period, scenario.estimator.process_noise_q)
+        self.Q = process_noise(self.period, q)
         k = np.arange(self.m)
         frac = (np.arange(self.S) + 0.5) / self.S
         # the filter's constant-velocity transition (eq 8) to every sample, mid-period and end time
@@ -530,6 +551,8 @@ class Planner:
         samples = np.einsum("msij,tj->msti", self._F_samples[:, :, POS], x)   # (m, S, T, 2)
         mid = np.einsum("mij,tj->mti", self._F_mid[:, POS], x)
         ends = np.einsum("mij,tj->mti", self._F_end[:, POS], x)
+        if self.roads is not None:
+            samples, mid, ends = (_snap_to_roads(v, self.roads) for v in (samples, mid, ends))
         clusters: list[_I64] = []
         if assignment is not None and ids.size and assignment.target_ids.size:
             lab_of = dict(zip(assignment.target_ids.tolist(), assignment.labels.tolist()))

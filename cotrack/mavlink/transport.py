@@ -357,8 +357,9 @@ class TlogWriter:
     path : str or Path
         File to create (truncated); parent directories are created.
     flush_interval_s : float
-        The file is flushed at most this long (wall clock) after a write, so
-        a killed process leaves at most this much unwritten.
+        The file is flushed at the first write this long (wall clock) after
+        the last flush, or by :meth:`flush_if_due` from an idle loop, so a
+        killed process leaves at most about this much unwritten.
 
     Notes
     -----
@@ -374,6 +375,7 @@ class TlogWriter:
         self._f = self.path.open("wb")
         self.flush_interval_s = float(flush_interval_s)
         self._last_flush = time.monotonic()
+        self._dirty = False
         self.records = 0
         self.bytes = 0
 
@@ -386,6 +388,7 @@ class TlogWriter:
         self._f.write(rec)
         self.records += 1
         self.bytes += len(rec)
+        self._dirty = True
         now = time.monotonic()
         if now - self._last_flush >= self.flush_interval_s:
             self.flush(now)
@@ -394,6 +397,12 @@ class TlogWriter:
         if not self._f.closed:
             self._f.flush()
             self._last_flush = time.monotonic() if now is None else now
+        self._dirty = False
+
+    def flush_if_due(self) -> None:
+        """Flush what was written more than ``flush_interval_s`` ago (call it from an idle loop)."""
+        if self._dirty and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
 
     def close(self) -> None:
         if not self._f.closed:
@@ -540,7 +549,7 @@ class MavLink:
         return out
 
     def send_frame(self, frame: bytes, addr: Address | None = None) -> int:
-        """Send one encoded frame as one datagram (to ``addr``, or the socket's default); logs it."""
+        """Send one encoded frame as one datagram (to ``addr``, or the socket's default); returns datagrams sent."""
         return self.send_frames([frame], addr)
 
     def send_frames(self, frames: Sequence[bytes], addr: Address | None = None) -> int:
@@ -549,9 +558,9 @@ class MavLink:
         MAVLink over UDP may carry several frames per datagram (pymavlink and
         MAVProxy parse them in order). The SITL sends each simulator frame's
         traffic for one peer as one datagram, so a receiver never sees half
-        of a frame when it drains its socket. Returns the frames sent; a
-        datagram the socket refuses loses all its frames (counted by the
-        socket as one send error).
+        of a frame when it drains its socket. Returns the datagrams sent (a
+        listener sends each to every peer); a datagram the socket refuses
+        loses all its frames (counted by the socket as one send error).
         """
         sent = 0
         batch: list[bytes] = []
@@ -572,13 +581,13 @@ class MavLink:
         if not n:
             return 0
         t = time.time()
-        for frame in batch:
+        for frame in batch:  # logged once, however many peers it went to
             self.messages_out += 1
             if len(frame) > 9 and frame[0] == 0xFD:  # MAVLink 2: 24-bit message id at bytes 7..9
                 self._ids_out[frame[7] | frame[8] << 8 | frame[9] << 16] += 1
             if self.tlog is not None:
                 self.tlog.write(frame, t)
-        return len(batch)
+        return n
 
     def send(self, msg: Any, addr: Address | None = None) -> int:
         """Encode ``msg`` with its own header ids (see :class:`EndpointPool`) and send it."""
