@@ -142,7 +142,7 @@ def cmd_keygen(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission", "sweep")
+BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission", "sweep", "sitl")
 
 
 def _print_summary(summary: dict[str, Any], out: str | None) -> None:

@@ -83,9 +83,12 @@ class AgentCore:
         self._peer_sysids = frozenset(codec.AGENT_SYSID(u) for u in self.team_ids if u != self.uav_id)
         self.vehicle_addr = vehicle(self.uav_id)
 
-        self.estimator = TrackEstimator(scenario.estimator, t0=0.0)
+        self._estimator = TrackEstimator(scenario.estimator, t0=0.0)
         for tid, ne in zip(initial.target_ids, np.asarray(initial.targets.pos, dtype=float)):
-            self.estimator.init_from_prior(int(tid), ne, t=0.0)
+            self._estimator.init_from_prior(int(tid), ne, t=0.0)
+        # Peer bearings delivered since the filter was last used, fused in one
+        # ingest call (see the ``estimator`` property).
+        self._peer_pending: list[Bearing] = []
         self.sigma = scenario.camera.noise_rad
 
         p = scenario.planner
@@ -194,10 +197,30 @@ class AgentCore:
             return
         t = msg.time_usec * 1e-6
         p = np.array([msg.p_north, msg.p_east, msg.p_down])
-        bearings = [Bearing(t, src_uav, p, a, e, float(msg.sigma), i)
-                    for i, a, e in codec.bearings_from_message(msg)]
-        accepted = self.estimator.ingest(bearings)
-        self.counts["peer_bearings"] += accepted
+        self._peer_pending.extend(Bearing(t, src_uav, p, a, e, float(msg.sigma), i)
+                                  for i, a, e in codec.bearings_from_message(msg))
+
+    @property
+    def estimator(self) -> TrackEstimator:
+        """The agent's filter, with every peer bearing delivered so far fused.
+
+        The radio delivers the peers' COTRACK_BEARING one message at a time,
+        a frame after the agent has already predicted its filter to the new
+        frame, so each message alone would make the filter re-run its newest
+        time stamp (re-predict and re-fuse the own bearings).  The agent
+        keeps them and fuses them in one ``ingest`` call, in arrival order,
+        the first time the filter is used again (its own next detection, its
+        tick, or any reader of this attribute).  Nothing reads the filter in
+        between, and an ingest of several messages gives what ingesting them
+        one by one gives (each time stamp's information is summed in the same
+        order from the same prior, the late-window reference is the same
+        newest time stamp): the same estimates, with one re-run per frame
+        instead of one per peer message.
+        """
+        if self._peer_pending:
+            bearings, self._peer_pending = self._peer_pending, []
+            self.counts["peer_bearings"] += self._estimator.ingest(bearings)
+        return self._estimator
 
     def _on_plan(self, msg: Any, now: float) -> None:
         d = codec.plan_from_message(msg)

@@ -1,0 +1,28 @@
+"""SITL benchmark (``cotrack bench sitl --json``): the highest speedup the multi-process SITL keeps up with.
+
+Runs the scenario (default urban-5x9: sim_bridge, gcs and 5 agent processes)
+once per speedup in real time with :func:`missions.sitl.benchmark` and
+reports ``max_speedup`` (the highest speedup at which the simulator met its
+frame schedule, every service's tick trailed it by at most one frame and no
+datagram was lost), ``process_peak_mb`` (peak resident memory of each
+process at that speedup) and ``cores``, with the per-speedup runs beside.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from missions.sitl import benchmark
+
+__all__ = ["run"]
+
+
+def run(scenario: str | None = None, duration: float = 30.0,
+        speedups: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0, 15.0)) -> dict[str, Any]:
+    result = benchmark(scenario or "urban-5x9", speedups=speedups, duration=duration)
+    best = result["max_speedup_keeping_up"]
+    at_best = next((r for r in result["runs"] if r["speedup"] == best), None)
+    result["max_speedup"] = best
+    result["process_peak_mb"] = ({k: v["peak_rss_mb"] for k, v in at_best["processes"].items()}
+                                 if at_best else None)
+    return result
