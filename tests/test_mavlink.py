@@ -264,8 +264,7 @@ def test_mavlink2_is_switched_on_before_mavutil():
 
 def test_install_dialect_lets_mavlogdump_decode(tmp_path, d):
     mavlogdump = shutil.which("mavlogdump.py") or str(Path(sys.executable).with_name("mavlogdump.py"))
-    if not Path(mavlogdump).is_file():
-        pytest.skip("mavlogdump.py not installed")
+    assert Path(mavlogdump).is_file(), "mavlogdump.py ships with pymavlink"
     target = tmp_path / "v20"
     installed = dialect_mod.install_dialect(target)
     assert installed == target / "cotrack.py"
