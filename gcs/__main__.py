@@ -20,12 +20,28 @@ frame), ticks the core once more and, with ``--out DIR``, writes
 ``DIR/summary.json`` (the schema of ``cotrack run``; the agents' and the
 simulator's own figures are filled in by ``cotrack sitl``), the filter
 record for ``cotrack replay DIR`` and the figures.
+
+Sources on the radio port: the simulator's address is the first one its
+messages came from, each agent's the first one its messages came from; the
+same identities from another address are dropped and counted
+(``dropped:foreign_sim``, ``dropped:foreign_agent``) unless the known
+address has been silent for ``--peer-timeout`` (the simulator) or
+:data:`AGENT_MOVE_QUIET_S` (an agent): a restarted process is accepted, a
+second sender impersonating a live one is not.
+
+``--journal FILE`` keeps the station's 1 Hz estimates as CSV lines
+(``t, session, target_id, north, v_north, east, v_east, uncertainty_m``;
+``session`` is the process id), written in whole lines every second, so a
+killed gcs leaves a readable record; with ``--append`` a restarted gcs adds
+its session to it. ``--sim-timeout S``: exit cleanly (code 3) after ``S``
+wall seconds without the simulator.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -37,11 +53,19 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, config_sha256
 from cotrack.mavlink import codec
-from cotrack.mavlink.transport import MavLink
+from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address
+from gcs.monitor import MonitorServer, VehicleTap, monitor_snapshot
 from missions import service as svc
 
-__all__ = ["GcsService", "build_parser", "main", "sitl_summary", "figure_data"]
+__all__ = ["GcsService", "build_parser", "main", "sitl_summary", "figure_data", "JOURNAL_COLUMNS",
+           "AGENT_MOVE_QUIET_S"]
+
+#: Columns of ``--journal``.
+JOURNAL_COLUMNS = ("t", "session", "target_id", "north", "v_north", "east", "v_east", "uncertainty_m")
+#: Wall seconds an agent's known radio address must be silent before another address may speak for it
+#: (a live agent sends every frame; a restarted one needs seconds to start).
+AGENT_MOVE_QUIET_S = 1.0
 
 
 class GcsService(svc.Service):
@@ -58,7 +82,16 @@ class GcsService(svc.Service):
         self.core = GcsCore(scenario, self.initial, rng_streams(scenario.mission.seed)["radio"],
                             record=bool(args.out))
         self.radio = self.listen("radio", self.plan.radio)
-        self.monitor = self.listen("monitor", self.plan.monitor)
+        # B + 99 serves both: MAVLink peers get the `ground` traffic, a b"snapshot" datagram gets the
+        # monitor's JSON (answered inside the link's receive; a snapshot client never becomes a peer).
+        self.vehicle_tap = VehicleTap()
+        self.monitor_server = MonitorServer(self.plan.monitor, lambda: monitor_snapshot(
+            self.core, self.clock.now, speedup=self.speedup, scenario=self.s, vehicles=self.vehicle_tap),
+            host=self.plan.host)
+        self.monitor = MavLink(self.monitor_server, self.pool, "monitor", tlog=self.tlog,
+                               signing_key=self.signing_key, logger=self.log)
+        self.links["monitor"] = self.monitor
+        self.poller.register(self.monitor)
         self.forward = self.connect("forward", *args.forward_addr) if args.forward_addr else None
         self.relays: dict[int, MavLink] = {}
         self.agent_addr: dict[int, tuple[str, int]] = {}   # agent UAV n -> its radio socket address
@@ -71,6 +104,14 @@ class GcsService(svc.Service):
         self.lost = False
         self.complete = False
         self.tick_wall = svc.Series()
+        #: identity ("sim" or UAV n) -> [address, wall time last heard]: who may speak for it
+        self.pins: dict[Any, list[Any]] = {}
+        # Every row written at once (a few lines a second): a kill loses nothing of the record.
+        self.journal = (LineWriter(args.journal, header=",".join(JOURNAL_COLUMNS), append=args.append,
+                                   flush_interval_s=0.0)
+                        if args.journal else None)
+        if self.journal is not None:
+            self.outputs.append(self.journal)
         # Truth tracks for the map figure, one row per truth-feed time.
         self._uav_pos: dict[int, tuple[float, float]] = {}
         self._uav_rows: list[tuple[float, list[tuple[float, float]]]] = []
@@ -145,13 +186,46 @@ class GcsService(svc.Service):
     def _tick(self, now: float) -> None:
         self._pending_since = None
         t0 = time.perf_counter()
-        self.route(self.core.tick(now))
+        out = self.core.tick(now)
+        self.route(out)
         self.tick_wall.add(time.perf_counter() - t0)
         self.clock.ticked = now
         frame = self.time_report(now)
         if frame is not None:
             for addr in self.sim_addrs:
                 self.radio.send_frame(frame, addr)
+        if self.journal is not None:
+            self._journal(out)
+
+    def _journal(self, out: Sequence[Any]) -> None:
+        """The station's estimates among the tick's reports to ``ground``, one CSV line per target."""
+        from gcs.station import uncertainty_m
+
+        for o in out:
+            m = o.msg
+            if m.get_type() != "COTRACK_TARGET_ESTIMATE" or m.get_srcSystem() != codec.GCS_SYSID:
+                continue
+            e = codec.estimate_from_message(m)
+            unc = float(uncertainty_m(e.P))
+            self.journal.write_row([f"{e.time_usec / 1e6:.6f}", os.getpid(), e.target_id,
+                                    *(f"{float(v):.9g}" for v in e.x), f"{unc:.6g}"])
+
+    def _pin(self, key: Any, addr: tuple[str, int], quiet_s: float, what: str) -> bool:
+        """True when ``addr`` may speak for ``key``: its first address, or a new one after ``quiet_s`` of silence."""
+        t = time.monotonic()
+        pin = self.pins.get(key)
+        if pin is None or pin[0] == addr:
+            if pin is None:
+                self.pins[key] = [addr, t]
+            else:
+                pin[1] = t
+            return True
+        if t - pin[1] > quiet_s:
+            self.log.info("%s now at %s:%d (silent at %s:%d for %.1f s)", what, addr[0], addr[1], pin[0][0],
+                          pin[0][1], t - pin[1])
+            self.pins[key] = [addr, t]
+            return True
+        return False
 
     def _record_truth(self, msg: Any, mtype: str, src: int) -> None:
         if mtype == "LOCAL_POSITION_NED" and src in self.uav_ids:
@@ -174,6 +248,9 @@ class GcsService(svc.Service):
         if 101 <= src <= 100 + codec.MAX_UAVS:
             n = src - 100
             if n in self.uav_ids:
+                if not self._pin(n, addr, AGENT_MOVE_QUIET_S, f"agent {n}"):
+                    self.counts["dropped:foreign_agent"] += 1  # a second sender claiming a live agent's id
+                    return
                 if self.agent_addr.get(n) != addr:
                     if n in self.agent_addr:
                         self.log.info("agent %d moved to %s:%d", n, *addr)
@@ -188,7 +265,10 @@ class GcsService(svc.Service):
             self.route(self.core.handle(msg, self.clock.now))
             return
         if svc.is_sim_source(src, self.uav_ids):
-            self.sim_addrs.add(addr)
+            if not self._pin("sim", addr, self.args.peer_timeout, "simulator"):
+                self.counts["dropped:foreign_sim"] += 1  # the clock and the truth come from one address
+                return
+            self.sim_addrs = {addr}
             self.heard_sim = time.monotonic()
             if svc.is_mission_complete(msg):
                 self.complete = True
@@ -197,6 +277,7 @@ class GcsService(svc.Service):
             if due is not None:
                 self._tick(due)
             self._record_truth(msg, mtype, src)
+            self.vehicle_tap.observe(msg)  # mode and roll for the monitor (the core keeps neither)
         self.route(self.core.handle(msg, self.clock.now))
 
     def _ready(self) -> tuple[bool, list[str]]:
@@ -221,6 +302,10 @@ class GcsService(svc.Service):
                 self.log.info("simulator heard again")
             if ready:
                 self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
+        limit = self.args.sim_timeout
+        if self.lost and limit is not None and self.heard_sim is not None and t - self.heard_sim > limit:
+            self.log.warning("simulator silent for %.1f s (wall, --sim-timeout): stopping", limit)
+            self.stop_reason = "simulator lost"
         for n, heard in self.agent_heard.items():
             if t - heard > self.args.peer_timeout:
                 self.counts[f"agent_silent:{n}"] += 1
@@ -255,7 +340,11 @@ class GcsService(svc.Service):
             self._write_outputs(Path(self.args.out), wall0, stats, complete=self.complete)
         if self.complete:
             self.write_status("done", force=True)
-        return svc.EXIT_OK
+        return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
+
+    def status_extra(self) -> dict[str, Any]:
+        return {"rejected": dict(self.core.rejected), "agents_heard": sorted(self.agent_addr),
+                "foreign": {k.split(":", 1)[1]: v for k, v in self.counts.items() if k.startswith("dropped:foreign")}}
 
     def _poll(self, timeout: float) -> None:
         for link in self.poller.wait(timeout):
@@ -286,6 +375,12 @@ class GcsService(svc.Service):
         }
 
     def _write_outputs(self, out: Path, wall0: float, stats: dict[str, Any], *, complete: bool) -> None:
+        try:
+            self._write_outputs_or_raise(out, wall0, stats, complete=complete)
+        except OSError as exc:  # full disk, read-only place: one line, exit 1, what was written stays
+            self.fail(f"cannot write the mission outputs in {out}: {exc.strerror or exc}")
+
+    def _write_outputs_or_raise(self, out: Path, wall0: float, stats: dict[str, Any], *, complete: bool) -> None:
         out.mkdir(parents=True, exist_ok=True)
         summary = sitl_summary(self.core, self.s, sim_s=self.clock.now, wall_s=time.perf_counter() - wall0,
                                routing_s=stats["busy_s"], complete=complete, base_port=self.plan.base,
@@ -432,6 +527,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "sim_bridge's --lockstep: the in-process order of events)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="wall seconds a lockstep tick waits for silent agents (default 5)")
+    p.add_argument("--journal", metavar="FILE",
+                   help="append the station's 1 Hz estimates to FILE as CSV lines (a record a crash keeps; "
+                        "with --append a restarted gcs continues it)")
     return p
 
 

@@ -259,10 +259,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
 
     # Subcommands that live beside the code they drive.
+    from gcs import monitor
     from missions import sitl, sweep
 
     sitl.register(sub)
     sweep.register(sub)
+    monitor.register(sub)
 
     p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file",
                        description="Write a random 32-byte MAVLink 2 signing key (64 hex digits) to FILE, "

@@ -321,7 +321,11 @@ class _ServerThread:
     def _run(self) -> None:
         while not self.stop.is_set():
             if self.answers is not None and self.server.answered >= self.answers:
-                self.server.recv()  # swallow requests without answering: the gcs has gone
+                try:  # swallow requests without answering (the raw socket): the gcs has gone
+                    while self.server.sock.recvfrom(65535):
+                        pass
+                except BlockingIOError:
+                    pass
                 time.sleep(0.02)
                 continue
             r, _, _ = select.select([self.server], [], [], 0.05)
