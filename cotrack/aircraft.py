@@ -202,9 +202,12 @@ def step_aircraft(state: AircraftState, roll_cmd: ArrayLike, dt: float, *,
     """
     if dt <= 0.0:
         return state.copy()
-    u = np.clip(_f(roll_cmd), -roll_limit, roll_limit)
-    roll0 = np.clip(state.roll, -roll_limit, roll_limit)
     n_sub = max(1, math.ceil(dt / MAX_SUBSTEP_S - 1e-9))
+    cmd = _f(roll_cmd)
+    if n_sub == 1 and _few(state, cmd):
+        return _step_aircraft_few(state, cmd, float(dt), float(speed), float(roll_gain), float(roll_limit))
+    u = np.clip(cmd, -roll_limit, roll_limit)
+    roll0 = np.clip(state.roll, -roll_limit, roll_limit)
     n_s, e_s, chi_s, roll_s = _propagate(state.n, state.e, state.chi, roll0, u, dt, n_sub,
                                          speed, roll_gain, roll_limit)
     shape = np.broadcast_shapes(state.n.shape, state.e.shape, state.chi.shape, roll0.shape, u.shape)
@@ -372,7 +375,10 @@ def step_gimbal(state: GimbalState, az_cmd: ArrayLike, el_cmd: ArrayLike, dt: fl
     GimbalState
         New angles (the input is not modified).
     """
-    az_c, el_c = _clamp_command(_f(az_cmd), _f(el_cmd), cfg)
+    az_cmd, el_cmd = _f(az_cmd), _f(el_cmd)
+    if dt > 0.0 and _few(state, az_cmd, el_cmd):
+        return _step_gimbal_few(state, az_cmd, el_cmd, float(dt), cfg)
+    az_c, el_c = _clamp_command(az_cmd, el_cmd, cfg)
     if dt <= 0.0:
         return state.copy()
     k, rate = cfg.gain, cfg.rate_limit_rps
@@ -412,7 +418,12 @@ def gimbal_command(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw:
         Commanded angles [rad].  A target at the UAV's own position (no
         direction) commands straight down.
     """
-    l = _f(p_target_ned) - _f(p_uav_ned)
+    p_t, p_u = _f(p_target_ned), _f(p_uav_ned)
+    if p_t.shape == p_u.shape and p_t.ndim == 2 and p_t.shape[0] <= _FEW_UAVS and p_t.shape[1] == 3:
+        angles = [_f(a) for a in (roll, pitch, yaw)]
+        if all(a.shape in ((), p_t.shape[:1]) for a in angles):
+            return _gimbal_command_few(p_u, p_t, *angles, cfg)
+    l = p_t - p_u
     norm = np.linalg.norm(l, axis=-1, keepdims=True)
     down = np.array([0.0, 0.0, 1.0])
     l = np.where(norm > 0.0, l / np.where(norm > 0.0, norm, 1.0), down)
@@ -420,3 +431,142 @@ def gimbal_command(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw:
     az = np.arctan2(l_b[..., 1], l_b[..., 0])
     el = np.arcsin(np.clip(l_b[..., 2], -1.0, 1.0))
     return _clamp_command(az, el, cfg)
+
+
+# ------------------------------------------- the simulator's few UAVs, in floats
+#
+# The simulator steps a handful of UAVs every 0.1 s, where numpy's per-call
+# overhead (~35 calls per step_aircraft, ~25 per step_gimbal) costs far more
+# than the arithmetic.  These paths carry out the same IEEE operations in the
+# same order on Python floats and leave to numpy only what Python's math
+# module does not compute identically (tan, exp, arctan2, arcsin) and the
+# reductions whose summation order numpy chooses (the quadrature matmuls):
+# the results are the array code's (tested to 1e-12, and bit for bit in the
+# mission comparisons of docs/architecture.md, Performance).
+
+#: Up to this many UAVs the per-step functions take the float paths.
+_FEW_UAVS = 8
+
+
+def _few(state: "AircraftState | GimbalState", *cmds: NDArray[np.float64]) -> bool:
+    """True for a state of 1-D arrays of one length ``<= _FEW_UAVS`` and commands of that shape or scalar."""
+    arrays = [getattr(state, f.name) for f in dataclasses.fields(state)]
+    shape = arrays[0].shape
+    if len(shape) != 1 or shape[0] > _FEW_UAVS or any(a.shape != shape for a in arrays):
+        return False
+    return all(c.shape == shape or c.shape == () for c in cmds)
+
+
+def _np_max(x: float, y: float) -> float:
+    """``numpy.maximum`` (and the lower bound of ``numpy.clip``): a NaN ``x`` propagates."""
+    return x if (x != x or x > y) else y
+
+
+def _np_min(x: float, y: float) -> float:
+    """``numpy.minimum`` (and the upper bound of ``numpy.clip``): a NaN ``x`` propagates."""
+    return x if (x != x or x < y) else y
+
+
+def _clip_f(x: float, lo: float, hi: float) -> float:
+    return _np_min(_np_max(x, lo), hi)
+
+
+def _wrap_f(a: float) -> float:
+    """:func:`cotrack.geometry.wrap_angle` of a float (Python's ``%`` is numpy's ``mod``)."""
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
+
+
+def _values(a: NDArray[np.float64], n: int) -> list[float]:
+    return a.tolist() if a.shape else [float(a)] * n
+
+
+def _step_aircraft_few(state: AircraftState, cmd: NDArray[np.float64], dt: float, speed: float,
+                       roll_gain: float, roll_limit: float) -> AircraftState:
+    """:func:`step_aircraft` for one sub-step: :func:`_propagate` with ``n_sub = 1``, in floats."""
+    n = len(state.n)
+    lim = roll_limit
+    u = [_clip_f(c, -lim, lim) for c in _values(cmd, n)]
+    r0 = [_clip_f(r, -lim, lim) for r in state.roll.tolist()]
+    h, decay_nodes, decay_end = _decay(dt, 1, roll_gain)
+    d0, d1, d2 = decay_nodes[0].tolist()
+    de = float(decay_end[0])
+    nodes = [(ui + (ri - ui) * d0, ui + (ri - ui) * d1, ui + (ri - ui) * d2) for ui, ri in zip(u, r0)]
+    rate = (G / speed) * np.tan(np.array(nodes).reshape(n, 1, 3))  # eq 3 corrected at the nodes
+    dchi = (h * (rate @ _GL_W))[:, 0].tolist()
+    moff = (h * (rate @ _GL_W_MEAN))[:, 0].tolist()
+    chi_start = [(c + dc) - dc for c, dc in zip(state.chi.tolist(), dchi)]  # chi + cumsum(dchi) - dchi
+    # numpy.sinc(x) = sin(pi x') / (pi x') with x' = x, or 1e-20 where x == 0.
+    y = [math.pi * (x if x != 0 else 1.0e-20) for x in (dc / (2.0 * math.pi) for dc in dchi)]
+    heading = [cs + mo for cs, mo in zip(chi_start, moff)]
+    sines = np.sin(np.array(y + heading)).tolist()
+    cos_h = np.cos(np.array(heading)).tolist()
+    sinc = [s / yi for s, yi in zip(sines[:n], y)]
+    sin_h = sines[n:]
+    out_n, out_e, out_chi, out_roll = [], [], [], []
+    for i, (n0, e0) in enumerate(zip(state.n.tolist(), state.e.tolist())):
+        chord = speed * h * sinc[i]
+        out_n.append(n0 + chord * cos_h[i])
+        out_e.append(e0 + chord * sin_h[i])
+        out_chi.append(_wrap_f(chi_start[i] + dchi[i]))
+        out_roll.append(_clip_f(u[i] + (r0[i] - u[i]) * de, -lim, lim))
+    return AircraftState(n=out_n, e=out_e, chi=out_chi, roll=out_roll, alt=state.alt.copy())
+
+
+def _servo_parts(err: float, dt: float, gain: float, rate: float) -> tuple[float, float, float, float]:
+    """:func:`_servo` up to the exponential: ``(sign, slew, left, rest)``."""
+    a = abs(err)
+    t_sat = _np_max(a - rate / gain, 0.0) / rate
+    slew = _np_min(t_sat, dt) * rate
+    rest = _np_max(dt - t_sat, 0.0)
+    sign = 1.0 if err > 0.0 else (-1.0 if err < 0.0 else (0.0 if err == 0.0 else err))  # numpy.sign
+    return sign, slew, a - slew, rest
+
+
+def _step_gimbal_few(state: GimbalState, az_cmd: NDArray[np.float64], el_cmd: NDArray[np.float64],
+                     dt: float, cfg: GimbalConfig) -> GimbalState:
+    """:func:`step_gimbal` in floats (one batched ``exp`` for both axes of every gimbal)."""
+    n = len(state.az)
+    k, rate = cfg.gain, cfg.rate_limit_rps
+    lo, hi = cfg.el_limits_rad
+    full = _full_circle(cfg)
+    lim = cfg.az_limit_rad
+    az0, el0 = state.az.tolist(), state.el.tolist()
+    az_c = [_wrap_f(a) if full else _clip_f(a, -lim, lim) for a in _values(az_cmd, n)]
+    el_c = [_clip_f(e, lo, hi) for e in _values(el_cmd, n)]
+    if not full:
+        az0 = [_clip_f(a, -lim, lim) for a in az0]
+    el0 = [_clip_f(e, lo, hi) for e in el0]
+    parts = ([_servo_parts(_wrap_f(c - a) if full else c - a, dt, k, rate) for c, a in zip(az_c, az0)]
+             + [_servo_parts(c - e, dt, k, rate) for c, e in zip(el_c, el0)])
+    decay = np.exp(-k * np.array([p[3] for p in parts])).tolist()
+    moves = [sign * (slew + left * (1.0 - d)) for (sign, slew, left, _), d in zip(parts, decay)]
+    if full:
+        az = [_wrap_f(a + m) for a, m in zip(az0, moves[:n])]
+    else:
+        az = [_clip_f(a + m, -lim, lim) for a, m in zip(az0, moves[:n])]
+    el = [_clip_f(e + m, lo, hi) for e, m in zip(el0, moves[n:])]
+    return GimbalState(az, el)
+
+
+def _gimbal_command_few(p_uav: NDArray[np.float64], p_target: NDArray[np.float64], roll: NDArray[np.float64],
+                        pitch: NDArray[np.float64], yaw: NDArray[np.float64], cfg: GimbalConfig,
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`gimbal_command` for a few ``(U, 3)`` positions: the line of sight in floats.
+
+    The rotation into the body frame stays one ``einsum`` on the same arrays
+    (numpy's summation order), and ``arctan2`` / ``arcsin`` numpy's.
+    """
+    rows = []
+    for (un, ue, ud), (tn, te, td) in zip(p_uav.tolist(), p_target.tolist()):
+        ln, le, ld = tn - un, te - ue, td - ud
+        norm = math.sqrt(ln * ln + le * le + ld * ld)  # numpy.linalg.norm's sum, left to right
+        rows.append((ln / norm, le / norm, ld / norm) if norm > 0.0 else (0.0, 0.0, 1.0))  # none: look down
+    l_b = np.einsum("...ij,...j->...i", body_from_ned_matrix(roll, pitch, yaw), np.array(rows))
+    az = np.arctan2(l_b[..., 1], l_b[..., 0]).tolist()
+    el = np.arcsin(np.clip(l_b[..., 2], -1.0, 1.0)).tolist()
+    lo, hi = cfg.el_limits_rad
+    lim = cfg.az_limit_rad
+    full = _full_circle(cfg)
+    return (np.array([_wrap_f(a) if full else _clip_f(a, -lim, lim) for a in az]),
+            np.array([_clip_f(e, lo, hi) for e in el]))

@@ -332,8 +332,8 @@ def project(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayL
     px = _pixels_from_cam(l_c, focal_px(cfg))
     half = cfg.image_px / 2.0
     with np.errstate(invalid="ignore"):
-        in_image = np.all(np.abs(px) <= half, axis=-1)  # NaN compares False
-    in_range = np.linalg.norm(l, axis=-1) <= cfg.range_m
+        in_image = (np.abs(px) <= half).all(axis=-1)  # NaN compares False
+    in_range = np.sqrt((l * l).sum(axis=-1)) <= cfg.range_m  # numpy.linalg.norm's own arithmetic
     visible = (l_c[..., 2] > 0.0) & in_image & in_range
     return px, visible
 
@@ -523,6 +523,14 @@ def _noisy_pixels_few(px: NDArray[np.float64], f: float, s: float,
 # ------------------------------------------------------------------ detection
 
 
+def _column(a: ArrayLike, n: int) -> NDArray[np.float64]:
+    """``a`` as an ``(n, 1)`` column (a scalar repeated), for a UAVs x targets table."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0:
+        return np.full((n, 1), float(a))
+    return (a if a.shape == (n,) else np.broadcast_to(a, (n,)))[:, None]
+
+
 def detect(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike,
            gimbal_az: ArrayLike, gimbal_el: ArrayLike, p_targets_ned: ArrayLike,
            cfg: CameraConfig, rng: np.random.Generator,
@@ -558,8 +566,7 @@ def detect(p_uav_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLi
     p_u = np.atleast_2d(np.asarray(p_uav_ned, dtype=float))
     p_t = np.asarray(p_targets_ned, dtype=float).reshape(-1, 3)
     n_uav = p_u.shape[0]
-    angles = [np.broadcast_to(np.asarray(a, dtype=float), (n_uav,))[:, None]
-              for a in (roll, pitch, yaw, gimbal_az, gimbal_el)]
+    angles = [_column(a, n_uav) for a in (roll, pitch, yaw, gimbal_az, gimbal_el)]
     px, visible = project(p_u[:, None, :], *angles, p_t[None, :, :], cfg)
     ui, ti = np.nonzero(visible)  # UAV-major, targets ascending
     if line_of_sight is not None and ui.size:

@@ -233,10 +233,14 @@ class EstimatorConfig:
     road_aware: bool = _f(True, doc="predict road targets (targets.motion = 'roads') on the known road "
                                     "grid: forward / left / right moment-matched at each intersection, "
                                     "never off the map (cotrack.estimation.RoadGrid)")
-    road_process_noise_q: float = _f(0.25, lo=0.0, hi=1e4,
+    road_process_noise_q: float = _f(0.1, lo=0.0, hi=1e4,
                                      doc="q [m^2/s^3] of the road-aware filter: the road model explains "
                                          "the turns, so less white acceleration is needed than for the "
                                          "constant-velocity filter (missions/benchmarks/estimator.py road_study)")
+    road_iterated_update: bool = _f(True, doc="the road-aware filter re-linearises each update at its "
+                                              "posterior (iterated EKF) while that moves the estimate by more "
+                                              "than 1 m: re-acquiring a target after a long gap (large prior) "
+                                              "is far outside the EKF's linear regime")
     road_gate_sigma: float = _f(2.0, lo=0.0, hi=10.0,
                                 doc="k: an intersection branches the estimate only if its speed along "
                                     "the road exceeds k velocity stds and it lies within the road's "

@@ -203,6 +203,10 @@ _ROAD_HEADING_TAN: float = math.tan(math.radians(30.0))
 """The mean velocity must point within 30 deg of the road for the estimate to branch."""
 _ROAD_MAX_EVENTS: int = 64
 """Safety bound on intersection and boundary events within one prediction."""
+_ITERATE_MIN_M: float = 1.0
+"""An update moving the mean by more than this is iterated (:meth:`TrackEstimator._iterate_row`) [m]."""
+_ITERATE_MAX: int = 10
+"""At most this many re-linearised passes per update."""
 _ROAD_LATERAL_SPEED_SIGMA: float = 0.2
 """Std of the road pseudo-measurement "no speed across the road" [m/s]."""
 
@@ -754,6 +758,36 @@ def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float
             w00 * nu0 + w10 * nu1, w01 * nu0 + w11 * nu1)
 
 
+def _residual2(xn: float, xe: float, p: Sequence[float], az: float, el: float, sigma: float) -> float | None:
+    """``|R^-1/2 (z - h(x))|^2`` of one bearing at the target position ``(xn, xe)`` (eqs 18, 42-43).
+
+    The same whitening as :func:`_contribution` (azimuth innovation wrapped,
+    weighted by ``cos(el_hat) / sigma``); None when the geometry is degenerate.
+    """
+    lN = xn - p[0]
+    lE = xe - p[1]
+    lD = -p[2]
+    rho2 = lN * lN + lE * lE
+    r2 = rho2 + lD * lD
+    if not r2 > _R_MIN * _R_MIN:
+        return None
+    r = math.sqrt(r2)
+    rho = math.sqrt(rho2)
+    d_az = math.remainder(az - math.atan2(lE, lN), 2.0 * math.pi)
+    nu0 = d_az * (rho / r) / sigma
+    nu1 = (el - math.atan2(lD, rho)) / sigma
+    return nu0 * nu0 + nu1 * nu1
+
+
+def _ray_ground(f: Any) -> _F64 | None:
+    """``[n, e]`` where the bearing's ray meets the ground, or None (ray not pointing down)."""
+    if not (f.el > 1e-3 and f.p[2] < 0.0):
+        return None
+    u = az_el_to_unit(f.az, f.el)
+    s = -f.p[2] / u[2]
+    return np.array([f.p[0] + s * u[0], f.p[1] + s * u[1]])
+
+
 # --------------------------------------------------------------- data records
 
 
@@ -1025,6 +1059,7 @@ class TrackEstimator:
         self.q = float(cfg.process_noise_q if roads is None else cfg.road_process_noise_q)
         self.window = float(cfg.late_window_s)
         self.roads = roads
+        self.iterate = roads is not None and bool(cfg.road_iterated_update)
         self.rejected: collections.Counter[str] = collections.Counter()
         self.accepted = 0
         self.trace: list[Any] | None = [TraceStart(float(t0), cfg, roads)] if record else None
@@ -1323,6 +1358,8 @@ class TrackEstimator:
             if post is None or not _chol_ok(post[1]):
                 post = self._rebuild_row(ep, row, x0l[row], P0r)
             xn, Pn = post
+            if self.iterate:
+                xn, Pn = self._iterate_row(ep, row, x0l[row], P0r, xn, Pn)
             if self.roads is not None:
                 xn, Pn = road_posterior_crossing(x0l[row], xn, Pn, self.roads)
                 xn, Pn = road_constrain(xn, Pn, self.roads)
@@ -1330,6 +1367,101 @@ class TrackEstimator:
             ep.P[row] = Pn
             if self.trace is not None:
                 self.trace.append(TraceUpdate(ep.t, self._ids[row], np.array(xn), np.array(Pn)))
+
+    def _iterate_row(self, ep: _Epoch, row: int, x0r: list[float], P0r: list[list[float]],
+                     xn: list[float], Pn: list[list[float]]) -> tuple[list[float], list[list[float]]]:
+        """Iterated EKF update of one row: the MAP estimate by damped Gauss-Newton.
+
+        The EKF update is one Gauss-Newton step on the MAP cost ``J(x) =
+        (x - x0)^T P0^-1 (x - x0) + sum_b |R^-1/2 (z_b - h(x))|^2`` from the
+        prior mean (Bell and Cathey, IEEE TAC 1993).  Re-acquiring a target
+        after a long gap (a prior of tens of metres, bearings from a UAV
+        almost overhead) is far outside the linear regime, and the plain
+        iteration can overshoot and diverge (measured: off the map).  So:
+        the iteration starts from the best of the EKF posterior and the
+        conditional mean given the ground point of the steepest bearing's ray;
+        at each iterate ``x_i`` every bearing's information is taken at
+        ``x_i`` with the innovation ``z - h(x_i) - H_i (x0 - x_i)`` (``a_i +
+        A_i (x_i - x0)`` in :func:`_contribution`'s terms) and the closed-form
+        update redone from the prior; the step is halved until ``J``
+        decreases.  Only when the EKF update moved the mean by more than
+        :data:`_ITERATE_MIN_M` (inside the linear regime one pass is the
+        answer); at most :data:`_ITERATE_MAX` steps, stopping below 1 mm.  The
+        covariance is the update's at the final point (its Laplace
+        approximation).  A deterministic function of the time stamp's set of
+        bearings, so order and splitting still do not matter.
+        """
+        if math.hypot(xn[0] - x0r[0], xn[2] - x0r[2]) <= _ITERATE_MIN_M:
+            return xn, Pn
+        fs = [f for f in ep.fused if f.row == row and f.alive]
+        if not fs:
+            return xn, Pn
+        x0a = np.array(x0r)
+        P0a = np.array(P0r)
+        try:
+            Y0 = np.linalg.inv(P0a)
+        except np.linalg.LinAlgError:
+            return xn, Pn
+
+        def cost(x: _F64) -> float:
+            d = x - x0a
+            total = float(d @ Y0 @ d)
+            for f in fs:
+                r2 = _residual2(x[0], x[2], f.p, f.az, f.el, f.sigma)
+                if r2 is None:
+                    return math.inf
+                total += r2
+            return total
+
+        def gauss_newton(x: _F64) -> tuple[list[float], list[list[float]]] | None:
+            dn, de = x[0] - x0r[0], x[2] - x0r[2]
+            acc = [0.0] * 5
+            for f in fs:
+                c = _contribution(x[0], x[2], f.p, f.az, f.el, f.sigma)
+                if c is None:
+                    return None
+                acc[0] += c[0]
+                acc[1] += c[1]
+                acc[2] += c[2]
+                acc[3] += c[3] + c[0] * dn + c[1] * de
+                acc[4] += c[4] + c[1] * dn + c[2] * de
+            post = _posterior_row(x0r, P0r, acc)
+            if post is None or not _chol_ok(post[1]):
+                return None
+            return post
+
+        starts = [np.array(xn)]
+        g = _ray_ground(max(fs, key=lambda f: f.el))
+        if g is not None:
+            K = P0a[:, 0::2] @ np.linalg.inv(P0a[0::2, 0::2])
+            starts.append(x0a + K @ (g - x0a[0::2]))
+        costs = [cost(x) for x in starts]
+        k = int(np.argmin(costs))
+        xi, Ji = starts[k], costs[k]
+        if not math.isfinite(Ji):
+            return xn, Pn
+        for _ in range(_ITERATE_MAX):
+            post = gauss_newton(xi)
+            if post is None:
+                break
+            step = np.array(post[0]) - xi
+            t = 1.0
+            while True:
+                xt = xi + t * step
+                Jt = cost(xt)
+                if Jt <= Ji or t < 1.0 / 64.0:
+                    break
+                t *= 0.5
+            if not Jt <= Ji:
+                break
+            moved = t * math.hypot(step[0], step[2])
+            xi, Ji = xt, Jt
+            if moved < 1e-3:
+                break
+        post = gauss_newton(xi)
+        if post is None:
+            return xn, Pn
+        return xi.tolist(), post[1]
 
     def _rebuild_row(self, ep: _Epoch, row: int, x0r: list[float],
                      P0r: list[list[float]]) -> tuple[list[float], list[list[float]]]:

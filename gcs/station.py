@@ -432,18 +432,6 @@ class Station:
                 x[j], P[j] = xs[k], Ps[k]
         return x, P
 
-    def _agents_estimate(self, t: float) -> tuple[_F64, _F64]:
-        """Every agent's latest own estimate predicted to ``t``: ``(U, T, 4)``, ``(U, T, 4, 4)``."""
-        n_u, n_t = self._ag_t.shape
-        x = np.full((n_u, n_t, 4), np.nan)
-        P = np.full((n_u, n_t, 4, 4), np.nan)
-        have = ~np.isnan(self._ag_t)
-        if have.any():
-            # An estimate newer than the truth sample is used as is (no backward prediction).
-            dt = np.maximum(t - self._ag_t[have], 0.0)
-            x[have], P[have] = _predict_each(self._ag_x[have], self._ag_P[have], dt, self.q)
-        return x, P
-
     def _sample(self, t: float) -> None:
         """One sample row at truth time ``t``: the truth, the station's estimate, the agents' estimates.
 

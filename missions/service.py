@@ -47,6 +47,27 @@ core, so the in-process and UDP paths give the cores the same traffic:
   ticked: how far each service trails the simulator, and the pacing of
   ``--lockstep``.
 * The simulator's STATUSTEXT "mission complete" (system 210) at the end.
+
+Failures
+--------
+* A lost simulator: MAV_STATE_CRITICAL after ``--peer-timeout`` (a log
+  line), and with ``--sim-timeout S`` a clean exit (statistics written, tlog
+  closed, exit code :data:`EXIT_PEER_LOST`) once it has been silent for
+  ``S`` wall seconds; without it the service waits for it.
+* An output that cannot be written (full disk, read-only place): at start
+  one line on stderr and exit code 2; while running a log line naming the
+  file and the error, then a clean stop with exit code 1. Every file keeps
+  what was written up to the error, cut at its last whole record
+  (:class:`~cotrack.mavlink.transport.TlogWriter`).
+* ``--append``: the tlog (and the gcs's journal) are continued, not
+  replaced: a restarted service resumes its record.
+
+Hostile input
+-------------
+Listeners take as peers only senders of valid frames, a service's udpout
+links read only their remote's datagrams, and with ``--signing-key`` every
+link drops unsigned, badly signed and replayed frames (per-link counters in
+the statistics and the status file, see :meth:`Service.link_drops`).
 """
 
 from __future__ import annotations
@@ -80,7 +101,7 @@ __all__ = [
     "HEARTBEAT_PERIOD_S", "MISSION_COMPLETE", "EXIT_OK", "EXIT_ERROR", "EXIT_USAGE",
     "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
     "READY_STATES", "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
-    "write_json", "SUMMARY_SCHEMA",
+    "write_json", "SUMMARY_SCHEMA", "EXIT_PEER_LOST", "Deadline",
 ]
 
 DEFAULT_BASE_PORT = 14600
@@ -94,6 +115,8 @@ HEARTBEAT_PERIOD_S = 1.0
 #: STATUSTEXT the simulator (system 210) sends to everyone when the mission ends.
 MISSION_COMPLETE = "mission complete"
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+#: A service stopped because the simulator was silent for ``--sim-timeout``.
+EXIT_PEER_LOST = 3
 
 #: Keys of ``cotrack run``'s summary.json (missions.runner.SUMMARY_KEYS plus the
 #: extras it writes), which the SITL summary reproduces (tested against the runner).
@@ -254,6 +277,12 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                         "the SITL must use the same one")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop cleanly when the parent process (the launcher) goes away")
+    p.add_argument("--append", action="store_true",
+                   help="continue the --tlog (and journal) files instead of replacing them: a restarted "
+                        "service resumes its record (a torn last record is cut first)")
+    p.add_argument("--sim-timeout", type=_positive, metavar="S",
+                   help="agents and gcs: exit cleanly (code 3) when the simulator has been silent for S wall "
+                        "seconds (default: report it, MAV_STATE_CRITICAL, and wait for it)")
     return p
 
 
@@ -284,8 +313,12 @@ def write_json(path: str | Path, obj: Any) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-    tmp.replace(p)
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+        tmp.replace(p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk: leave no empty temporary file behind
+        raise
 
 
 def _json_default(o: Any) -> Any:
@@ -350,6 +383,40 @@ class Series:
         return {"count": int(a.size), "median": round(float(np.median(a)), digits),
                 "p95": round(float(np.percentile(a, 95)), digits), "max": round(float(a.max()), digits),
                 "zero": round(float(np.mean(np.abs(a) < 1e-9)), 4)}
+
+
+class Deadline:
+    """How often a control loop missed its deadlines, from lag samples (simulated seconds late).
+
+    ``late_frames``: samples more than one frame late (the vehicle flew at
+    least a frame on an older command, or the service's tick trailed the
+    simulator by more than the frame it belongs to); ``missed_periods``:
+    samples a whole control period (``planner.period_s``) late or more, so
+    that period's plan came too late to be flown. Counted as the samples
+    arrive (cheap enough for the status file).
+    """
+
+    def __init__(self, frame_s: float, period_s: float) -> None:
+        self.frame_s = float(frame_s)
+        self.period_s = float(period_s)
+        self.samples = 0
+        self.late_frames = 0
+        self.missed_periods = 0
+        self.max_lag_s = 0.0
+
+    def add(self, lag: float) -> None:
+        eps = 1e-6
+        self.samples += 1
+        if lag > self.frame_s + eps:
+            self.late_frames += 1
+        if lag >= self.period_s - eps:
+            self.missed_periods += 1
+        if lag > self.max_lag_s:
+            self.max_lag_s = float(lag)
+
+    def summary(self) -> dict[str, Any]:
+        return {"samples": self.samples, "late_frames": self.late_frames, "missed_periods": self.missed_periods,
+                "max_lag_s": round(self.max_lag_s, 6) if self.samples else None}
 
 
 class StampClock:
@@ -428,7 +495,7 @@ class Service:
         self.pool = EndpointPool(self.signing_key)
         self.d = self.pool.dialect
         self.sysid, self.compid, self.mav_type = int(sysid), int(compid), int(mav_type)
-        self.tlog = TlogWriter(args.tlog) if args.tlog else None
+        self.tlog = TlogWriter(args.tlog, append=bool(getattr(args, "append", False))) if args.tlog else None
         self.poller = Poller()
         self.links: dict[str, MavLink] = {}
         #: runner-level events and drops (``no_route:<dest>``, ...)
@@ -443,19 +510,25 @@ class Service:
         self._parent = os.getppid() if args.exit_with_parent else None
         self._next_parent_check = 0.0
         self._stats_written = False
+        #: Why the service stopped with an error (an output it could not write), or None.
+        self.fatal: str | None = None
+        #: Files checked for write errors by :meth:`check_outputs` (the tlog, journals, traces).
+        self.outputs: list[Any] = [self.tlog] if self.tlog is not None else []
 
     # ------------------------------------------------------------ sockets
 
     def listen(self, name: str, port: int) -> MavLink:
-        link = MavLink(UdpListener(port, self.plan.host), self.pool, name, tlog=self.tlog,
+        # Only senders of valid (with signing: correctly signed) frames become peers.
+        link = MavLink(UdpListener(port, self.plan.host, peers_on_valid=True), self.pool, name, tlog=self.tlog,
                        signing_key=self.signing_key, logger=self.log)
         self.links[name] = link
         self.poller.register(link)
         return link
 
     def connect(self, name: str, host: str, port: int) -> MavLink:
-        link = MavLink(UdpSender(host, port), self.pool, name, tlog=self.tlog, signing_key=self.signing_key,
-                       logger=self.log)
+        # A link to one known peer reads only that peer's datagrams (nobody else can inject into it).
+        link = MavLink(UdpSender(host, port, only_remote=True), self.pool, name, tlog=self.tlog,
+                       signing_key=self.signing_key, logger=self.log)
         self.links[name] = link
         self.poller.register(link)
         return link
@@ -558,7 +631,11 @@ class Service:
             return
         self._next_status = t + 0.25
         obj = {"service": self.name, "pid": os.getpid(), "state": self.state, "mav_state": self.mav_state,
-               "wall_s": round(t - self.t_start, 3), **self._status_extra}
+               "wall_s": round(t - self.t_start, 3), "dropped": self.link_drops(),
+               "sockets": {name: link.sock.local_address[1] for name, link in self.links.items()
+                           if not link.sock.closed},
+               "packets_in": {name: link.sock.datagrams_in for name, link in self.links.items()},
+               **self._status_extra, **self.status_extra()}
         try:
             write_json(path, obj)
         except OSError as exc:  # a full disk must not stop the mission
@@ -577,11 +654,41 @@ class Service:
         except (ValueError, OSError):  # not the main thread (tests driving a service in a thread)
             pass
 
+    def status_extra(self) -> dict[str, Any]:
+        """More fields for the status file, computed only when it is written (subclasses)."""
+        return {}
+
+    def link_drops(self) -> dict[str, dict[str, int]]:
+        """Input dropped per link and reason: the decoder's (``unsigned``, ``bad_signature``, ``replay``,
+        ``bad_crc``, ...) and the socket's (``foreign_source``); links without drops are left out."""
+        out: dict[str, dict[str, int]] = {}
+        for name, link in self.links.items():
+            d = {k: int(v) for k, v in link.errors.items() if v}
+            d.update({k: int(v) for k, v in link.sock.recv_errors.items() if v})
+            if d:
+                out[name] = dict(sorted(d.items()))
+        return out
+
+    def fail(self, reason: str) -> None:
+        """Stop with an error (exit code 1): logged once, one line."""
+        if self.fatal is None:
+            self.fatal = reason
+            self.log.error("%s: stopping", reason)
+        self.stop_reason = self.stop_reason or "error"
+
+    def check_outputs(self) -> None:
+        """Stop cleanly when an output file could not be written (full disk): its error, in one line."""
+        for f in self.outputs:
+            err = getattr(f, "error", None)
+            if err is not None and self.fatal is None:
+                self.fail(f"cannot write {f.path}: {err.strerror or err}")
+
     def check_parent(self) -> None:
-        """Periodic chores: flush the tlog when due; with ``--exit-with-parent``, stop when the launcher
-        is gone (we were re-parented)."""
+        """Periodic chores: flush the tlog when due, stop on an output error; with
+        ``--exit-with-parent``, stop when the launcher is gone (we were re-parented)."""
         if self.tlog is not None:
             self.tlog.flush_if_due()
+        self.check_outputs()
         if self._parent is None:
             return
         t = time.monotonic()
@@ -636,11 +743,17 @@ class Service:
 
     def write_stats(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         st = self.process_stats()
+        st["link_drops"] = self.link_drops()
+        if self.fatal is not None:
+            st["error"] = self.fatal
         if extra:
             st.update(extra)
-        if self.args.stats:
-            write_json(self.args.stats, st)
         self._stats_written = True
+        if self.args.stats:
+            try:
+                write_json(self.args.stats, st)
+            except OSError as exc:  # a full disk: say so, never a traceback
+                self.log.error("cannot write the statistics %s: %s", self.args.stats, exc.strerror or exc)
         return st
 
     # ------------------------------------------------------------ lifecycle
@@ -649,8 +762,8 @@ class Service:
         raise NotImplementedError
 
     def close(self) -> None:
-        if self.tlog is not None:
-            self.tlog.close()
+        for f in self.outputs:
+            f.close()
         for link in self.links.values():
             link.close()
         self.poller.close()
@@ -661,6 +774,12 @@ class Service:
         code = EXIT_ERROR
         try:
             code = self.run()
+            self.check_outputs()  # the last records, written at the end, may have hit a full disk
+            if self.fatal is not None:
+                code = EXIT_ERROR
+        except OSError as exc:  # an output that cannot be written: one line, a clean stop
+            self.fail(f"{exc.filename or 'output'}: {exc.strerror or exc}")
+            code = EXIT_ERROR
         except Exception:  # noqa: BLE001 - log the bug, still leave stats and a flushed tlog behind
             self.log.exception("%s failed", self.name)
             code = EXIT_ERROR
@@ -683,11 +802,15 @@ def run_main(build: Callable[[argparse.Namespace, Scenario], Service], parser: a
     try:
         scenario = scenario_from_args(args)
         svc = build(args, scenario)
-    except (ConfigError, ValueError, FileNotFoundError) as exc:
+    except (ConfigError, ValueError) as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except PortInUseError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # an output that cannot be created (read-only place, a file for a directory)
+        what = f"cannot open {exc.filename}: {exc.strerror}" if exc.filename else str(exc)
+        print(f"{parser.prog}: error: {what}", file=sys.stderr)
         return EXIT_USAGE
     for line in svc.plan.lines(forward=hasattr(args, "forward_addr")):
         log.info("%s", line)

@@ -11,6 +11,7 @@ its log, tlog, statistics and status file in the output directory::
     DIR/<service>.status.json  state and simulated time while it runs
     DIR/processes.json         the children's process ids (written at start)
     DIR/sim_trace.csv          the simulator's truth per frame
+    DIR/station_journal.csv    the station's 1 Hz estimates (survives a crash of the gcs)
     DIR/summary.json           the gcs's mission summary (schema of ``cotrack run``),
                                completed with the agents' and simulator's figures
                                and ``processes`` (per-process statistics)
@@ -21,7 +22,15 @@ It waits until every service is up and the mission clock has started
 time, and stops everything cleanly on Ctrl-C or SIGTERM (SIGTERM to each
 child's process group, SIGKILL after a grace period, so no orphan remains).
 A child that dies is reported with its exit code and the tail of its log,
-and the launcher exits non-zero.
+and the launcher exits non-zero; with ``--restart`` a dead agent or gcs is
+started again (``--restart-delay`` wall seconds later, at most
+``--max-restarts`` times each), appending to its log, tlog and journal, and
+the mission goes on (``summary["restarts"]`` lists them). With
+``--sim-timeout S`` the agents and the gcs leave by themselves (exit code 3)
+``S`` wall seconds after the simulator fell silent; if the simulator died,
+the launcher waits for that before reporting. An output directory that
+cannot be created is one line and exit code 2; a child stopped by a full
+disk is reported with the free space left.
 
 ``register(subparsers)`` adds the ``sitl`` subcommand to the ``cotrack``
 CLI; ``python -m missions.sitl`` runs it standalone.
@@ -32,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -51,6 +61,8 @@ __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build
 #: A child died, or a service did not come up in time.
 EXIT_CHILD_FAILED = 1
 _LOG_TAIL_LINES = 25
+#: Free space below which a child's death report says the disk is full.
+_LOW_DISK_BYTES = 64 * 1024
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -72,6 +84,20 @@ class Child:
     proc: subprocess.Popen[bytes] | None = None
     returncode: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    #: earlier runs that ended early: exit code, simulated and wall time of the exit
+    restarts: list[dict[str, Any]] = field(default_factory=list)
+    #: monotonic time at which a dead child is started again (``--restart``)
+    restart_at: float | None = None
+
+    def start(self, env: dict[str, str], *, append: bool = False) -> None:
+        """Start (or restart: ``append`` continues the log, tlog and journal) the process."""
+        argv = self.argv + (["--append"] if append else [])
+        with self.log.open("ab" if append else "wb") as logf:
+            # Own session and process group: a terminal's Ctrl-C reaches only the
+            # launcher, which stops the children in order, and killpg reaches all.
+            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
+                                         env=env, start_new_session=True)
+        self.returncode = None
 
     @property
     def log(self) -> Path:
@@ -116,8 +142,9 @@ def _child_argv(module: str, scenario: str, common: list[str], extra: list[str],
 
 def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, speedup: float, seed: int | None,
                   duration: float | None, forward: tuple[str, int] | None, log_level: str,
-                  signing_key: str | None = None, figures: bool = True, lockstep: bool = False) -> list[Child]:
-    """The command lines of the SITL's processes: sim_bridge, gcs, then the agents."""
+                  signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
+                  sim_timeout: float | None = None, external_agents: Sequence[int] = ()) -> list[Child]:
+    """The command lines of the SITL's processes: sim_bridge, gcs, then the agents (but ``external_agents``)."""
     common = ["--base-port", str(base_port), "--speedup", repr(float(speedup)), "--log-level", log_level]
     if seed is not None:
         common += ["--seed", str(int(seed))]
@@ -127,16 +154,20 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
         common += ["--signing-key", str(signing_key)]
     sim_extra = ["--trace", str(out / "sim_trace.csv")] + (["--lockstep"] if lockstep else [])
     children = [Child("sim_bridge", _child_argv("sim_bridge", scenario, common, sim_extra, out, "sim_bridge"), out)]
-    gcs_extra = ["--out", str(out)] + (["--forward", f"{forward[0]}:{forward[1]}"] if forward else ["--no-forward"])
+    gcs_extra = ["--out", str(out), "--journal", str(out / "station_journal.csv")] + \
+        (["--forward", f"{forward[0]}:{forward[1]}"] if forward else ["--no-forward"])
     if lockstep:
         gcs_extra.append("--lockstep")
     if not figures:
         gcs_extra.append("--no-figures")
-    children.append(Child("gcs", _child_argv("gcs", scenario, common, gcs_extra, out, "gcs"), out))
+    lost = ["--sim-timeout", repr(float(sim_timeout))] if sim_timeout is not None else []
+    children.append(Child("gcs", _child_argv("gcs", scenario, common, gcs_extra + lost, out, "gcs"), out))
     for n in range(1, n_uavs + 1):
+        if n in external_agents:
+            continue
         name = f"uav_agent.{n}"
-        children.append(Child(name, _child_argv("uav_agent", scenario, common, ["--id", str(n)], out, name), out,
-                              extra={"uav_id": n}))
+        children.append(Child(name, _child_argv("uav_agent", scenario, common, ["--id", str(n), *lost], out, name),
+                              out, extra={"uav_id": n}))
     return children
 
 
@@ -262,7 +293,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
              forward: tuple[str, int] | None = svc.DEFAULT_FORWARD, startup_timeout: float = 60.0,
              finish_timeout: float = 60.0, grace_s: float = 5.0, log_level: str = "INFO",
              signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
-             progress: bool = False, echo: Any = None) -> dict[str, Any]:
+             progress: bool = False, echo: Any = None, restart: bool = False, max_restarts: int = 3,
+             restart_delay: float = 0.0, sim_timeout: float | None = None,
+             external_agents: Sequence[int] = ()) -> dict[str, Any]:
     """Run one SITL mission and return its merged summary (also in ``DIR/summary.json``).
 
     Parameters
@@ -291,6 +324,21 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         Show the simulated time with a rich progress bar on stderr.
     echo : callable, optional
         Called with one-line progress messages (default: nothing).
+    restart : bool
+        Start a dead agent or gcs again (not the simulator, which owns the
+        clock) instead of stopping the mission.
+    max_restarts : int
+        Restarts allowed per child.
+    restart_delay : float
+        Wall seconds between a child's death and its restart.
+    sim_timeout : float, optional
+        The agents and the gcs exit (code 3) after this many wall seconds
+        without the simulator; the launcher waits for that when the
+        simulator dies, then reports.
+    external_agents : sequence of int
+        UAVs whose agent is not started: another process plays it (a
+        hand-written agent, the fuzzer); the mission clock waits for its
+        HEARTBEAT on the vehicle port and the radio port like any agent's.
 
     Raises
     ------
@@ -315,6 +363,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     except (ConfigError, FileNotFoundError) as exc:
         raise SitlError(str(exc), 2) from None
     n = s.uavs.count
+    bad = [u for u in external_agents if not 1 <= int(u) <= n]
+    if bad:
+        raise SitlError(f"--external-agent must name UAVs of the scenario, 1..{n} (got {bad})", 2)
     if n > svc.MAX_SITL_UAVS:
         raise SitlError(f"the SITL port plan fits {svc.MAX_SITL_UAVS} UAVs (scenario has {n})", 2)
     if base_port == 0:
@@ -328,14 +379,31 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "
                             f"--base-port 0 picks a free block)", 2)
     out_dir = Path(out) if out is not None else Path("out") / f"{s.name}-sitl"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / f".write-test.{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise SitlError(f"cannot use the output directory {out_dir}: {exc.strerror or exc}", 2) from None
+    if signing_key is not None:
+        from cotrack.mavlink.codec import load_signing_key
+
+        try:
+            load_signing_key(signing_key)
+        except (OSError, ValueError) as exc:
+            raise SitlError(f"--signing-key {signing_key}: {getattr(exc, 'strerror', None) or exc}", 2) from None
+        signing_key = str(Path(signing_key).resolve())
     scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
     children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
                              duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
-                             figures=figures, lockstep=lockstep)
+                             figures=figures, lockstep=lockstep, sim_timeout=sim_timeout,
+                             external_agents=tuple(int(u) for u in external_agents))
     for c in children:
         for p in (c.status_path, c.stats):
             p.unlink(missing_ok=True)
+    (out_dir / "station_journal.csv").unlink(missing_ok=True)  # a new mission starts a new record
+    policy = _RestartPolicy(restart, max_restarts, restart_delay) if restart else None
 
     env = dict(os.environ)
     env["PYTHONUNBUFFERED"] = "1"
@@ -351,14 +419,8 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         for line in plan.lines():
             say(line)
         for c in children:
-            with c.log.open("wb") as logf:
-                # Own session and process group: a terminal's Ctrl-C reaches only the
-                # launcher, which stops the children in order, and killpg reaches all.
-                c.proc = subprocess.Popen(c.argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
-                                          env=env, start_new_session=True)
-        svc.write_json(out_dir / "processes.json",
-                       {"launcher": os.getpid(), "base_port": base_port,
-                        "children": {c.name: c.proc.pid for c in children if c.proc is not None}})
+            c.start(env)
+        _write_processes(out_dir, base_port, children)
         sim = children[0]
         deadline = time.monotonic() + startup_timeout
         while True:
@@ -381,14 +443,15 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             task = bar.add_task("sitl", total=s.mission.duration_s)
         # Running: until the simulator has finished the mission.
         while sim.poll() is None:
-            _check_children(children, allow_done=False)
+            if _supervise(children, policy, env, say) and policy is not None:
+                _write_processes(out_dir, base_port, children)
             if bar is not None:
                 st = sim.status() or {}
                 bar.update(task, completed=float(st.get("sim_t", 0.0)))
             time.sleep(0.1)
         st = sim.status() or {}
         if sim.returncode != 0 or st.get("state") != "done":
-            raise SitlError(_death_report(sim, "before the mission was complete"))
+            raise SitlError(_sim_death(children, sim_timeout, grace_s, say))
         if bar is not None:
             bar.update(task, completed=s.mission.duration_s)
             bar.stop()
@@ -432,8 +495,81 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         raise SitlError(f"the gcs wrote no summary ({exc}); see {children[1].log}") from None
     summary = merge_summary(gcs_summary, stats, exit_codes={c.name: c.returncode for c in children},
                             wall_s=time.monotonic() - wall0)
-    svc.write_json(out_dir / "summary.json", summary)
+    summary["restarts"] = {c.name: c.restarts for c in children if c.restarts}
+    try:
+        svc.write_json(out_dir / "summary.json", summary)
+    except OSError as exc:
+        raise SitlError(f"cannot write {out_dir / 'summary.json'}: {exc.strerror or exc}") from None
     return summary
+
+
+@dataclass(frozen=True)
+class _RestartPolicy:
+    enabled: bool
+    max_restarts: int
+    delay_s: float
+
+
+def _write_processes(out_dir: Path, base_port: int, children: list[Child]) -> None:
+    try:
+        svc.write_json(out_dir / "processes.json",
+                       {"launcher": os.getpid(), "base_port": base_port,
+                        "children": {c.name: c.proc.pid for c in children if c.proc is not None},
+                        "restarts": {c.name: len(c.restarts) for c in children if c.restarts}})
+    except OSError as exc:  # a full disk: the children keep running, the table is only for tools
+        print(f"cotrack sitl: warning: cannot write {out_dir / 'processes.json'}: {exc.strerror or exc}",
+              file=sys.stderr)
+
+
+def _supervise(children: list[Child], policy: _RestartPolicy | None, env: dict[str, str], say: Any) -> bool:
+    """While the mission runs: restart dead agents and the gcs (``--restart``), else raise for a death.
+
+    Returns True when a child was (re)started (the process table changed).
+    """
+    if policy is None:
+        _check_children(children[1:], allow_done=False)  # the simulator's end is the caller's (_sim_death)
+        return False
+    changed = False
+    now = time.monotonic()
+    sim_t = (children[0].status() or {}).get("sim_t")
+    for c in children:
+        if c.name == "sim_bridge":
+            continue
+        if c.restart_at is not None:
+            if now >= c.restart_at:
+                c.restart_at = None
+                c.start(env, append=True)
+                changed = True
+                say(f"{c.name} restarted (pid {c.proc.pid}, restart {len(c.restarts)} of {policy.max_restarts})")
+            continue
+        code = c.poll()
+        if code is None:
+            continue
+        if code == 0 and (c.status() or {}).get("state") == "done":
+            continue
+        if len(c.restarts) >= policy.max_restarts:
+            raise SitlError(_death_report(c, f"after {len(c.restarts)} restarts (--max-restarts)"))
+        c.restarts.append({"exit_code": code, "sim_t": sim_t, "wall_s": round(now, 3)})
+        c.restart_at = now + policy.delay_s
+        say(f"{c.name} exited with code {code} at t={sim_t} s (simulated); restarting it in "
+            f"{policy.delay_s:g} s ({len(c.restarts)} of {policy.max_restarts})")
+    return changed
+
+
+def _sim_death(children: list[Child], sim_timeout: float | None, grace_s: float, say: Any) -> str:
+    """The report of a simulator that died; with ``sim_timeout`` the others are first given time to leave."""
+    sim = children[0]
+    msg = _death_report(sim, "before the mission was complete")
+    if sim_timeout is None:
+        return msg
+    say(f"sim_bridge exited with code {sim.returncode}: waiting up to {sim_timeout + grace_s:g} s for the "
+        f"services to stop (--sim-timeout {sim_timeout:g})")
+    deadline = time.monotonic() + sim_timeout + grace_s + svc.PEER_TIMEOUT_S
+    rest = children[1:]
+    while any(c.poll() is None for c in rest) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = [f"{c.name} (code {c.poll()})" for c in rest]
+    return msg + "\nafter the simulator's loss: " + ", ".join(left)
 
 
 def _quiet_signals() -> None:
@@ -442,7 +578,14 @@ def _quiet_signals() -> None:
 
 
 def _death_report(c: Child, when: str) -> str:
-    return f"{c.name} exited with code {c.returncode} {when}; last lines of {c.log}:\n{c.log_tail()}"
+    msg = f"{c.name} exited with code {c.returncode} {when}; last lines of {c.log}:\n{c.log_tail()}"
+    try:
+        free = shutil.disk_usage(c.out).free
+    except OSError:
+        free = None
+    if free is not None and free < _LOW_DISK_BYTES:
+        msg += f"\n(the file system of {c.out} is full: {free} bytes free)"
+    return msg
 
 
 def _check_children(children: list[Child], *, allow_done: bool) -> None:
@@ -483,6 +626,18 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "mission as `cotrack run` whatever the machine's speed (--speedup becomes a maximum)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="wall seconds for every service to come up (default 60)")
+    p.add_argument("--restart", action="store_true",
+                   help="start a dead uav_agent or gcs again (appending to its log, tlog and journal) instead of "
+                        "stopping the mission; the simulator owns the clock and is never restarted")
+    p.add_argument("--max-restarts", type=int, default=3, metavar="N",
+                   help="restarts allowed per process with --restart (default 3)")
+    p.add_argument("--restart-delay", type=float, default=0.0, metavar="S",
+                   help="wall seconds between a death and the restart (default 0)")
+    p.add_argument("--external-agent", type=int, action="append", default=[], metavar="N",
+                   help="do not start UAV N's agent: another process plays it (repeatable)")
+    p.add_argument("--sim-timeout", type=float, metavar="S",
+                   help="agents and gcs exit cleanly (code 3) S wall seconds after the simulator fell silent "
+                        "(default: they report it and wait)")
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="the services' log level (default INFO)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -501,6 +656,12 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     if not args.speedup > 0:
         print(f"{prog}: error: --speedup must be positive (got {args.speedup})", file=sys.stderr)
         return svc.EXIT_USAGE
+    if args.sim_timeout is not None and not args.sim_timeout > 0:
+        print(f"{prog}: error: --sim-timeout must be positive (got {args.sim_timeout})", file=sys.stderr)
+        return svc.EXIT_USAGE
+    if args.max_restarts < 0 or args.restart_delay < 0:
+        print(f"{prog}: error: --max-restarts and --restart-delay must not be negative", file=sys.stderr)
+        return svc.EXIT_USAGE
     if not 0 <= args.base_port <= 65535 - svc.MONITOR_OFFSET:
         print(f"{prog}: error: --base-port must be in 0..{65535 - svc.MONITOR_OFFSET}", file=sys.stderr)
         return svc.EXIT_USAGE
@@ -511,7 +672,9 @@ def cmd_sitl(args: argparse.Namespace) -> int:
                            base_port=args.base_port, forward=forward, startup_timeout=args.startup_timeout,
                            log_level=args.log_level, signing_key=args.signing_key, figures=not args.no_figures,
                            lockstep=args.lockstep,
-                           progress=not quiet and sys.stderr.isatty(), echo=echo)
+                           progress=not quiet and sys.stderr.isatty(), echo=echo, restart=args.restart,
+                           max_restarts=args.max_restarts, restart_delay=args.restart_delay,
+                           sim_timeout=args.sim_timeout, external_agents=args.external_agent)
     except SitlError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return exc.code

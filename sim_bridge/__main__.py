@@ -26,12 +26,26 @@ statistics and, with ``--lockstep``, hold each frame until every service
 has ticked the previous one. At ``t >= duration`` it sends the STATUSTEXT
 "mission complete" (system 210) to every peer, writes its statistics and
 exits 0.
+
+Impostors: agent ``N`` speaks on vehicle port ``B + N`` only, from the address
+its frames first came from (another one only after :data:`AGENT_MOVE_QUIET_S`
+of silence: a restarted agent); anything else claiming its system id is
+dropped and counted (``dropped:foreign_agent``). Other senders (MAVProxy,
+any ground station) may command the vehicles, as on a real autopilot; with
+``--signing-key`` only holders of the key.
+
+Deadlines (statistics and status file, key ``deadline``): ``frames_missed``
+counts frames that started more than one frame period (wall, at the
+speedup) after their schedule; per agent, the lag of its attitude commands
+(simulated time between the frame a command was computed for and the frame
+it reached the vehicle) and, per service, the lag of its tick reports,
+each as :class:`missions.service.Deadline` (``late_frames``,
+``missed_periods``: a whole ``planner.period_s`` late).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 import time
@@ -42,31 +56,36 @@ from typing import Any
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
-from cotrack.mavlink.transport import MavLink
+from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address, stamp
 from missions import service as svc
 
-__all__ = ["SimService", "build_parser", "main"]
+__all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S"]
 
 _MAV_SEVERITY_NOTICE = 5
+#: Wall seconds an agent's address must be silent before another address may speak for it
+#: (a restarted agent; a live one sends every frame).
+AGENT_MOVE_QUIET_S = 1.0
 
 
-class _TraceWriter:
-    """``--trace FILE``: the simulator's truth per frame (CSV, flushed every second)."""
+class _TraceWriter(LineWriter):
+    """``--trace FILE``: the simulator's truth per frame (CSV, whole rows written every second).
 
-    def __init__(self, path: Path, uav_ids: Sequence[int], target_ids: Sequence[int]) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.f = path.open("w", newline="")
-        self.w = csv.writer(self.f)
+    A killed simulator leaves complete rows only (see
+    :class:`~cotrack.mavlink.transport.LineWriter`); a write error (full
+    disk) stops the file at its last whole row and the service says so.
+    """
+
+    def __init__(self, path: Path, uav_ids: Sequence[int], target_ids: Sequence[int], *,
+                 append: bool = False) -> None:
         cols = ["t"]
         for u in uav_ids:
             cols += [f"uav{u}_{c}" for c in ("n", "e", "alt", "chi", "roll", "roll_cmd", "failsafe", "mode")]
         for tid in target_ids:
             cols += [f"target{tid}_{c}" for c in ("n", "vn", "e", "ve")]
-        self.w.writerow(cols)
-        self._last_flush = time.monotonic()
+        super().__init__(path, header=",".join(cols), flush_interval_s=1.0, append=append)
 
-    def write(self, snap: dict[str, Any]) -> None:
+    def write(self, snap: dict[str, Any]) -> None:  # type: ignore[override]
         row: list[Any] = [f"{snap['time']:.6f}"]
         for i in range(len(snap["uav_ids"])):
             row += [f"{float(snap[k][i]):.9g}" for k in ("uav_n", "uav_e", "uav_alt", "uav_chi", "uav_roll",
@@ -74,14 +93,7 @@ class _TraceWriter:
             row += [int(bool(snap["failsafe"][i])), snap["modes"][i]]
         for x in snap["target_truth"]:
             row += [f"{float(v):.9g}" for v in x]
-        self.w.writerow(row)
-        t = time.monotonic()
-        if t - self._last_flush > 1.0:
-            self.f.flush()
-            self._last_flush = t
-
-    def close(self) -> None:
-        self.f.close()
+        self.write_row(row)
 
 
 class SimService(svc.Service):
@@ -108,16 +120,23 @@ class SimService(svc.Service):
         self.gcs_state: int | None = None
         self.gcs_heard: float | None = None
         self._warned: set[str] = set()
+        self.agent_pins: dict[int, list[Any]] = {}  # UAV n -> [its agent's address, wall time last heard]
         self.lateness = svc.Series()    # wall seconds a frame started after its schedule
         self.tick_wall = svc.Series()   # wall seconds of core.tick per frame
         self.command_lag = {n: svc.Series() for n in self.uav_ids}  # sim seconds: now - command stamp
+        period = scenario.planner.period_s
+        self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
+        self.tick_deadline: dict[str, svc.Deadline] = {}
+        self.frames_missed = 0  # frames started more than a frame period (wall, at the speedup) late
         self.late_commands: list[tuple[float, int, str, float]] = []  # the first few, for diagnosis
         self.synced: dict[str, float] = {}          # service -> latest simulated time it reported ticking
         self.sync_lag: dict[str, svc.Series] = {}   # sim seconds the services' ticks trail the simulator
         self.lockstep = bool(args.lockstep)
         self.lockstep_timeouts = 0
-        self.trace = (_TraceWriter(Path(args.trace), self.uav_ids, [int(t) for t in self.initial.target_ids])
-                      if args.trace else None)
+        self.trace = (_TraceWriter(Path(args.trace), self.uav_ids, [int(t) for t in self.initial.target_ids],
+                                   append=args.append) if args.trace else None)
+        if self.trace is not None:
+            self.outputs.append(self.trace)
 
     # ------------------------------------------------------------ routing
 
@@ -173,13 +192,43 @@ class SimService(svc.Service):
 
     def _drain(self, links: Sequence[MavLink]) -> None:
         for link in links:
-            for msg, _addr in link.poll():
-                self._on_message(link, msg)
+            for msg, addr in link.poll():
+                self._on_message(link, msg, addr)
 
-    def _on_message(self, link: MavLink, msg: Any) -> None:
+    def _agent_source_ok(self, link: MavLink, src: int, addr: Any) -> bool:
+        """An agent speaks on its own vehicle port from one address (another after it fell silent).
+
+        Frames claiming agent ``n`` on another vehicle's port, or from a
+        second address while the first is alive, are impostors: dropped and
+        counted (``dropped:foreign_agent``), so neither the clock's readiness
+        and lockstep nor the deadline statistics can be forged.
+        """
+        n = src - 100
+        if self._link_uav.get(id(link)) != n:
+            self.counts["dropped:foreign_agent"] += 1
+            return False
+        t = time.monotonic()
+        pin = self.agent_pins.get(n)
+        if pin is None or pin[0] == addr or t - pin[1] > AGENT_MOVE_QUIET_S:
+            if pin is not None and pin[0] != addr:
+                self.log.info("agent %d now at %s:%d", n, *addr)
+            self.agent_pins[n] = [addr, t]
+            return True
+        self.counts["dropped:foreign_agent"] += 1
+        return False
+
+    def _on_message(self, link: MavLink, msg: Any, addr: Any = None) -> None:
         src = msg.get_srcSystem()
         mtype = msg.get_type()
-        service = src == codec.GCS_SYSID or 101 <= src <= 100 + codec.MAX_UAVS
+        if 101 <= src <= 100 + codec.MAX_UAVS and addr is not None:
+            if (src - 100) in self.command_lag:
+                if not self._agent_source_ok(link, src, addr):
+                    return
+            elif mtype in ("HEARTBEAT", "SYSTEM_TIME"):  # the runners' protocol from no agent of the mission
+                self.counts["dropped:foreign_agent"] += 1
+                return
+        # The gcs's own keep-alives and tick reports come on the gcs link only.
+        service = (src == codec.GCS_SYSID and link is self.gcs_link) or 101 <= src <= 100 + codec.MAX_UAVS
         if service and mtype == "HEARTBEAT":
             self._on_keepalive(link, msg, src)
             return
@@ -191,6 +240,8 @@ class SimService(svc.Service):
             if t is not None and self.clock_started:
                 lag = self.now - t
                 self.command_lag[src - 100].add(lag)
+                if mtype == "SET_ATTITUDE_TARGET":
+                    self.command_deadline[src - 100].add(lag)
                 if lag > 1e-9 and len(self.late_commands) < 50:
                     self.late_commands.append((round(self.now, 3), src - 100, mtype, round(lag, 3)))
         self.route(self.core.handle(msg, self.now))
@@ -202,7 +253,12 @@ class SimService(svc.Service):
         if t > self.synced.get(name, -1.0):
             self.synced[name] = t
         if self.clock_started:
-            self.sync_lag.setdefault(name, svc.Series()).add(max(0.0, self.now - t))
+            lag = max(0.0, self.now - t)
+            self.sync_lag.setdefault(name, svc.Series()).add(lag)
+            dl = self.tick_deadline.get(name)
+            if dl is None:
+                dl = self.tick_deadline[name] = svc.Deadline(self.frame_dt, self.s.planner.period_s)
+            dl.add(lag)
 
     def _in_step(self, t: float) -> bool:
         """Every agent and the gcs have reported ticking ``t`` (lockstep)."""
@@ -331,7 +387,10 @@ class SimService(svc.Service):
                 if late > 0:
                     wall0 += late
                     due += late
-            self.lateness.add(max(0.0, time.monotonic() - due))
+            late = max(0.0, time.monotonic() - due)
+            self.lateness.add(late)
+            if late > self.frame_dt / self.speedup:
+                self.frames_missed += 1
             self._frame(k)
             self._housekeeping()
             self.write_status("running", sim_t=round(self.now, 3))
@@ -384,12 +443,24 @@ class SimService(svc.Service):
             "lockstep_timeouts": self.lockstep_timeouts,
             "core": {"counters": counters, "rejected": dict(self.core.rejected), "ignored": dict(self.core.ignored)},
             "failsafe_entries": int(counters.get("failsafe_entries", 0)),
+            "deadline": self.deadline(),
         }
 
+    def deadline(self) -> dict[str, Any]:
+        """Frames started late, the agents' command and the services' tick deadlines (module docstring)."""
+        return {"frame_s": self.frame_dt, "period_s": self.s.planner.period_s,
+                "frames": len(self.lateness.values), "frames_missed": self.frames_missed,
+                "commands": {str(n): d.summary() for n, d in self.command_deadline.items()},
+                "ticks": {k: d.summary() for k, d in sorted(self.tick_deadline.items())}}
+
+    def status_extra(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"rejected": dict(self.core.rejected), "deadline": self.deadline(),
+                               "failsafe": [bool(f) for f in self.core.failsafe],
+                               "modes": [int(m) for m in self.core.mode]}
+        return out
+
     def close(self) -> None:
-        if self.trace is not None:
-            self.trace.close()
-        super().close()
+        super().close()  # closes the trace too (one of self.outputs)
 
 
 def build_parser() -> argparse.ArgumentParser:

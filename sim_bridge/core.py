@@ -98,7 +98,6 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack import camera, world
 from cotrack.aircraft import G, AircraftState, GimbalState, gimbal_command, step_aircraft, step_gimbal
 from cotrack.config import Scenario
-from cotrack.geometry import az_el_to_unit
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from cotrack.nodes import GCS, GROUND, Outgoing, agent, stamp
@@ -396,12 +395,18 @@ class SimBridgeCore:
     def _direction_to_body(self, idx: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Gimbal angles (clamped) that put the camera axis on the held direction of UAVs ``idx``."""
         chi = self.uav.chi[idx]
-        yaw = np.where(self._gimbal_frame[idx] == _GIMBAL_VEHICLE, chi + self._gimbal_yaw[idx],
-                       self._gimbal_yaw[idx])
+        vehicle = (self._gimbal_frame[idx] == _GIMBAL_VEHICLE).tolist()
+        yaw = [c + g if v else g for c, g, v in zip(chi.tolist(), self._gimbal_yaw[idx].tolist(), vehicle)]
         # MAVLink pitch is positive up; the project's elevation positive down.
-        l_ned = az_el_to_unit(yaw, -self._gimbal_pitch[idx])
+        el = (-self._gimbal_pitch[idx]).tolist()
+        # geometry.az_el_to_unit on floats (its cosines and sines from numpy, in two calls).
+        k = len(yaw)
+        cos = np.cos(np.array(el + yaw)).tolist()
+        sin = np.sin(np.array(yaw + el)).tolist()
         p = self.uav.p_ned[idx]
-        return gimbal_command(p, self.uav.roll[idx], 0.0, chi, p + l_ned, self.s.gimbal)
+        target = [(pn + cos[i] * cos[k + i], pe + cos[i] * sin[i], pd + sin[k + i])
+                  for i, (pn, pe, pd) in enumerate(p.tolist())]
+        return gimbal_command(p, self.uav.roll[idx], 0.0, chi, np.array(target).reshape(-1, 3), self.s.gimbal)
 
     def _check_failsafe(self) -> None:
         """Enter the failsafe orbit where GUIDED commands have timed out."""

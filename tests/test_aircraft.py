@@ -316,3 +316,49 @@ def test_cached_roll_decay_and_broadcasting_give_the_same_step():
     for f in ("n", "e", "chi", "roll", "alt"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     np.testing.assert_array_equal(st.p_ned, np.column_stack([st.n, st.e, -st.alt]))
+
+
+def _array_paths(monkeypatch):
+    from cotrack import aircraft
+
+    monkeypatch.setattr(aircraft, "_FEW_UAVS", 0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_float_paths_for_a_few_uavs_equal_the_array_code(seed, monkeypatch):
+    """step_aircraft, step_gimbal and gimbal_command on a few UAVs (the simulator's) give the array results."""
+    from cotrack.aircraft import GimbalState, gimbal_command, step_gimbal
+
+    rng = np.random.default_rng(seed)
+    cfgs = [GimbalConfig(), GimbalConfig(az_limit_deg=120.0), GimbalConfig(el_limits_deg=(-30.0, 90.0))]
+    cases = []
+    for trial in range(300):
+        u = int(rng.integers(1, 9))
+        st = AircraftState(n=rng.uniform(-500, 500, u), e=rng.uniform(-500, 500, u), chi=rng.uniform(-4, 4, u),
+                           roll=rng.uniform(-0.8, 0.8, u) * (trial % 5 != 0), alt=rng.uniform(50, 150, u))
+        cmd = rng.uniform(-0.9, 0.9, u) if trial % 3 else float(rng.uniform(-0.9, 0.9))
+        g = GimbalState(rng.uniform(-3.2, 3.2, u), rng.uniform(-0.5, 1.7, u))
+        az_c, el_c = (g.az.copy(), g.el.copy()) if trial % 6 == 0 else (rng.uniform(-4, 4, u), rng.uniform(-0.7, 1.8, u))
+        p = np.column_stack([st.n, st.e, -st.alt])
+        tgt = np.column_stack([rng.uniform(-500, 500, (u, 2)), np.zeros(u)])
+        if trial % 9 == 0:
+            tgt[0] = p[0]  # no direction: looks down
+        dt = (0.1, 1.0 / 30.0)[trial % 2]
+        cases.append((st, cmd, g, az_c, el_c, p, tgt, dt, cfgs[trial % 3]))
+
+    def run():
+        out = []
+        for st, cmd, g, az_c, el_c, p, tgt, dt, cfg in cases:
+            a = step_aircraft(st, cmd, dt, **DYN)
+            b = step_gimbal(g, az_c, el_c, dt, cfg)
+            out.append(([getattr(a, f) for f in ("n", "e", "chi", "roll", "alt")], [b.az, b.el],
+                        list(gimbal_command(p, st.roll, 0.0, st.chi, tgt, cfg))))
+        return out
+
+    fast = run()
+    _array_paths(monkeypatch)
+    for (fa, fg, fc), (ra, rg, rc) in zip(fast, run()):
+        for x, y in zip(fa + fg, ra + rg):  # the same IEEE operations: equal to the bit
+            np.testing.assert_array_equal(x, y)
+        for x, y in zip(fc, rc):
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)

@@ -16,6 +16,16 @@ on both links (MAV_TYPE_ONBOARD_CONTROLLER); MAV_STATE_CRITICAL after
 "mission complete" the agent keeps receiving for ``--drain`` wall seconds
 (the radio's last deliveries), writes its statistics (``--stats``) and
 exits 0.
+
+Failures: with ``--sim-timeout S`` the agent exits cleanly (code 3) when its
+vehicle has been silent for ``S`` wall seconds (default: it reports the
+loss and waits). It logs every peer whose plans stop (``PeerTable``
+inactive after ``planner.plan_timeout_periods`` periods) or resume, and
+every change of the team allocation it plans with; the status file shows
+the active peers and the allocation (``peers_active``, ``allocation``).
+Both links read only the datagrams of their own peer (the simulator's
+vehicle port, the gcs's radio port); anything else is dropped and counted
+(``foreign_source``).
 """
 
 from __future__ import annotations
@@ -59,6 +69,11 @@ class AgentService(svc.Service):
         self.lost = False
         self.complete = False
         self.tick_wall = svc.Series()  # wall seconds per core.tick
+        self.plan_wall = svc.Series()  # wall seconds of the ticks that planned
+        #: plans whose tick took longer than a control period of wall time at the speedup
+        self.plans_over_budget = 0
+        self._peers_active: list[int] | None = None
+        self._allocation: tuple[Any, ...] | None = None
 
     def destinations(self, dest: str) -> list[tuple[MavLink, Any]]:
         kind, num = parse_address(dest)
@@ -74,10 +89,17 @@ class AgentService(svc.Service):
     # ------------------------------------------------------------ loop
 
     def _tick(self, now: float) -> None:
+        plans = len(self.core.planner_s)
         t0 = time.perf_counter()
         self.route(self.core.tick(now))
-        self.tick_wall.add(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        self.tick_wall.add(dt)
         self.clock.ticked = now
+        if len(self.core.planner_s) != plans:
+            self.plan_wall.add(dt)
+            if dt > self.s.planner.period_s / self.speedup:
+                self.plans_over_budget += 1
+            self._report_team(now)
         frame = self.time_report(now)
         if frame is not None:  # to the simulator and to the radio (both pace --lockstep on it)
             self.vehicle_link.send_frame(frame)
@@ -99,6 +121,39 @@ class AgentService(svc.Service):
                 self._tick(due)
         self.route(self.core.handle(msg, self.clock.now))
 
+    def _report_team(self, now: float) -> None:
+        """Log the peers whose plans stopped or resumed, and a new team allocation (after a plan)."""
+        active = self.core.peers.active(now)
+        if self._peers_active is not None:
+            timeout = self.core.peers.timeout_s
+            for u in sorted(set(self._peers_active) - set(active)):
+                self.log.warning("peer %d inactive at t=%.1f s: no plan for %.1f s; planning without it",
+                                 u, now, timeout)
+            for u in sorted(set(active) - set(self._peers_active)):
+                self.log.info("peer %d active at t=%.1f s", u, now)
+        self._peers_active = active
+        a = self.core.assignment
+        key = (tuple(int(u) for u in a.uav_ids), tuple(int(c) for c in a.uav_cluster),
+               tuple(int(f) for f in a.uav_focus))
+        if key != self._allocation:
+            self._allocation = key
+            self.log.info("allocation at t=%.1f s: %s", now, ", ".join(
+                f"UAV {u} -> cluster {c} (focus target {f})" for u, c, f in zip(*key)) or "none")
+
+    def status_extra(self) -> dict[str, Any]:
+        a = self.core.assignment
+        clusters: dict[str, list[int]] = {}
+        for tid, lab in zip(a.target_ids.tolist(), a.labels.tolist()):
+            if lab >= 0:
+                clusters.setdefault(str(lab), []).append(int(tid))
+        return {"peers_active": self._peers_active or [], "plans": len(self.core.planner_s),
+                "plans_over_budget": self.plans_over_budget,
+                "allocation": {"team": [int(u) for u in a.uav_ids],
+                               "cluster": {str(u): int(c) for u, c in zip(a.uav_ids, a.uav_cluster)},
+                               "focus": {str(u): int(f) for u, f in zip(a.uav_ids, a.uav_focus)},
+                               "clusters": clusters},
+                "rejected": dict(self.core.rejected)}
+
     def _housekeeping(self) -> None:
         t = time.monotonic()
         self.check_parent()
@@ -113,6 +168,10 @@ class AgentService(svc.Service):
                 self.lost = False
                 self.log.info("vehicle %d heard again", self.n)
             self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
+        limit = self.args.sim_timeout
+        if self.lost and limit is not None and self.heard_vehicle is not None and t - self.heard_vehicle > limit:
+            self.log.warning("vehicle %d silent for %.1f s (wall, --sim-timeout): stopping", self.n, limit)
+            self.stop_reason = "simulator lost"
         self.send_heartbeat(now_wall=t)
         state = "running" if self.clock.seen else ("ready" if self.heard_vehicle else "waiting")
         self.write_status(state, sim_t=round(self.clock.now, 3),
@@ -149,7 +208,7 @@ class AgentService(svc.Service):
         else:
             self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
         self.write_stats(self._extra_stats())
-        return svc.EXIT_OK
+        return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
 
     def _extra_stats(self) -> dict[str, Any]:
         core = self.core.stats()
@@ -162,6 +221,11 @@ class AgentService(svc.Service):
             "planner_s": [round(float(v), 7) for v in self.core.planner_s],
             "tick_wall_ms": self.tick_wall.summary(1e3, 3),
             "busy_s": round(math.fsum(self.tick_wall.values), 6),
+            # a plan whose tick outlasts a control period of wall time cannot be flown in time
+            "control": {"plans": len(self.core.planner_s), "plan_tick_wall_ms": self.plan_wall.summary(1e3, 3),
+                        "budget_ms": round(1e3 * self.s.planner.period_s / self.speedup, 3),
+                        "plans_over_budget": self.plans_over_budget},
+            "peers_active": self._peers_active or [],
         }
 
 

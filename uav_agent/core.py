@@ -113,7 +113,7 @@ class AgentCore:
         self.assignment: Assignment = Assignment.empty(self.team_ids)
 
         self.rejected: Counter[str] = Counter()
-        self.counts: Counter[str] = Counter()
+        self._counts: Counter[str] = Counter()
         self.planner_s: list[float] = []
         #: per plan: (t, roll_cmd, w2, cluster, focus target, j1, j2)
         self.plan_log: list[tuple[float, float, float, int, int, float, float]] = []
@@ -143,7 +143,7 @@ class AgentCore:
             elif mtype == "HEARTBEAT":
                 self.vehicle_mode = int(msg.custom_mode)
             else:
-                self.counts[_ignored_key(mtype)] += 1
+                self._counts[_ignored_key(mtype)] += 1
             return []
         if src in self._peer_sysids:
             if mtype == "COTRACK_BEARING":
@@ -151,7 +151,7 @@ class AgentCore:
             elif mtype == "COTRACK_PLAN":
                 self._on_plan(msg, now)
             else:
-                self.counts[_ignored_key(mtype)] += 1
+                self._counts[_ignored_key(mtype)] += 1
             return []
         self.rejected["unknown_source"] += 1
         return []
@@ -167,7 +167,7 @@ class AgentCore:
     def _on_detection(self, msg: Any, now: float) -> list[Outgoing]:
         state = codec.detection_state(msg)
         rows = codec.detections_from_message(msg)
-        self.counts["frames"] += 1
+        self._counts["frames"] += 1
         if not np.all(np.isfinite(state)):
             self.rejected["non_finite"] += 1
             return []
@@ -186,7 +186,7 @@ class AgentCore:
         bearings = [Bearing(t, self.uav_id, p, float(a), float(b), self.sigma, int(i))
                     for i, a, b in zip(ids, az, el)]
         self.estimator.ingest(bearings)
-        self.counts["own_bearings"] += len(bearings)
+        self._counts["own_bearings"] += len(bearings)
         out = codec.bearing_messages(self.d, msg.time_usec, self.uav_id, p, self.sigma, ids, az, el)
         return [self._to(GCS, m) for m in out]
 
@@ -219,8 +219,16 @@ class AgentCore:
         """
         if self._peer_pending:
             bearings, self._peer_pending = self._peer_pending, []
-            self.counts["peer_bearings"] += self._estimator.ingest(bearings)
+            self._counts["peer_bearings"] += self._estimator.ingest(bearings)
         return self._estimator
+
+    @property
+    def counts(self) -> Counter[str]:
+        """Event counts (``frames``, ``own_bearings``, ``peer_bearings``, ``plans``, ``ignored:<type>``),
+        with the pending peer bearings fused first (see :attr:`estimator`)."""
+        if self._peer_pending:
+            self.estimator  # noqa: B018 - fuses the pending bearings
+        return self._counts
 
     def _on_plan(self, msg: Any, now: float) -> None:
         d = codec.plan_from_message(msg)
@@ -294,7 +302,7 @@ class AgentCore:
         self.roll_cmd = float(plan.roll_cmds[0])
         self.plan_log.append((now, self.roll_cmd, float(plan.w2), int(plan.cluster),
                               int(self.assignment.for_uav(self.uav_id)[2]), float(plan.j1), float(plan.j2)))
-        self.counts["plans"] += 1
+        self._counts["plans"] += 1
         state = [own.n, own.e, own.chi, own.roll, own.alt]
         msg = codec.plan_message(self.d, int(round(now * 1e6)), self.uav_id, self.period, state,
                                  plan.roll_cmds, plan.gimbal_targets, int(plan.cluster), float(plan.w2))

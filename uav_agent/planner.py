@@ -93,6 +93,8 @@ limits.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 import logging
 import math
@@ -102,6 +104,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
+import scipy.sparse as sparse
 from numpy.typing import ArrayLike, NDArray
 
 from cotrack.aircraft import G, predict_positions
@@ -120,7 +123,9 @@ __all__ = [
     "Planner",
     "relay_beta",
     "roll_candidates",
+    "RoadSearch",
     "EXHAUSTIVE_LIMIT",
+    "SEARCH_LOST_M",
 ]
 
 log = logging.getLogger(__name__)
@@ -134,6 +139,18 @@ _I64 = NDArray[np.int64]
 
 # Relative tolerance of score ties (identical inputs can differ by rounding in reductions).
 _TIE_RTOL = 1e-12
+
+#: A road target whose largest position std exceeds this [m] is planned for at its search point
+#: (:class:`RoadSearch`) instead of its estimated mean.
+SEARCH_LOST_M = 15.0
+#: Probability that a target in view (field-of-view cone, slant range, line of sight) for one control
+#: period is detected: below 1 for the approximations of the look geometry (mid-period position, cells).
+SEARCH_DETECT_P = 0.8
+#: Length of a road cell of the search histogram [m].
+SEARCH_CELL_M = 10.0
+#: The search point maximises the probability within this radius [m], about the camera footprint
+#: (47 m at 100 m altitude for the 50 deg field of view) less a cell.
+SEARCH_WINDOW_M = 40.0
 
 
 @dataclass(frozen=True)
@@ -451,6 +468,204 @@ def _prefix_tree(keys: ArrayLike) -> _Tree:
     return _Tree(node, parent, rep, offset)
 
 
+# ------------------------------------------------------------ search for lost road targets
+
+
+@dataclass(frozen=True, eq=False)
+class _RoadCells:
+    """The road network cut into cells, with the one-period motion of a road target on it.
+
+    Attributes
+    ----------
+    pos : ndarray, shape (N, 2)
+        Cell centres ``[n, e]``.
+    axis : ndarray of int, shape (N,)
+        0: the cell's road runs north-south (``e`` constant), 1: east-west.
+    T : scipy.sparse matrix, shape (2N, 2N)
+        Column-stochastic transition of one control period over the states
+        ``2 i + k`` (cell ``i``, travelling toward + (``k = 0``) or - (``k = 1``)
+        along its axis): stay with ``1 - a``, advance one cell with ``a =
+        v dt / cell`` (at least one cell per period at most); leaving a cell
+        into an intersection the advance splits evenly over forward, left and
+        right among the ways on the map (:class:`cotrack.world.RoadTargets`).
+    near : scipy.sparse matrix, shape (N, N)
+        1 where two cells are within the search window.
+    """
+
+    pos: NDArray[np.float64]
+    axis: NDArray[np.int64]
+    T: sparse.csr_matrix
+    near: sparse.csr_matrix
+
+
+@functools.lru_cache(maxsize=8)
+def _road_cells(size: float, spacing: float, cell: float, speed: float, period: float,
+                window: float) -> _RoadCells:
+    n_lines = int(round(size / spacing)) + 1
+    nc = int(round(size / cell))
+    per = int(round(spacing / cell))
+    keys = [(axis, li, c) for axis in (0, 1) for li in range(n_lines) for c in range(nc)]
+    index = {k: i for i, k in enumerate(keys)}
+    pos = np.array([((c + 0.5) * cell, li * spacing) if axis == 0 else (li * spacing, (c + 0.5) * cell)
+                    for axis, li, c in keys])
+    a = min(speed * period / cell, 1.0)
+    rows: list[int] = []
+    cols: list[int] = []
+    vals: list[float] = []
+    for (axis, li, c), i in index.items():
+        for k, d in enumerate((1, -1)):
+            st = 2 * i + k
+            rows.append(st)
+            cols.append(st)
+            vals.append(1.0 - a)
+            boundary = c + 1 if d > 0 else c            # cell boundary crossed, in cells
+            if boundary % per:                          # mid-block: the next cell
+                outs = [2 * index[(axis, li, c + d)] + k]
+            else:                                       # an intersection: forward, left, right
+                inter = boundary // per
+                outs = []
+                if 0 <= c + d < nc:
+                    outs.append(2 * index[(axis, li, c + d)] + k)
+                for k2, cc in ((0, li * per), (1, li * per - 1)):
+                    if 0 <= cc < nc:
+                        outs.append(2 * index[(1 - axis, inter, cc)] + k2)
+            for o in outs:
+                rows.append(o)
+                cols.append(st)
+                vals.append(a / len(outs))
+    T = sparse.csr_matrix((vals, (rows, cols)), shape=(2 * len(keys), 2 * len(keys)))
+    d = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
+    near = sparse.csr_matrix((d <= window).astype(float))
+    ax = np.array([k[0] for k in keys], dtype=np.int64)
+    pos.setflags(write=False)
+    return _RoadCells(pos, ax, T, near)
+
+
+class RoadSearch:
+    """Bayesian search for lost road targets on the road network (planning only).
+
+    The filter's Gaussian is the right belief while a target is tracked, but
+    not once it has been lost through intersections: its mean then sits
+    where the branches meet, where the target is not, and a UAV sent there
+    (J2) finds nothing while its belief never changes (a Gaussian cannot
+    learn from looking and not seeing).  So each :class:`Planner` keeps, per
+    road target, a histogram over road cells and travel directions (the
+    discrete Bayesian search of Stone, *Theory of Optimal Search*, 1975, and
+    Bourgault, Furukawa and Durrant-Whyte, ICRA 2003, on the road graph):
+
+    * while the target's largest position std is at most
+      :data:`SEARCH_LOST_M`, or it has just shrunk (the filter got bearings),
+      the histogram is the filter's Gaussian evaluated on the cells (position,
+      and direction of travel from the velocity estimate);
+    * otherwise, every control period, the cells this UAV's camera had in
+      view during the last period (the pointing it planned, field-of-view
+      cone, slant range, line of sight) are multiplied by ``1 -``
+      :data:`SEARCH_DETECT_P` (negative information: the target was not
+      seen there), and the histogram moves one period with the road targets'
+      motion (:func:`_road_cells`).
+
+    The planner then plans for a lost target at its *search point*, the cell
+    with the most probability within :data:`SEARCH_WINDOW_M`, at rest, with
+    the filter's covariance (J1 still values looking at it, J2 flies there),
+    and points the gimbal at that point.  The filter and its estimate are
+    unchanged: the station scores the filter.
+
+    Parameters
+    ----------
+    grid : RoadGrid
+    speed : float
+        Nominal road-target speed [m/s] (the middle of ``targets.speed_mps``).
+    period : float
+        Control period [s].
+    """
+
+    def __init__(self, grid: RoadGrid, speed: float, period: float) -> None:
+        self.cells = _road_cells(float(grid.size_m), float(grid.spacing_m), SEARCH_CELL_M, float(speed),
+                                 float(period), SEARCH_WINDOW_M)
+        self.speed = float(speed)
+        self.period = float(period)
+        self.prob: dict[int, _F64] = {}
+        self.sigma: dict[int, float] = {}
+        self.t: float | None = None
+
+    def from_gaussian(self, x: _F64, P: _F64) -> _F64:
+        """The filter's Gaussian on the cells and directions, normalised, shape (2N,)."""
+        c = self.cells
+        Pp = P[np.ix_(POS, POS)] + np.eye(2) * SEARCH_CELL_M ** 2 / 12.0
+        d = c.pos - x[POS]
+        m = np.einsum("ni,ij,nj->n", d, np.linalg.inv(Pp), d)
+        w = np.exp(-0.5 * (m - m.min()))
+        Pv = P[np.ix_([1, 3], [1, 3])] + np.eye(2)
+        Pvi = np.linalg.inv(Pv)
+        u = np.zeros((c.pos.shape[0], 2))
+        u[np.arange(u.shape[0]), c.axis] = 1.0
+        out = np.empty(2 * c.pos.shape[0])
+        for k, sgn in enumerate((1.0, -1.0)):
+            dv = sgn * self.speed * u - x[[1, 3]]
+            out[k::2] = w * np.exp(-0.5 * np.einsum("ni,ij,nj->n", dv, Pvi, dv))
+        total = out.sum()
+        return out / total if total > 0 and np.isfinite(total) else np.full(out.shape, 1.0 / out.size)
+
+    def visible(self, p_ned: _F64, point_ne: _F64, cos_half_fov: float, range_m: float, city: City) -> NDArray[np.bool_]:
+        """Cells in view of a camera at ``p_ned`` pointing at the ground point ``point_ne``, shape (N,)."""
+        c = self.cells
+        l = np.column_stack([c.pos - p_ned[:2], np.full(c.pos.shape[0], -p_ned[2])])
+        r = np.linalg.norm(l, axis=1)
+        g = np.array([point_ne[0] - p_ned[0], point_ne[1] - p_ned[1], -p_ned[2]])
+        gn = float(np.linalg.norm(g))
+        out = np.zeros(c.pos.shape[0], dtype=bool)
+        if not (gn > 0.0 and np.all(np.isfinite(g))):
+            return out
+        cand = np.flatnonzero((r <= range_m) & (l @ g >= cos_half_fov * r * gn))
+        if cand.size:
+            tgt = np.column_stack([c.pos[cand], np.zeros(cand.size)])
+            out[cand[line_of_sight(city, np.broadcast_to(p_ned, tgt.shape), tgt)]] = True
+        return out
+
+    def update(self, t: float, ids: _I64, x: _F64, P: _F64, seen: NDArray[np.bool_] | None) -> None:
+        """Bring the histograms to ``t`` (no-op unless ``t`` is newer than the last update).
+
+        ``seen (N,)``: the cells in view during the last period (None: no
+        look to account for).  ``ids, x, P``: the usable targets of the belief.
+        """
+        if self.t is not None and not t > self.t + 1e-9:
+            if t < self.t - 1e-9:  # time went back: start over
+                self.prob.clear()
+                self.sigma.clear()
+                self.t = None
+            else:
+                return
+        steps = 0 if self.t is None else max(int(round((t - self.t) / self.period)), 1)
+        miss = None if seen is None or not seen.any() else np.repeat(np.where(seen, 1.0 - SEARCH_DETECT_P, 1.0), 2)
+        keep: dict[int, _F64] = {}
+        sig: dict[int, float] = {}
+        for k, tid in enumerate(ids.tolist()):
+            a, b, d = P[k, 0, 0], P[k, 0, 2], P[k, 2, 2]
+            s = math.sqrt(0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b))
+            prev = self.sigma.get(tid)
+            pr = self.prob.get(tid)
+            if pr is None or s <= SEARCH_LOST_M or (prev is not None and s < 0.8 * prev):
+                pr = self.from_gaussian(x[k], P[k])
+            else:
+                if miss is not None:
+                    pr = pr * miss
+                for _ in range(steps):
+                    pr = self.cells.T @ pr
+                total = pr.sum()
+                pr = pr / total if total > 1e-300 else self.from_gaussian(x[k], P[k])
+            keep[tid] = pr
+            sig[tid] = s
+        self.prob, self.sigma, self.t = keep, sig, float(t)
+
+    def search_point(self, tid: int) -> _F64 | None:
+        """The cell centre with the most probability within :data:`SEARCH_WINDOW_M`, or None."""
+        pr = self.prob.get(int(tid))
+        if pr is None:
+            return None
+        mass = self.cells.near @ (pr[0::2] + pr[1::2])
+        return self.cells.pos[int(np.argmax(mass))].copy()
+
+
 @dataclass
 class _Targets:
     """Usable targets and their predictions over the horizon."""
@@ -527,6 +742,11 @@ class Planner:
         self._F_samples = np.array([[transition(float(t)) for t in row] for row in t_samples])  # (m, S, 4, 4)
         self._F_mid = np.array([transition(float(t)) for t in (k + 0.5) * self.period])
         self._F_end = np.array([transition(float(t)) for t in (k + 1.0) * self.period])
+        self.search: RoadSearch | None = None
+        if self.roads is not None:
+            lo, hi = scenario.targets.speed_mps
+            self.search = RoadSearch(self.roads, 0.5 * (lo + hi), self.period)
+        self._last_look: tuple[_F64, _F64] | None = None  # (own [n, e] at the last plan, pointing [n, e])
         self.box = scenario.keep_in_box()
         gn, ge = scenario.ground_station.position_m
         self.gs_ned = np.array([gn, ge, -scenario.ground_station.altitude_m], dtype=float)
@@ -893,6 +1113,56 @@ class Planner:
                     score=0.0, j1=0.0, j2=0.0, w2=0.0, cluster=int(cluster), n_candidates=0,
                     elapsed_s=time.perf_counter() - t0, gimbal_search=reason)
 
+    def _search_belief(self, t: float, own: OwnState, belief: TargetBelief) -> tuple[TargetBelief, set[int]]:
+        """Update the search histograms and plan lost road targets at their search points.
+
+        Returns the belief to plan with (lost targets moved to their search
+        point, at rest, covariance kept) and the lost target ids.  Without a
+        road grid: the belief unchanged.
+        """
+        if self.search is None:
+            return belief, set()
+        ids = np.asarray(belief.ids, dtype=np.int64).reshape(-1)
+        x = np.asarray(belief.x, dtype=float).reshape(-1, 4)
+        P = np.asarray(belief.P, dtype=float).reshape(-1, 4, 4)
+        if not (ids.size == x.shape[0] == P.shape[0]):
+            return belief, set()
+        ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
+        a, bb, d = P[:, 0, 0], P[:, 0, 2], P[:, 2, 2]
+        ok &= (a > 0) & (d > 0) & (a * d - bb * bb > 0)
+        seen = None
+        if (self._last_look is not None and self.search.t is not None
+                and 0.0 < t - self.search.t <= 1.5 * self.period):
+            own0, point = self._last_look
+            mid = 0.5 * (own0 + np.array([own.n, own.e]))
+            seen = self.search.visible(np.array([mid[0], mid[1], -own.alt]), point, self.cos_half_fov,
+                                       self.range_m, self.city)
+        self.search.update(t, ids[ok], x[ok], P[ok], seen)
+        xs = x.copy()
+        lost: set[int] = set()
+        for k in np.flatnonzero(ok):
+            tid = int(ids[k])
+            if self.search.sigma.get(tid, 0.0) > SEARCH_LOST_M:
+                pt = self.search.search_point(tid)
+                if pt is not None:
+                    xs[k] = [pt[0], 0.0, pt[1], 0.0]
+                    lost.add(tid)
+        if not lost:
+            return belief, lost
+        return TargetBelief(ids=ids, x=xs, P=P), lost
+
+    def _remember_look(self, own: OwnState, belief: TargetBelief, targets: _I64, points: _F64) -> None:
+        """Where the camera will look this period: a target's estimated mean (the agent tracks it) or the point."""
+        if self.search is None:
+            return
+        point = np.asarray(points[0], dtype=float)
+        tid = int(targets[0])
+        if tid >= 0:
+            hit = np.flatnonzero(np.asarray(belief.ids) == tid)
+            if hit.size:
+                point = np.asarray(belief.x, dtype=float)[hit[0], POS]
+        self._last_look = (np.array([own.n, own.e], dtype=float), point.copy())
+
     def plan(self, t: float, own: OwnState, peers: Sequence[PeerForecast], belief: TargetBelief,
              assignment: Assignment | None) -> Plan:
         """Plan roll and gimbal inputs over the horizon (thesis, eq 52).
@@ -921,7 +1191,8 @@ class Planner:
         try:
             if not all(math.isfinite(float(v)) for v in (own.n, own.e, own.chi, own.roll, own.alt)):
                 return self._fallback(own, t0, reason="fallback")
-            sc = self.score_candidates(own, peers, belief, assignment)
+            plan_belief, lost = self._search_belief(t, own, belief)
+            sc = self.score_candidates(own, peers, plan_belief, assignment)
             cluster = assignment.for_uav(self.own_id)[0] if assignment is not None else -1
             score = np.where(np.isfinite(sc.score), sc.score, -np.inf)
             if sc.index.size == 0:
@@ -936,6 +1207,10 @@ class Planner:
             else:
                 targets = np.full(self.m, -1, dtype=np.int64)
                 points = sc.ends_ne[b].copy()
+            if lost:
+                # look at the search point itself (the agent points a target id at the filter's mean)
+                targets = np.where(np.isin(targets, list(lost)), -1, targets).astype(np.int64)
+            self._remember_look(own, plan_belief, targets, points)
             return Plan(roll_cmds=sc.roll_cmds[b].copy(), gimbal_targets=targets, gimbal_points_ne=points,
                         score=float(score[b]), j1=float(sc.j1[b]), j2=float(sc.j2[b]), w2=sc.w2,
                         cluster=int(cluster), n_candidates=int(sc.index.size),

@@ -20,6 +20,25 @@ by :mod:`selectors`, no threads.
   ``mavlogfile`` does (8-byte big-endian microseconds since the Unix epoch,
   then the raw frame), flushed regularly so a killed process leaves a file
   ``mavlogdump.py`` and ``mavutil.mavlink_connection(path)`` read.
+  :class:`LineWriter` does the same for text records (CSV rows). Both write
+  whole records only (one ``os.write`` of complete records per flush; a
+  short write, e.g. a full disk, is cut back to the last whole record), can
+  append to a file left by a killed process (its torn last record is cut
+  first), and report a write error in ``error`` instead of raising.
+
+Hostile input
+-------------
+A listener's peers (who gets its traffic) are, for the services'
+listeners (``peers_on_valid=True``), only the addresses that sent at least
+one frame that decoded, so random bytes or, with signing, unsigned or
+forged frames never subscribe anyone to the telemetry. A udpout socket of a
+service (``only_remote=True``) accepts datagrams from its remote address
+only (``recv_errors["foreign_source"]``). With signing, links use
+:class:`ReplayWindowDecoder`: a correctly signed frame is refused as a
+replay when its timestamp was already seen or is more than
+``replay_window_s`` older than its stream's newest, so frames the radio's
+jitter reordered are kept (MAVLink's strictly increasing rule would drop
+them) while duplicates and old frames are still refused.
 
 Encoding identity
 -----------------
@@ -40,6 +59,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import hashlib
 import logging
 import os
 import selectors
@@ -63,6 +83,9 @@ __all__ = [
     "EndpointPool",
     "MavLink",
     "TlogWriter",
+    "LineWriter",
+    "ReplayWindowDecoder",
+    "REPLAY_WINDOW_S",
     "RateLimitedLog",
     "Poller",
     "port_is_free",
@@ -82,6 +105,9 @@ MTU_DATAGRAM = 1472
 #: Attribute set on messages decoded by a :class:`MavLink`: their original
 #: frame is what a relay sends on.
 RX_TAG = "_cotrack_rx"
+#: Signed frames up to this much older than their stream's newest are still
+#: accepted once (reordered by the radio's jitter, which is tens of ms).
+REPLAY_WINDOW_S = 2.0
 
 Address = tuple[str, int]
 
@@ -187,6 +213,10 @@ class _UdpSocket:
     def _on_datagram(self, addr: Address) -> None:
         """Hook for the listener's peer table."""
 
+    def _accept(self, addr: Address) -> bool:
+        """Hook: False drops a datagram from ``addr`` unread (a udpout socket's source filter)."""
+        return True
+
     def recv(self, max_datagrams: int = 4096) -> list[tuple[bytes, Address]]:
         """Every datagram waiting (at most ``max_datagrams``), without blocking."""
         out: list[tuple[bytes, Address]] = []
@@ -203,6 +233,9 @@ class _UdpSocket:
                 self.recv_errors[errno.errorcode.get(exc.errno or 0, "other")] += 1
                 break
             addr = (str(addr[0]), int(addr[1]))
+            if not self._accept(addr):
+                self.recv_errors["foreign_source"] += 1
+                continue
             self.datagrams_in += 1
             self.bytes_in += len(data)
             self._on_datagram(addr)
@@ -254,6 +287,13 @@ class UdpListener(_UdpSocket):
     rcvbuf : int
         Receive (and send) buffer size asked for, bytes.
 
+    peers_on_valid : bool
+        False (default): every address a datagram came from joins
+        :attr:`peers`. True: only through :meth:`note_peer`, which
+        :class:`MavLink` calls for datagrams holding at least one frame that
+        decoded (with signing: correctly signed), so junk, unsigned or forged
+        input never subscribes its sender to this socket's traffic.
+
     Raises
     ------
     PortInUseError
@@ -267,7 +307,8 @@ class UdpListener(_UdpSocket):
         order first heard.
     """
 
-    def __init__(self, port: int, host: str = DEFAULT_HOST, *, rcvbuf: int = RCVBUF_BYTES) -> None:
+    def __init__(self, port: int, host: str = DEFAULT_HOST, *, rcvbuf: int = RCVBUF_BYTES,
+                 peers_on_valid: bool = False) -> None:
         sock = _make_socket(rcvbuf)
         try:
             sock.bind((host, int(port)))
@@ -280,8 +321,14 @@ class UdpListener(_UdpSocket):
         self.host = host
         self.port = self.local_address[1]
         self.peers: dict[Address, float] = {}
+        self.peers_on_valid = bool(peers_on_valid)
 
     def _on_datagram(self, addr: Address) -> None:
+        if not self.peers_on_valid:
+            self.peers[addr] = time.monotonic()
+
+    def note_peer(self, addr: Address) -> None:
+        """``addr`` sent valid input: it joins (or refreshes) :attr:`peers`."""
         self.peers[addr] = time.monotonic()
 
     def send(self, data: bytes, addr: Address | None = None) -> int:
@@ -307,11 +354,15 @@ class UdpSender(_UdpSocket):
     """The *udpout* side: sends to ``host:port`` from an ephemeral loopback port.
 
     The socket is not connected, so an ICMP "port unreachable" (nobody
-    listening yet) does not poison later sends, and it receives replies
-    from any address (as pymavlink's ``udpout:``).
+    listening yet) does not poison later sends. By default it receives
+    replies from any address (as pymavlink's ``udpout:``); with
+    ``only_remote`` only datagrams from ``host:port`` are read, the others
+    are dropped unread and counted in ``recv_errors["foreign_source"]`` (a
+    service's link to one known peer: nobody else can inject into it).
     """
 
-    def __init__(self, host: str, port: int, *, rcvbuf: int = RCVBUF_BYTES, bind_host: str | None = None) -> None:
+    def __init__(self, host: str, port: int, *, rcvbuf: int = RCVBUF_BYTES, bind_host: str | None = None,
+                 only_remote: bool = False) -> None:
         sock = _make_socket(rcvbuf)
         try:
             sock.bind((bind_host if bind_host is not None else (DEFAULT_HOST if host.startswith("127.") else ""), 0))
@@ -320,6 +371,14 @@ class UdpSender(_UdpSocket):
             raise
         super().__init__(sock)
         self.remote: Address = (host, int(port))
+        self.only_remote = bool(only_remote)
+        try:  # compare with what recvfrom reports: a numeric address
+            self._remote_ip: Address = (socket.gethostbyname(host), int(port))
+        except OSError:
+            self._remote_ip = self.remote
+
+    def _accept(self, addr: Address) -> bool:
+        return not self.only_remote or addr == self._remote_ip
 
     def send(self, data: bytes, addr: Address | None = None) -> int:
         """Send ``data`` to the remote address (or to ``addr``); returns datagrams sent."""
@@ -349,75 +408,260 @@ def port_is_free(port: int, host: str = DEFAULT_HOST) -> bool:
 # --------------------------------------------------------------------------
 
 
-class TlogWriter:
+class _RecordFile:
+    """An append-only file of whole records (see :class:`TlogWriter`, :class:`LineWriter`).
+
+    Records are buffered and written with ``os.write`` in whole records, so a
+    process killed at any instant leaves only complete records on disk. A
+    write error (``ENOSPC``: disk full, ``EIO``, ...) never raises: the file
+    is cut back to its last whole record, :attr:`error` keeps the exception,
+    and later records are counted in :attr:`lost` and dropped; the owner
+    decides whether to stop (the services do, saying why).
+
+    Parameters
+    ----------
+    path : str or Path
+        File to write; parent directories are created.
+    flush_interval_s : float
+        Buffered records are written at the first record this long (wall
+        clock) after the last write, or by :meth:`flush_if_due`.
+    append : bool
+        Keep the file's content and add to it (a restarted service resumes
+        its record); a torn last record left by a killed writer is cut
+        first (:attr:`repaired_bytes`). False truncates the file.
+    max_buffer : int
+        Bytes buffered before a write regardless of the interval.
+
+    Raises
+    ------
+    OSError
+        When the file cannot be opened (a read-only place, a file where a
+        directory is expected, no space for the directory entry).
+    """
+
+    def __init__(self, path: str | Path, *, flush_interval_s: float = 0.5, append: bool = False,
+                 max_buffer: int = 256 * 1024) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.repaired_bytes = self.repair(self.path) if append and self.path.exists() else 0
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if append else os.O_TRUNC)
+        self._fd: int | None = os.open(self.path, flags, 0o644)
+        self._size = os.fstat(self._fd).st_size  # bytes on disk: always a record boundary
+        self.flush_interval_s = float(flush_interval_s)
+        self.max_buffer = int(max_buffer)
+        self._buf = bytearray()
+        self._pending = 0  # records in the buffer
+        self._last_flush = time.monotonic()
+        #: Records and bytes handed to :meth:`_append` and not lost.
+        self.records = 0
+        self.bytes = 0
+        #: Records dropped after a write error.
+        self.lost = 0
+        #: The write error that stopped the file, or None.
+        self.error: OSError | None = None
+
+    @staticmethod
+    def record_end(data: bytes | memoryview, pos: int) -> int | None:
+        """End offset of the whole record starting at ``pos``, or None if it is torn (subclasses)."""
+        raise NotImplementedError
+
+    @classmethod
+    def repair(cls, path: str | Path) -> int:
+        """Cut a torn last record off ``path`` (a writer killed mid-write); returns the bytes cut."""
+        p = Path(path)
+        data = p.read_bytes()
+        pos = 0
+        while pos < len(data):
+            end = cls.record_end(data, pos)
+            if end is None:
+                break
+            pos = end
+        cut = len(data) - pos
+        if cut:
+            os.truncate(p, pos)
+        return cut
+
+    @property
+    def closed(self) -> bool:
+        return self._fd is None
+
+    def _append(self, rec: bytes) -> None:
+        if self._fd is None:
+            if self.error is not None:
+                self.lost += 1
+            return
+        self._buf += rec
+        self._pending += 1
+        self.records += 1
+        self.bytes += len(rec)
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_interval_s or len(self._buf) >= self.max_buffer:
+            self.flush(now)
+
+    def flush(self, now: float | None = None) -> None:
+        """Write the buffered records (whole records only, even when the disk fills up)."""
+        self._last_flush = time.monotonic() if now is None else now
+        if self._fd is None or not self._buf:
+            return
+        view = memoryview(self._buf)
+        done = 0
+        try:
+            while done < len(view):
+                n = os.write(self._fd, view[done:])
+                if n <= 0:  # a regular file never does this, but a loop must not spin
+                    raise OSError(errno.EIO, "write returned 0")
+                done += n
+        except OSError as exc:
+            view.release()
+            self._fail(exc)
+            return
+        view.release()
+        self._size += done
+        self._buf.clear()
+        self._pending = 0
+
+    def _fail(self, exc: OSError) -> None:
+        """Stop after a write error, leaving the file at its last whole record."""
+        self.error = exc
+        self.lost += self._pending
+        self.records -= self._pending
+        self._buf.clear()
+        self._pending = 0
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            try:
+                os.ftruncate(fd, self._size)  # a short write left part of a record
+            except OSError:
+                pass
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def flush_if_due(self) -> None:
+        """Write what was buffered more than ``flush_interval_s`` ago (call it from an idle loop)."""
+        if self._buf and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def close(self) -> None:
+        """Write what is buffered, ``fsync`` and close (idempotent; never raises)."""
+        if self._fd is None:
+            return
+        self.flush()
+        if self._fd is None:  # the last write failed
+            return
+        fd, self._fd = self._fd, None
+        try:
+            os.fsync(fd)
+        except OSError:
+            pass
+        os.close(fd)
+
+    def __enter__(self) -> "_RecordFile":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _mavlink_frame_len(data: bytes | memoryview, pos: int) -> int | None:
+    """Length of the MAVLink 1 or 2 frame starting at ``data[pos]``, or None when it is cut or not a frame."""
+    avail = len(data) - pos
+    if avail < 2:
+        return None
+    marker, plen = data[pos], data[pos + 1]
+    if marker == 0xFD:
+        if avail < 3:
+            return None
+        n = 10 + plen + 2 + (13 if data[pos + 2] & 0x01 else 0)
+    elif marker == 0xFE:
+        n = 6 + plen + 2
+    else:
+        return None
+    return n if n <= avail else None
+
+
+class TlogWriter(_RecordFile):
     """A MAVProxy-compatible ``.tlog``: per frame, ``>Q`` microseconds since the epoch, then the frame.
 
     Parameters
     ----------
     path : str or Path
-        File to create (truncated); parent directories are created.
+        File to create (truncated, or appended to with ``append``); parent
+        directories are created.
     flush_interval_s : float
-        The file is flushed at the first write this long (wall clock) after
-        the last flush, or by :meth:`flush_if_due` from an idle loop, so a
-        killed process leaves at most about this much unwritten.
+        The file is written at the first record this long (wall clock) after
+        the last write, or by :meth:`flush_if_due` from an idle loop, so a
+        killed process leaves at most about this much unwritten, and only
+        whole records.
+    append : bool
+        Add to an existing tlog (a restarted service); a torn last record is
+        cut first.
 
     Notes
     -----
     One record holds exactly one frame (a reader expects a timestamp after
     every frame), so a datagram carrying several frames is written as
     several records. The timestamp is the wall clock, as MAVProxy writes it;
-    the simulated time is inside the messages.
+    the simulated time is inside the messages. A write error (disk full) is
+    kept in :attr:`error`, the file stays readable to its last whole record.
     """
 
-    def __init__(self, path: str | Path, *, flush_interval_s: float = 0.5) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = self.path.open("wb")
-        self.flush_interval_s = float(flush_interval_s)
-        self._last_flush = time.monotonic()
-        self._dirty = False
-        self.records = 0
-        self.bytes = 0
+    @staticmethod
+    def record_end(data: bytes | memoryview, pos: int) -> int | None:
+        n = _mavlink_frame_len(data, pos + 8) if len(data) - pos > 8 else None
+        return None if n is None else pos + 8 + n
 
     def write(self, frame: bytes | bytearray, t_unix: float | None = None) -> None:
         """Append one frame stamped ``t_unix`` (default now)."""
-        if self._f.closed:
+        if self._fd is None and self.error is None:
             return
         t = time.time() if t_unix is None else float(t_unix)
-        rec = struct.pack(">Q", int(t * 1e6)) + bytes(frame)
-        self._f.write(rec)
-        self.records += 1
-        self.bytes += len(rec)
-        self._dirty = True
-        now = time.monotonic()
-        if now - self._last_flush >= self.flush_interval_s:
-            self.flush(now)
-
-    def flush(self, now: float | None = None) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._last_flush = time.monotonic() if now is None else now
-        self._dirty = False
-
-    def flush_if_due(self) -> None:
-        """Flush what was written more than ``flush_interval_s`` ago (call it from an idle loop)."""
-        if self._dirty and time.monotonic() - self._last_flush >= self.flush_interval_s:
-            self.flush()
-
-    def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            try:
-                os.fsync(self._f.fileno())
-            except OSError:
-                pass
-            self._f.close()
+        self._append(struct.pack(">Q", int(t * 1e6)) + bytes(frame))
 
     def __enter__(self) -> "TlogWriter":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+
+class LineWriter(_RecordFile):
+    """Text records, one line each (CSV rows, journals), written whole (see :class:`TlogWriter`).
+
+    ``write_line`` takes one line without its newline; :meth:`write_row`
+    formats a CSV row. With ``append`` an existing file keeps its lines and a
+    torn last line (no newline) is cut; ``header`` is written only when the
+    file is empty.
+    """
+
+    def __init__(self, path: str | Path, *, header: str | None = None, flush_interval_s: float = 1.0,
+                 append: bool = False) -> None:
+        super().__init__(path, flush_interval_s=flush_interval_s, append=append)
+        if header is not None and self._size == 0:
+            self.write_line(header)
+
+    @staticmethod
+    def record_end(data: bytes | memoryview, pos: int) -> int | None:
+        end = bytes(data[pos:]).find(b"\n")
+        return None if end < 0 else pos + end + 1
+
+    @classmethod
+    def repair(cls, path: str | Path) -> int:
+        """Cut a torn last line (no newline) off ``path``; returns the bytes cut."""
+        p = Path(path)
+        data = p.read_bytes()
+        keep = data.rfind(b"\n") + 1
+        if keep < len(data):
+            os.truncate(p, keep)
+        return len(data) - keep
+
+    def write_line(self, line: str) -> None:
+        self._append(line.encode("utf-8") + b"\n")
+
+    def write_row(self, row: Sequence[Any]) -> None:
+        """One CSV row (values with ``str``; no quoting needed for numbers and plain names)."""
+        self.write_line(",".join(str(v) for v in row))
+
+    def __enter__(self) -> "LineWriter":
+        return self
 
 
 # --------------------------------------------------------------------------
@@ -474,6 +718,79 @@ class EndpointPool:
             return None
 
 
+class ReplayWindowDecoder(Decoder):
+    """A :class:`~cotrack.mavlink.codec.Decoder` whose replay check tolerates reordering.
+
+    MAVLink signing (and pymavlink) refuses a signed frame whose timestamp
+    is not newer than its stream's last one. A relay with jitter (the
+    SITL's radio) reorders frames, which that rule drops as replays. Here a
+    correctly signed frame of a known stream ``(link id, system,
+    component)`` is accepted once if its timestamp is newer than the
+    stream's newest, or within ``window_s`` below it and not seen before;
+    a timestamp seen before (a duplicate: replayed or received twice) or
+    older than the window is a ``replay``. A new stream more than 60 s
+    behind the decoder's timestamp is a ``replay`` too (pymavlink's rule).
+    The signature is checked first, so a forged frame never touches the
+    bookkeeping.
+
+    Parameters
+    ----------
+    signing_key : bytes, optional
+        As :class:`~cotrack.mavlink.codec.Decoder`.
+    window_s : float
+        Reordering accepted, seconds of signing time.
+    **kwargs
+        Passed to :class:`~cotrack.mavlink.codec.Decoder`.
+
+    Attributes
+    ----------
+    reordered : int
+        Frames accepted below their stream's newest timestamp.
+    """
+
+    _NEW_STREAM_SLACK = 6_000_000  # 60 s in 10 us units (pymavlink's)
+
+    def __init__(self, signing_key: bytes | None = None, *, window_s: float = REPLAY_WINDOW_S, **kwargs: Any) -> None:
+        super().__init__(signing_key, **kwargs)
+        self.window = int(round(float(window_s) * 100_000))
+        self.reordered = 0
+        # stream -> [newest timestamp, timestamps seen (set), the same in arrival order (deque)]
+        self._streams: dict[tuple[int, int, int], list[Any]] = {}
+
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        key = self._key
+        assert key is not None
+        if hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            self._sig_reason = "bad_signature"
+            return False
+        ts = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+        stream = (int(msgbuf[-13]), int(src_system), int(src_component))
+        signing = self.mav.signing
+        st = self._streams.get(stream)
+        if st is None:
+            if ts + self._NEW_STREAM_SLACK < signing.timestamp:
+                self._sig_reason = "replay"
+                return False
+            st = self._streams[stream] = [ts, {ts}, collections.deque([ts])]
+        else:
+            newest, seen, order = st
+            if ts > newest:
+                st[0] = newest = ts
+            elif ts in seen or ts <= newest - self.window:
+                self._sig_reason = "replay"
+                return False
+            else:
+                self.reordered += 1
+            seen.add(ts)
+            order.append(ts)
+            floor = newest - self.window
+            while order and order[0] <= floor:  # forget what the window no longer needs
+                seen.discard(order.popleft())
+        if ts > signing.timestamp:
+            signing.timestamp = ts
+        return True
+
+
 class MavLink:
     """A UDP socket carrying MAVLink 2: decode what arrives, encode what leaves, log both.
 
@@ -491,6 +808,8 @@ class MavLink:
         :class:`~cotrack.mavlink.codec.Decoder`).
     allow_unsigned_ids : iterable of int
         Message ids accepted unsigned on this link when signing.
+    replay_window_s : float
+        Reordering of signed frames accepted (see :class:`ReplayWindowDecoder`).
 
     Attributes
     ----------
@@ -503,7 +822,7 @@ class MavLink:
     def __init__(self, sock: UdpListener | UdpSender, pool: EndpointPool, name: str, *,
                  tlog: TlogWriter | None = None, signing_key: bytes | None = None,
                  allow_unsigned_ids: Iterable[int] = (), logger: logging.Logger | None = None,
-                 max_datagram: int | None = None) -> None:
+                 max_datagram: int | None = None, replay_window_s: float = REPLAY_WINDOW_S) -> None:
         self.sock = sock
         #: Largest datagram :meth:`send_frames` builds: a loopback link takes
         #: ~64 KB, anything else one Ethernet MTU of UDP payload.
@@ -512,8 +831,8 @@ class MavLink:
         self.pool = pool
         self.name = name
         self.tlog = tlog
-        self.decoder = Decoder(signing_key, dialect=pool.dialect, stream=False,
-                               allow_unsigned_ids=allow_unsigned_ids)
+        self.decoder = ReplayWindowDecoder(signing_key, window_s=replay_window_s, dialect=pool.dialect,
+                                           stream=False, allow_unsigned_ids=allow_unsigned_ids)
         self.messages_in = 0
         self.messages_out = 0
         self.by_type_in: collections.Counter[str] = collections.Counter()
@@ -538,6 +857,8 @@ class MavLink:
                 self._rate.log(logging.DEBUG, "malformed", "%s: malformed datagram of %d bytes from %s:%d "
                                "(drops so far: %s)", self.name, len(data), addr[0], addr[1],
                                dict(self.decoder.errors))
+            if msgs and isinstance(self.sock, UdpListener) and self.sock.peers_on_valid:
+                self.sock.note_peer(addr)  # valid input: the sender may get this socket's traffic
             t = time.time()
             for m in msgs:
                 setattr(m, RX_TAG, True)
