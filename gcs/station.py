@@ -63,6 +63,9 @@ __all__ = [
     "Station",
 ]
 
+#: A bearing stamped more than this after the receiver's clock is refused [s].
+FUTURE_TOLERANCE_S = 0.5
+
 UNCERTAINTY_DEFINITION = (
     "sqrt of the largest eigenvalue of the 2x2 [north, east] position covariance (m), "
     "sampled at every truth message; failure when any target exceeds mission.failure_uncertainty_m"
@@ -316,6 +319,11 @@ class Station:
             bearings = bearings_from_msg(msg)
         except (TypeError, ValueError, AttributeError, OverflowError):
             self.rejected["malformed_bearing"] += 1
+            return 0
+        # A bearing from the future (a hostile or broken clock) would move the
+        # filter's clock ahead and freeze every later update: refuse it.
+        if msg.time_usec * 1e-6 > now + FUTURE_TOLERANCE_S:
+            self.rejected["bearing_from_future"] += 1
             return 0
         return self.ingest(bearings)
 

@@ -260,11 +260,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     # Subcommands that live beside the code they drive.
     from gcs import monitor
-    from missions import sitl, sweep
+    from missions import fuzz, sitl, sweep
 
     sitl.register(sub)
     sweep.register(sub)
     monitor.register(sub)
+    fuzz.register(sub)
 
     p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file",
                        description="Write a random 32-byte MAVLink 2 signing key (64 hex digits) to FILE, "

@@ -621,6 +621,8 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
         if name.startswith("uav_agent"):
             r.update({f"estimator:{k}": int(v) for k, v in c.estimator.rejected.items()})
             r.update({f"peers:{k}": int(v) for k, v in c.peers.rejected.items()})
+        if name == "gcs":
+            r.update({f"station:{k}": int(v) for k, v in getattr(c.station, "rejected", {}).items()})
         rejected[name] = dict(sorted(r.items()))
     deadline = {name: {"max_handle_ms": round(v[0] * 1e3, 3), "max_tick_ms": round(v[1] * 1e3, 3),
                        "budget_ms": round(budget * 1e3, 3), "misses": int(v[2])} for name, v in slow.items()}

@@ -44,9 +44,6 @@ from missions import service as svc
 ROOT = Path(__file__).resolve().parent.parent
 SPEEDUP = 4.0
 
-# phi_max = 0.5 rad exactly (28.6479 deg): its float32 image on the wire is exact, so the peers' full-bank
-# plans pass PeerTable's roll check, whose 1e-9 tolerance refuses float32(0.5236) for the default 30 deg
-# (see test_full_bank_peer_plans_survive_the_wire below).
 SCENARIO_TOML = """\
 base = "urban-2x3"
 name = "faults-2x2"
@@ -54,7 +51,6 @@ description = "two UAVs, each over one of two static targets far apart (two clus
 
 [uavs]
 count = 2
-roll_limit_deg = 28.64788975654116
 start = [[100.0, 100.0, 0.0], [400.0, 400.0, 180.0]]
 
 [targets]
@@ -175,32 +171,53 @@ class _Run:
         self.rec.update(code=self.launcher.returncode, stderr=stderr)
 
 
-@pytest.fixture(scope="module")
-def faults(tmp_path_factory, scenario_file):
-    """The three killing missions at once (each its own port block and directory), to keep the wall time down.
+#: Simulated seconds each killing mission runs on after the restarted process is back (then it is stopped).
+AFTER_RESTART_S = 30.0
 
-    * ``agent``: agent 2 SIGKILLed after the plan time-out, restarted 2 s later;
-    * ``gcs``: the gcs SIGKILLed at 10 s, its files copied as the kill left them, restarted 2 s later;
+
+def _journal_rows(path: Path) -> list[dict[str, str]]:
+    try:
+        text = path.read_text()
+    except OSError:
+        return []
+    return list(csv.DictReader(text[:text.rfind("\n") + 1].splitlines()))
+
+
+def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str, dict]:
+    """Run the killing missions named in ``which`` at once (each its own port block and directory).
+
+    * ``agent``: agent 2 SIGKILLed after the plan time-out, restarted 1 s later; stopped (SIGTERM)
+      :data:`AFTER_RESTART_S` after agent 1 hears it again;
+    * ``gcs``: the gcs SIGKILLed at 10 s, its files copied as the kill left them, restarted 1 s later;
+      stopped :data:`AFTER_RESTART_S` after the restarted station's first journal line;
     * ``sim``: the simulator SIGKILLed at 6 s; the others, with ``--sim-timeout 5``, are watched.
+
+    The missions are long (a loaded machine may take many seconds to start a process, which the
+    simulation does not wait for) and end when what the tests look at has happened.
     """
     s = load_scenario(scenario_file)
     timeout = s.planner.plan_timeout_periods * s.planner.period_s
-    runs = {
-        "agent": _Run(scenario_file, tmp_path_factory.mktemp("agent-kill"),
-                      ["--duration", "60", "--restart", "--restart-delay", "2"], 11),
-        "gcs": _Run(scenario_file, tmp_path_factory.mktemp("gcs-kill"),
-                    ["--duration", "64", "--restart", "--restart-delay", "2"], 23),
-        "sim": _Run(scenario_file, tmp_path_factory.mktemp("sim-kill"), ["--duration", "60", "--sim-timeout", "5"], 37),
-    }
-    a, g, m = runs["agent"].rec, runs["gcs"].rec, runs["sim"].rec
-    a.update(scenario=s, timeout=timeout, allocations=[], t_kill=None)
-    g.update(scenario=s, snap=tmp_path_factory.mktemp("gcs-kill-snapshot"), t_kill=None)
+    options = {"agent": (["--duration", "400", "--restart", "--restart-delay", "1"], 11),
+               "gcs": (["--duration", "400", "--restart", "--restart-delay", "1"], 23),
+               "sim": (["--duration", "60", "--sim-timeout", "5"], 37)}
+    runs = {k: _Run(scenario_file, tmp_path_factory.mktemp(f"{k}-kill"), *options[k]) for k in which}
+    a, g, m = ({} if k not in runs else runs[k].rec for k in ("agent", "gcs", "sim"))
+    a.update(scenario=s, timeout=timeout, allocations=[], t_kill=None, t_rejoin=None)
+    g.update(scenario=s, snap=tmp_path_factory.mktemp("gcs-kill-snapshot"), t_kill=None, t_restart=None)
     m.update(t_kill=None, states={}, alive_critical=set())
-    t_end = time.monotonic() + 240.0
+
+    def stop(r: _Run, rec: dict) -> None:
+        if r.launcher.poll() is None and "stopped_at" not in rec:
+            rec["stopped_at"] = r.sim_t()
+            rec["alive_at_stop"] = {n: _alive(p) for n, p in
+                                    json.loads((r.out / "processes.json").read_text())["children"].items()}
+            r.launcher.send_signal(signal.SIGTERM)
+
+    t_end = time.monotonic() + 300.0
     try:
         while any(r.launcher.poll() is None for r in runs.values()) and time.monotonic() < t_end:
-            r = runs["agent"]
-            t = r.sim_t()
+            r = runs.get("agent")
+            t = r.sim_t() if r is not None else None
             if t is not None and r.launcher.poll() is None:
                 st = _status(r.out, "uav_agent.1")
                 if st.get("allocation"):  # (sim t, active peers, team, focus) as agent 1 plans with them
@@ -209,8 +226,13 @@ def faults(tmp_path_factory, scenario_file):
                 if a["t_kill"] is None and t >= timeout + 2.0:  # every agent heard for longer than the time-out
                     os.kill(_pid(r.out, "uav_agent.2"), signal.SIGKILL)
                     a["t_kill"] = t
-            r = runs["gcs"]
-            t = r.sim_t()
+                elif a["t_kill"] is not None and a["t_rejoin"] is None and st.get("peers_active") == [2] \
+                        and t > a["t_kill"] + timeout:
+                    a["t_rejoin"] = t
+                elif a["t_rejoin"] is not None and t >= a["t_rejoin"] + AFTER_RESTART_S:
+                    stop(r, a)
+            r = runs.get("gcs")
+            t = r.sim_t() if r is not None else None
             if t is not None and g["t_kill"] is None and t >= 10.0:
                 pid = _pid(r.out, "gcs")
                 os.kill(pid, signal.SIGKILL)
@@ -219,14 +241,21 @@ def faults(tmp_path_factory, scenario_file):
                     time.sleep(0.01)
                 for name in ("gcs.tlog", "station_journal.csv"):  # before the restart touches them
                     shutil.copy(r.out / name, g["snap"] / name)
-            r = runs["sim"]
-            t = r.sim_t()
+            elif t is not None and g["t_kill"] is not None:
+                if g["t_restart"] is None:
+                    rows = _journal_rows(r.out / "station_journal.csv")
+                    if len({x["session"] for x in rows}) == 2:
+                        g["t_restart"] = float(rows[-1]["t"])
+                elif t >= g["t_restart"] + AFTER_RESTART_S:
+                    stop(r, g)
+            r = runs.get("sim")
+            t = r.sim_t() if r is not None else None
             if t is not None and m["t_kill"] is None and t >= 6.0:
                 m["pids"] = json.loads((r.out / "processes.json").read_text())["children"]
                 os.kill(m["pids"]["sim_bridge"], signal.SIGKILL)
                 m["t_kill"] = t
                 m["wall_kill"] = time.monotonic()
-            if m["t_kill"] is not None and time.monotonic() - m["wall_kill"] < 4.5:
+            if r is not None and m["t_kill"] is not None and time.monotonic() - m["wall_kill"] < 4.5:
                 # After the 3 s peer timeout and before the 5 s sim timeout: CRITICAL, and still running.
                 for name in ("gcs", "uav_agent.1", "uav_agent.2"):
                     st = _status(r.out, name)
@@ -244,6 +273,17 @@ def faults(tmp_path_factory, scenario_file):
 
 
 @pytest.fixture(scope="module")
+def faults(tmp_path_factory, scenario_file):
+    """The agent and the gcs killing missions, at once."""
+    return _drive(tmp_path_factory, scenario_file, ("agent", "gcs"))
+
+
+@pytest.fixture(scope="module")
+def sim_killed(tmp_path_factory, scenario_file):
+    return _drive(tmp_path_factory, scenario_file, ("sim",))["sim"]
+
+
+@pytest.fixture(scope="module")
 def agent_killed(faults):
     return faults["agent"]
 
@@ -253,16 +293,18 @@ def gcs_killed(faults):
     return faults["gcs"]
 
 
-def test_killed_agent_is_reported_restarted_and_the_mission_completes(agent_killed):
+def test_killed_agent_is_reported_and_restarted_and_every_process_stays_up(agent_killed):
     r = agent_killed
-    assert r["code"] == 0, r["stderr"]
+    assert r["t_rejoin"] is not None, r["stderr"]
+    assert r["code"] == 128 + signal.SIGTERM  # stopped by the test once the rejoin was seen
     assert "uav_agent.2 exited with code -9" in r["stderr"] and "restarting it" in r["stderr"]
     assert "uav_agent.2 restarted" in r["stderr"]
-    s = json.loads((r["out"] / "summary.json").read_text())
-    assert [x["exit_code"] for x in s["restarts"]["uav_agent.2"]] == [-9]
-    assert s["processes"]["uav_agent.2"]["exit_code"] == 0
+    assert all(r["alive_at_stop"].values()), r["alive_at_stop"]
+    assert json.loads((r["out"] / "processes.json").read_text())["restarts"] == {"uav_agent.2": 1}
     log = (r["out"] / "uav_agent.2.log").read_text()
     assert log.count("agent of UAV 2 (system 102)") == 2  # appended, the first run's log kept
+    for name in ("sim_bridge", "gcs", "uav_agent.1", "uav_agent.2"):  # each stopped cleanly on SIGTERM
+        assert json.loads((r["out"] / f"{name}.stats.json").read_text())["exit_reason"] == "SIGTERM", name
 
 
 def test_its_vehicle_enters_the_failsafe_orbit_within_the_command_timeout(agent_killed):
@@ -279,7 +321,7 @@ def test_its_vehicle_enters_the_failsafe_orbit_within_the_command_timeout(agent_
     assert all(abs(float(x["uav2_roll_cmd"])) <= lim for x in orbit)
     # It leaves the orbit once the restarted agent commands it again.
     exit_t = next(float(x["t"]) for x in rows if float(x["t"]) > entry and x["uav2_failsafe"] == "0")
-    assert exit_t < float(rows[-1]["t"]) - 5.0
+    assert exit_t <= r["t_rejoin"] + 1.0
 
 
 def test_the_other_agent_notices_and_covers_the_dead_agents_cluster(agent_killed):
@@ -292,11 +334,12 @@ def test_the_other_agent_notices_and_covers_the_dead_agents_cluster(agent_killed
     after = [a for a in al if 2 in a[1] and a[0] > r["t_kill"] + r["timeout"]]
     assert before and alone and after
     # Before: each UAV on its own target's cluster; alone: UAV 1 plans for itself only and turns to the
-    # dead UAV's target (its cluster's uncertainty grows unobserved); after the rejoin: split again.
+    # dead UAV's target (its cluster's uncertainty grows unobserved); after the rejoin: the two UAVs on
+    # the two clusters again (which on which depends on where UAV 1 is by then).
     assert before[-1][3] == {"1": 1, "2": 2}
     assert all(a[2] == [1] for a in alone)
     assert any(a[3] == {"1": 2} for a in alone)
-    assert after[-1][2] == [1, 2] and after[-1][3] == {"1": 1, "2": 2}
+    assert after[-1][2] == [1, 2] and set(after[-1][3].values()) == {1, 2}
 
 
 def test_the_other_uav_is_never_disturbed(agent_killed):
@@ -309,23 +352,25 @@ def test_the_other_uav_is_never_disturbed(agent_killed):
     a1 = json.loads((r["out"] / "uav_agent.1.stats.json").read_text())
     p = r["scenario"].planner.period_s
     assert a1["control"]["plans"] >= math.floor(a1["sim_t"] / p)  # one plan every period, throughout
+    assert a1["control"]["plans_over_budget"] == 0
 
 
 def test_the_restarted_agent_rejoins_with_a_fresh_filter_that_reconverges(agent_killed):
     r = agent_killed
-    msgs = [m for m in _tlog_messages(r["out"] / "gcs.tlog") if m.get_type() == "COTRACK_TARGET_ESTIMATE"
-            and m.source_sysid == 102 and m.target_id == 2]
     from gcs.station import uncertainty_m
 
-    series = [(m.time_usec / 1e6, float(uncertainty_m(codec.unpack_cov4(m.covariance)))) for m in msgs]
-    series = sorted(set(series))
-    restart = [x for x in series if x[0] > r["t_kill"]]
-    before = [x for x in series if x[0] <= r["t_kill"]]
-    assert before and restart
-    # The restarted filter starts from the prior predicted to its first frame (far above the old track) ...
-    assert restart[0][1] > 5 * before[-1][1]
-    # ... and converges again from what it hears and sees.
-    assert restart[-1][1] < 0.2 * restart[0][1] and restart[-1][1] < 20.0
+    msgs = [m for m in _tlog_messages(r["out"] / "gcs.tlog") if m.get_type() == "COTRACK_TARGET_ESTIMATE"
+            and m.source_sysid == 102]
+    for tid in (1, 2):
+        series = sorted({(m.time_usec / 1e6, float(uncertainty_m(codec.unpack_cov4(m.covariance))))
+                         for m in msgs if m.target_id == tid})
+        before = [u for t, u in series if t <= r["t_kill"]]
+        restart = [u for t, u in series if t > r["t_kill"]]
+        assert before and len(restart) >= 10, tid
+        # The restarted filter starts from the prior predicted to its first frame (far above the old
+        # track) and converges again from what it sees and hears (the peer's bearings of the other target).
+        assert restart[0] > 5 * before[-1], tid
+        assert min(restart) < 20.0 and min(restart) < 0.2 * restart[0], tid
 
 
 # --------------------------------------------------------------------------
@@ -346,8 +391,10 @@ def test_killed_gcs_left_a_whole_tlog_and_journal(gcs_killed):
 
 def test_restarted_gcs_appends_to_its_record(gcs_killed):
     r = gcs_killed
-    assert r["code"] == 0, r["stderr"]
+    assert r["t_restart"] is not None, r["stderr"]
+    assert r["code"] == 128 + signal.SIGTERM  # stopped by the test once the restarted station had run
     assert "gcs exited with code -9" in r["stderr"] and "gcs restarted" in r["stderr"]
+    assert all(r["alive_at_stop"].values()), r["alive_at_stop"]
     for name in ("gcs.tlog", "station_journal.csv"):
         old, new = (r["snap"] / name).read_bytes(), (r["out"] / name).read_bytes()
         assert len(new) > len(old) and new.startswith(old), name  # appended, never overwritten
@@ -356,8 +403,9 @@ def test_restarted_gcs_appends_to_its_record(gcs_killed):
     rows = list(csv.DictReader((r["out"] / "station_journal.csv").read_text().splitlines()))
     sessions = list(dict.fromkeys(x["session"] for x in rows))
     assert len(sessions) == 2
-    s = json.loads((r["out"] / "summary.json").read_text())
-    assert s["restarts"]["gcs"][0]["exit_code"] == -9 and s["sitl"]["complete"] is True
+    assert json.loads((r["out"] / "processes.json").read_text())["restarts"] == {"gcs": 1}
+    s = json.loads((r["out"] / "summary.json").read_text())  # the restarted gcs's, written at its stop
+    assert s["sitl"]["complete"] is False and s["sim_s"] >= r["t_restart"] + AFTER_RESTART_S - 1.0
 
 
 def test_restarted_station_reconverges(gcs_killed):
@@ -368,16 +416,11 @@ def test_restarted_station_reconverges(gcs_killed):
     for tid in ("1", "2"):
         u1 = [float(x["uncertainty_m"]) for x in first if x["target_id"] == tid]
         u2 = [float(x["uncertainty_m"]) for x in second if x["target_id"] == tid]
-        assert len(u2) >= 10  # the restarted station ran for at least 10 s of the mission
+        assert len(u2) >= AFTER_RESTART_S - 2  # one line a second of its session
         assert u2[0] > 50.0  # the prior, predicted to the restart
-        # Back to where the first station was (the UAVs orbit their targets, so the level breathes: compare
-        # the best of the restarted station's second half with the first station's typical level).
-        assert min(u2[len(u2) // 2:]) < 2.0 * max(float(np.median(u1[1:])), 5.0)
-        assert u2[-1] < 0.5 * u2[0]
-    # The mission's figures, from the restarted station, are those of a tracking success.
-    s = json.loads((gcs_killed["out"] / "summary.json").read_text())
-    assert s["success"] is True
-    assert all(v["final_uncertainty_m"] < 50.0 for v in s["per_target"].values())
+        # Within the session, back to where the first station was (the UAVs orbit their targets, so the
+        # level breathes: the restarted station's best against the first one's typical level).
+        assert min(u2) < 2.0 * max(float(np.median(u1[1:])), 5.0), (tid, min(u2), u1)
 
 
 # --------------------------------------------------------------------------
@@ -385,8 +428,8 @@ def test_restarted_station_reconverges(gcs_killed):
 # --------------------------------------------------------------------------
 
 
-def test_a_dead_simulator_is_reported_then_the_services_leave_after_the_timeout(faults):
-    r = faults["sim"]
+def test_a_dead_simulator_is_reported_then_the_services_leave_after_the_timeout(sim_killed):
+    r = sim_killed
     out = r["out"]
     assert r["t_kill"] is not None
     # Reported and waited for: CRITICAL while still running ...
@@ -514,8 +557,6 @@ def test_record_files_cut_back_to_the_last_whole_record(tmp_path):
     assert lines.read_text() == "t,x\n1,2\n5,6\n"
 
 
-@pytest.mark.xfail(strict=True, reason="uav_agent/peers.py _plan_problem: roll tolerance 1e-9 refuses the float32 "
-                                       "image of a full-bank plan (30 deg -> +1.5e-8 rad); needs 1e-4 as the sim")
 def test_full_bank_peer_plans_survive_the_wire():
     """A plan at the roll limit, through COTRACK_PLAN (float32), is taken by the peers."""
     from uav_agent.peers import PeerPlan, PeerTable

@@ -33,6 +33,13 @@ from missions import fuzz as fz
 SCENARIO = "urban-2x3"
 
 
+@pytest.fixture(autouse=True)
+def _slow_only_when_asked(request):
+    """The soak and load runs (minutes) only with ``-m slow``: a plain ``pytest`` stays fast."""
+    if request.node.get_closest_marker("slow") and "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("slow: run with `pytest -m slow tests/test_fuzz.py`")
+
+
 @pytest.fixture(scope="module")
 def cores_run():
     return fz.fuzz_cores(SCENARIO, seconds=3.0, seed=0, per_frame=40)
@@ -73,9 +80,6 @@ def test_cores_keep_the_vehicles_within_limits_and_handle_within_a_frame(cores_r
     assert c["attitude_commands"] > 0 and c["gimbal_commands"] > 0 and c["roll_clamped"] > 0
 
 
-@pytest.mark.xfail(strict=True, reason="uav_agent/core.py and gcs/core.py fuse bearings stamped in the future: one "
-                                       "hostile COTRACK_BEARING with a huge time_usec moves the filter's clock, "
-                                       "every later tick fails (tick_error:ValueError) and the agent stops planning")
 def test_hostile_time_stamps_cannot_stop_the_agents(cores_run):
     r = cores_run
     assert not any("filter" in k or "station" in k for k in r["state"]["violations"])

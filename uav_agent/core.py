@@ -54,6 +54,8 @@ __all__ = ["AgentCore"]
 ROLL_RESEND_S = 0.5
 #: Estimates are shared with the ground station this often [s].
 ESTIMATE_PERIOD_S = 1.0
+#: A peer bearing stamped more than this after the agent's clock is refused [s].
+FUTURE_TOLERANCE_S = 0.5
 
 
 class AgentCore:
@@ -147,7 +149,7 @@ class AgentCore:
             return []
         if src in self._peer_sysids:
             if mtype == "COTRACK_BEARING":
-                self._on_bearings(msg)
+                self._on_bearings(msg, now)
             elif mtype == "COTRACK_PLAN":
                 self._on_plan(msg, now)
             else:
@@ -171,6 +173,9 @@ class AgentCore:
         if not np.all(np.isfinite(state)):
             self.rejected["non_finite"] += 1
             return []
+        if msg.time_usec * 1e-6 > now + FUTURE_TOLERANCE_S:  # a broken or hostile clock
+            self.rejected["detection_from_future"] += 1
+            return []
         if not rows:
             return []
         ids = np.array([r[0] for r in rows])
@@ -190,12 +195,17 @@ class AgentCore:
         out = codec.bearing_messages(self.d, msg.time_usec, self.uav_id, p, self.sigma, ids, az, el)
         return [self._to(GCS, m) for m in out]
 
-    def _on_bearings(self, msg: Any) -> None:
+    def _on_bearings(self, msg: Any, now: float) -> None:
         src_uav = int(msg.source_sysid)
         if src_uav == self.uav_id or src_uav not in self.team_ids:
             self.rejected["bearing_source"] += 1
             return
         t = msg.time_usec * 1e-6
+        # A bearing from the future (a hostile or broken clock) would move the
+        # filter's clock ahead and freeze every later update: refuse it.
+        if t > now + FUTURE_TOLERANCE_S:
+            self.rejected["bearing_from_future"] += 1
+            return
         p = np.array([msg.p_north, msg.p_east, msg.p_down])
         self._peer_pending.extend(Bearing(t, src_uav, p, a, e, float(msg.sigma), i)
                                   for i, a, e in codec.bearings_from_message(msg))

@@ -141,7 +141,9 @@ def _plan_problem(plan: PeerPlan, roll_limit: float) -> str | None:
         return "non_finite"
     if plan.period_s <= 0.0:
         return "malformed"
-    tol = 1e-9
+    # Plans cross the air as float32: a full-bank roll comes back up to ~2e-8 rad
+    # beyond the limit. 1e-6 rad (0.2 arc-seconds) accepts that and nothing more.
+    tol = 1e-6
     if abs(plan.roll) > roll_limit + tol or np.any(np.abs(rc) > roll_limit + tol):
         return "roll_limit"
     return None

@@ -151,6 +151,8 @@ SEARCH_CELL_M = 10.0
 #: The search point maximises the probability within this radius [m], about the camera footprint
 #: (47 m at 100 m altitude for the 50 deg field of view) less a cell.
 SEARCH_WINDOW_M = 40.0
+#: Distance scale [m] of the search point's discount ``exp(-d / D)`` (0: no discount).
+SEARCH_REACH_M = 150.0
 
 
 @dataclass(frozen=True)
@@ -657,12 +659,21 @@ class RoadSearch:
             sig[tid] = s
         self.prob, self.sigma, self.t = keep, sig, float(t)
 
-    def search_point(self, tid: int) -> _F64 | None:
-        """The cell centre with the most probability within :data:`SEARCH_WINDOW_M`, or None."""
+    def search_point(self, tid: int, own_ne: ArrayLike | None = None) -> _F64 | None:
+        """The cell centre with the most probability within :data:`SEARCH_WINDOW_M`, or None.
+
+        With ``own_ne`` the probability is discounted by ``exp(-d / D)`` with
+        ``d`` the distance from the UAV and ``D`` = :data:`SEARCH_REACH_M`:
+        probability found per unit of flight, the greedy rule of optimal search.
+        """
         pr = self.prob.get(int(tid))
         if pr is None:
             return None
         mass = self.cells.near @ (pr[0::2] + pr[1::2])
+        if own_ne is not None and SEARCH_REACH_M > 0:
+            o = np.asarray(own_ne, dtype=float)
+            d = np.hypot(self.cells.pos[:, 0] - o[0], self.cells.pos[:, 1] - o[1])
+            mass = mass * np.exp(-d / SEARCH_REACH_M)
         return self.cells.pos[int(np.argmax(mass))].copy()
 
 
@@ -1143,7 +1154,7 @@ class Planner:
         for k in np.flatnonzero(ok):
             tid = int(ids[k])
             if self.search.sigma.get(tid, 0.0) > SEARCH_LOST_M:
-                pt = self.search.search_point(tid)
+                pt = self.search.search_point(tid, (own.n, own.e))
                 if pt is not None:
                     xs[k] = [pt[0], 0.0, pt[1], 0.0]
                     lost.add(tid)
