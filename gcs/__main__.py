@@ -56,6 +56,7 @@ from cotrack.mavlink import codec
 from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address
 from gcs.monitor import MonitorServer, VehicleTap, monitor_snapshot
+from gcs.station import mission_summary_head
 from missions import service as svc
 
 __all__ = ["GcsService", "build_parser", "main", "sitl_summary", "figure_data", "JOURNAL_COLUMNS",
@@ -441,19 +442,7 @@ def sitl_summary(core: Any, s: Scenario, *, sim_s: float, wall_s: float, routing
     """
     st = core.station.summary()
     out: dict[str, Any] = {
-        "scenario": s.name,
-        "seed": s.mission.seed,
-        "success": st["success"],
-        "failure_time_s": st["failure_time_s"],
-        "uncertainty_definition": st["uncertainty_definition"],
-        "max_uncertainty_m": st["max_uncertainty_m"],
-        "per_target": st["per_target"],
-        "rmse_m": st["rmse_m"],
-        "nees_mean": st["nees_mean"],
-        "agents": st["agents"],
-        "link_probability": st["link_probability"],
-        "delivery_ratio": st["delivery_ratio"],
-        "fim_trace_cumulative": st["fim_trace_cumulative"],
+        **mission_summary_head(s, st),
         "planner_ms": {"median": None, "p95": None},
         "sim_s": round(float(sim_s), 6),
         "wall_s": round(float(wall_s), 3),

@@ -63,6 +63,17 @@ __all__ = [
     "Station",
 ]
 
+#: The station's figures that open every mission summary (``cotrack run``, ``cotrack sitl``), in order.
+SUMMARY_FIELDS = ("success", "failure_time_s", "uncertainty_definition", "max_uncertainty_m", "per_target",
+                  "rmse_m", "nees_mean", "agents", "link_probability", "delivery_ratio", "fim_trace_cumulative")
+
+
+def mission_summary_head(scenario: Any, station_summary: dict[str, Any]) -> dict[str, Any]:
+    """``scenario``, ``seed`` and :data:`SUMMARY_FIELDS` of a station summary: the shared head of summary.json."""
+    return {"scenario": scenario.name, "seed": scenario.mission.seed,
+            **{k: station_summary[k] for k in SUMMARY_FIELDS}}
+
+
 #: A bearing stamped more than this after the receiver's clock is refused [s].
 FUTURE_TOLERANCE_S = 0.5
 

@@ -33,6 +33,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, config_sha256
 from cotrack.worldgen import initial_conditions, rng_streams
 from gcs.core import GcsCore
+from gcs.station import mission_summary_head
 from missions.bus import InMemoryBus
 from sim_bridge.core import SimBridgeCore
 from uav_agent.core import AgentCore
@@ -197,19 +198,7 @@ def _summary(m: Mission, s: Scenario, wall0: float) -> dict[str, Any]:
     ms = np.concatenate([np.asarray(a.planner_s) for a in m.agents.values()]) * 1e3 \
         if m.agents else np.zeros(0)
     out: dict[str, Any] = {
-        "scenario": s.name,
-        "seed": s.mission.seed,
-        "success": st["success"],
-        "failure_time_s": st["failure_time_s"],
-        "uncertainty_definition": st["uncertainty_definition"],
-        "max_uncertainty_m": st["max_uncertainty_m"],
-        "per_target": st["per_target"],
-        "rmse_m": st["rmse_m"],
-        "nees_mean": st["nees_mean"],
-        "agents": st["agents"],
-        "link_probability": st["link_probability"],
-        "delivery_ratio": st["delivery_ratio"],
-        "fim_trace_cumulative": st["fim_trace_cumulative"],
+        **mission_summary_head(s, st),
         "planner_ms": {"median": _finite(float(np.median(ms))) if ms.size else None,
                        "p95": _finite(float(np.percentile(ms, 95))) if ms.size else None},
         "sim_s": s.mission.duration_s,
