@@ -538,7 +538,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     warn = warnings.catch_warnings()
     warn.__enter__()
     warnings.simplefilter("ignore", RuntimeWarning)
-    while time.monotonic() < t_end and k * m.dt <= limit + 1e-9:
+    while time.monotonic() < t_end and k * m.dt <= limit + 1e-9 and (max_packets is None or tried < max_packets):
         now = k * m.dt
         now_box[0] = now
         for key in order:
