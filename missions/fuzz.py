@@ -60,7 +60,6 @@ import argparse
 import json
 import math
 import os
-import select
 import signal
 import socket
 import struct
@@ -71,7 +70,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -179,7 +178,6 @@ class FrameFactory:
     signing_key: bytes | None = None
     dialect: ModuleType | None = None
     now: Callable[[], float] = lambda: 0.0
-    sent: Counter = field(default_factory=Counter)
 
     def __post_init__(self) -> None:
         self.d = load_dialect() if self.dialect is None else self.dialect
@@ -299,16 +297,21 @@ class FrameFactory:
     def source(self) -> tuple[int, int]:
         return self.sources[self.rng.integers(len(self.sources))]
 
+    def _sent(self, frames: list[bytes]) -> list[bytes]:
+        """Keep some of the valid frames that go out, for later replays (only frames really sent)."""
+        for frame in frames:
+            if len(self._replayable) < 256:
+                self._replayable.append(frame)
+            else:
+                self._replayable[self.rng.integers(256)] = frame
+        return frames
+
     def valid(self, mtype: str | None = None) -> tuple[bytes, str]:
         """A valid frame with hostile values, and its message type."""
         for _ in range(20):
             msg = self.hostile_message(mtype)
             frame = self.encode(msg, self.source())
             if frame is not None:
-                if len(self._replayable) < 256:
-                    self._replayable.append(frame)
-                else:
-                    self._replayable[self.rng.integers(256)] = frame
                 return frame, msg.get_type()
         hb = self.d.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)  # a value set that never packs: send a plain one
         return self.encode(hb, self.source()) or b"", "HEARTBEAT"
@@ -324,14 +327,14 @@ class FrameFactory:
         """The datagrams of one fuzz case of ``kind`` (a flood is many)."""
         rng = self.rng
         if kind == "hostile":
-            return [self.valid()[0]]
+            return self._sent([self.valid()[0]])
         if kind == "unknown_sysid":
             src = (int(rng.choice([0, 50, 99, 150, 199, 201, 230, 250, 255])), int(rng.integers(0, 256)))
             frame = self.encode(self.hostile_message(), src)
-            return [frame] if frame is not None else [self.valid()[0]]
+            return self._sent([frame] if frame is not None else [self.valid()[0]])
         if kind == "flood":
             mtype = self.types[rng.integers(len(self.types))]
-            return [self.valid(mtype)[0] for _ in range(int(rng.integers(20, 100)))]
+            return self._sent([self.valid(mtype)[0] for _ in range(int(rng.integers(20, 100)))])
         if kind == "random_bytes":
             out = bytes(rng.integers(0, 256, int(rng.integers(1, 600)), dtype=np.uint8))
             return [out if out[:1] not in (b"\xfd", b"\xfe") else b"\x00" + out]
@@ -381,7 +384,7 @@ class FrameFactory:
             return [bytes(good)]
         if kind == "replay":
             if not self._replayable:
-                self.valid()
+                raise ValueError("nothing sent yet to replay (draw_kind never draws it then)")
             return [self._replayable[rng.integers(len(self._replayable))]]
         raise ValueError(f"unknown fuzz kind {kind!r}")
 
@@ -397,8 +400,12 @@ class FrameFactory:
         return valid + invalid, np.concatenate([pv, pi])
 
     def draw_kind(self) -> str:
+        """A kind at random (:meth:`kinds`); a replay only once a valid frame has been sent."""
         kinds, p = self.kinds()
-        return kinds[int(self.rng.choice(len(kinds), p=p))]
+        while True:
+            kind = kinds[int(self.rng.choice(len(kinds), p=p))]
+            if kind != "replay" or self._replayable:
+                return kind
 
 
 def _expected(kind: str) -> str | None:
@@ -473,7 +480,6 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
         ``ok``.
     """
     from missions.runner import Mission
-    from cotrack.nodes import Outgoing
 
     s = load_scenario(scenario) if isinstance(scenario, str) else scenario
     rng = np.random.default_rng(seed)
@@ -485,8 +491,9 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     types = tuple(dict.fromkeys(SIM_TYPES + AGENT_TYPES + GCS_TYPES))
     now_box = [0.0]
     fac = FrameFactory(s, rng, types, sources, signing_key, d, now=lambda: now_box[0])
+    # One link decoder for everything, as a service's link: valid (signed) frames pass and teach it the
+    # streams, so a replay of one of them is caught.
     junk = codec.Decoder(signing_key, dialect=d)
-    plain = codec.Decoder(None, dialect=d)  # what a correctly signed link hands on (signature stripped)
     raw = d.MAVLink(None)  # robust parser: junk becomes BAD_DATA objects, handed to the cores too
     raw.robust_parsing = True
     cores: dict[str, Any] = {"sim_bridge": m.sim, "gcs": m.gcs, **{f"uav_agent.{u}": a for u, a in m.agents.items()}}
@@ -576,7 +583,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
             if kind in VALID_KINDS:
                 valid += len(datagrams)
                 for frame in datagrams:
-                    for msg in plain.feed(frame):
+                    for msg in junk.feed(frame):
                         by_type[msg.get_type()] += 1
                         for name in cores:
                             before = rejections(name)

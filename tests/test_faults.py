@@ -226,9 +226,10 @@ def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str,
                 if a["t_kill"] is None and t >= timeout + 2.0:  # every agent heard for longer than the time-out
                     os.kill(_pid(r.out, "uav_agent.2"), signal.SIGKILL)
                     a["t_kill"] = t
-                elif a["t_kill"] is not None and a["t_rejoin"] is None and st.get("peers_active") == [2] \
-                        and t > a["t_kill"] + timeout:
-                    a["t_rejoin"] = t
+                elif a["t_kill"] is not None and st.get("peers_active") == [] and t > a["t_kill"]:
+                    a["seen_alone"] = True  # agent 1 has planned without the dead peer
+                elif a.get("seen_alone") and a["t_rejoin"] is None and st.get("peers_active") == [2]:
+                    a["t_rejoin"] = t  # (a status written before agent 1's first plan alone is not a rejoin)
                 elif a["t_rejoin"] is not None and t >= a["t_rejoin"] + AFTER_RESTART_S:
                     stop(r, a)
             r = runs.get("gcs")
@@ -274,13 +275,13 @@ def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str,
 
 @pytest.fixture(scope="module")
 def faults(tmp_path_factory, scenario_file):
-    """The agent and the gcs killing missions, at once."""
-    return _drive(tmp_path_factory, scenario_file, ("agent", "gcs"))
+    """The three killing missions, at once."""
+    return _drive(tmp_path_factory, scenario_file, ("agent", "gcs", "sim"))
 
 
 @pytest.fixture(scope="module")
-def sim_killed(tmp_path_factory, scenario_file):
-    return _drive(tmp_path_factory, scenario_file, ("sim",))["sim"]
+def sim_killed(faults):
+    return faults["sim"]
 
 
 @pytest.fixture(scope="module")
@@ -357,21 +358,34 @@ def test_the_other_uav_is_never_disturbed(agent_killed):
 
 
 def test_the_restarted_agent_rejoins_with_a_fresh_filter_that_reconverges(agent_killed):
+    """Its filter starts again from the prior predicted to its first frame and, for each target seen again
+    (by itself or its peer) early enough to judge, comes back to the old track's level within seconds of
+    that target's first bearing."""
     r = agent_killed
     from gcs.station import uncertainty_m
 
-    msgs = [m for m in _tlog_messages(r["out"] / "gcs.tlog") if m.get_type() == "COTRACK_TARGET_ESTIMATE"
-            and m.source_sysid == 102]
+    msgs = _tlog_messages(r["out"] / "gcs.tlog")
+    mine = [m for m in msgs if m.get_type() == "COTRACK_TARGET_ESTIMATE" and m.source_sysid == 102]
+    t_back = min(m.time_usec / 1e6 for m in mine if m.time_usec / 1e6 > r["t_kill"])
+    seen: dict[int, float] = {}  # target -> first bearing of it (either UAV) after the restarted agent is back
+    for m in msgs:
+        if m.get_type() == "COTRACK_BEARING" and m.time_usec / 1e6 >= t_back:
+            for tid, _az, _el in codec.bearings_from_message(m):
+                seen.setdefault(tid, m.time_usec / 1e6)
+    checked = 0
     for tid in (1, 2):
         series = sorted({(m.time_usec / 1e6, float(uncertainty_m(codec.unpack_cov4(m.covariance))))
-                         for m in msgs if m.target_id == tid})
+                         for m in mine if m.target_id == tid})
         before = [u for t, u in series if t <= r["t_kill"]]
-        restart = [u for t, u in series if t > r["t_kill"]]
+        restart = [(t, u) for t, u in series if t > r["t_kill"]]
         assert before and len(restart) >= 10, tid
-        # The restarted filter starts from the prior predicted to its first frame (far above the old
-        # track) and converges again from what it sees and hears (the peer's bearings of the other target).
-        assert restart[0] > 5 * before[-1], tid
-        assert min(restart) < 20.0 and min(restart) < 0.2 * restart[0], tid
+        assert restart[0][1] > 5 * before[-1], tid  # a fresh filter, not the old track
+        if tid in seen and seen[tid] + 10.0 <= restart[-1][0]:
+            after = [u for t, u in restart if t >= seen[tid] + 5.0]
+            level = max(float(np.median(before[1:] or before)), 5.0)  # the old track's typical level
+            assert min(after) < min(20.0, 2.0 * level), (tid, restart, before)
+            checked += 1
+    assert checked >= 1
 
 
 # --------------------------------------------------------------------------
@@ -410,18 +424,31 @@ def test_restarted_gcs_appends_to_its_record(gcs_killed):
 
 
 def test_restarted_station_reconverges(gcs_killed):
-    rows = list(csv.DictReader((gcs_killed["out"] / "station_journal.csv").read_text().splitlines()))
+    """From the prior predicted to the restart, each target the agents see again comes back to the first
+    station's level within seconds of its first bearing (a target nobody sees meanwhile cannot)."""
+    r = gcs_killed
+    rows = list(csv.DictReader((r["out"] / "station_journal.csv").read_text().splitlines()))
     sessions = list(dict.fromkeys(x["session"] for x in rows))
     first = [x for x in rows if x["session"] == sessions[0]]
     second = [x for x in rows if x["session"] == sessions[1]]
-    for tid in ("1", "2"):
-        u1 = [float(x["uncertainty_m"]) for x in first if x["target_id"] == tid]
-        u2 = [float(x["uncertainty_m"]) for x in second if x["target_id"] == tid]
+    t0 = min(float(x["t"]) for x in second)
+    seen: dict[int, float] = {}  # target -> first bearing the restarted gcs received of it
+    for m in _tlog_messages(r["out"] / "gcs.tlog"):
+        if m.get_type() == "COTRACK_BEARING" and m.time_usec / 1e6 >= t0:
+            for tid, _az, _el in codec.bearings_from_message(m):
+                seen.setdefault(tid, m.time_usec / 1e6)
+    assert seen, "no bearing reached the restarted station"
+    checked = 0
+    for tid in (1, 2):
+        u1 = [float(x["uncertainty_m"]) for x in first if int(x["target_id"]) == tid]
+        u2 = [(float(x["t"]), float(x["uncertainty_m"])) for x in second if int(x["target_id"]) == tid]
         assert len(u2) >= AFTER_RESTART_S - 2  # one line a second of its session
-        assert u2[0] > 50.0  # the prior, predicted to the restart
-        # Within the session, back to where the first station was (the UAVs orbit their targets, so the
-        # level breathes: the restarted station's best against the first one's typical level).
-        assert min(u2) < 2.0 * max(float(np.median(u1[1:])), 5.0), (tid, min(u2), u1)
+        assert u2[0][1] > 50.0  # the prior, predicted to the restart
+        if tid in seen and seen[tid] + 10.0 <= u2[-1][0]:  # seen early enough to judge
+            after = [u for t, u in u2 if t >= seen[tid] + 5.0]
+            assert min(after) < 2.0 * max(float(np.median(u1[1:])), 5.0), (tid, u2, u1)
+            checked += 1
+    assert checked >= 1
 
 
 # --------------------------------------------------------------------------
@@ -505,9 +532,9 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
 
 
 def test_full_disk_stops_the_sitl_cleanly_and_keeps_what_was_written(tmp_path):
-    """A 400 kB tmpfs as the output directory: it fills within seconds of the clock starting."""
+    """A 300 kB tmpfs as the output directory: it fills within seconds of the clock starting."""
     disk = tmp_path / "small"
-    if not _mount_tmpfs(disk, "400k"):
+    if not _mount_tmpfs(disk, "300k"):
         pytest.skip("cannot mount a tmpfs here (not root?): test_disk_full_emulated_with_dev_full covers ENOSPC")
     try:
         out = disk / "run"

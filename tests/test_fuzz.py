@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -85,6 +84,15 @@ def test_hostile_time_stamps_cannot_stop_the_agents(cores_run):
     r = cores_run
     assert not any("filter" in k or "station" in k for k in r["state"]["violations"])
     assert all(d.get("missed_periods", 0) == 0 for d in r["deadline"].values())
+
+
+def test_with_signing_every_unsigned_forged_and_replayed_frame_is_counted_exactly():
+    """The cores behind a signed link: each signing attack is one drop under its own reason, none gets through."""
+    r = fz.fuzz_cores(SCENARIO, seconds=2.0, seed=4, per_frame=40, signing_key=bytes(range(32)))
+    assert r["raised"] == {} and r["decoder"]["missed"] == {}
+    sent, dropped = r["packets"]["by_kind"], r["decoder"]["rejected"]
+    for kind, reason in fz.SIGNING_KINDS.items():
+        assert sent[kind] > 50 and dropped[reason] == sent[kind], kind
 
 
 def test_the_fuzzer_is_seeded_and_bounded():

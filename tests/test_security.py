@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink.generator import mavcrc
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
@@ -192,7 +193,7 @@ def attacked(tmp_path_factory):
         tampered = bytearray(station.encode(_attitude(d, GOOD_ROLL)))
         ln = tampered[1]
         tampered[10 + 4] ^= 0x40  # inside q[0]
-        crc = __import__("pymavlink.generator.mavcrc", fromlist=["x25crc"]).x25crc(bytes(tampered[1:10 + ln]))
+        crc = mavcrc.x25crc(bytes(tampered[1:10 + ln]))
         crc.accumulate(bytes([d.MAVLink_set_attitude_target_message.crc_extra]))
         tampered[10 + ln:12 + ln] = struct.pack("<H", crc.crc)
         frames["bad_signature"].append(bytes(tampered))
