@@ -161,8 +161,10 @@ def test_station_with_every_bearing_reproduces_a_direct_estimator():
     # Out of order by up to ~0.5 s (inside the 3 s late window): the history re-run absorbs it.
     rng = np.random.default_rng(5)
     order = np.argsort(np.arange(len(msgs)) + rng.uniform(0, 10, len(msgs)))
+    now = 0.0  # the station's clock: the newest stamp heard so far (a bearing from the future is refused)
     for k in order:
-        station.deliver(msgs[k], 0.0)
+        now = max(now, msgs[k].time_usec * 1e-6)
+        station.deliver(msgs[k], now)
     direct = _direct(s, initial, frames)
     assert station.estimator.accepted == direct.accepted == sum(len(f[3]) for f in frames)
     for t in (10.0, 12.0, 15.0):
