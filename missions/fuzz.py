@@ -187,6 +187,9 @@ class FrameFactory:
         self._wrong: dict[tuple[int, int], codec.MavEndpoint] = {}
         self._wrong_key = bytes(self.rng.integers(0, 256, 32, dtype=np.uint8))
         self._replayable: list[bytes] = []
+        # Where each replayable frame went: a replay goes back to the same port, so it tests that link's
+        # replay window (the same frame on another link of the process is another link's first sight).
+        self.sent_to: dict[bytes, tuple[str, int]] = {}
         self.n_uav = self.scenario.uavs.count
         self.n_targets = self.scenario.targets.count
         self._all_classes = [c for c in self.d.mavlink_map.values()
@@ -303,8 +306,16 @@ class FrameFactory:
             if len(self._replayable) < 256:
                 self._replayable.append(frame)
             else:
-                self._replayable[self.rng.integers(256)] = frame
+                k = int(self.rng.integers(256))
+                self.sent_to.pop(self._replayable[k], None)
+                self._replayable[k] = frame
         return frames
+
+    def note_sent(self, frames: list[bytes], port: tuple[str, int]) -> None:
+        """Remember the port replayable ``frames`` were sent to (the first one only)."""
+        for frame in frames:
+            if frame not in self.sent_to and frame in self._replayable:
+                self.sent_to[frame] = port
 
     def valid(self, mtype: str | None = None) -> tuple[bytes, str]:
         """A valid frame with hostile values, and its message type."""
@@ -1018,6 +1029,10 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
                 kind = fac.draw_kind()
                 datagrams = fac.frames(kind)
             name, port = ports[int(rng.integers(len(ports)))]
+            if kind == "replay":  # back to where the original went (if it went out yet)
+                name, port = fac.sent_to.get(datagrams[0], (name, port))
+            elif kind in VALID_KINDS:
+                fac.note_sent(datagrams, (name, port))
             for data in datagrams:
                 sock = spray
                 if own is not None and data[:1] == b"\xfd" and len(data) > 6 and data[5] == 100 + own:
