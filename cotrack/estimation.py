@@ -320,7 +320,7 @@ def _next_road_event(x: _F64, r: float, g: RoadGrid) -> tuple[float, int, int, f
         if vb == 0.0:
             continue
         bound = size if vb > 0.0 else 0.0
-        dist = max((bound - x[2 * b]) / vb, 0.0) * abs(vb)
+        dist = max(abs(bound - x[2 * b]), 0.0)  # the mean is on the map (projected), moving toward bound
         if dist <= abs(vb) * r + tol:
             t = min(dist / abs(vb), r)
             if best is None or t < best[0]:
@@ -499,10 +499,12 @@ def road_posterior_crossing(x0: Sequence[float], x: Sequence[float], P: Sequence
     (:func:`predict_roads`); a bearing update can also move the mean from
     before a line (prior ``x0``) to beyond it (posterior ``x``) in the
     direction of travel, and that intersection must not be skipped.  Then,
-    if the posterior passes :func:`_road_gate`, it is replaced by the
-    moment-matched branches about that intersection
-    (:func:`_branch_at_intersection`), its offset past the line carried along
-    each branch.  Otherwise ``x, P`` are returned unchanged (as lists).
+    if the mean is still within the road's half width plus ``k`` stds of
+    the intersection along the road (further on, the bearings themselves
+    exclude the turns) and the posterior passes :func:`_road_gate`, it is
+    replaced by the moment-matched branches about that intersection
+    (:func:`_branch_at_intersection`), its offset past the line carried
+    along each branch.  Otherwise ``x, P`` are returned unchanged (as lists).
     """
     x = [float(v) for v in x]
     P = [[float(v) for v in row] for row in P]
@@ -516,6 +518,10 @@ def road_posterior_crossing(x0: Sequence[float], x: Sequence[float], P: Sequence
     line = k * sp
     if not (0 <= k <= grid.n_blocks and (line - s0) * v > tol * abs(v) and (s1 - line) * v >= -tol * abs(v)):
         return x, P
+    # only a mean still at the intersection within its uncertainty: a posterior placed well beyond
+    # it (a target seen again after a gap) is on the forward road, the turns are excluded by the bearings
+    if not abs(s1 - line) <= grid.half_width_m + grid.gate_sigma * math.sqrt(max(P[2 * a][2 * a], 0.0)):
+        return x, P
     xa, Pa = np.array(x), np.array(P)
     j = _road_gate(xa, Pa, a, grid)
     if j is None:
@@ -524,12 +530,19 @@ def road_posterior_crossing(x0: Sequence[float], x: Sequence[float], P: Sequence
     return xb.tolist(), Pb.tolist()
 
 
-def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tuple[_F64, _F64]:
-    """Road-aware prediction of one target over ``dt`` (event-driven, continuous time)."""
+def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tuple[_F64, _F64] | None:
+    """Road-aware prediction of one target over ``dt`` (event-driven, continuous time).
+
+    None when nothing happens (no event, no projection): the constant-velocity
+    prediction stands.
+    """
     x = np.array(x, dtype=float)
+    x_in = x.copy()
     P = np.array(P, dtype=float)
     _project_on_map(x, g.size_m)
     r = float(dt)
+    if _next_road_event(x, r, g) is None and np.array_equal(x, x_in):
+        return None
     for _ in range(_ROAD_MAX_EVENTS):
         ev = _next_road_event(x, r, g)
         if ev is None:
@@ -594,7 +607,9 @@ def predict_roads(x: _F64, P: _F64, dt: float, q: float, grid: RoadGrid) -> tupl
     touch = (x[:, 1::2] != 0.0) & (np.ceil(lo / sp) <= np.floor(hi / sp))
     rows = np.flatnonzero(touch.any(axis=1) | (p0 < 0.0).any(axis=1) | (p0 > size).any(axis=1))
     for i in rows:
-        xp[i], Pp[i] = _road_predict_row(x[i], P[i], dt, q, grid)
+        out = _road_predict_row(x[i], P[i], dt, q, grid)
+        if out is not None:
+            xp[i], Pp[i] = out
     return xp, Pp
 
 

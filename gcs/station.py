@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cotrack.config import Scenario
-from cotrack.estimation import Bearing, TrackEstimator
+from cotrack.estimation import Bearing, TrackEstimator, road_grid
 from cotrack.mavlink import codec
 
 __all__ = [
@@ -276,7 +276,7 @@ class Station:
         self._col = {tid: j for j, tid in enumerate(self.target_ids)}
         self._uav_row = {u: i for i, u in enumerate(self.uav_ids)}
         # The same prior as every agent: known start positions, at rest, t = 0.
-        self.estimator = TrackEstimator(scenario.estimator, 0.0, record=record)
+        self.estimator = TrackEstimator(scenario.estimator, 0.0, record=record, roads=road_grid(scenario))
         pos0 = np.array(initial.targets.pos, dtype=float).reshape(-1, 2)
         for tid, ne in zip(self.target_ids, pos0):
             self.estimator.init_from_prior(tid, ne, t=0.0)

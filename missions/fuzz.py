@@ -57,6 +57,7 @@ Everything random comes from one ``numpy.random.Generator`` seeded with
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -526,6 +527,10 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     violations: Counter = Counter()
     frames = 0
     valid = 0
+    # As the services do after start-up (missions.service): what exists now is not scanned again, so a
+    # collection pause inside the timed loop does not depend on the caller's heap (a test session's).
+    gc.collect()
+    gc.freeze()
     t_end = time.monotonic() + float(seconds)
     limit = s.mission.duration_s if mission_seconds is None else min(mission_seconds, s.mission.duration_s)
     k = 0
@@ -642,6 +647,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
         if name == "gcs":
             r.update({f"station:{k}": int(v) for k, v in getattr(c.station, "rejected", {}).items()})
         rejected[name] = dict(sorted(r.items()))
+    gc.unfreeze()
     deadline = {name: {"max_handle_ms": round(v[0] * 1e3, 3), "max_tick_ms": round(v[1] * 1e3, 3),
                        "budget_ms": round(budget * 1e3, 3), "misses": int(v[2])} for name, v in slow.items()}
     sim_s = (k - 1) * m.dt if k else 0.0

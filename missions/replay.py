@@ -2,7 +2,7 @@
 
 A run directory holds, besides its summary and figures:
 
-* ``estimator.json``: the filter's configuration and start time;
+* ``estimator.json``: the filter's configuration, start time and road grid (or null);
 * ``priors.csv``: every target's prior ``(t, id, x, P)``;
 * ``bearings.csv``: every bearing the ground station fused (time, UAV,
   sensor position, azimuth, elevation, sigma, target);
@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import EstimatorConfig
-from cotrack.estimation import (Bearing, TraceBearing, TraceInit, TraceStart, TraceUnfuse, TrackEstimator,
-                                latest_updates, replay)
+from cotrack.estimation import (Bearing, RoadGrid, TraceBearing, TraceInit, TraceStart, TraceUnfuse,
+                                TrackEstimator, latest_updates, replay)
 
 __all__ = ["write_estimator_trace", "replay_dir"]
 
@@ -41,8 +41,10 @@ def write_estimator_trace(est: TrackEstimator, out_dir: Path) -> None:
     out_dir = Path(out_dir)
     records = list(est.trace or [])
     start = next((r for r in records if isinstance(r, TraceStart)), None)
+    roads = start.roads if start else est.roads
     meta = {"t0": start.t0 if start else 0.0,
-            "cfg": dataclasses.asdict(start.cfg if start else est.cfg)}
+            "cfg": dataclasses.asdict(start.cfg if start else est.cfg),
+            "roads": dataclasses.asdict(roads) if roads is not None else None}
     (out_dir / "estimator.json").write_text(json.dumps(meta, indent=2) + "\n")
     unfused = {id(r.bearing) for r in records if isinstance(r, TraceUnfuse)}
     with (out_dir / "priors.csv").open("w", newline="") as f:
@@ -99,7 +101,8 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
             raise FileNotFoundError(f"{d / name}: missing (is {d} the output directory of `cotrack run`?)")
     meta = json.loads((d / "estimator.json").read_text())
     cfg = EstimatorConfig(**meta["cfg"])
-    records: list[Any] = [TraceStart(float(meta["t0"]), cfg)]
+    roads = RoadGrid(**meta["roads"]) if meta.get("roads") else None
+    records: list[Any] = [TraceStart(float(meta["t0"]), cfg, roads)]
     records += [TraceInit(t, tid, x, P) for t, tid, x, P in _read_states(d / "priors.csv")]
     n_b = 0
     with (d / "bearings.csv").open(newline="") as f:

@@ -269,8 +269,8 @@ def _scenario_2_section(table: dict[str, Any]) -> list[str]:
                       f"({'n/a' if fci[0] is None else f'{fci[0]:.4g} to {fci[1]:.4g}'}), higher with "
                       f"communication awareness in {c['fim_higher_with_treatment']} of {c['pairs']} environments."]
     lines += ["", "Figure 25 here shows the mean and the 10-90 % band over all environments (the thesis shows one); "
-                  "its series is rebuilt from each run's ground-station filter record "
-                  "(`missions.sweep.fim_series_from_run`), the table's final values are the station's own sums."]
+                  "its series is read from each run's trace "
+                  "(`missions.sweep.fim_series_from_run`, the station's own running sums)."]
     lines += ["", "Per UAV (mean +- std over environments):", "", "| UAV | comm-aware off | comm-aware on |",
               "|---|---|---|"]
     for u in _uav_ids(table):

@@ -91,6 +91,7 @@ class _TraceWriter:
         for tid in target_ids:
             cols += [f"target{tid}_{c}" for c in ("n", "vn", "e", "ve", "est_n", "est_vn", "est_e", "est_ve",
                                                    "unc_m")]
+        cols.append("fim_trace_cumulative")  # the ground station's cumulative Fisher information (its tick)
         self.w.writerow(cols)
         self.rows = 0
 
@@ -190,6 +191,7 @@ def _trace_row(m: Mission, snap: dict[str, Any], now: float) -> list[Any]:
         x_true = snap["target_truth"][j]
         x, P = est.get(tid, (np.full(4, np.nan), np.full((4, 4), np.nan)))
         row += [float(v) for v in x_true] + [float(v) for v in x] + [float(uncertainty_m(P))]
+    row.append(float(station.fim_trace_cumulative))
     return row
 
 

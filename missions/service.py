@@ -73,6 +73,7 @@ the statistics and the status file, see :meth:`Service.link_drops`).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -772,6 +773,10 @@ class Service:
         """Run, then always flush the tlog, write the statistics and close the sockets."""
         self.install_signal_handlers()
         code = EXIT_ERROR
+        # Everything built at start-up (scenario, world, dialect, cores) is permanent: keep it out of
+        # the collector's scans so a garbage collection pause stays short inside the control loop.
+        gc.collect()
+        gc.freeze()
         try:
             code = self.run()
             self.check_outputs()  # the last records, written at the end, may have hit a full disk

@@ -40,10 +40,8 @@ shows a stale table as if complete.
 Scenario II's cumulative Fisher information over time (Figure 25) is not
 in a run's summary (only its final value is); each Scenario II run is
 therefore written into a temporary directory and :func:`fim_series_from_run`
-rebuilds the series from the ground station's filter record
-(``priors.csv``, ``estimates.csv``), exactly as
-:meth:`gcs.station.Station.tick` sums it, apart from bearings still in
-flight at a tick (see the function). The run directory is then deleted
+reads the series from its ``trace.csv`` (the ground station's own sums,
+:meth:`gcs.station.Station.tick`). The run directory is then deleted
 (kept with ``--keep-runs``); the worker returns a small row.
 """
 
@@ -239,44 +237,14 @@ def plan_sweep(name: str, runs: int = 70, duration: float | None = None, *,
 # ------------------------------------------------------------------ the worker
 
 
-def _read_state_rows(path: Path) -> np.ndarray:
-    """``(M, 22)`` rows ``t, target_id, x (4), P (16)`` of a filter record CSV (see :mod:`missions.replay`)."""
-    with path.open(newline="") as f:
-        r = csv.reader(f)
-        header = next(r, None)
-        if header is None or len(header) != 22 or header[:2] != ["t", "target_id"]:
-            raise ValueError(f"{path}: unexpected columns")
-        rows = [[float(v) for v in row] for row in r if row]
-    return np.array(rows, dtype=float).reshape(-1, 22)
-
-
-def _predict_cov(P: np.ndarray, dt: np.ndarray, q: float) -> np.ndarray:
-    """``F(dt) P F(dt)^T + Q(dt)`` for stacked covariances (thesis eqs 8, 38; continuous-white-noise Q)."""
-    from cotrack.estimation import process_noise, transition
-
-    F = np.stack([transition(float(d)) for d in dt]) if len(dt) else np.zeros((0, 4, 4))
-    Q = np.stack([process_noise(float(d), q) for d in dt]) if len(dt) else np.zeros((0, 4, 4))
-    return np.einsum("nij,njk,nlk->nil", F, P, F) + Q
-
-
 def fim_series_from_run(run_dir: str | Path, s: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Cumulative Fisher information at the ground station over time, from a run's filter record.
+    """Cumulative Fisher information at the ground station over time, from a run's ``trace.csv``.
 
-    Rebuilds :data:`gcs.station.FIM_DEFINITION` (thesis Figures 20, 25):
-    at every control period ``t_k = k planner.period_s`` (``1 <= k``,
-    ``t_k <= mission.duration_s``) the sum over targets of
-    ``trace(P_pos^-1)`` of the station's estimate, cumulated. The estimate
-    of a target at ``t_k`` is its last posterior strictly before ``t_k`` in
-    ``estimates.csv`` (its prior in ``priors.csv`` before any update),
-    predicted to ``t_k`` with the filter's motion model (thesis eqs 8, 38).
-    "Strictly before": a bearing taken at ``t_k`` needs at least one radio
-    hop (``channel.latency_s > 0``) to reach the station, so the station's
-    online tick at ``t_k`` (:meth:`gcs.station.Station.tick`) never has it.
-    The record holds every bearing the station fused by the end, so a
-    bearing taken before ``t_k`` but delivered after it (a long relay path,
-    jitter) counts here and did not online: the series can sit slightly
-    above the online one (checked under 1 % on Scenario II runs); the final
-    value in the summary (``fim_trace_cumulative``) is the online one.
+    The station sums :data:`gcs.station.FIM_DEFINITION` (thesis Figures 20,
+    25) at every control period ``t_k = k planner.period_s`` (``1 <= k``,
+    ``t_k <= mission.duration_s``); the trace's ``fim_trace_cumulative``
+    column holds its running value, so the row at ``t_k`` is the series'
+    value there and the last one is the summary's ``fim_trace_cumulative``.
 
     Returns
     -------
@@ -285,27 +253,21 @@ def fim_series_from_run(run_dir: str | Path, s: Scenario) -> tuple[np.ndarray, n
     cumulative : ndarray, shape (K,)
         Cumulative trace of the position Fisher information [1/m^2].
     """
-    from gcs.station import position_information_trace
-
-    d = Path(run_dir)
+    path = Path(run_dir) / "trace.csv"
+    with path.open(newline="") as f:
+        r = csv.reader(f)
+        header = next(r, None)
+        if header is None or "fim_trace_cumulative" not in header:
+            raise ValueError(f"{path}: no fim_trace_cumulative column (a trace of an older cotrack?)")
+        col = header.index("fim_trace_cumulative")
+        rows = np.array([(float(row[0]), float(row[col])) for row in r if row], dtype=float).reshape(-1, 2)
     period = float(s.planner.period_s)
-    k = np.arange(1, int(math.floor(s.mission.duration_s / period + 1e-9)) + 1)
-    t_grid = k * period
-    priors = _read_state_rows(d / "priors.csv")
-    updates = _read_state_rows(d / "estimates.csv")
-    q = float(s.estimator.process_noise_q)
-    per_tick = np.zeros(t_grid.shape)
-    for tid in np.unique(priors[:, 1]):
-        rows = np.vstack([priors[priors[:, 1] == tid], updates[updates[:, 1] == tid]])
-        rows = rows[np.argsort(rows[:, 0], kind="stable")]  # the prior sorts ahead of an update at t = 0
-        src = np.searchsorted(rows[:, 0], t_grid - _TIME_TOL_S, side="right") - 1
-        born = src >= 0
-        if not born.any():
-            continue
-        r = rows[src[born]]
-        P = _predict_cov(r[:, 6:22].reshape(-1, 4, 4), np.maximum(t_grid[born] - r[:, 0], 0.0), q)
-        per_tick[born] += position_information_trace(P)
-    return t_grid, np.cumsum(per_tick)
+    t_grid = np.arange(1, int(math.floor(s.mission.duration_s / period + 1e-9)) + 1) * period
+    at = np.searchsorted(rows[:, 0], t_grid - _TIME_TOL_S)
+    if at.size and (at[-1] >= len(rows) or np.any(np.abs(rows[np.minimum(at, len(rows) - 1), 0] - t_grid)
+                                                  > _TIME_TOL_S)):
+        raise ValueError(f"{path}: the trace does not reach every control period up to {t_grid[-1]:g} s")
+    return t_grid, rows[at, 1]
 
 
 def _default_runner() -> Runner:

@@ -11,9 +11,11 @@ from scipy.stats import chi2
 
 from cotrack import camera
 from cotrack.aircraft import gimbal_command
-from cotrack.config import CameraConfig, EstimatorConfig, GimbalConfig
+from cotrack.config import CameraConfig, EstimatorConfig, GimbalConfig, load_scenario
 from cotrack.estimation import (
     Bearing,
+    RoadGrid,
+    TraceStart,
     TrackEstimator,
     bearing_jacobian,
     bearing_model,
@@ -22,13 +24,18 @@ from cotrack.estimation import (
     pcrlb,
     position_information,
     predict_arrays,
+    predict_roads,
     predicted_information,
     process_noise,
     propagate_information,
     replay,
+    road_constrain,
+    road_grid,
+    road_posterior_crossing,
     transition,
 )
 from cotrack.geometry import los_az_el
+from cotrack.world import RoadTargets, build_city
 
 SIGMA = math.radians(5.0)
 
@@ -530,3 +537,302 @@ def test_pcrlb_bounds_filter_covariance_on_average(mc):
     # the filter is not better than the bound and, at this signal-to-noise ratio, close to it
     assert 0.97 * tr_b <= tr_p <= 1.3 * tr_b
     assert mse >= 0.8 * tr_b  # sampling error of 50 runs x ~10 independent stretches
+
+
+# ------------------------------------------------------------------ road-aware filter
+
+GRID = RoadGrid(500.0, 100.0, 10.0, 2.0)
+
+
+def _road_cfg(**kw) -> EstimatorConfig:
+    return _cfg(**kw)
+
+
+def _on_road_state(rng: np.random.Generator, n: int, confident: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """States on random roads of GRID moving along them at 2-5 m/s, with small (or large) covariances."""
+    x = np.zeros((n, 4))
+    P = np.zeros((n, 4, 4))
+    for i in range(n):
+        a = int(rng.integers(2))
+        speed = rng.uniform(2.0, 5.0) * rng.choice([-1.0, 1.0])
+        x[i, 2 * a] = rng.uniform(5.0, 495.0)
+        x[i, 2 * (1 - a)] = np.clip(100.0 * rng.integers(0, 6) + rng.normal(0.0, 1.0), 0.0, 500.0)
+        x[i, 2 * a + 1] = speed
+        x[i, 2 * (1 - a) + 1] = rng.normal(0.0, 0.1)
+        s_p, s_v = (rng.uniform(1.0, 5.0), rng.uniform(0.1, 0.5)) if confident else (30.0, 4.0)
+        A = rng.normal(size=(4, 4)) * 0.1
+        P[i] = np.diag([s_p ** 2, s_v ** 2, s_p ** 2, s_v ** 2]) + A @ A.T
+    return x, P
+
+
+def test_road_grid_validation_and_scenario_switch():
+    with pytest.raises(ValueError):
+        RoadGrid(500.0, 300.0)
+    with pytest.raises(ValueError):
+        RoadGrid(-1.0, 100.0)
+    urban = load_scenario("urban-2x3")
+    g = road_grid(urban)
+    assert g == RoadGrid(urban.map.size_m, urban.map.road_spacing_m, urban.map.road_half_width_m,
+                         urban.estimator.road_gate_sigma) and g.n_blocks == 5
+    assert road_grid(urban.replace(**{"estimator.road_aware": False})) is None
+    assert road_grid(load_scenario("j2-single")) is None  # a static target: constant velocity
+    assert road_grid(load_scenario("relay-2x1")) is None  # a straight target: constant velocity
+    est = TrackEstimator(urban.estimator, 0.0, roads=g)
+    assert est.q == urban.estimator.road_process_noise_q and est.iterate
+    assert TrackEstimator(urban.estimator, 0.0).q == urban.estimator.process_noise_q
+
+
+def test_predict_roads_is_constant_velocity_away_from_road_lines():
+    rng = np.random.default_rng(21)
+    x, P = _on_road_state(rng, 40)
+    for i in range(40):  # keep every target mid-block: 20-80 m past a line along its road
+        a = 0 if abs(x[i, 1]) > abs(x[i, 3]) else 1
+        x[i, 2 * a] = 100.0 * rng.integers(1, 4) + rng.uniform(20.0, 80.0)
+    xr, Pr = predict_roads(x, P, 3.0, 0.1, GRID)
+    xc, Pc = predict_arrays(x, P, 3.0, 0.1)
+    assert np.array_equal(xr, xc) and np.array_equal(Pr, Pc)
+    # at rest exactly on an intersection (the scenario's prior): nothing moves, plain CV
+    x0 = np.array([[200.0, 0.0, 300.0, 0.0]])
+    P0 = np.diag([1e4, 25.0, 1e4, 25.0])[None]
+    assert np.array_equal(predict_roads(x0, P0, 5.0, 0.1, GRID)[0], predict_arrays(x0, P0, 5.0, 0.1)[0])
+
+
+def test_predict_roads_is_independent_of_the_partition_of_time():
+    """Intersection and boundary events are found in continuous time: one step equals many (1e-9)."""
+    rng = np.random.default_rng(22)
+    x, P = _on_road_state(rng, 30)
+    one = predict_roads(x, P, 40.0, 0.1, GRID)
+    xs, Ps = x, P
+    for _ in range(400):
+        xs, Ps = predict_roads(xs, Ps, 0.1, 0.1, GRID)
+    xr, Pr = x, P
+    cuts = np.sort(rng.uniform(0.0, 40.0, 25))
+    for dt in np.diff(np.concatenate([[0.0], cuts, [40.0]])):
+        xr, Pr = predict_roads(xr, Pr, float(dt), 0.1, GRID)
+    for xa, Pa in ((xs, Ps), (xr, Pr)):
+        assert _close(xa, one[0], 1e-9) and _close(Pa, one[1], 1e-9)
+    # something did happen: most of them went through intersections
+    xc = predict_arrays(x, P, 40.0, 0.1)[0]
+    assert np.mean(np.abs(one[0] - xc).max(axis=1) > 1.0) > 0.5
+
+
+def _branch_monte_carlo(x, P, t_cross, dt, ways, q, rng, n=200_000):
+    """Samples of the exact branch model: predict to the crossing, turn each sample about the
+    intersection along a uniformly chosen way (projected on the road), predict the rest."""
+    F1, F2 = transition(t_cross), transition(dt - t_cross)
+    L1 = np.linalg.cholesky(P)
+    s = (x + rng.standard_normal((n, 4)) @ L1.T) @ F1.T
+    s += rng.standard_normal((n, 4)) @ np.linalg.cholesky(process_noise(t_cross, q)).T
+    xm = F1 @ x
+    c = np.array([round(xm[0] / 100.0) * 100.0, round(xm[2] / 100.0) * 100.0])
+    s[:, [0, 2]] -= np.array([xm[0], xm[2]]) - c  # project the mean on the intersection
+    k = rng.integers(len(ways), size=n)
+    out = np.empty_like(s)
+    for j, R in enumerate(ways):
+        sel = k == j
+        rp = (s[sel][:, [0, 2]] - c) @ R.T + c     # position offset and error turned about c
+        rv = s[sel][:, [1, 3]] @ R.T                # velocity turned
+        out[sel] = np.column_stack([rp[:, 0], rv[:, 0], rp[:, 1], rv[:, 1]])
+    out = out @ F2.T + rng.standard_normal((n, 4)) @ np.linalg.cholesky(process_noise(dt - t_cross, q)).T
+    return out.mean(axis=0), np.cov(out.T)
+
+
+@pytest.mark.parametrize("start, vel, ways", [
+    # interior intersection (200, 200) reached moving north: forward, east, west
+    ([190.0, 0.0, 200.0, 0.0], [4.0, 0.0], "fwd east west"),
+    # on the east edge (300, 500) moving north: forward or west
+    ([290.0, 0.0, 500.0, 0.0], [4.0, 0.0], "fwd west"),
+    # corner (500, 0) reached moving north along the west edge: east only (deterministic)
+    ([490.0, 0.0, 0.0, 0.0], [4.0, 0.0], "east"),
+])
+def test_intersection_branches_are_moment_matched(start, vel, ways):
+    x = np.array(start)
+    x[1], x[3] = vel
+    P = np.diag([4.0, 0.04, 4.0, 0.04])
+    R = {"fwd": np.eye(2), "east": np.array([[0.0, -1.0], [1.0, 0.0]]), "west": np.array([[0.0, 1.0], [-1.0, 0.0]])}
+    t_cross, dt, q = 10.0 / 4.0, 6.0, 0.1
+    xr, Pr = predict_roads(x[None], P[None], dt, q, GRID)
+    m, C = _branch_monte_carlo(x, P, t_cross, dt, [R[w] for w in ways.split()], q, np.random.default_rng(23))
+    n = 200_000
+    sd = np.sqrt(np.diag(C))
+    assert np.all(np.abs(xr[0] - m) <= 5.0 * sd / math.sqrt(n)), (xr[0], m)
+    se = np.sqrt((np.outer(np.diag(C), np.diag(C)) + C ** 2) / n)  # sampling std of each covariance entry
+    assert np.all(np.abs(Pr[0] - C) <= 5.0 * se), (Pr[0], C)
+    if ways == "east":  # one way: an exact turn, the speed kept
+        assert xr[0, 1] == pytest.approx(0.0, abs=1e-12) and xr[0, 3] == pytest.approx(4.0)
+    if ways == "fwd east west":  # the mean slows to a third along the old road
+        assert xr[0, 1] == pytest.approx(4.0 / 3.0) and xr[0, 3] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_predict_roads_keeps_estimates_on_the_map():
+    rng = np.random.default_rng(24)
+    x = np.column_stack([rng.uniform(0, 500, 200), rng.normal(0, 4, 200), rng.uniform(0, 500, 200),
+                         rng.normal(0, 4, 200)])
+    P = np.broadcast_to(np.diag([100.0, 16.0, 100.0, 16.0]), (200, 4, 4)).copy()
+    xs, Ps = x, P
+    for _ in range(10):
+        xs, Ps = predict_roads(xs, Ps, 12.0, 0.1, GRID)
+        assert np.all((xs[:, 0::2] >= 0.0) & (xs[:, 0::2] <= 500.0))
+        assert np.all(np.linalg.eigvalsh(Ps) > 0.0)
+    # heading off the east edge: stops on it, no velocity outward
+    xe, _ = predict_roads(np.array([[250.0, 0.0, 480.0, 4.0]]), np.diag([400.0, 9.0, 400.0, 9.0])[None],
+                          30.0, 0.1, GRID)
+    assert xe[0, 2] == 500.0 and xe[0, 3] <= 0.0
+
+
+def test_uncertain_direction_is_not_branched():
+    """The gate: an estimate whose speed along the road is within k stds of 0 is predicted straight."""
+    x = np.array([[190.0, 4.0, 200.0, 0.0]])
+    P = np.diag([4.0, 9.0, 4.0, 9.0])[None]  # 3 m/s std: 4 m/s is not 2 stds
+    assert np.array_equal(predict_roads(x, P, 6.0, 0.1, GRID)[0], predict_arrays(x, P, 6.0, 0.1)[0])
+    P = np.diag([4.0, 0.25, 400.0 ** 2, 0.25])[None]  # across the road: 400 m std, not on a known road
+    assert np.array_equal(predict_roads(x, P, 6.0, 0.1, GRID)[0], predict_arrays(x, P, 6.0, 0.1)[0])
+    x2 = np.array([[190.0, 4.0, 200.0, 3.0]])  # 37 deg off the road
+    P = np.diag([4.0, 0.04, 4.0, 0.04])[None]
+    assert np.array_equal(predict_roads(x2, P, 6.0, 0.1, GRID)[0], predict_arrays(x2, P, 6.0, 0.1)[0])
+
+
+def test_road_constraint_mid_block_only():
+    x = [150.0, 3.0, 204.0, 0.4]
+    P = np.diag([9.0, 0.09, 9.0, 0.09]).tolist()
+    xn, Pn = road_constrain(x, P, GRID)
+    # moved toward the centre line e = 200, speed across the road toward 0, its variance down
+    assert abs(xn[2] - 200.0) < 4.0 and abs(xn[3]) < 0.4 and Pn[3][3] < P[3][3] and Pn[2][2] < P[2][2]
+    assert xn[1] == pytest.approx(3.0, abs=0.05) and np.all(np.linalg.eigvalsh(np.array(Pn)) > 0)
+    assert np.array_equal(np.array(Pn), np.array(Pn).T)
+    near = [195.0, 3.0, 204.0, 0.4]  # 5 m before an intersection: may be turning, untouched
+    assert road_constrain(near, P, GRID) == (near, P)
+    vague = [150.0, 3.0, 204.0, 0.4]
+    Pv = np.diag([9.0, 0.09, 9.0, 9.0]).tolist()  # speed across the road unknown: branch not resolved
+    assert road_constrain(vague, Pv, GRID) == (vague, Pv)
+
+
+def test_posterior_jumping_past_an_intersection_is_branched():
+    P = np.diag([4.0, 0.04, 4.0, 0.04]).tolist()
+    x0 = [197.0, 4.0, 200.0, 0.0]
+    x1 = [203.0, 4.0, 200.0, 0.0]  # an update moved it past the line n = 200
+    xb, Pb = road_posterior_crossing(x0, x1, P, GRID)
+    assert xb[1] == pytest.approx(4.0 / 3.0) and Pb[3][3] > 4.0  # forward / east / west
+    # the forward branch keeps the 3 m past the line, the turns carry it along the crossing road
+    assert xb[0] == pytest.approx(200.0 + 3.0 / 3.0) and xb[2] == pytest.approx(200.0)
+    assert road_posterior_crossing(x1, [206.0, 4.0, 200.0, 0.0], P, GRID)[0] == [206.0, 4.0, 200.0, 0.0]
+
+
+def _road_truth(duration: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One road target of urban-2x3's city (RoadTargets), sampled at 10 Hz: times, states (K, 4)."""
+    s = load_scenario("urban-2x3")
+    city = build_city(s.map, rng)
+    tg = RoadTargets.from_config(city, dataclasses.replace(s.targets, count=1), rng)
+    t = 0.1 * np.arange(1, int(round(duration * 10)) + 1)
+    traj = np.empty((t.size, 4))
+    for k in range(t.size):
+        tg.step(0.1, rng)
+        traj[k, 0::2], traj[k, 1::2] = tg.pos[0], tg.vel[0]
+    return t, traj
+
+
+def _road_stream(rng: np.random.Generator, duration: float = 40.0):
+    """Bearings of one road target from two UAVs circling it 100 m out (UAV 1's camera 0.05 s later)."""
+    t, traj = _road_truth(duration, rng)
+    bs = []
+    for k in range(t.size):
+        for u, (off, r, alt) in enumerate(((0.0, 100.0, 100.0), (0.05, 150.0, 120.0))):
+            ph = 0.15 * (t[k] + off) + 2.0 * u
+            xt = traj[k] + off * np.array([traj[k, 1], 0.0, traj[k, 3], 0.0])  # 0.05 s on
+            p = np.array([xt[0] + r * math.cos(ph), xt[2] + r * math.sin(ph), -alt])
+            bs.append(_bearing(xt, p, rng, t[k] + off, uav=u))
+    x0 = traj[0].copy()
+    return bs, x0
+
+
+def _road_run(chunks, record=True, predict_every=None):
+    est = TrackEstimator(_road_cfg(), 0.0, record=record, roads=GRID)
+    est.add_target(1, chunks[0][0][1], np.diag([100.0, 4.0, 100.0, 4.0]), 0.0)
+    n = 0
+    for c in chunks[1:]:
+        if predict_every is not None and c:
+            est.predict_to(math.floor(max(b.t for b in c) / predict_every) * predict_every)
+        n += est.ingest(c)
+    return est, n
+
+
+def test_road_filter_late_bearings_empty_epochs_and_replay_are_exact():
+    rng = np.random.default_rng(25)
+    bs, x0 = _road_stream(rng)
+    head = [[(None, x0)]]
+    ref, n_ref = _road_run(head + [[b] for b in bs])
+    late, n_late = _road_run(head + [[b] for b in sorted(bs, key=lambda b: b.t + (0.7 if b.uav_id else 0.0))],
+                             record=True)
+    agent, n_ag = _road_run(head + [[b] for b in bs], predict_every=0.1)  # empty epochs between bearings
+    assert n_ref == n_late == n_ag == len(bs) and ref.rejected == late.rejected == {}
+    want = latest_updates(ref.trace)
+    for est in (late, agent):  # every posterior of the history, and predictions past it
+        got = latest_updates(est.trace)
+        assert got.keys() == want.keys()
+        for k in want:
+            assert _close(got[k][0], want[k][0], 1e-9) and _close(got[k][1], want[k][1], 1e-9)
+        for t in (est.time - 2.0, est.time, est.time + 15.0):
+            assert _close(est.estimate(t)[1][0], ref.estimate(t)[1][0], 1e-9)
+            assert _close(est.estimate(t)[1][1], ref.estimate(t)[1][1], 1e-9)
+    assert isinstance(late.trace[0], TraceStart) and late.trace[0].roads == GRID
+    rebuilt = replay(late.trace)
+    orig, new = latest_updates(late.trace), latest_updates(rebuilt.trace)
+    assert orig.keys() == new.keys() and len(orig) > 300
+    for k in orig:
+        assert _close(orig[k][0], new[k][0], 1e-9) and _close(orig[k][1], new[k][1], 1e-9)
+
+
+def test_iterated_update_reacquires_a_far_prior():
+    """A lost target seen again from almost overhead: the one-step EKF overshoots, the iterated update does not."""
+    truth = np.array([100.0, 0.0, 190.0, 4.5])
+    p = np.array([60.0, 180.0, -110.0])
+    az, el = los_az_el(p, np.array([truth[0], truth[2], 0.0]))
+    x0 = np.array([71.0, -1.6, 61.0, -2.1])
+    P0 = np.array([[2200.0, 128.0, -132.0, -7.2], [128.0, 8.0, -7.1, -0.4],
+                   [-132.0, -7.1, 4170.0, 239.0], [-7.2, -0.4, 239.0, 14.3]])
+    out = {}
+    for it in (False, True):
+        est = TrackEstimator(_road_cfg(road_iterated_update=it), 0.0, roads=GRID)
+        est.add_target(1, x0, P0, 0.0)
+        est.ingest([Bearing(0.0, 0, p, float(az), float(el), SIGMA, 1)])
+        out[it] = est.estimate()[1]
+    err = {k: math.hypot(v[0][0] - truth[0], v[0][2] - truth[2]) for k, v in out.items()}
+    assert err[True] < 15.0 < 5.0 * err[True] < err[False]
+    P = out[True][1]
+    assert np.all(np.linalg.eigvalsh(P) > 0.0)
+    # the answer lies on the bearing's ray: the measured direction, reproduced to its noise
+    az_hat, el_hat = bearing_model(out[True][0], p)
+    assert abs(az_hat - az) < SIGMA and abs(el_hat - el) < SIGMA
+
+
+def test_road_filter_is_more_consistent_and_accurate_on_road_targets():
+    """Seeded Monte Carlo on RoadTargets truth with observation gaps: road-aware against constant velocity."""
+    res = {}
+    for roads in (None, GRID):
+        nees, along, err2 = [], [], []
+        rng = np.random.default_rng(26)
+        for _ in range(16):
+            t, traj = _road_truth(80.0, rng)
+            cfg = _road_cfg()
+            est = TrackEstimator(cfg, 0.0, roads=roads)
+            est.add_target(1, traj[0], np.diag([100.0, 4.0, 100.0, 4.0]), 0.0)
+            for k in range(t.size):
+                ph = 0.15 * t[k]
+                p = np.array([traj[k, 0] + 100 * math.cos(ph), traj[k, 2] + 100 * math.sin(ph), -100.0])
+                if t[k] < 20.0 or (t[k] - 20.0) % 25.0 < 10.0:  # seen 10 s in every 25 s
+                    est.ingest([_bearing(traj[k], p, rng, t[k])])
+                if t[k] >= 20.0 and k % 5 == 0:
+                    x, P = est.estimate(t[k])[1]
+                    e = x - traj[k]
+                    nees.append(float(e @ np.linalg.solve(P, e)))
+                    a = [0, 1] if abs(traj[k, 1]) >= abs(traj[k, 3]) else [2, 3]
+                    along.append(float(e[a] @ np.linalg.solve(P[np.ix_(a, a)], e[a])))
+                    err2.append(e[0] ** 2 + e[2] ** 2)
+        res[roads is not None] = (np.array(nees), np.array(along), math.sqrt(np.mean(err2)))
+    cv, road = res[False], res[True]
+    tail = [float(np.mean(r[0] > chi2.ppf(0.99, 4))) for r in (cv, road)]
+    # the constant-velocity filter is over-confident after every turn (several times the 1 % of
+    # NEES samples a consistent filter has beyond the chi-square 99 % point); the road model is not
+    assert tail[1] < 0.03 and tail[1] < 0.6 * tail[0], tail
+    assert 1.5 < road[1].mean() < 3.0     # along-track error: about chi-square with 2 dof
+    assert road[2] < 0.8 * cv[2]          # and more accurate

@@ -38,8 +38,8 @@ def urban_runs(tmp_path_factory):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): targets turning at intersections defeat the "
-                                       "CV filter on some seeds (RMSE 12-74 m); the success part holds")
+@pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): with the road-aware filter RMSE is 12.6-17.7 m "
+                                       "on seeds 1-4 but 27 m on seed 0 (a target unseen from 65 s to the end)")
 def test_urban_2x3_tracks_all_targets_on_five_seeds(urban_runs):
     for seed, (summary, _) in urban_runs.items():
         assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
@@ -51,6 +51,9 @@ def test_urban_2x3_succeeds_on_five_seeds(urban_runs):
     for seed, (summary, _) in urban_runs.items():
         assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
         assert summary["max_uncertainty_m"] < summary_threshold()
+    # where the strict test above stands (a regression guard while it is not reached)
+    rmse = sorted(summary["rmse_m"] for summary, _ in urban_runs.values())
+    assert rmse[3] < 20.0, rmse
 
 
 def summary_threshold() -> float:

@@ -12,7 +12,7 @@ from scipy import stats
 
 from cotrack import nodes, worldgen
 from cotrack.config import load_scenario
-from cotrack.estimation import Bearing, TrackEstimator, predict_arrays
+from cotrack.estimation import Bearing, TrackEstimator, predict_arrays, road_grid
 from cotrack.geometry import los_az_el
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
@@ -73,7 +73,7 @@ def _bearing_msgs(frame):
 
 def _direct(scenario, initial, frames) -> TrackEstimator:
     """A TrackEstimator fed every bearing in time order, initialised as the agents do."""
-    est = TrackEstimator(scenario.estimator, 0.0)
+    est = TrackEstimator(scenario.estimator, 0.0, roads=road_grid(scenario))
     for tid, ne in zip(initial.target_ids, initial.targets.pos):
         est.init_from_prior(int(tid), ne, t=0.0)
     for t, u, p, ids, az, el in frames:
@@ -174,7 +174,9 @@ def test_station_with_every_bearing_reproduces_a_direct_estimator():
 
 
 def test_failure_detected_when_no_bearing_arrives():
-    s = _scenario(**{"mission.failure_uncertainty_m": 110.0, "mission.duration_s": 15.0})
+    # the constant-velocity model's closed form below: the road-aware prediction off
+    s = _scenario(**{"mission.failure_uncertainty_m": 110.0, "mission.duration_s": 15.0,
+                     "estimator.road_aware": False})
     initial = worldgen.initial_conditions(s)
     station = Station(s, initial)
     times = np.round(np.arange(1, 151) * 0.1, 10)

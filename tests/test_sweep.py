@@ -23,12 +23,9 @@ import pytest
 
 from cotrack import worldgen
 from cotrack.config import load_scenario, scenario_to_dict
-from cotrack.estimation import Bearing
-from cotrack.geometry import los_az_el
-from gcs.station import Station
 from missions import sweep
 from missions.executors import DaskExecutor, LocalExecutor, Outcome, SweepExecutor
-from missions.replay import write_estimator_trace
+from missions.runner import run_mission
 
 DURATION = 10.0
 RUNS = 2
@@ -91,8 +88,6 @@ def failing_on_seed_1(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
     """The real runner, except environment 1 of the J1 case raises."""
     if scenario.mission.seed == 1 and scenario.planner.objective == "j1":
         raise RuntimeError("simulated core failure at seed 1")
-    from missions.runner import run_mission
-
     return run_mission(scenario, out_dir, **kw)
 
 
@@ -144,33 +139,21 @@ def test_aggregate_independent_of_row_order(reference: dict[str, Any]) -> None:
     assert comparable(reference["table"]) == {**comparable(reference["table"]), **a}
 
 
-def test_fim_series_rebuilds_the_station_sum(tmp_path: Path) -> None:
-    """The record-based series equals Station.tick's online sum when bearings arrive after the tick."""
-    s = load_scenario("urban-5x9", {"mission.duration_s": 12.0})
-    ini = worldgen.initial_conditions(s)
-    st = Station(s, ini, record=True)
-    rng = np.random.default_rng(3)
-    pos = np.asarray(ini.targets.pos, dtype=float).reshape(-1, 2)
-    for k in range(1, 121):
-        t = 0.1 * k
-        st.tick(t)  # the radio delivers a frame's bearings after the station's tick of that instant
-        bs = []
-        for j, tid in enumerate(int(x) for x in ini.target_ids):
-            if rng.random() < 0.5 or (j == 2 and t < 7.0):  # target 2 unseen for a while: prior only
-                continue
-            p_t = np.array([pos[j, 0] + 2.0 * t, pos[j, 1], 0.0])
-            p_u = np.array([pos[j, 0] + 60.0, pos[j, 1] - 30.0, -120.0])
-            az, el = los_az_el(p_u, p_t)
-            bs.append(Bearing(t, 1, p_u, float(az) + rng.normal(0, 0.05), float(el) + rng.normal(0, 0.05),
-                              0.087, tid))
-        st.ingest(bs)
-    st.tick(12.0)
-    write_estimator_trace(st.estimator, tmp_path)
+def test_fim_series_is_the_station_sum_of_each_control_period(tmp_path: Path) -> None:
+    """The series read from a run's trace is the ground station's own running sum, one value per period."""
+    s = load_scenario("relay-2x1", {"mission.duration_s": 12.0})
+    summary = run_mission(s, tmp_path, figures=False)
     t, cum = sweep.fim_series_from_run(tmp_path, s)
-    ts = st.time_series()
-    np.testing.assert_allclose(t, ts["fim_t"])
-    np.testing.assert_allclose(cum, ts["fim_trace_cumulative"], rtol=1e-9)
-    assert np.all(np.diff(cum) > 0)
+    np.testing.assert_allclose(t, np.arange(1, 7) * s.planner.period_s)
+    assert cum[-1] == pytest.approx(summary["fim_trace_cumulative"], rel=1e-8)
+    assert np.all(np.diff(cum) >= 0) and cum[-1] > cum[0] > 0
+    # the trace's rows between two control periods repeat the value of the earlier one
+    rows = np.loadtxt(tmp_path / "trace.csv", delimiter=",", skiprows=1, usecols=(0, -1))
+    between = rows[(rows[:, 0] > t[2] + 1e-6) & (rows[:, 0] < t[3] - 1e-6), 1]
+    assert between.size > 0 and np.all(between == cum[2])
+    (tmp_path / "trace.csv").write_text("t,x\n0,1\n")
+    with pytest.raises(ValueError, match="fim_trace_cumulative"):
+        sweep.fim_series_from_run(tmp_path, s)
 
 
 def test_read_rows_skips_a_half_written_line_and_appends_stay_aligned(tmp_path: Path) -> None:
@@ -334,8 +317,8 @@ def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_pat
         mean, lo, hi = (np.array(series[k]) for k in ("mean", "p10", "p90"))
         assert np.all(np.diff(mean) >= 0) and np.all(lo <= mean + 1e-12) and np.all(mean <= hi + 1e-12)
     for r in sweep.read_rows(tmp_path / sweep.RUNS_FILE):
-        # The rebuilt series ends where the station's online sum ended (bearings in flight aside).
-        assert r["fim"][-1] == pytest.approx(r["fim_trace_cumulative"], rel=0.02)
+        # The series ends where the station's online sum ended.
+        assert r["fim"][-1] == pytest.approx(r["fim_trace_cumulative"], rel=1e-8)
         assert len(json.dumps(r)) < 4000  # a small row per run
     for name in ("fig24_link_probability.png", "fig25_fim.png", "report.md", "results.csv"):
         assert (tmp_path / name).is_file()

@@ -37,7 +37,7 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack import camera
 from cotrack.config import Scenario
-from cotrack.estimation import Bearing, TrackEstimator
+from cotrack.estimation import Bearing, TrackEstimator, road_grid
 from cotrack.geometry import los_az_el
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
@@ -85,7 +85,7 @@ class AgentCore:
         self._peer_sysids = frozenset(codec.AGENT_SYSID(u) for u in self.team_ids if u != self.uav_id)
         self.vehicle_addr = vehicle(self.uav_id)
 
-        self._estimator = TrackEstimator(scenario.estimator, t0=0.0)
+        self._estimator = TrackEstimator(scenario.estimator, t0=0.0, roads=road_grid(scenario))
         for tid, ne in zip(initial.target_ids, np.asarray(initial.targets.pos, dtype=float)):
             self._estimator.init_from_prior(int(tid), ne, t=0.0)
         # Peer bearings delivered since the filter was last used, fused in one

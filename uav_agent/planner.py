@@ -151,6 +151,9 @@ SEARCH_CELL_M = 10.0
 #: The search point maximises the probability within this radius [m], about the camera footprint
 #: (47 m at 100 m altitude for the 50 deg field of view) less a cell.
 SEARCH_WINDOW_M = 40.0
+#: Fraction of ``w2_max`` the J2 weight is raised to while this UAV's J2 target is lost.
+SEARCH_W2 = 1.0
+_CELL_VAR = SEARCH_CELL_M ** 2 / 12.0   # variance of a position uniform over one cell [m^2]
 #: Distance scale [m] of the search point's discount ``exp(-d / D)`` (0: no discount).
 SEARCH_REACH_M = 150.0
 
@@ -556,9 +559,12 @@ class RoadSearch:
     Bourgault, Furukawa and Durrant-Whyte, ICRA 2003, on the road graph):
 
     * while the target's largest position std is at most
-      :data:`SEARCH_LOST_M`, or it has just shrunk (the filter got bearings),
-      the histogram is the filter's Gaussian evaluated on the cells (position,
-      and direction of travel from the velocity estimate);
+      :data:`SEARCH_LOST_M` it is tracked and has no histogram;
+    * when it exceeds it, the histogram starts from the last tracked
+      Gaussian (the filter's at the previous period), and when it has just
+      shrunk by 20 % while above it (the filter got bearings) from the
+      current one, evaluated on the cells (position, and direction of
+      travel from the velocity estimate);
     * otherwise, every control period, the cells this UAV's camera had in
       view during the last period (the pointing it planned, field-of-view
       cone, slant range, line of sight) are multiplied by ``1 -``
@@ -588,23 +594,31 @@ class RoadSearch:
         self.period = float(period)
         self.prob: dict[int, _F64] = {}
         self.sigma: dict[int, float] = {}
+        self.tracked: dict[int, tuple[_F64, _F64]] = {}
         self.t: float | None = None
 
     def from_gaussian(self, x: _F64, P: _F64) -> _F64:
-        """The filter's Gaussian on the cells and directions, normalised, shape (2N,)."""
+        """The filter's Gaussian on the cells and directions, normalised, shape (2N,).
+
+        Position: the density of ``N(x_pos, P_pos + cell^2 / 12 I)`` at the
+        cell centres; direction of travel ``+/-`` along the cell's road: the
+        velocity density ``N(x_vel, P_vel + I)`` at ``+/- v`` along the road.
+        """
         c = self.cells
-        Pp = P[np.ix_(POS, POS)] + np.eye(2) * SEARCH_CELL_M ** 2 / 12.0
-        d = c.pos - x[POS]
-        m = np.einsum("ni,ij,nj->n", d, np.linalg.inv(Pp), d)
+        a, b, d = P[0, 0] + _CELL_VAR, P[0, 2], P[2, 2] + _CELL_VAR
+        det = a * d - b * b
+        dn, de = c.pos[:, 0] - x[0], c.pos[:, 1] - x[2]
+        m = (d * dn * dn - 2.0 * b * dn * de + a * de * de) / det
         w = np.exp(-0.5 * (m - m.min()))
-        Pv = P[np.ix_([1, 3], [1, 3])] + np.eye(2)
-        Pvi = np.linalg.inv(Pv)
-        u = np.zeros((c.pos.shape[0], 2))
-        u[np.arange(u.shape[0]), c.axis] = 1.0
+        va, vb, vd = P[1, 1] + 1.0, P[1, 3], P[3, 3] + 1.0
+        vdet = va * vd - vb * vb
+        along_n = c.axis == 0
         out = np.empty(2 * c.pos.shape[0])
         for k, sgn in enumerate((1.0, -1.0)):
-            dv = sgn * self.speed * u - x[[1, 3]]
-            out[k::2] = w * np.exp(-0.5 * np.einsum("ni,ij,nj->n", dv, Pvi, dv))
+            un = np.where(along_n, sgn * self.speed, 0.0) - x[1]
+            ue = np.where(along_n, 0.0, sgn * self.speed) - x[3]
+            mv = (vd * un * un - 2.0 * vb * un * ue + va * ue * ue) / vdet
+            out[k::2] = w * np.exp(-0.5 * mv)
         total = out.sum()
         return out / total if total > 0 and np.isfinite(total) else np.full(out.shape, 1.0 / out.size)
 
@@ -634,6 +648,7 @@ class RoadSearch:
             if t < self.t - 1e-9:  # time went back: start over
                 self.prob.clear()
                 self.sigma.clear()
+                self.tracked.clear()
                 self.t = None
             else:
                 return
@@ -641,13 +656,21 @@ class RoadSearch:
         miss = None if seen is None or not seen.any() else np.repeat(np.where(seen, 1.0 - SEARCH_DETECT_P, 1.0), 2)
         keep: dict[int, _F64] = {}
         sig: dict[int, float] = {}
+        tracked: dict[int, tuple[_F64, _F64]] = {}
         for k, tid in enumerate(ids.tolist()):
             a, b, d = P[k, 0, 0], P[k, 0, 2], P[k, 2, 2]
             s = math.sqrt(0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b))
             prev = self.sigma.get(tid)
             pr = self.prob.get(tid)
-            if pr is None or s <= SEARCH_LOST_M or (prev is not None and s < 0.8 * prev):
-                pr = self.from_gaussian(x[k], P[k])
+            sig[tid] = s
+            if s <= SEARCH_LOST_M:  # tracked: keep its Gaussian, the start of a search if it is lost
+                tracked[tid] = (x[k].copy(), P[k].copy())
+                continue
+            if pr is None and tid in self.tracked:
+                # lost since the last update: start from the last tracked Gaussian and move it on
+                pr = self.from_gaussian(*self.tracked[tid])
+            if pr is None or (prev is not None and s < 0.8 * prev):
+                pr = self.from_gaussian(x[k], P[k])   # lost from the start, or just seen again
             else:
                 if miss is not None:
                     pr = pr * miss
@@ -656,8 +679,7 @@ class RoadSearch:
                 total = pr.sum()
                 pr = pr / total if total > 1e-300 else self.from_gaussian(x[k], P[k])
             keep[tid] = pr
-            sig[tid] = s
-        self.prob, self.sigma, self.t = keep, sig, float(t)
+        self.prob, self.sigma, self.tracked, self.t = keep, sig, tracked, float(t)
 
     def search_point(self, tid: int, own_ne: ArrayLike | None = None) -> _F64 | None:
         """The cell centre with the most probability within :data:`SEARCH_WINDOW_M`, or None.
@@ -1162,6 +1184,24 @@ class Planner:
             return belief, lost
         return TargetBelief(ids=ids, x=xs, P=P), lost
 
+    def _search_weight(self, assignment: Assignment | None, lost: set[int]) -> Assignment | None:
+        """A lost J2 target is searched for: this UAV's ``w2`` at least ``SEARCH_W2 * w2_max``.
+
+        The allocation's ``w2`` (eq 53 corrected) grows with the geometric
+        mean std of the cluster's covariance, which stays small for a target
+        lost along one road (long and thin covariance); J1 cannot value a
+        look at a lost target's search point either (its information is
+        speculative), so without this the UAV assigned to it would not go.
+        """
+        if not lost or assignment is None or not self.use_j2 or SEARCH_W2 <= 0.0:
+            return assignment
+        hit = np.flatnonzero(assignment.uav_ids == self.own_id)
+        if hit.size == 0 or int(assignment.uav_focus[hit[0]]) not in lost:
+            return assignment
+        w2 = assignment.uav_w2.copy()
+        w2[hit[0]] = max(float(w2[hit[0]]), SEARCH_W2 * float(self.scenario.planner.w2_max))
+        return dataclasses.replace(assignment, uav_w2=w2)
+
     def _remember_look(self, own: OwnState, belief: TargetBelief, targets: _I64, points: _F64) -> None:
         """Where the camera will look this period: a target's estimated mean (the agent tracks it) or the point."""
         if self.search is None:
@@ -1203,6 +1243,7 @@ class Planner:
             if not all(math.isfinite(float(v)) for v in (own.n, own.e, own.chi, own.roll, own.alt)):
                 return self._fallback(own, t0, reason="fallback")
             plan_belief, lost = self._search_belief(t, own, belief)
+            assignment = self._search_weight(assignment, lost)
             sc = self.score_candidates(own, peers, plan_belief, assignment)
             cluster = assignment.for_uav(self.own_id)[0] if assignment is not None else -1
             score = np.where(np.isfinite(sc.score), sc.score, -np.inf)

@@ -24,11 +24,14 @@ Three parts, one JSON object:
 
 ``q_study`` runs the filter on road-bound targets of
 :class:`cotrack.world.RoadTargets` for several process noise densities, the
-evidence behind the chosen ``estimator.process_noise_q``.
+evidence behind the chosen ``estimator.process_noise_q``; ``road_study``
+compares the road-aware filter with it (continuous and intermittent
+observation), the evidence behind ``estimator.road_process_noise_q``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -48,12 +51,13 @@ from cotrack.estimation import (
     pcrlb,
     position_information,
     predict_arrays,
+    predict_roads,
     predicted_information,
     process_noise,
     transition,
 )
 
-__all__ = ["run", "chapter3", "consistency", "timing", "q_study"]
+__all__ = ["run", "chapter3", "consistency", "timing", "q_study", "road_study"]
 
 G = 9.80665
 
@@ -494,6 +498,124 @@ def q_study(q_values: Sequence[float], runs: int = 20, duration_s: float = 120.0
     return {"scenario": scenario, "runs": runs, "duration_s": duration_s, "per_q": out}
 
 
+# ----------------------------------------------------------------- road study
+
+
+def road_study(road_q_values: Sequence[float] = (0.05, 0.1, 0.25), runs: int = 10, duration_s: float = 120.0,
+               seed: int = 0, scenario: str = "urban-2x3", gaps: Sequence[tuple[float, float]] = (
+                   (0.0, 0.0), (10.0, 20.0), (10.0, 40.0))) -> dict:
+    """The road-aware filter (:func:`cotrack.estimation.predict_roads`) against constant velocity.
+
+    Truth as in :func:`q_study` (:class:`cotrack.world.RoadTargets` of the
+    scenario's city, the observer circling each target 100 m out at 100 m);
+    besides continuous observation, each target is seen for ``on`` seconds
+    in every ``on + off`` after the first 20 s (phases staggered over the
+    targets), so the prediction through intersections is tested too.  For
+    the constant-velocity filter (``process_noise_q`` of the scenario) and the
+    road-aware one at each ``road_process_noise_q``: time-averaged NEES (4
+    dof; 4 = consistent), its fraction beyond the chi-square 99 % point (1 %
+    when consistent), the 2-dof NEES of the along-road and across-road
+    components (taken about the truth's road; 2 = consistent), and the
+    position RMSE overall, while seen and while not.
+    """
+    from cotrack.estimation import RoadGrid, road_grid
+    from cotrack.geometry import los_az_el
+    from cotrack.world import RoadTargets, build_city
+
+    s = load_scenario(scenario)
+    grid = road_grid(s) or RoadGrid.from_scenario(s)
+    dt = 0.1
+    K = int(round(duration_s / dt))
+    sigma = s.camera.noise_rad
+    ss = np.random.SeedSequence([seed, 7])
+    truths = []
+    for child in ss.spawn(runs):
+        rng = np.random.default_rng(child)
+        city = build_city(s.map, rng)
+        tg = RoadTargets.from_config(city, s.targets, rng)
+        traj = np.empty((K, len(tg), 4))
+        for k in range(K):
+            traj[k, :, 0::2], traj[k, :, 1::2] = tg.pos, tg.vel
+            tg.step(dt, rng)
+        truths.append(traj)
+    w = s.uavs.speed_mps / 100.0
+    filters = [("cv", float(s.estimator.process_noise_q), None)]
+    filters += [(f"road_q{q:g}", float(q), grid) for q in road_q_values]
+    out: dict = {}
+    for on, off in gaps:
+        key = "continuous" if off == 0.0 else f"seen_{on:g}s_of_{on + off:g}s"
+        out[key] = {}
+        for name, q, roads in filters:
+            cfg = dataclasses.replace(s.estimator, process_noise_q=q, road_process_noise_q=q)
+            noise_rng = np.random.default_rng(ss.spawn(1)[0])
+            nees, along, across, se, seen_flags = [], [], [], [], []
+            for traj in truths:
+                T = traj.shape[1]
+                est = TrackEstimator(cfg, 0.0, roads=roads)
+                for i in range(T):
+                    est.add_target(i, traj[0, i], np.diag([100.0, 4.0, 100.0, 4.0]), 0.0)
+                phase = np.arange(T) * (on + off) / max(T, 1)
+                for k in range(1, K):
+                    tk = k * dt
+                    seen = np.ones(T, dtype=bool) if off == 0.0 else (
+                        (tk < 20.0) | (((tk - 20.0 + phase) % (on + off)) < on))
+                    ph = w * tk + 2 * np.pi * np.arange(T) / T
+                    p = np.column_stack([traj[k, :, 0] + 100 * np.cos(ph), traj[k, :, 2] + 100 * np.sin(ph),
+                                         np.full(T, -100.0)])
+                    los = np.column_stack([traj[k, :, 0], traj[k, :, 2], np.zeros(T)]) - p
+                    u = camera.noisy_los(los / np.linalg.norm(los, axis=1, keepdims=True), sigma, noise_rng)
+                    az, el = los_az_el(np.zeros(3), u)
+                    est.ingest(Bearing(tk, i, p[i], float(az[i]), float(el[i]), sigma, i)
+                               for i in range(T) if seen[i])
+                    if tk >= 20.0 and k % 5 == 0:
+                        _, x, P = est.estimate_arrays()
+                        e = x - traj[k]
+                        nees.append(np.einsum("ti,tij,tj->t", e, np.linalg.inv(P), e))
+                        se.append(e[:, 0] ** 2 + e[:, 2] ** 2)
+                        seen_flags.append(seen.copy())
+                        for i in range(T):
+                            a = 0 if abs(traj[k, i, 1]) >= abs(traj[k, i, 3]) else 1
+                            for idx, acc in (([2 * a, 2 * a + 1], along), ([2 - 2 * a, 3 - 2 * a], across)):
+                                Pi = P[i][np.ix_(idx, idx)]
+                                acc.append(float(e[i, idx] @ np.linalg.solve(Pi, e[i, idx])))
+            n = np.concatenate(nees)
+            e2 = np.concatenate(se)
+            sf = np.concatenate(seen_flags)
+            row = {"q": q, "nees_mean": float(n.mean()), "nees_median": float(np.median(n)),
+                   "frac_nees_above_chi2_99": float(np.mean(n > chi2.ppf(0.99, 4))),
+                   "nees_along_road_2dof": float(np.mean(along)),
+                   "nees_across_road_2dof": float(np.mean(across)),
+                   "rmse_pos_m": float(np.sqrt(e2.mean())), "rmse_seen_m": float(np.sqrt(e2[sf].mean()))}
+            if (~sf).any():
+                row["rmse_unseen_m"] = float(np.sqrt(e2[~sf].mean()))
+            out[key][name] = row
+    # timing of the road-aware hot paths (9 targets on roads, one crossing an intersection now and then)
+    rng = np.random.default_rng(seed)
+    est = TrackEstimator(s.estimator, 0.0, roads=grid)
+    for i in range(9):
+        a = i % 2
+        ne = np.zeros(2)
+        ne[a], ne[1 - a] = rng.uniform(0, 500), 100.0 * rng.integers(0, 6)
+        x0 = np.array([ne[0], 0.0, ne[1], 0.0])
+        x0[2 * a + 1] = rng.uniform(2, 5) * rng.choice([-1, 1])
+        est.add_target(i, x0, np.diag([9.0, 0.1, 9.0, 0.1]), 0.0)
+    _, x, P = est.estimate_arrays()
+    clock = [0.0]
+    p_uav = np.array([250.0, 250.0, -100.0])
+
+    def one_ingest() -> None:
+        clock[0] += 0.1
+        est.ingest((Bearing(clock[0], 0, p_uav, rng.uniform(-3, 3), 0.6, sigma, int(rng.integers(9))),))
+
+    out["timing"] = {
+        "predict_roads_us": _median_us(lambda: predict_roads(x, P, 0.1, est.q, grid), 2000),
+        "predict_arrays_us": _median_us(lambda: predict_arrays(x, P, 0.1, est.q), 2000),
+        "ingest_road_us": _median_us(one_ingest, 2000),
+    }
+    return {"scenario": scenario, "runs": runs, "duration_s": duration_s, "grid": dataclasses.asdict(grid),
+            "per_observation": out}
+
+
 # --------------------------------------------------------------------- run
 
 
@@ -520,7 +642,7 @@ def run(scenario: str | None = None, runs: int = 100, figures: str | None = None
     q_values : sequence of float, optional
         Run :func:`q_study` on road targets for these ``q`` (None or empty: skip).
     q_runs : int
-        Runs of the q study.
+        Runs of the q study, and of :func:`road_study` (run with it).
     timing_repeats : int
 
     Returns
@@ -559,6 +681,7 @@ def run(scenario: str | None = None, runs: int = 100, figures: str | None = None
     out["chapter3"] = {"static": _case_summary(c_static), "moving": _case_summary(c_moving)}
     if q_values:
         out["q_study"] = q_study(q_values, runs=q_runs, seed=seed)
+        out["road_study"] = road_study(runs=q_runs, seed=seed)
     out["scenario"] = moving.name
     out["wall_s"] = time.perf_counter() - t0
     return out
