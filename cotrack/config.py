@@ -275,6 +275,9 @@ class MissionConfig:
     command_timeout_s: float = _f(5.0, lo=0.1, hi=600.0,
                                   doc="a vehicle with no command this long enters the failsafe orbit")
     telemetry_hz: float = _f(10.0, lo=0.1, hi=100.0)
+    signing_key_file: str = _f("", doc="MAVLink 2 signing key file for every link of every process (written by "
+                                       "`cotrack keygen FILE`; a relative path is taken from the working "
+                                       "directory); empty: unsigned; --signing-key overrides it")
 
 
 @dataclass(frozen=True)

@@ -275,7 +275,7 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                         f"{PEER_TIMEOUT_S:g})")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (64 hex digits or a passphrase); every service of "
-                        "the SITL must use the same one")
+                        "the SITL must use the same one (default: the scenario's mission.signing_key_file)")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop cleanly when the parent process (the launcher) goes away")
     p.add_argument("--append", action="store_true",
@@ -492,7 +492,9 @@ class Service:
         forward = getattr(args, "forward_addr", None)
         self.plan = PortPlan(args.base_port, self.uav_ids, args.host, forward)
         self.speedup = float(args.speedup)
-        self.signing_key = codec.load_signing_key(args.signing_key) if args.signing_key else None
+        # --signing-key, else the scenario's mission.signing_key_file (both empty: unsigned links)
+        key_file = args.signing_key or scenario.mission.signing_key_file
+        self.signing_key = codec.load_signing_key(key_file) if key_file else None
         self.pool = EndpointPool(self.signing_key)
         self.d = self.pool.dialect
         self.sysid, self.compid, self.mav_type = int(sysid), int(compid), int(mav_type)

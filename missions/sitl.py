@@ -320,6 +320,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     lockstep : bool
         The simulator holds each frame until every service has ticked the
         previous one: deterministic like ``cotrack run``, ``speedup`` a maximum.
+    signing_key : path, optional
+        MAVLink 2 signing key file for every link (default: the scenario's
+        ``mission.signing_key_file``; neither: unsigned).
     progress : bool
         Show the simulated time with a rich progress bar on stderr.
     echo : callable, optional
@@ -386,13 +389,16 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         probe.unlink()
     except OSError as exc:
         raise SitlError(f"cannot use the output directory {out_dir}: {exc.strerror or exc}", 2) from None
-    if signing_key is not None:
+    key_source = "--signing-key"
+    if not signing_key and s.mission.signing_key_file:
+        signing_key, key_source = s.mission.signing_key_file, "mission.signing_key_file"
+    if signing_key:
         from cotrack.mavlink.codec import load_signing_key
 
         try:
             load_signing_key(signing_key)
         except (OSError, ValueError) as exc:
-            raise SitlError(f"--signing-key {signing_key}: {getattr(exc, 'strerror', None) or exc}", 2) from None
+            raise SitlError(f"{key_source} {signing_key}: {getattr(exc, 'strerror', None) or exc}", 2) from None
         signing_key = str(Path(signing_key).resolve())
     scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
     children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
@@ -620,7 +626,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where the gcs forwards vehicle telemetry (default %(default)s; MAVProxy: "
                         "mavproxy.py --master udpin:127.0.0.1:14550)")
     p.add_argument("--no-forward", action="store_true", help="no telemetry forward")
-    p.add_argument("--signing-key", metavar="FILE", help="sign every link with this MAVLink 2 key file")
+    p.add_argument("--signing-key", metavar="FILE", help="sign every link with this MAVLink 2 key file "
+                   "(default: the scenario's mission.signing_key_file; none: unsigned)")
     p.add_argument("--lockstep", action="store_true",
                    help="hold each simulator frame until every service has ticked the previous one: the same "
                         "mission as `cotrack run` whatever the machine's speed (--speedup becomes a maximum)")

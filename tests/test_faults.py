@@ -294,7 +294,6 @@ def gcs_killed(faults):
     return faults["gcs"]
 
 
-@pytest.mark.slow  # minutes of real processes; flaky under load (appended-log check): `pytest -m slow`
 def test_killed_agent_is_reported_and_restarted_and_every_process_stays_up(agent_killed):
     r = agent_killed
     assert r["t_rejoin"] is not None, r["stderr"]

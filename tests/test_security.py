@@ -324,3 +324,49 @@ def test_signed_sitl_mission_loses_nothing(tmp_path):
         signed += bool(raw[pos + 8 + 2] & 0x01)  # MAVLINK_IFLAG_SIGNED
         pos = end
     assert total > 100 and signed == total
+
+
+# --------------------------------------------------------------------------
+# The scenario's signing setting
+# --------------------------------------------------------------------------
+
+
+def _keyed_scenario(tmp_path: Path, key_file: str) -> Path:
+    p = tmp_path / "signed.toml"
+    p.write_text(f'base = "{SCENARIO}"\n[mission]\nsigning_key_file = "{key_file}"\n')
+    return p
+
+
+def test_the_scenario_signing_key_signs_every_link_and_the_flag_overrides_it(tmp_path):
+    from sim_bridge.__main__ import SimService, build_parser
+
+    key = codec.write_signing_key(tmp_path / "key")
+    other = codec.write_signing_key(tmp_path / "other")
+    scen = _keyed_scenario(tmp_path, str(key))
+    for extra, expect in (([], key), (["--signing-key", str(other)], other)):
+        args = build_parser().parse_args([str(scen), "--base-port", str(svc.free_base_port(2)), *extra])
+        service = SimService(args, svc.scenario_from_args(args))
+        try:
+            assert service.signing_key == codec.load_signing_key(expect)
+            assert all(link.decoder.signing for link in service.links.values()), list(service.links)
+        finally:
+            service.close()
+    args = build_parser().parse_args([SCENARIO, "--base-port", str(svc.free_base_port(2))])
+    service = SimService(args, svc.scenario_from_args(args))
+    try:
+        assert service.signing_key is None  # the presets are unsigned
+    finally:
+        service.close()
+
+
+def test_a_missing_scenario_key_file_is_one_clear_error(tmp_path, capsys):
+    from missions.sitl import SitlError, run_sitl
+    from sim_bridge.__main__ import main
+
+    scen = _keyed_scenario(tmp_path, str(tmp_path / "nokey"))
+    assert main([str(scen), "--base-port", str(svc.free_base_port(2))]) == 2
+    err = capsys.readouterr().err
+    assert "nokey" in err and "Traceback" not in err
+    with pytest.raises(SitlError, match="mission.signing_key_file") as exc:
+        run_sitl(str(scen), base_port=0, out=tmp_path / "out", forward=None)
+    assert exc.value.code == 2
