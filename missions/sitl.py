@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -743,6 +744,44 @@ def main(argv: Sequence[str] | None = None) -> int:
 # --------------------------------------------------------------------------
 
 
+def _read_json(path: Path) -> dict[str, Any]:
+    """A service's statistics file, or {} when it left none (it was killed before writing it)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _control_deadlines(run_dir: Path, s: Any) -> tuple[int, dict[str, Any]]:
+    """Missed control periods and the attitude-command latency of a finished SITL run, from its statistics.
+
+    A period is missed when an agent's plan took longer than the period's
+    wall budget (``control.plans_over_budget``), when a command reached its
+    vehicle a whole period late (the simulator's ``deadline.commands``), or
+    when an agent planned fewer times than the periods it lived through.
+    The latency is simulated time from the frame a command was computed for
+    to the frame it reached the vehicle (:class:`missions.service.Deadline`):
+    ``median`` of the agents' medians, ``p95`` the largest agent's p95
+    (an upper bound of the pooled p95), in ms, and ``per_uav``.
+    """
+    sim = _read_json(run_dir / "sim_bridge.stats.json")
+    missed = sum(int(v.get("missed_periods") or 0) for v in (sim.get("deadline") or {}).get("commands", {}).values())
+    period = float(s.planner.period_s)
+    lags = sim.get("command_lag_s") or {}
+    for n in range(1, s.uavs.count + 1):
+        st = _read_json(run_dir / f"uav_agent.{n}.stats.json")
+        control = st.get("control") or {}
+        missed += int(control.get("plans_over_budget") or 0)
+        if st.get("sim_t") is not None:
+            missed += max(0, int(math.floor(float(st["sim_t"]) / period)) - int(control.get("plans") or 0))
+    per = {u: {"median_ms": None if v.get("median") is None else round(1e3 * v["median"], 3),
+               "p95_ms": None if v.get("p95") is None else round(1e3 * v["p95"], 3)} for u, v in lags.items()}
+    med = [v["median_ms"] for v in per.values() if v["median_ms"] is not None]
+    p95 = [v["p95_ms"] for v in per.values() if v["p95_ms"] is not None]
+    return missed, {"median": float(np.median(med)) if med else None, "p95": max(p95) if p95 else None,
+                    "per_uav": per}
+
+
 def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 5.0, 10.0, 15.0, 20.0, 30.0),
               duration: float = 30.0, out: str | Path | None = None, lockstep_speedup: float | None = 1000.0
               ) -> dict[str, Any]:
@@ -751,7 +790,9 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
     A real-time run *keeps up* when the simulator met its wall schedule
     (95th-percentile frame lateness under one frame period of wall time),
     every service's tick trailed the simulator by at most one frame (95th
-    percentile of the tick lag, simulated time) and no datagram was lost.
+    percentile of the tick lag, simulated time), no datagram was lost, no
+    control period was missed and the attitude commands reached their
+    vehicles within one camera frame (p95, :func:`_control_deadlines`).
     ``on_time`` is the share of the services' ticks done within the frame
     (lag 0, as in-process). A lockstep run at ``lockstep_speedup`` measures
     the throughput of the whole pipeline (the SITL's "as fast as possible").
@@ -781,9 +822,12 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
         on_time = min((v["zero"] for v in lags.values() if v["zero"] is not None), default=None)
         late = sitl["frame_lateness_ms"]["p95"] or 0.0
         drops = sum(p.get("dropped_total") or 0 for p in summary["processes"].values())
-        keeps = late / 1e3 < frame / sp and lag_p95 is not None and lag_p95 <= frame + 1e-9 and drops == 0
+        missed, latency = _control_deadlines(d, s)
+        keeps = (late / 1e3 < frame / sp and lag_p95 is not None and lag_p95 <= frame + 1e-9 and drops == 0
+                 and missed == 0 and latency["p95"] is not None and latency["p95"] <= frame * 1e3 + 1e-6)
         return {"speedup": sp, "lockstep": lockstep, "achieved_speedup": sitl["achieved_speedup"],
                 "frame_lateness_p95_ms": late, "tick_lag_p95_s": lag_p95, "on_time": on_time, "dropped": drops,
+                "missed_periods": missed, "command_latency_ms": latency,
                 "keeps_up": bool(keeps), "rmse_m": summary["rmse_m"],
                 "processes": {k: {"cpu_s": v.get("cpu_s"), "peak_rss_mb": v.get("peak_rss_mb")}
                               for k, v in summary["processes"].items()}}

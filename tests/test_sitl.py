@@ -31,7 +31,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.mavlink.transport import port_is_free
 from missions import service as svc
-from missions.sitl import merge_summary
+from missions.sitl import _control_deadlines, merge_summary
 
 SCENARIO = "urban-2x3"
 DURATION = 24.0
@@ -360,6 +360,25 @@ def test_real_time_mission_keeps_up(tmp_path):
         assert lag["count"] >= 200 and lag["p95"] <= frame + 1e-9, name
     assert s["success"] is True and s["failsafe_entries"] == 0
     assert all(p["dropped_total"] == 0 and p["exit_code"] == 0 for p in s["processes"].values())
+    # what `cotrack bench sitl` judges: no control period missed, commands within a camera frame
+    missed, latency = _control_deadlines(tmp_path, load_scenario(SCENARIO))
+    assert missed == 0 and set(latency["per_uav"]) == {str(n) for n in range(1, N_UAV + 1)}
+    assert 0.0 <= latency["median"] <= latency["p95"] <= 1e3 * frame
+
+
+def test_control_deadlines_count_every_kind_of_missed_period(tmp_path):
+    s = load_scenario(SCENARIO)  # 2 UAVs, 2 s periods
+    sim = {"deadline": {"commands": {"1": {"missed_periods": 1}, "2": {"missed_periods": 0}}},
+           "command_lag_s": {"1": {"median": 0.0, "p95": 0.1}, "2": {"median": 0.1, "p95": 0.3}}}
+    (tmp_path / "sim_bridge.stats.json").write_text(json.dumps(sim))
+    (tmp_path / "uav_agent.1.stats.json").write_text(json.dumps({"sim_t": 20.0, "control": {"plans": 10}}))
+    (tmp_path / "uav_agent.2.stats.json").write_text(
+        json.dumps({"sim_t": 20.0, "control": {"plans": 8, "plans_over_budget": 2}}))
+    missed, latency = _control_deadlines(tmp_path, s)
+    assert missed == 1 + 2 + 2  # a late command, two plans over budget, two periods without a plan
+    assert latency["median"] == pytest.approx(50.0) and latency["p95"] == pytest.approx(300.0)
+    (tmp_path / "uav_agent.2.stats.json").unlink()  # a killed agent's missing file is not an error
+    assert _control_deadlines(tmp_path, s)[0] == 1
 
 
 def test_radio_counters_conserved(mission):

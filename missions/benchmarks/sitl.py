@@ -3,9 +3,12 @@
 Runs the scenario (default urban-5x9: sim_bridge, gcs and 5 agent processes)
 once per speedup in real time with :func:`missions.sitl.benchmark` and
 reports ``max_speedup`` (the highest speedup at which the simulator met its
-frame schedule, every service's tick trailed it by at most one frame and no
-datagram was lost), ``process_peak_mb`` (peak resident memory of each
-process at that speedup) and ``cores``, with the per-speedup runs beside.
+frame schedule, every service's tick trailed it by at most one frame, no
+datagram was lost, no control period was missed and the attitude commands
+reached their vehicles within one camera frame), at that speedup
+``missed_periods`` and ``command_latency_ms`` (median and p95, simulated
+time) and ``process_peak_mb`` (peak resident memory of each process), and
+``cores``, with the per-speedup runs beside.
 """
 
 from __future__ import annotations
@@ -25,4 +28,7 @@ def run(scenario: str | None = None, duration: float = 30.0,
     result["max_speedup"] = best
     result["process_peak_mb"] = ({k: v["peak_rss_mb"] for k, v in at_best["processes"].items()}
                                  if at_best else None)
+    result["missed_periods"] = at_best["missed_periods"] if at_best else None
+    result["command_latency_ms"] = ({k: at_best["command_latency_ms"][k] for k in ("median", "p95")}
+                                    if at_best else None)
     return result
