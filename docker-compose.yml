@@ -1,5 +1,5 @@
 # The `demo` SITL (2 UAVs, 60 s) as one container per service, with the same entry points and port plan
-# as `cotrack sitl demo` (missions/service.py): base port B = 14600 on 127.0.0.1, gcs radio port B,
+# as `cotrack sitl demo` (cotrack/service.py): base port B = 14600 on 127.0.0.1, gcs radio port B,
 # vehicle N at B + N, monitor B + 99, the gcs's telemetry forward to 127.0.0.1:14550 (where
 # QGroundControl and `mavproxy.py --master udpin:127.0.0.1:14550` listen).
 #

@@ -57,7 +57,7 @@ from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address
 from gcs.monitor import MonitorServer, VehicleTap, monitor_snapshot
 from gcs.station import mission_summary_head
-from missions import service as svc
+from cotrack import service as svc
 
 __all__ = ["GcsService", "build_parser", "main", "sitl_summary", "figure_data", "JOURNAL_COLUMNS",
            "AGENT_MOVE_QUIET_S"]

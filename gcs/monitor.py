@@ -691,7 +691,7 @@ def run_live(addr: tuple[str, int], *, interval: float = DEFAULT_INTERVAL_S, tim
 
 
 def _default_connect() -> str:
-    from missions import service as svc
+    from cotrack import service as svc
 
     return f"127.0.0.1:{svc.DEFAULT_BASE_PORT + svc.MONITOR_OFFSET}"
 
@@ -704,7 +704,7 @@ def _positive(text: str) -> float:
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    from missions import service as svc
+    from cotrack import service as svc
 
     where = p.add_mutually_exclusive_group()
     where.add_argument("--connect", metavar="HOST:PORT", default=None,
@@ -745,7 +745,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 def cmd_monitor(args: argparse.Namespace) -> int:
     """Run ``cotrack monitor`` from parsed arguments; returns the exit code."""
-    from missions import service as svc
+    from cotrack import service as svc
 
     prog = "cotrack monitor"
     try:

@@ -527,7 +527,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     violations: Counter = Counter()
     frames = 0
     valid = 0
-    # As the services do after start-up (missions.service): what exists now is not scanned again, so a
+    # As the services do after start-up (cotrack.service): what exists now is not scanned again, so a
     # collection pause inside the timed loop does not depend on the caller's heap (a test session's).
     gc.collect()
     gc.freeze()
@@ -861,7 +861,7 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
     launcher = None
     own = n if (connect is None and play_agent) else None  # the UAV whose agent the fuzzer plays
     if connect is None:
-        from missions import service as svc
+        from cotrack import service as svc
 
         base = svc.free_base_port(n)
         if out is None:

@@ -1,7 +1,7 @@
 """``cotrack sitl SCENARIO``: the multi-process SITL launcher.
 
 Starts the three services as separate OS processes talking MAVLink 2 over
-loopback UDP (port plan in :mod:`missions.service`): ``python -m sim_bridge``,
+loopback UDP (port plan in :mod:`cotrack.service`): ``python -m sim_bridge``,
 ``python -m gcs`` and one ``python -m uav_agent --id N`` per UAV, each with
 its log, tlog, statistics and status file in the output directory::
 
@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from missions import service as svc
+from cotrack import service as svc
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
            "EXIT_CHILD_FAILED"]
@@ -760,7 +760,7 @@ def _control_deadlines(run_dir: Path, s: Any) -> tuple[int, dict[str, Any]]:
     vehicle a whole period late (the simulator's ``deadline.commands``), or
     when an agent planned fewer times than the periods it lived through.
     The latency is simulated time from the frame a command was computed for
-    to the frame it reached the vehicle (:class:`missions.service.Deadline`):
+    to the frame it reached the vehicle (:class:`cotrack.service.Deadline`):
     ``median`` of the agents' medians, ``p95`` the largest agent's p95
     (an upper bound of the pooled p95), in ms, and ``per_uav``.
     """

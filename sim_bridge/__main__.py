@@ -20,7 +20,7 @@ datagram first, then the agents'), and between frames hands every received
 message to the core at the current simulated time. Before the mission clock
 starts it sends each vehicle's HEARTBEAT at 1 Hz wall (MAV_STATE_STANDBY)
 and waits until every agent and the gcs report ready (their HEARTBEAT's
-system_status, see :mod:`missions.service`); then it logs "mission clock
+system_status, see :mod:`cotrack.service`); then it logs "mission clock
 started". The services' SYSTEM_TIME tick reports give the tick-lag
 statistics and, with ``--lockstep``, hold each frame until every service
 has ticked the previous one. At ``t >= duration`` it sends the STATUSTEXT
@@ -39,7 +39,7 @@ counts frames that started more than one frame period (wall, at the
 speedup) after their schedule; per agent, the lag of its attitude commands
 (simulated time between the frame a command was computed for and the frame
 it reached the vehicle) and, per service, the lag of its tick reports,
-each as :class:`missions.service.Deadline` (``late_frames``,
+each as :class:`cotrack.service.Deadline` (``late_frames``,
 ``missed_periods``: a whole ``planner.period_s`` late).
 """
 
@@ -58,7 +58,7 @@ from cotrack.config import Scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address, stamp
-from missions import service as svc
+from cotrack import service as svc
 
 __all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S"]
 
@@ -247,7 +247,7 @@ class SimService(svc.Service):
         self.route(self.core.handle(msg, self.now))
 
     def _on_time_report(self, msg: Any, src: int) -> None:
-        """A service has ticked up to ``time_boot_ms`` (see :meth:`missions.service.Service.time_report`)."""
+        """A service has ticked up to ``time_boot_ms`` (see :meth:`cotrack.service.Service.time_report`)."""
         t = int(msg.time_boot_ms) / 1e3
         name = "gcs" if src == codec.GCS_SYSID else f"agent{src - 100}"
         if t > self.synced.get(name, -1.0):

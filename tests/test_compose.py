@@ -3,7 +3,7 @@
 Every service's command must parse with that service's own argparse parser
 (the ``build_parser`` of its ``__main__`` module, or of ``gcs.monitor``),
 name an existing scenario, and follow the SITL port plan of
-:mod:`missions.service`: one base port for all, one agent per UAV of the
+:mod:`cotrack.service`: one base port for all, one agent per UAV of the
 scenario, the monitor on ``B + 99``. The Dockerfile must install the package
 the README's way, from everything the package build needs, as a non-root user.
 """
@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from cotrack.config import load_scenario
-from missions import service as svc
+from cotrack import service as svc
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "docker-compose.yml"

@@ -1,4 +1,4 @@
-"""Faults, with real processes on loopback (missions/sitl.py, missions/service.py, the runners, transport).
+"""Faults, with real processes on loopback (missions/sitl.py, cotrack/service.py, the runners, transport).
 
 * An agent killed mid-mission (after the plan time-out): its vehicle enters
   the failsafe orbit within the command time-out, the other agent finds its
@@ -39,7 +39,7 @@ from cotrack.config import load_scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from cotrack.mavlink.transport import LineWriter, TlogWriter
-from missions import service as svc
+from cotrack import service as svc
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEEDUP = 4.0

@@ -31,7 +31,7 @@ import pytest
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.worldgen import initial_conditions
-from missions import service as svc
+from cotrack import service as svc
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = "demo"

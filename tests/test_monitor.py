@@ -29,7 +29,7 @@ from cotrack.config import load_scenario
 from gcs import monitor as mon
 from gcs.core import GcsCore
 from gcs.station import uncertainty_m
-from missions import service as svc
+from cotrack import service as svc
 from missions.runner import Mission
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing end to end, with real processes on loopback (missions/service.py, sim_bridge, transport).
+"""MAVLink 2 signing end to end, with real processes on loopback (cotrack/service.py, sim_bridge, transport).
 
 A signed ``python -m sim_bridge`` runs alone; the test plays its peers with
 the key (two agents on the vehicle ports and the gcs on the radio port) so
@@ -39,7 +39,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
-from missions import service as svc
+from cotrack import service as svc
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = "urban-2x3"

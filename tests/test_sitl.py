@@ -1,4 +1,4 @@
-"""The multi-process SITL: real processes over loopback UDP (missions/sitl.py, missions/service.py, the runners).
+"""The multi-process SITL: real processes over loopback UDP (missions/sitl.py, cotrack/service.py, the runners).
 
 One short urban-2x3 mission (24 s simulated at up to 8x in lockstep, free
 ports) runs once for the module, with two common-dialect pymavlink clients on
@@ -30,7 +30,7 @@ import pytest
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.mavlink.transport import port_is_free
-from missions import service as svc
+from cotrack import service as svc
 from missions.sitl import _control_deadlines, merge_summary
 
 SCENARIO = "urban-2x3"

@@ -10,7 +10,7 @@ The runner around :class:`uav_agent.core.AgentCore` (system ``100 + N``):
 
 "now" is the newest stamp (``time_usec`` / ``time_boot_ms``) of the own
 vehicle's messages, never the wall clock; the core is ticked whenever it
-advances (see :class:`missions.service.StampClock`). HEARTBEAT at 1 Hz wall
+advances (see :class:`cotrack.service.StampClock`). HEARTBEAT at 1 Hz wall
 on both links (MAV_TYPE_ONBOARD_CONTROLLER); MAV_STATE_CRITICAL after
 ``--peer-timeout`` wall seconds without the vehicle. On the simulator's
 "mission complete" the agent keeps receiving for ``--drain`` wall seconds
@@ -42,7 +42,7 @@ from cotrack.config import Scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import MavLink
 from cotrack.nodes import parse_address
-from missions import service as svc
+from cotrack import service as svc
 
 __all__ = ["AgentService", "build_parser", "main"]
 
