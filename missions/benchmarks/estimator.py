@@ -36,6 +36,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -436,6 +437,41 @@ def timing(cfg: EstimatorConfig, seed: int, repeats: int = 2000) -> dict:
 # ------------------------------------------------------------------ q study
 
 
+def _road_truths(s: Any, ss: np.random.SeedSequence, runs: int, K: int, dt: float) -> list[np.ndarray]:
+    """``runs`` truths ``(K, T, 4)`` of :class:`cotrack.world.RoadTargets`, each in its own random city."""
+    from cotrack.world import RoadTargets, build_city
+
+    truths = []
+    for child in ss.spawn(runs):
+        rng = np.random.default_rng(child)
+        city = build_city(s.map, rng)
+        tg = RoadTargets.from_config(city, s.targets, rng)
+        traj = np.empty((K, len(tg), 4))
+        for k in range(K):
+            traj[k, :, 0::2], traj[k, :, 1::2] = tg.pos, tg.vel
+            tg.step(dt, rng)
+        truths.append(traj)
+    return truths
+
+
+def _circling_bearings(x: np.ndarray, phase: float, sigma: float, rng: np.random.Generator
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noisy bearings of targets ``x (T, 4)``, each from an observer circling it 100 m out at 100 m.
+
+    Returns the observers' positions ``(T, 3)`` (NED), azimuths and
+    elevations ``(T,)``, with the camera's two-perpendicular-errors noise.
+    """
+    from cotrack.geometry import los_az_el
+
+    T = x.shape[0]
+    ph = phase + 2 * np.pi * np.arange(T) / T
+    p = np.column_stack([x[:, 0] + 100 * np.cos(ph), x[:, 2] + 100 * np.sin(ph), np.full(T, -100.0)])
+    los = np.column_stack([x[:, 0], x[:, 2], np.zeros(T)]) - p
+    u = camera.noisy_los(los / np.linalg.norm(los, axis=1, keepdims=True), sigma, rng)
+    az, el = los_az_el(np.zeros(3), u)
+    return p, az, el
+
+
 def q_study(q_values: Sequence[float], runs: int = 20, duration_s: float = 120.0, seed: int = 0,
             scenario: str = "urban-2x3") -> dict:
     """Filter consistency on road-bound targets for several process noise densities.
@@ -448,25 +484,13 @@ def q_study(q_values: Sequence[float], runs: int = 20, duration_s: float = 120.0
     time-averaged NEES (4 = consistent) over all targets and runs after a
     20 s settling time, its 99th percentile, and the position RMSE.
     """
-    from cotrack.geometry import los_az_el
-    from cotrack.world import RoadTargets, build_city
-
     s = load_scenario(scenario)
     dt = 0.1
     K = int(round(duration_s / dt))
     sigma = s.camera.noise_rad
     ss = np.random.SeedSequence(seed)
     out = {}
-    truths = []
-    for child in ss.spawn(runs):
-        rng = np.random.default_rng(child)
-        city = build_city(s.map, rng)
-        tg = RoadTargets.from_config(city, s.targets, rng)
-        traj = np.empty((K, len(tg), 4))
-        for k in range(K):
-            traj[k, :, 0::2], traj[k, :, 1::2] = tg.pos, tg.vel
-            tg.step(dt, rng)
-        truths.append(traj)
+    truths = _road_truths(s, ss, runs, K, dt)
     noise_rng = np.random.default_rng(ss.spawn(1)[0])
     w = s.uavs.speed_mps / 100.0
     for q in q_values:
@@ -479,12 +503,7 @@ def q_study(q_values: Sequence[float], runs: int = 20, duration_s: float = 120.0
                 est.add_target(i, traj[0, i], np.diag([100.0, 4.0, 100.0, 4.0]), 0.0)
             for k in range(1, K):
                 tk = k * dt
-                ph = w * tk + 2 * np.pi * np.arange(T) / T
-                p = np.column_stack([traj[k, :, 0] + 100 * np.cos(ph), traj[k, :, 2] + 100 * np.sin(ph),
-                                     np.full(T, -100.0)])
-                los = np.column_stack([traj[k, :, 0], traj[k, :, 2], np.zeros(T)]) - p
-                u = camera.noisy_los(los / np.linalg.norm(los, axis=1, keepdims=True), sigma, noise_rng)
-                az, el = los_az_el(np.zeros(3), u)
+                p, az, el = _circling_bearings(traj[k], w * tk, sigma, noise_rng)
                 est.ingest(Bearing(tk, i, p[i], float(az[i]), float(el[i]), sigma, i) for i in range(T))
                 if tk >= 20.0:
                     _, x, P = est.estimate_arrays()
@@ -519,8 +538,6 @@ def road_study(road_q_values: Sequence[float] = (0.05, 0.1, 0.25), runs: int = 1
     position RMSE overall, while seen and while not.
     """
     from cotrack.estimation import RoadGrid, road_grid
-    from cotrack.geometry import los_az_el
-    from cotrack.world import RoadTargets, build_city
 
     s = load_scenario(scenario)
     grid = road_grid(s) or RoadGrid.from_scenario(s)
@@ -528,16 +545,7 @@ def road_study(road_q_values: Sequence[float] = (0.05, 0.1, 0.25), runs: int = 1
     K = int(round(duration_s / dt))
     sigma = s.camera.noise_rad
     ss = np.random.SeedSequence([seed, 7])
-    truths = []
-    for child in ss.spawn(runs):
-        rng = np.random.default_rng(child)
-        city = build_city(s.map, rng)
-        tg = RoadTargets.from_config(city, s.targets, rng)
-        traj = np.empty((K, len(tg), 4))
-        for k in range(K):
-            traj[k, :, 0::2], traj[k, :, 1::2] = tg.pos, tg.vel
-            tg.step(dt, rng)
-        truths.append(traj)
+    truths = _road_truths(s, ss, runs, K, dt)
     w = s.uavs.speed_mps / 100.0
     filters = [("cv", float(s.estimator.process_noise_q), None)]
     filters += [(f"road_q{q:g}", float(q), grid) for q in road_q_values]
@@ -559,12 +567,7 @@ def road_study(road_q_values: Sequence[float] = (0.05, 0.1, 0.25), runs: int = 1
                     tk = k * dt
                     seen = np.ones(T, dtype=bool) if off == 0.0 else (
                         (tk < 20.0) | (((tk - 20.0 + phase) % (on + off)) < on))
-                    ph = w * tk + 2 * np.pi * np.arange(T) / T
-                    p = np.column_stack([traj[k, :, 0] + 100 * np.cos(ph), traj[k, :, 2] + 100 * np.sin(ph),
-                                         np.full(T, -100.0)])
-                    los = np.column_stack([traj[k, :, 0], traj[k, :, 2], np.zeros(T)]) - p
-                    u = camera.noisy_los(los / np.linalg.norm(los, axis=1, keepdims=True), sigma, noise_rng)
-                    az, el = los_az_el(np.zeros(3), u)
+                    p, az, el = _circling_bearings(traj[k], w * tk, sigma, noise_rng)
                     est.ingest(Bearing(tk, i, p[i], float(az[i]), float(el[i]), sigma, i)
                                for i in range(T) if seen[i])
                     if tk >= 20.0 and k % 5 == 0:
