@@ -927,6 +927,11 @@ class _Epoch:
         self.stale = stale      # prior must be (re)computed and acc rebuilt
 
 
+def _sound(post: tuple[list[float], list[list[float]]] | None) -> bool:
+    """A posterior to keep: computed, its covariance positive definite, its mean finite."""
+    return post is not None and _chol_ok(post[1]) and all(map(math.isfinite, post[0]))
+
+
 def _posterior_row(x: Sequence[float], P: Sequence[Sequence[float]],
                    acc: Sequence[float]) -> tuple[list[float], list[list[float]]] | None:
     """Information-form update of one target (thesis eqs 39-41, eq 41 corrected).
@@ -1370,7 +1375,7 @@ class TrackEstimator:
         for row in dirty:
             P0r = ep.P0[row].tolist()
             post = _posterior_row(x0l[row], P0r, acc[row])
-            if post is None or not _chol_ok(post[1]):
+            if not _sound(post):
                 post = self._rebuild_row(ep, row, x0l[row], P0r)
             xn, Pn = post
             if self.iterate:
@@ -1441,9 +1446,7 @@ class TrackEstimator:
                 acc[3] += c[3] + c[0] * dn + c[1] * de
                 acc[4] += c[4] + c[1] * dn + c[2] * de
             post = _posterior_row(x0r, P0r, acc)
-            if post is None or not _chol_ok(post[1]):
-                return None
-            return post
+            return post if _sound(post) else None
 
         starts = [np.array(xn)]
         g = _ray_ground(max(fs, key=lambda f: f.el))
@@ -1480,7 +1483,8 @@ class TrackEstimator:
 
     def _rebuild_row(self, ep: _Epoch, row: int, x0r: list[float],
                      P0r: list[list[float]]) -> tuple[list[float], list[list[float]]]:
-        """Refuse, in fusion order, each bearing of ``row`` whose addition fails the Cholesky test."""
+        """Refuse, in fusion order, each bearing of ``row`` whose addition fails the Cholesky test
+        or makes the mean non-finite (:func:`_sound`)."""
         a = [0.0] * 5
         xn, Pn = x0r, P0r
         for f in ep.fused:
@@ -1488,7 +1492,7 @@ class TrackEstimator:
                 continue
             trial = [a[i] + f.c[i] for i in range(5)]
             post = _posterior_row(x0r, P0r, trial)
-            if post is not None and _chol_ok(post[1]):
+            if _sound(post):
                 a, (xn, Pn) = trial, post
             else:
                 self._reject_fused(f, "non_pd")

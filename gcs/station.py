@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cotrack.config import Scenario
-from cotrack.estimation import Bearing, TrackEstimator, road_grid
+from cotrack.estimation import Bearing, RoadGrid, TrackEstimator, predict_roads, road_grid
 from cotrack.mavlink import codec
 
 __all__ = [
@@ -180,6 +180,15 @@ def _predict_each(x: _F64, P: _F64, dt: _F64, q: float) -> tuple[_F64, _F64]:
     return xp, 0.5 * (Pp + Pp.transpose(0, 2, 1))
 
 
+def _predict_roads_each(x: _F64, P: _F64, dt: _F64, q: float, roads: RoadGrid) -> tuple[_F64, _F64]:
+    """:func:`cotrack.estimation.predict_roads` of stacked estimates, each by its own ``dt >= 0``."""
+    xp, Pp = x.copy(), P.copy()
+    for d in np.unique(dt):
+        sel = dt == d
+        xp[sel], Pp[sel] = predict_roads(x[sel], P[sel], float(d), q, roads)
+    return xp, Pp
+
+
 def _finite(x: Any) -> float | None:
     """A JSON-facing float: ``None`` for missing, NaN or infinite values."""
     if x is None:
@@ -270,7 +279,6 @@ class Station:
         self.scenario = scenario
         self.period_s = float(scenario.planner.period_s)
         self.threshold_m = float(scenario.mission.failure_uncertainty_m)
-        self.q = float(scenario.estimator.process_noise_q)
         self.target_ids: list[int] = [int(i) for i in np.asarray(initial.target_ids).reshape(-1)]
         self.uav_ids: list[int] = [int(u) for u in np.asarray(initial.uav_ids).reshape(-1)]
         self._col = {tid: j for j, tid in enumerate(self.target_ids)}
@@ -504,7 +512,7 @@ class Station:
                 dt = np.maximum(np.array(self._t, dtype=float)[:, None, None] - ag_t, 0.0)[have]
                 ag_x = np.stack([r[1] for r in self._ag_rows])[have]
                 ag_P = np.stack([r[2] for r in self._ag_rows])[have]
-                x[have], P[have] = _predict_each(ag_x, ag_P, dt, self.q)
+                x[have], P[have] = self._predict_agents(ag_x, ag_P, dt)
         ua = uncertainty_m(P)  # (K, U, T), NaN where an agent has no estimate
         # The fleet's best knowledge of each target: the agent with the smallest
         # uncertainty (numpy.nanargmin over the agents is argmin with NaN read as
@@ -542,6 +550,13 @@ class Station:
     def fim_trace_cumulative(self) -> float:
         """Current value of the cumulative Fisher information (see :data:`FIM_DEFINITION`)."""
         return self._fim_total
+
+    def _predict_agents(self, x: _F64, P: _F64, dt: _F64) -> tuple[_F64, _F64]:
+        """The agents' reported estimates, each predicted by its ``dt`` with the filters' own motion model."""
+        est = self.estimator
+        if est.roads is None:
+            return _predict_each(x, P, dt, est.q)
+        return _predict_roads_each(x, P, dt, est.q, est.roads)
 
     def _arrays(self) -> dict[str, _F64]:
         n_t = len(self.target_ids)

@@ -527,10 +527,6 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     violations: Counter = Counter()
     frames = 0
     valid = 0
-    # As the services do after start-up (cotrack.service): what exists now is not scanned again, so a
-    # collection pause inside the timed loop does not depend on the caller's heap (a test session's).
-    gc.collect()
-    gc.freeze()
     t_end = time.monotonic() + float(seconds)
     limit = s.mission.duration_s if mission_seconds is None else min(mission_seconds, s.mission.duration_s)
     k = 0
@@ -561,74 +557,83 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     warn = warnings.catch_warnings()
     warn.__enter__()
     warnings.simplefilter("ignore", RuntimeWarning)
-    while time.monotonic() < t_end and k * m.dt <= limit + 1e-9 and (max_packets is None or tried < max_packets):
-        now = k * m.dt
-        now_box[0] = now
-        for key in order:
-            core = m.bus.routes[key]
-            name = "sim_bridge" if key == "vehicle" else ("gcs" if key == "gcs" else f"uav_agent.{key.split(':')[1]}")
-            t0 = time.perf_counter()
-            try:
-                out = core.tick(now)
-            except Exception as exc:  # noqa: BLE001
-                raised[f"{name}:tick:{type(exc).__name__}"] += 1
-                out = []
-            dt = time.perf_counter() - t0
-            slow[name][1] = max(slow[name][1], dt)
-            if dt > budget:
-                slow[name][2] += 1
-            m.bus.deliver(out, now)
-        frames += 1
-        snap = m.sim.truth_snapshot()
-        for v in _state_violations(snap, s):
-            violations[v] += 1
-        for u, a in m.agents.items():
-            if not (math.isfinite(a.roll_cmd) and abs(a.roll_cmd) <= s.uavs.roll_limit_rad + 1e-9):
-                violations[f"agent {u} roll command"] += 1
-            if a._estimator.time > now + _CLOCK_SLACK_S:
-                violations[f"agent {u} filter clock ahead of the mission"] += 1
-        if m.gcs.station.estimator.time > now + _CLOCK_SLACK_S:
-            violations["station filter clock ahead of the mission"] += 1
-        for _ in range(per_frame):
-            if max_packets is not None and tried >= max_packets:
-                break
-            kind = fac.draw_kind()
-            datagrams = fac.frames(kind)
-            packets[kind] += len(datagrams)
-            tried += len(datagrams)
-            if kind in VALID_KINDS:
-                valid += len(datagrams)
-                for frame in datagrams:
-                    for msg in junk.feed(frame):
-                        by_type[msg.get_type()] += 1
-                        for name in cores:
-                            before = rejections(name)
-                            deliver(name, msg, now)
-                            handled[name]["rejected" if rejections(name) > before else "accepted"] += 1
-                continue
-            for frame in datagrams:
-                before = Counter(junk.errors)
-                got = junk.feed(frame)
-                want = _expected(kind)
-                diff = Counter(junk.errors)
-                diff.subtract(before)
-                if (want is not None and diff[want] < 1) or (want is None and sum(diff.values()) < 1 and not got):
-                    missed[kind] += 1
+    # As the services do after start-up (cotrack.service): what exists now is not scanned again, so a
+    # collection pause inside the timed loop does not depend on the caller's heap (a test session's).
+    gc.collect()
+    gc.freeze()
+    try:
+        while (time.monotonic() < t_end and k * m.dt <= limit + 1e-9
+               and (max_packets is None or tried < max_packets)):
+            now = k * m.dt
+            now_box[0] = now
+            for key in order:
+                core = m.bus.routes[key]
+                name = ("sim_bridge" if key == "vehicle"
+                        else ("gcs" if key == "gcs" else f"uav_agent.{key.split(':')[1]}"))
+                t0 = time.perf_counter()
                 try:
-                    bad = raw.parse_buffer(frame) or []
-                except Exception:  # noqa: BLE001 - what pymavlink itself raises is the decoder's business
-                    bad = []
-                raw.buf = bytearray()
-                raw.buf_index = 0
-                raw.expected_length = d.HEADER_LEN_V1 + 2
-                for obj in bad:
-                    if obj.get_type() in ("BAD_DATA", "UNKNOWN") or obj.get_type().startswith("UNKNOWN"):
-                        by_type[obj.get_type()] += 1
-                        for name in cores:
-                            deliver(name, obj, now)
-        k += 1
-    warn.__exit__(None, None, None)
-    quiet.__exit__(None, None, None)
+                    out = core.tick(now)
+                except Exception as exc:  # noqa: BLE001
+                    raised[f"{name}:tick:{type(exc).__name__}"] += 1
+                    out = []
+                dt = time.perf_counter() - t0
+                slow[name][1] = max(slow[name][1], dt)
+                if dt > budget:
+                    slow[name][2] += 1
+                m.bus.deliver(out, now)
+            frames += 1
+            snap = m.sim.truth_snapshot()
+            for v in _state_violations(snap, s):
+                violations[v] += 1
+            for u, a in m.agents.items():
+                if not (math.isfinite(a.roll_cmd) and abs(a.roll_cmd) <= s.uavs.roll_limit_rad + 1e-9):
+                    violations[f"agent {u} roll command"] += 1
+                if a._estimator.time > now + _CLOCK_SLACK_S:
+                    violations[f"agent {u} filter clock ahead of the mission"] += 1
+            if m.gcs.station.estimator.time > now + _CLOCK_SLACK_S:
+                violations["station filter clock ahead of the mission"] += 1
+            for _ in range(per_frame):
+                if max_packets is not None and tried >= max_packets:
+                    break
+                kind = fac.draw_kind()
+                datagrams = fac.frames(kind)
+                packets[kind] += len(datagrams)
+                tried += len(datagrams)
+                if kind in VALID_KINDS:
+                    valid += len(datagrams)
+                    for frame in datagrams:
+                        for msg in junk.feed(frame):
+                            by_type[msg.get_type()] += 1
+                            for name in cores:
+                                before = rejections(name)
+                                deliver(name, msg, now)
+                                handled[name]["rejected" if rejections(name) > before else "accepted"] += 1
+                    continue
+                for frame in datagrams:
+                    before = Counter(junk.errors)
+                    got = junk.feed(frame)
+                    want = _expected(kind)
+                    diff = Counter(junk.errors)
+                    diff.subtract(before)
+                    if (want is not None and diff[want] < 1) or (want is None and sum(diff.values()) < 1 and not got):
+                        missed[kind] += 1
+                    try:
+                        bad = raw.parse_buffer(frame) or []
+                    except Exception:  # noqa: BLE001 - what pymavlink itself raises is the decoder's business
+                        bad = []
+                    raw.buf = bytearray()
+                    raw.buf_index = 0
+                    raw.expected_length = d.HEADER_LEN_V1 + 2
+                    for obj in bad:
+                        if obj.get_type() in ("BAD_DATA", "UNKNOWN") or obj.get_type().startswith("UNKNOWN"):
+                            by_type[obj.get_type()] += 1
+                            for name in cores:
+                                deliver(name, obj, now)
+            k += 1
+    finally:
+        warn.__exit__(None, None, None)
+        quiet.__exit__(None, None, None)
+        gc.unfreeze()
     # The station's estimates stay finite whatever was fed.
     try:
         est = m.gcs.station.estimate(max(0, k - 1) * m.dt)
@@ -647,7 +652,6 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
         if name == "gcs":
             r.update({f"station:{k}": int(v) for k, v in getattr(c.station, "rejected", {}).items()})
         rejected[name] = dict(sorted(r.items()))
-    gc.unfreeze()
     deadline = {name: {"max_handle_ms": round(v[0] * 1e3, 3), "max_tick_ms": round(v[1] * 1e3, 3),
                        "budget_ms": round(budget * 1e3, 3), "misses": int(v[2])} for name, v in slow.items()}
     sim_s = (k - 1) * m.dt if k else 0.0
@@ -855,6 +859,8 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
         raise ValueError(f"target must be sim_bridge, gcs or uav_agent (got {target!r})")
     s = load_scenario(scenario)
     n = s.uavs.count
+    # the SITL it starts signs with the scenario's key when none is given: so does the fuzzer
+    signing_key_path = signing_key_path or s.mission.signing_key_file or None
     key = codec.load_signing_key(signing_key_path) if signing_key_path else None
     rng = np.random.default_rng(seed)
     tmp = None
@@ -1035,8 +1041,10 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
                 kind = fac.draw_kind()
                 datagrams = fac.frames(kind)
             name, port = ports[int(rng.integers(len(ports)))]
-            if kind == "replay":  # back to where the original went (if it went out yet)
-                name, port = fac.sent_to.get(datagrams[0], (name, port))
+            if kind == "replay":  # back to where the original went; not sent if that is unknown
+                if datagrams[0] not in fac.sent_to:  # (pregenerated ahead of its original, or evicted)
+                    continue
+                name, port = fac.sent_to[datagrams[0]]
             elif kind in VALID_KINDS:
                 fac.note_sent(datagrams, (name, port))
             for data in datagrams:

@@ -10,7 +10,9 @@ at the camera frame period. It writes, into ``out_dir``:
   for byte apart from the wall-clock fields ``wall_s`` and ``planner_ms``;
 * ``trace.csv``: one row per frame, written as the run goes (a run killed
   half-way leaves a readable trace): truth, ground-station estimates and
-  uncertainty, UAV states and commands, link probabilities;
+  uncertainty, UAV states and commands, link probabilities, and the ground
+  station's cumulative Fisher information (``fim_trace_cumulative``, its
+  running sum of every control period so far);
 * ``bearings.csv`` and ``estimates.csv``: every bearing the ground station
   fused and its estimate after each update, so ``cotrack replay DIR``
   re-runs the filter and reproduces the estimates;

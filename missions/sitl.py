@@ -752,13 +752,14 @@ def _read_json(path: Path) -> dict[str, Any]:
         return {}
 
 
-def _control_deadlines(run_dir: Path, s: Any) -> tuple[int, dict[str, Any]]:
+def _control_deadlines(run_dir: Path, s: Any, lockstep: bool = False) -> tuple[int, dict[str, Any]]:
     """Missed control periods and the attitude-command latency of a finished SITL run, from its statistics.
 
     A period is missed when an agent's plan took longer than the period's
-    wall budget (``control.plans_over_budget``), when a command reached its
-    vehicle a whole period late (the simulator's ``deadline.commands``), or
-    when an agent planned fewer times than the periods it lived through.
+    wall budget (``control.plans_over_budget``; not in lockstep), when a
+    command reached its vehicle a whole period late (the simulator's
+    ``deadline.commands``), or when an agent planned fewer times than the
+    periods it lived through (all of them when it left no statistics).
     The latency is simulated time from the frame a command was computed for
     to the frame it reached the vehicle (:class:`cotrack.service.Deadline`):
     ``median`` of the agents' medians, ``p95`` the largest agent's p95
@@ -767,13 +768,19 @@ def _control_deadlines(run_dir: Path, s: Any) -> tuple[int, dict[str, Any]]:
     sim = _read_json(run_dir / "sim_bridge.stats.json")
     missed = sum(int(v.get("missed_periods") or 0) for v in (sim.get("deadline") or {}).get("commands", {}).values())
     period = float(s.planner.period_s)
+    n_uav = s.uavs.count
     lags = sim.get("command_lag_s") or {}
-    for n in range(1, s.uavs.count + 1):
+    for n in range(1, n_uav + 1):
         st = _read_json(run_dir / f"uav_agent.{n}.stats.json")
         control = st.get("control") or {}
-        missed += int(control.get("plans_over_budget") or 0)
-        if st.get("sim_t") is not None:
-            missed += max(0, int(math.floor(float(st["sim_t"]) / period)) - int(control.get("plans") or 0))
+        if not lockstep:  # in lockstep the wall budget (period / speedup) means nothing
+            missed += int(control.get("plans_over_budget") or 0)
+        # UAV n plans at offset + k period (staggered, uav_agent.core), k = 0, 1, ...; an agent that left
+        # no statistics (killed) missed every period of the mission
+        offset = (n - 1) * period / n_uav if s.planner.stagger else 0.0
+        t_end = st.get("sim_t", sim.get("sim_t", s.mission.duration_s))
+        expected = int(math.floor((float(t_end) - offset) / period + 1e-9)) + 1 if float(t_end) >= offset else 0
+        missed += max(0, expected - int(control.get("plans") or 0))
     per = {u: {"median_ms": None if v.get("median") is None else round(1e3 * v["median"], 3),
                "p95_ms": None if v.get("p95") is None else round(1e3 * v["p95"], 3)} for u, v in lags.items()}
     med = [v["median_ms"] for v in per.values() if v["median_ms"] is not None]
@@ -822,7 +829,7 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
         on_time = min((v["zero"] for v in lags.values() if v["zero"] is not None), default=None)
         late = sitl["frame_lateness_ms"]["p95"] or 0.0
         drops = sum(p.get("dropped_total") or 0 for p in summary["processes"].values())
-        missed, latency = _control_deadlines(d, s)
+        missed, latency = _control_deadlines(d, s, lockstep)
         keeps = (late / 1e3 < frame / sp and lag_p95 is not None and lag_p95 <= frame + 1e-9 and drops == 0
                  and missed == 0 and latency["p95"] is not None and latency["p95"] <= frame * 1e3 + 1e-6)
         return {"speedup": sp, "lockstep": lockstep, "achieved_speedup": sitl["achieved_speedup"],

@@ -349,8 +349,8 @@ def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
 
     Scenario I runs write nothing (``out_dir=None``); a run that needs the
     FIM series (Scenario II) is written into a temporary directory, or
-    ``task.keep_dir``, with ``figures=False``, and the series is rebuilt
-    from it (:func:`fim_series_from_run`).
+    ``task.keep_dir``, with ``figures=False``, and the series is read from
+    its trace (:func:`fim_series_from_run`).
 
     Parameters
     ----------

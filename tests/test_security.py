@@ -348,7 +348,7 @@ def test_the_scenario_signing_key_signs_every_link_and_the_flag_overrides_it(tmp
         service = SimService(args, svc.scenario_from_args(args))
         try:
             assert service.signing_key == codec.load_signing_key(expect)
-            assert all(link.decoder.signing for link in service.links.values()), list(service.links)
+            assert service.links and all(link.decoder.signing for link in service.links.values()), list(service.links)
         finally:
             service.close()
     args = build_parser().parse_args([SCENARIO, "--base-port", str(svc.free_base_port(2))])

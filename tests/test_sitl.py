@@ -375,10 +375,14 @@ def test_control_deadlines_count_every_kind_of_missed_period(tmp_path):
     (tmp_path / "uav_agent.2.stats.json").write_text(
         json.dumps({"sim_t": 20.0, "control": {"plans": 8, "plans_over_budget": 2}}))
     missed, latency = _control_deadlines(tmp_path, s)
-    assert missed == 1 + 2 + 2  # a late command, two plans over budget, two periods without a plan
+    # a late command; UAV 1 plans at 0, 2, ..., 20 s (11 periods, 10 plans); UAV 2 at 1, 3, ..., 19 s
+    # (10 periods, 8 plans) and two plans over budget
+    assert missed == 1 + 1 + (2 + 2)
+    assert _control_deadlines(tmp_path, s, lockstep=True)[0] == 1 + 1 + 2  # no wall budget in lockstep
     assert latency["median"] == pytest.approx(50.0) and latency["p95"] == pytest.approx(300.0)
-    (tmp_path / "uav_agent.2.stats.json").unlink()  # a killed agent's missing file is not an error
-    assert _control_deadlines(tmp_path, s)[0] == 1
+    (tmp_path / "uav_agent.2.stats.json").unlink()  # a killed agent: every period of the mission missed
+    periods = int(s.mission.duration_s / s.planner.period_s)
+    assert _control_deadlines(tmp_path, s)[0] == 1 + 1 + periods
 
 
 def test_radio_counters_conserved(mission):

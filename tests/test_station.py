@@ -12,7 +12,7 @@ from scipy import stats
 
 from cotrack import nodes, worldgen
 from cotrack.config import load_scenario
-from cotrack.estimation import Bearing, TrackEstimator, predict_arrays, road_grid
+from cotrack.estimation import Bearing, TrackEstimator, predict_arrays, predict_roads, road_grid
 from cotrack.geometry import los_az_el
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
@@ -417,9 +417,13 @@ def test_agents_figures_scored_in_one_batch_equal_scoring_every_sample():
         # Reference: the per-sample computation, straight from the definitions.
         have = ~np.isnan(st._ag_t)
         xa, Pa = np.full((n_u, n_t, 4), np.nan), np.full((n_u, n_t, 4, 4), np.nan)
-        if have.any():
-            xa[have], Pa[have] = _predict_each(st._ag_x[have], st._ag_P[have],
-                                               np.maximum(t - st._ag_t[have], 0.0), st.q)
+        if have.any():  # one estimate at a time, with the filters' own (road-aware) motion model
+            est = st.estimator
+            assert est.roads is not None  # urban-2x3: road targets
+            rows = [predict_roads(x[None], P[None], float(d), est.q, est.roads)
+                    for x, P, d in zip(st._ag_x[have], st._ag_P[have], np.maximum(t - st._ag_t[have], 0.0))]
+            xa[have] = np.stack([r[0][0] for r in rows])
+            Pa[have] = np.stack([r[1][0] for r in rows])
         ua = uncertainty_m(Pa)
         xb, Pb = np.full((n_t, 4), np.nan), np.full((n_t, 4, 4), np.nan)
         for j in range(n_t):

@@ -154,6 +154,8 @@ SEARCH_WINDOW_M = 40.0
 #: Fraction of ``w2_max`` the J2 weight is raised to while this UAV's J2 target is lost.
 SEARCH_W2 = 1.0
 _CELL_VAR = SEARCH_CELL_M ** 2 / 12.0   # variance of a position uniform over one cell [m^2]
+#: At most this many road-walk steps per update (200 periods of 2 s: 1.4 km at 3.5 m/s, well mixed).
+SEARCH_MAX_STEPS = 200
 #: Distance scale [m] of the search point's discount ``exp(-d / D)`` (0: no discount).
 SEARCH_REACH_M = 150.0
 
@@ -652,7 +654,8 @@ class RoadSearch:
                 self.t = None
             else:
                 return
-        steps = 0 if self.t is None else max(int(round((t - self.t) / self.period)), 1)
+        # capped: after a long silence (a clock jump) the walk has long forgotten where it started
+        steps = 0 if self.t is None else min(max(int(round((t - self.t) / self.period)), 1), SEARCH_MAX_STEPS)
         miss = None if seen is None or not seen.any() else np.repeat(np.where(seen, 1.0 - SEARCH_DETECT_P, 1.0), 2)
         keep: dict[int, _F64] = {}
         sig: dict[int, float] = {}

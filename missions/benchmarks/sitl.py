@@ -8,7 +8,8 @@ datagram was lost, no control period was missed and the attitude commands
 reached their vehicles within one camera frame), at that speedup
 ``missed_periods`` and ``command_latency_ms`` (median and p95, simulated
 time) and ``process_peak_mb`` (peak resident memory of each process), and
-``cores``, with the per-speedup runs beside.
+``cores``, with ``first_failing`` (the next speedup tried and its figures)
+and the per-speedup runs beside.
 """
 
 from __future__ import annotations
@@ -31,4 +32,9 @@ def run(scenario: str | None = None, duration: float = 30.0,
     result["missed_periods"] = at_best["missed_periods"] if at_best else None
     result["command_latency_ms"] = ({k: at_best["command_latency_ms"][k] for k in ("median", "p95")}
                                     if at_best else None)
+    # where it stops keeping up, and by how much (at max_speedup both figures are 0 / within a frame)
+    fail = next((r for r in result["runs"] if not r["keeps_up"] and (best is None or r["speedup"] > best)), None)
+    result["first_failing"] = ({"speedup": fail["speedup"], "missed_periods": fail["missed_periods"],
+                                "command_latency_ms": {k: fail["command_latency_ms"][k] for k in ("median", "p95")}}
+                               if fail else None)
     return result
