@@ -65,8 +65,9 @@ Failures
 Hostile input
 -------------
 Listeners take as peers only senders of valid frames, a service's udpout
-links read only their remote's datagrams, and with ``--signing-key`` every
-link drops unsigned, badly signed and replayed frames (per-link counters in
+links read only their remote's datagrams, and with ``--signing-key`` (or
+the scenario's ``mission.signing_key_file``) every link drops unsigned,
+badly signed and replayed frames (per-link counters in
 the statistics and the status file, see :meth:`Service.link_drops`).
 """
 
