@@ -169,6 +169,10 @@ class TargetConfig:
                                         doc="[min, max] of the uniformly drawn speeds")
     start: Literal["random"] | list[tuple[float, float]] = _f(
         "random", doc="'random' (random intersections) or a list of [north, east]")
+    start_min_north_m: float = _f(0.0, lo=-1e5, hi=1e5,
+                                  doc="'random' starts only at intersections at least this far north (the "
+                                      "ground stations of the presets are south of the city: targets far "
+                                      "from it, Scenario II case 3)")
     heading_deg: list[float] | None = _f(None, doc="per target, for 'straight' (0 = north, 90 = east)")
 
 
@@ -468,6 +472,8 @@ def _check_cross(s: Scenario, source: str) -> None:
             on_e = abs(e / sp - round(e / sp)) < 1e-9
             if not (on_n or on_e) or not (0 <= n <= s.map.size_m and 0 <= e <= s.map.size_m):
                 fail(f"targets.start[{i}]", "a target on roads must start on a road inside the map")
+    if s.targets.start_min_north_m > s.map.size_m:
+        fail("targets.start_min_north_m", f"leaves no intersection of the map (north 0..{s.map.size_m:g} m)")
     if abs(s.map.size_m / s.map.road_spacing_m - round(s.map.size_m / s.map.road_spacing_m)) > 1e-9:
         fail("map.road_spacing_m", "must divide map.size_m")
     if 2 * s.map.road_half_width_m >= s.map.road_spacing_m:

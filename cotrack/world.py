@@ -593,8 +593,9 @@ class RoadTargets:
         """Place the scenario's targets.
 
         Draws, in this order: the start intersections (``start = "random"``:
-        distinct random intersections, with repeats only if there are more
-        targets than intersections), the speeds (uniform in
+        distinct random intersections at least ``cfg.start_min_north_m``
+        north, with repeats only if there are more targets than such
+        intersections), the speeds (uniform in
         ``cfg.speed_mps``; not drawn for ``static``), and for ``roads`` one
         initial direction per target (uniform among the edges leaving its
         start intersection, or the two ways along its edge if it starts
@@ -602,9 +603,10 @@ class RoadTargets:
         """
         t = cfg.count
         if isinstance(cfg.start, str):
-            k = len(city.intersections)
+            cand = city.intersections[city.intersections[:, 0] >= cfg.start_min_north_m - 1e-9]
+            k = len(cand)
             pick = rng.choice(k, size=t, replace=t > k)
-            pos = city.intersections[pick].copy()
+            pos = cand[pick].copy()
         else:
             pos = np.array(cfg.start, dtype=float).reshape(-1, 2)
             if len(pos) != t:

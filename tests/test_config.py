@@ -53,6 +53,7 @@ def test_round_trip_and_hash_is_stable():
     ({"channel": {"lossless": "yes"}}, "channel.lossless"),
     ({"bogus": {}}, "bogus"),
     ({"uavs": {"altitude_m": [20.0, 90.0]}}, "uavs.altitude_m"),
+    ({"targets": {"start_min_north_m": 600.0}}, "targets.start_min_north_m"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as exc:

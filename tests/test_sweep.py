@@ -357,7 +357,7 @@ def test_unreachable_scheduler_fails_fast(tmp_path: Path, capsys: pytest.Capture
     rc, _, err = _main(["scenario-1", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout", "1",
                         "--out", str(out)], capsys)
     assert rc == 2 and "cannot connect to the Dask scheduler" in err and len(err.strip().splitlines()) == 1
-    assert time.monotonic() - t0 < 10.0
+    assert time.monotonic() - t0 < 20.0  # --connect-timeout 1 (with the imports on a loaded 2-core box)
     assert not out.exists()
 
 

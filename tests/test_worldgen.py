@@ -79,6 +79,21 @@ def test_different_seeds_differ():
         assert not np.array_equal(a[k], b[k]), k
 
 
+def test_random_target_starts_keep_north_of_the_limit():
+    """Scenario II case 3's targets start far from the ground station (the north half of the city)."""
+    s = load_scenario("urban-5x9")
+    assert s.targets.start_min_north_m == 300.0
+    starts = np.vstack([initial_conditions(s.replace(**{"mission.seed": k})).targets.pos for k in range(10)])
+    assert starts[:, 0].min() >= 300.0 and set(np.unique(starts[:, 0])) == {300.0, 400.0, 500.0}
+    # and the UAVs start near them, far from the ground station too
+    uav_n = np.concatenate([initial_conditions(s.replace(**{"mission.seed": k})).uavs.n for k in range(10)])
+    assert uav_n.min() > 300.0 - s.uavs.start_spread_m - 1e-6
+    # without the limit the starts cover the whole city
+    free = np.vstack([initial_conditions(s.replace(**{"mission.seed": k, "targets.start_min_north_m": 0.0}))
+                      .targets.pos for k in range(10)])
+    assert free[:, 0].min() == 0.0
+
+
 def test_map_seed_changes_only_the_city():
     a = initial_conditions(_scenario(map={"seed": 100}))
     b = initial_conditions(_scenario(map={"seed": 101}))
