@@ -733,6 +733,23 @@ def position_information(p_target_ne: ArrayLike, p_uav_ned: ArrayLike, sigma: Ar
     return out
 
 
+def _line_of_sight(xn: float, xe: float,
+                   p: Sequence[float]) -> tuple[float, float, float, float, float] | None:
+    """``(l_N, l_E, l_D, rho, r)`` from the sensor at ``p`` (NED) to the ground point ``(xn, xe)``.
+
+    ``rho`` the horizontal and ``r`` the slant range; None when the sensor is
+    within :data:`_R_MIN` of the point (degenerate geometry).
+    """
+    lN = xn - p[0]
+    lE = xe - p[1]
+    lD = -p[2]
+    rho2 = lN * lN + lE * lE
+    r2 = rho2 + lD * lD
+    if not r2 > _R_MIN * _R_MIN:
+        return None
+    return lN, lE, lD, math.sqrt(rho2), math.sqrt(r2)
+
+
 def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float,
                   sigma: float) -> tuple[float, float, float, float, float] | None:
     """One bearing's information contribution at the linearisation point (eqs 39-40).
@@ -746,15 +763,10 @@ def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float
     Scalar ``math`` on purpose: one bearing costs ~2 us this way, ~15 us as
     numpy calls on length-1 arrays.
     """
-    lN = xn - p[0]
-    lE = xe - p[1]
-    lD = -p[2]
-    rho2 = lN * lN + lE * lE
-    r2 = rho2 + lD * lD
-    if not r2 > _R_MIN * _R_MIN:
+    los = _line_of_sight(xn, xe, p)
+    if los is None:
         return None
-    r = math.sqrt(r2)
-    rho = math.sqrt(rho2)
+    lN, lE, lD, rho, r = los
     if rho > 0.0:
         ca, sa = lN / rho, lE / rho
     else:  # exactly at nadir: the atan2(0, 0) = 0 convention; the azimuth
@@ -779,15 +791,10 @@ def _residual2(xn: float, xe: float, p: Sequence[float], az: float, el: float, s
     The same whitening as :func:`_contribution` (azimuth innovation wrapped,
     weighted by ``cos(el_hat) / sigma``); None when the geometry is degenerate.
     """
-    lN = xn - p[0]
-    lE = xe - p[1]
-    lD = -p[2]
-    rho2 = lN * lN + lE * lE
-    r2 = rho2 + lD * lD
-    if not r2 > _R_MIN * _R_MIN:
+    los = _line_of_sight(xn, xe, p)
+    if los is None:
         return None
-    r = math.sqrt(r2)
-    rho = math.sqrt(rho2)
+    lN, lE, lD, rho, r = los
     d_az = math.remainder(az - math.atan2(lE, lN), 2.0 * math.pi)
     nu0 = d_az * (rho / r) / sigma
     nu1 = (el - math.atan2(lD, rho)) / sigma
