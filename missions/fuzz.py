@@ -82,6 +82,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, load_scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
+from missions.sitl import pid_alive
 
 __all__ = ["TARGETS", "INVALID_KINDS", "SIGNING_KINDS", "VALID_KINDS", "HOSTILE_FLOATS", "FrameFactory",
            "fuzz", "fuzz_cores", "fuzz_service", "flood", "register", "build_parser", "main"]
@@ -1088,7 +1089,7 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
                     time.time() - (out_dir / f"uav_agent.{k}.status.json").stat().st_mtime < 3.0
         procs = _read_json(out_dir / "processes.json").get("children", {}) if out_dir is not None else {}
         for name, pid in procs.items():
-            alive[f"process:{name}"] = _pid_alive(int(pid))
+            alive[f"process:{name}"] = pid_alive(int(pid))
         report.update({"fuzz_wall_s": round(fuzz_wall, 3), "rate_hz": round(tried / max(fuzz_wall, 1e-9), 1),
                        "normal_radio_rate_hz": None if normal_rate is None else round(normal_rate, 1),
                        "speedup": speedup, "played_agent": own, "packets": {
@@ -1212,14 +1213,6 @@ def flood(scenario: str = "urban-2x3", *, factor: float = 10.0, seconds: float =
     r.update({"flood_factor": factor, "agents": agents, "agents_missed_periods": total,
               "gcs_tick_lag": (d.get("ticks") or {}).get("gcs")})
     return r
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except (FileNotFoundError, IndexError):
-        return False
 
 
 def fuzz(target: str, *, seconds: float, seed: int = 0, signing_key: str | None = None,

@@ -57,7 +57,7 @@ import numpy as np
 from cotrack import service as svc
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
-           "EXIT_CHILD_FAILED"]
+           "EXIT_CHILD_FAILED", "pid_alive"]
 
 #: A child died, or a service did not come up in time.
 EXIT_CHILD_FAILED = 1
@@ -742,6 +742,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 # --------------------------------------------------------------------------
 # Benchmark
 # --------------------------------------------------------------------------
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (exists and is not a zombie), from ``/proc/PID/stat`` (Linux)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
 
 
 def _read_json(path: Path) -> dict[str, Any]:

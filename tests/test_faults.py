@@ -40,6 +40,7 @@ from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from cotrack.mavlink.transport import LineWriter, TlogWriter
 from cotrack import service as svc
+from missions.sitl import pid_alive
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEEDUP = 4.0
@@ -98,14 +99,6 @@ def _wait_sim_t(out: Path, launcher: subprocess.Popen, t: float, timeout: float 
 
 def _pid(out: Path, name: str) -> int:
     return int(json.loads((out / "processes.json").read_text())["children"][name])
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def _tlog_records(path: Path) -> int:
@@ -209,7 +202,7 @@ def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str,
     def stop(r: _Run, rec: dict) -> None:
         if r.launcher.poll() is None and "stopped_at" not in rec:
             rec["stopped_at"] = r.sim_t()
-            rec["alive_at_stop"] = {n: _alive(p) for n, p in
+            rec["alive_at_stop"] = {n: pid_alive(p) for n, p in
                                     json.loads((r.out / "processes.json").read_text())["children"].items()}
             r.launcher.send_signal(signal.SIGTERM)
 
@@ -238,7 +231,7 @@ def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str,
                 pid = _pid(r.out, "gcs")
                 os.kill(pid, signal.SIGKILL)
                 g["t_kill"] = t
-                while _alive(pid):
+                while pid_alive(pid):
                     time.sleep(0.01)
                 for name in ("gcs.tlog", "station_journal.csv"):  # before the restart touches them
                     shutil.copy(r.out / name, g["snap"] / name)
@@ -261,7 +254,7 @@ def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str,
                 for name in ("gcs", "uav_agent.1", "uav_agent.2"):
                     st = _status(r.out, name)
                     m["states"].setdefault(name, set()).add(st.get("mav_state"))
-                    if st.get("mav_state") == svc.MAV_STATE_CRITICAL and _alive(m["pids"][name]):
+                    if st.get("mav_state") == svc.MAV_STATE_CRITICAL and pid_alive(m["pids"][name]):
                         m["alive_critical"].add(name)
             time.sleep(0.03)
         for r in runs.values():
@@ -479,7 +472,7 @@ def test_a_dead_simulator_is_reported_then_the_services_leave_after_the_timeout(
     text = (out / "sim_trace.csv").read_text()
     assert text.endswith("\n") and len(text.splitlines()) > 30
     assert _tlog_records(out / "sim_bridge.tlog") > 100
-    assert not any(_alive(p) for p in r["pids"].values())
+    assert not any(pid_alive(p) for p in r["pids"].values())
 
 
 # --------------------------------------------------------------------------

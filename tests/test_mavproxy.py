@@ -32,6 +32,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.worldgen import initial_conditions
 from cotrack import service as svc
+from missions.sitl import pid_alive
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = "demo"
@@ -121,14 +122,6 @@ def _stop_group(proc: subprocess.Popen | None, grace: float) -> None:
         except ProcessLookupError:
             pass
         proc.wait()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_mavproxy_sees_the_vehicle_and_switches_it_to_loiter(tmp_path):
@@ -253,9 +246,9 @@ def test_mavproxy_sees_the_vehicle_and_switches_it_to_loiter(tmp_path):
             clients.close()
         _stop_group(launcher, 15)  # the launcher stops its children (SIGTERM to each group, then SIGKILL)
         for name, pid in children.items():  # the children we started, should the launcher have failed to
-            if _alive(pid):
+            if pid_alive(pid):
                 try:
                     os.killpg(pid, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
-    assert not [name for name, pid in children.items() if _alive(pid)]
+    assert not [name for name, pid in children.items() if pid_alive(pid)]

@@ -31,7 +31,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.mavlink.transport import port_is_free
 from cotrack import service as svc
-from missions.sitl import _control_deadlines, merge_summary
+from missions.sitl import _control_deadlines, merge_summary, pid_alive
 
 SCENARIO = "urban-2x3"
 DURATION = 24.0
@@ -60,14 +60,6 @@ def _wait_clock(out: Path, launcher: subprocess.Popen[str], timeout: float = 45.
         assert launcher.poll() is None, launcher.communicate()
         time.sleep(0.05)
     raise AssertionError("mission clock did not start")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def _read_tlog(path: Path, types: list[str]) -> list:
@@ -175,7 +167,7 @@ def test_mission_completes_and_every_process_exits(mission):
         assert p["packets_in"] > 0 and p["packets_out"] > 0, name
         assert p["dropped_total"] == 0, (name, p["dropped"])
         assert 0 < p["cpu_s"] < 60 and 20 < p["peak_rss_mb"] < 2000, name
-        assert not _alive(p["pid"]), name
+        assert not pid_alive(p["pid"]), name
     assert mission["summary"]["sitl"]["complete"] is True
     assert mission["summary"]["sim_s"] == pytest.approx(DURATION)
     # The ports are free again: bind every one of the plan.
@@ -432,7 +424,7 @@ def test_sigterm_stops_everything_without_orphans(tmp_path):
     try:
         _wait_clock(tmp_path, launcher)
         pids = json.loads((tmp_path / "processes.json").read_text())["children"]
-        assert all(_alive(p) for p in pids.values())
+        assert all(pid_alive(p) for p in pids.values())
         # Each child leads its own process group (and session), apart from the launcher's.
         assert all(os.getpgid(p) == p != os.getpgid(launcher.pid) for p in pids.values())
         launcher.send_signal(signal.SIGTERM)
@@ -443,9 +435,9 @@ def test_sigterm_stops_everything_without_orphans(tmp_path):
     assert launcher.returncode == 128 + signal.SIGTERM
     assert "SIGTERM" in stderr
     t_end = time.monotonic() + 5
-    while any(_alive(p) for p in pids.values()) and time.monotonic() < t_end:
+    while any(pid_alive(p) for p in pids.values()) and time.monotonic() < t_end:
         time.sleep(0.05)
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(pid_alive(p) for p in pids.values())
     plan = svc.PortPlan(base, tuple(range(1, N_UAV + 1)))
     assert all(port_is_free(p) for p in plan.bound_ports())
     # Each child stopped cleanly: its statistics written and its tlog flushed.
@@ -470,7 +462,7 @@ def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
     assert launcher.returncode == 1
     assert "uav_agent.2 exited with code -9" in stderr
     assert "agent of UAV 2" in stderr  # the tail of its log
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(pid_alive(p) for p in pids.values())
 
 
 def test_services_report_a_silent_simulator_and_recover(tmp_path):
@@ -493,7 +485,7 @@ def test_services_report_a_silent_simulator_and_recover(tmp_path):
                 except (OSError, ValueError, KeyError):
                     pass
             time.sleep(0.1)
-        assert all(_alive(p) for p in pids.values())
+        assert all(pid_alive(p) for p in pids.values())
         os.kill(pids["sim_bridge"], signal.SIGCONT)
         _out, err = launcher.communicate(timeout=60)
     finally:
