@@ -541,10 +541,10 @@ def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tup
     P = np.array(P, dtype=float)
     _project_on_map(x, g.size_m)
     r = float(dt)
-    if _next_road_event(x, r, g) is None and np.array_equal(x, x_in):
+    ev = _next_road_event(x, r, g)
+    if ev is None and np.array_equal(x, x_in):
         return None
     for _ in range(_ROAD_MAX_EVENTS):
-        ev = _next_road_event(x, r, g)
         if ev is None:
             break
         t, kind, axis, line = ev
@@ -557,6 +557,7 @@ def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tup
                 x, P = _branch_at_intersection(x, P, axis, line, j, g)
         elif x[2 * axis + 1] * (1.0 if line > 0.0 else -1.0) > 0.0:
             x[2 * axis + 1] = 0.0  # on the boundary, moving outward: stop that component
+        ev = _next_road_event(x, r, g)
     return _cv_row(x, P, r, q)
 
 
