@@ -268,6 +268,13 @@ class PlannerConfig:
                                    doc="a UAV unheard this long leaves allocation and J1")
     dbscan_eps_m: float = _f(100.0, lo=1.0, hi=1e4, doc="one city block")
     stagger: bool = _f(True, doc="offset the UAVs' control periods by period/N")
+    relays_max: int = _f(2, lo=0, hi=64,
+                         doc="comm-aware on a lossy radio: at most this many spare UAVs fly as relays "
+                             "toward the ground station (uav_agent.relays); 0: the thesis' method alone")
+    relay_min_gain: float = _f(0.1, lo=0.0, hi=64.0,
+                               doc="a further relay only while it raises the trackers' summed ground-station "
+                                   "link probability (expected trackers whose bearings arrive) by at least this")
+    relay_grid_m: float = _f(50.0, lo=5.0, hi=1e4, doc="spacing of the candidate relay points")
 
 
 @dataclass(frozen=True)

@@ -81,6 +81,7 @@ from typing import Any
 
 import numpy as np
 
+from cotrack.mavlink.codec import RELAY_CLUSTER
 from cotrack.mavlink.transport import DEFAULT_HOST, UdpListener
 
 from .station import UNCERTAINTY_DEFINITION, uncertainty_m
@@ -603,7 +604,8 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
         uavs.add_row(f"U{r['id']}", _fmt(r.get("n"), ".1f"), _fmt(r.get("e"), ".1f"), _fmt(r.get("alt"), ".1f"),
                      _fmt(None if roll is None else math.degrees(roll), "+.1f"), r.get("mode") or "-",
                      Text(status or "-", style="bold red" if status == "CRITICAL" else ""),
-                     _fmt(r.get("cluster"), "d"), _fmt(r.get("w2"), ".2f"))
+                     "relay" if r.get("cluster") == RELAY_CLUSTER else _fmt(r.get("cluster"), "d"),
+                     _fmt(r.get("w2"), ".2f"))
 
     links = Table(title="links to the ground station", title_justify="left")
     for col in ("UAV", "P(GS)", "path", "hops", "delivered", "sent", "dropped", "in flight", "ratio"):

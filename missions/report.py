@@ -51,13 +51,22 @@ THESIS: dict[str, Any] = {
                               "(Figure 25, one environment shown)"},
 }
 
-CSV_COLUMNS = ["sweep", "case", "sensing_range_m", "objective", "comm_aware", "runs", "errors", "successes",
+CSV_COLUMNS = ["sweep", "case", "sensing_range_m", "objective", "comm_aware", "relays_max", "runs", "errors",
+               "successes",
                "success_rate", "success_ci_low", "success_ci_high", "agents_success_rate",
                "link_probability_mean", "link_probability_std", "fim_trace_cumulative_mean",
                "fim_trace_cumulative_std"]
 
-# The thesis' colours: red J1 / comm-aware, blue J1 + J2 / not comm-aware.
-_COLOUR = {"j1": "tab:red", "j1+j2": "tab:blue", False: "tab:blue", True: "tab:red"}
+# The thesis' colours: red J1 / comm-aware, blue J1 + J2 / not comm-aware; green the relay roles (ours).
+_COLOUR = {"j1": "tab:red", "j1+j2": "tab:blue", "comm-off": "tab:blue", "comm-on-norelay": "tab:red",
+           "comm-on": "tab:green"}
+#: Scenario II's cases as the report and figures name them.
+_S2_LABEL = {"comm-off": "comm-aware off", "comm-on-norelay": "comm-aware on, beta only (thesis)",
+             "comm-on": "comm-aware on, with relays"}
+
+
+def _s2_label(c: dict[str, Any]) -> str:
+    return _S2_LABEL.get(c["case"], c["case"])
 
 
 def _fmt(v: Any) -> str:
@@ -145,15 +154,15 @@ def plot_link_probability(path: Path, table: dict[str, Any]) -> Path:
     ax = fig.add_subplot(1, 1, 1)
     uavs = _uav_ids(table)
     x = np.arange(1, len(uavs) + 1, dtype=float)
-    for c in sorted(table["cases"], key=lambda c: c["comm_aware"]):
-        on = c["comm_aware"]
+    n = len(table["cases"])
+    for i, c in enumerate(table["cases"]):
         m = np.array([_nan(c["link_probability_per_uav"].get(u, {}).get("mean")) for u in uavs])
         s = np.array([_nan(c["link_probability_per_uav"].get(u, {}).get("std")) for u in uavs])
-        dx = 0.06 if on else -0.06
+        dx = 0.08 * (i - 0.5 * (n - 1))
         overall = (f"mean {c['link_probability_mean']:.2f}, std {c['link_probability_std'] or 0:.2f}"
                    if c["link_probability_mean"] is not None else "no data")
-        ax.errorbar(x + dx, m, yerr=np.nan_to_num(s), marker="o", capsize=4, color=_COLOUR[on],
-                    label=f"comm-aware {'on' if on else 'off'} ({overall})")
+        ax.errorbar(x + dx, m, yerr=np.nan_to_num(s), marker="o", capsize=4, color=_COLOUR.get(c["case"]),
+                    label=f"{_s2_label(c)} ({overall})")
     ax.set_xticks(x)
     ax.set_xticklabels([f"UAV {u}" for u in uavs])
     ax.set_ylabel("time-averaged P(successful transmission to GS)")
@@ -168,17 +177,17 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
     """Cumulative FIM trace at the ground station: mean and 10-90 % band per case (Figure 25)."""
     fig = _figure()
     ax = fig.add_subplot(1, 1, 1)
-    for c in sorted(table["cases"], key=lambda c: c["comm_aware"]):
+    for c in table["cases"]:
         series = c.get("fim_trace_series")
         if not series:
             continue
-        on = c["comm_aware"]
+        colour = _COLOUR.get(c["case"])
         t = np.array(series["t"], dtype=float)
         mean = np.array([_nan(v) for v in series["mean"]])
         lo = np.array([_nan(v) for v in series["p10"]])
         hi = np.array([_nan(v) for v in series["p90"]])
-        ax.fill_between(t, lo, hi, color=_COLOUR[on], alpha=0.2, linewidth=0)
-        ax.plot(t, mean, color=_COLOUR[on], label=f"comm-aware {'on' if on else 'off'}: mean, 10-90 % band")
+        ax.fill_between(t, lo, hi, color=colour, alpha=0.15, linewidth=0)
+        ax.plot(t, mean, color=colour, label=f"{_s2_label(c)}: mean, 10-90 % band")
     ax.set_xlabel("time [s]")
     ax.set_ylabel(r"cumulative $\sum$ trace of position FIM [1/m$^2$]")
     ax.grid(True, alpha=0.3)
@@ -203,6 +212,12 @@ def _num(v: Any, fmt: str = ".3g") -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
+def _comm_cell(c: dict[str, Any]) -> str:
+    if not c["comm_aware"]:
+        return "off"
+    return "on, no relays" if c.get("relays_max") == 0 else "on"
+
+
 def _case_table(table: dict[str, Any]) -> list[str]:
     lines = ["| case | sensing range [m] | objective | comm-aware | runs | errors | successes | success rate "
              "| 95 % CI | link p mean | link p std | cum. FIM mean [1/m^2] |",
@@ -211,7 +226,7 @@ def _case_table(table: dict[str, Any]) -> list[str]:
         ci = c["success_ci"]
         ci_s = "n/a" if ci[0] is None else f"{100 * ci[0]:.1f}-{100 * ci[1]:.1f} %"
         lines.append(f"| {c['case']} | {c['sensing_range_m']:g} | {c['objective']} | "
-                     f"{'on' if c['comm_aware'] else 'off'} | {c['runs']} | {c['errors']} | {c['successes']} | "
+                     f"{_comm_cell(c)} | {c['runs']} | {c['errors']} | {c['successes']} | "
                      f"{_pct(c['success_rate'])} | {ci_s} | {_num(c['link_probability_mean'], '.3f')} | "
                      f"{_num(c['link_probability_std'], '.3f')} | {_num(c['fim_trace_cumulative_mean'], '.4g')} |")
     return lines
@@ -242,49 +257,55 @@ def _scenario_1_section(table: dict[str, Any]) -> list[str]:
 
 def _scenario_2_section(table: dict[str, Any]) -> list[str]:
     th = THESIS["scenario-2"]
-    by = {c["comm_aware"]: c for c in table["cases"]}
+    cases = table["cases"]
     lines = ["## Against the thesis (Figures 24, 25)", "", f"Thesis ({th['runs']} environments): {th['summary']}.",
-             "", "| quantity | comm-aware off | comm-aware on | thesis off | thesis on |", "|---|---|---|---|---|"]
-    off, on = by.get(False), by.get(True)
+             "", "`comm-on-norelay` is the thesis' method (beta of eq 47 in J1, over the planning horizon); "
+                 "`comm-on` adds the relay roles of `uav_agent.relays` (spare UAVs fly to relay points chosen "
+                 "for the trackers' links; not in the thesis).", "",
+             "| quantity | " + " | ".join(f"{_s2_label(c)} (`{c['case']}`)" for c in cases) + " | thesis off | thesis on |",
+             "|---|" + "---|" * (len(cases) + 2)]
 
-    def g(c: dict[str, Any] | None, k: str) -> Any:
-        return None if c is None else c.get(k)
+    def row(name: str, cells: list[str], thesis: list[str]) -> str:
+        return f"| {name} | " + " | ".join(cells + thesis) + " |"
 
     on_mean = th["off_mean"] + th["on_gain_points"] / 100
-    lines += [f"| mean link probability (average over UAVs) | {_pct(g(off, 'link_probability_mean'))} | "
-              f"{_pct(g(on, 'link_probability_mean'))} | {_pct(th['off_mean'], 0)} | about {_pct(on_mean, 0)} |",
-              f"| std over environments | {_pct(g(off, 'link_probability_std'))} | "
-              f"{_pct(g(on, 'link_probability_std'))} | {_pct(th['off_std'], 0)} | much smaller |",
-              f"| final cumulative FIM trace [1/m^2] | {_num(g(off, 'fim_trace_cumulative_mean'), '.4g')} | "
-              f"{_num(g(on, 'fim_trace_cumulative_mean'), '.4g')} | lower | higher |",
-              f"| success rate | {_pct(g(off, 'success_rate'))} | {_pct(g(on, 'success_rate'))} | | |"]
+    lines += [row("mean link probability (average over UAVs)", [_pct(c["link_probability_mean"]) for c in cases],
+                  [_pct(th["off_mean"], 0), f"about {_pct(on_mean, 0)}"]),
+              row("std over environments", [_pct(c["link_probability_std"]) for c in cases],
+                  [_pct(th["off_std"], 0), "much smaller"]),
+              row("final cumulative FIM trace [1/m^2]", [_num(c["fim_trace_cumulative_mean"], ".4g") for c in cases],
+                  ["lower", "higher"]),
+              row("success rate", [_pct(c["success_rate"]) for c in cases], ["", ""])]
+    lines.append("")
     for c in table["comparisons"]:
         ci = c["link_probability_difference_ci"]
         fci = c["fim_difference_ci"]
         d = c["link_probability_difference"]
-        lines += ["", f"Paired over {c['pairs']} environments: link probability on - off "
-                      f"{'n/a' if d is None else f'{100 * d:+.1f}'} points (95 % t-interval "
-                      f"{'n/a' if ci[0] is None else f'{100 * ci[0]:+.1f} to {100 * ci[1]:+.1f}'}); "
-                      f"cumulative FIM on - off {_num(c['fim_difference'], '.4g')} "
-                      f"({'n/a' if fci[0] is None else f'{fci[0]:.4g} to {fci[1]:.4g}'}), higher with "
-                      f"communication awareness in {c['fim_higher_with_treatment']} of {c['pairs']} environments."]
+        lines.append(f"* Paired over {c['pairs']} environments, `{c['treatment']}` - `{c['baseline']}`: link "
+                     f"probability {'n/a' if d is None else f'{100 * d:+.1f}'} points (95 % t-interval "
+                     f"{'n/a' if ci[0] is None else f'{100 * ci[0]:+.1f} to {100 * ci[1]:+.1f}'}); cumulative FIM "
+                     f"{_num(c['fim_difference'], '.4g')} "
+                     f"({'n/a' if fci[0] is None else f'{fci[0]:.4g} to {fci[1]:.4g}'}), higher with "
+                     f"`{c['treatment']}` in {c['fim_higher_with_treatment']} of {c['pairs']} environments.")
     lines += ["", "Figure 25 here shows the mean and the 10-90 % band over all environments (the thesis shows one); "
                   "its series is read from each run's trace "
                   "(`missions.sweep.fim_series_from_run`, the station's own running sums)."]
-    lines += ["", "Per UAV (mean +- std over environments):", "", "| UAV | comm-aware off | comm-aware on |",
-              "|---|---|---|"]
+    lines += ["", "Per UAV (mean +- std over environments):", "",
+              "| UAV | " + " | ".join(f"`{c['case']}`" for c in cases) + " |", "|---|" + "---|" * len(cases)]
     for u in _uav_ids(table):
         cells = []
-        for c in (off, on):
-            pu = {} if c is None else c["link_probability_per_uav"].get(u, {})
+        for c in cases:
+            pu = c["link_probability_per_uav"].get(u, {})
             cells.append("n/a" if pu.get("mean") is None else f"{pu['mean']:.3f} +- {_num(pu.get('std'), '.3f')}")
-        lines.append(f"| {u} | {cells[0]} | {cells[1]} |")
+        lines.append(f"| {u} | " + " | ".join(cells) + " |")
     return lines
 
 
 def report_markdown(table: dict[str, Any], figures: Sequence[str] = ()) -> str:
     """``report.md``: setup, the results table, the thesis side by side, errors, figures."""
     n = table["runs_per_case"]
+    # runs read from runs.jsonl rather than run by this invocation (a resumed sweep)
+    earlier = sum(c["runs"] + c["errors"] for c in table["cases"]) - int(table.get("missions_run") or 0)
     lines = [f"# Sweep {table['sweep']}", "", table["title"] + ".", "",
              f"* Preset `{table['preset']}`; {n} random environments per case (`mission.seed` = 0..{n - 1}), "
              f"the same environments in every case (paired).",
@@ -297,7 +318,9 @@ def report_markdown(table: dict[str, Any], figures: Sequence[str] = ()) -> str:
              f"* Ran on {table.get('executor', 'n/a')}: {table.get('missions_run', 0)} missions in "
              f"{table.get('wall_s', 0):.1f} s"
              + (f", {table['runs_per_min_per_worker']:.2f} runs per minute per worker"
-                if table.get("runs_per_min_per_worker") else "") + ".",
+                if table.get("runs_per_min_per_worker") else "")
+             + (f"; the other {earlier} runs were completed by earlier invocations (`--resume`) and read from "
+                f"runs.jsonl" if earlier > 0 else "") + ".",
              "", "## Results", "", *_case_table(table), ""]
     if table["sweep"] == "scenario-1":
         lines += _scenario_1_section(table)

@@ -11,7 +11,10 @@ Sweeps
     300 m times ``planner.objective`` ``j1`` and ``j1+j2``: 8 cases.
 ``scenario-2`` (thesis 5.2, case 3; Figures 24, 25)
     preset ``urban-5x9`` (5 UAVs, 9 targets far from the ground station,
-    lossy multi-hop radio); ``planner.comm_aware`` off and on: 2 cases.
+    lossy multi-hop radio); communication awareness off (``comm-off``), on
+    as in the thesis (beta of eq 47 alone, ``planner.relays_max = 0``:
+    ``comm-on-norelay``) and on with the relay roles of
+    :mod:`uav_agent.relays` (the preset's default, ``comm-on``): 3 cases.
 
 Environment ``i`` is ``mission.seed = i`` for ``i = 0 .. N-1`` (the map,
 the targets and the UAV starts all derive from it, see
@@ -133,7 +136,9 @@ def _scenario_1_cases() -> tuple[Case, ...]:
 
 
 def _scenario_2_cases() -> tuple[Case, ...]:
-    return tuple(Case(f"comm-{'on' if on else 'off'}", {"planner.comm_aware": on}) for on in (False, True))
+    return (Case("comm-off", {"planner.comm_aware": False}),
+            Case("comm-on-norelay", {"planner.comm_aware": True, "planner.relays_max": 0}),
+            Case("comm-on", {"planner.comm_aware": True}))
 
 
 SWEEPS: dict[str, SweepSpec] = {
@@ -142,7 +147,7 @@ SWEEPS: dict[str, SweepSpec] = {
                             _scenario_1_cases(), fim_series=False, figures=("success",)),
     "scenario-2": SweepSpec("scenario-2", "urban-5x9",
                             "Scenario II: link probability and ground-station information, communication "
-                            "awareness off against on (thesis Figures 24, 25)",
+                            "awareness off against on, without and with relay roles (thesis Figures 24, 25)",
                             _scenario_2_cases(), fim_series=True, figures=("links", "fim")),
 }
 
@@ -458,7 +463,7 @@ def _write_atomic(path: Path, text: str) -> None:
 
 def _case_params(s: Scenario) -> dict[str, Any]:
     return {"sensing_range_m": float(s.camera.range_m), "objective": s.planner.objective,
-            "comm_aware": bool(s.planner.comm_aware)}
+            "comm_aware": bool(s.planner.comm_aware), "relays_max": int(s.planner.relays_max)}
 
 
 def _round(v: Any, digits: int = 6) -> Any:
@@ -554,8 +559,10 @@ def _comparisons(spec: SweepSpec, by_case: dict[str, list[dict[str, Any]]],
                         "only_baseline": only_a, "only_treatment": only_b,
                         "mcnemar_p": _round(stats.mcnemar_exact(only_a, only_b), 6)})
     elif spec.name == "scenario-2":
-        a, b = "comm-off", "comm-on"
-        if a in by_case and b in by_case:
+        # the thesis' comparison (off against beta alone), ours (off against relays), and what the relays add
+        for a, b in (("comm-off", "comm-on-norelay"), ("comm-off", "comm-on"), ("comm-on-norelay", "comm-on")):
+            if a not in by_case or b not in by_case:
+                continue
             pairs = _pairs(by_case[a], by_case[b])
             la = np.array([_run_link_avg(x) for x, _ in pairs])
             lb = np.array([_run_link_avg(y) for _, y in pairs])

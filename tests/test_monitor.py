@@ -26,6 +26,7 @@ import pytest
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
+from cotrack.mavlink import codec
 from gcs import monitor as mon
 from gcs.core import GcsCore
 from gcs.station import uncertainty_m
@@ -411,6 +412,14 @@ def test_live_view_shows_every_uav_and_target(flown):
         path = " > ".join("GS" if p == "station" else str(p) for p in r["path"])
         link_row = next(ln for ln in lines if f" U{r['id']} " in ln and path in ln)
         assert f"{r['link_p']:.3f}" in link_row
+
+    # a relay (COTRACK_PLAN.cluster_id = RELAY_CLUSTER) is shown as such, not as a cluster number
+    relayed = {**snap, "uavs": [{**snap["uavs"][0], "cluster": codec.RELAY_CLUSTER}, *snap["uavs"][1:]]}
+    con = Console(record=True, width=160)
+    con.print(mon.render(relayed, source="127.0.0.1:14699"))
+    u0 = relayed["uavs"][0]["id"]
+    row = next(ln for ln in con.export_text().splitlines() if f" U{u0} " in ln and "GUIDED" in ln)
+    assert "relay" in row and str(codec.RELAY_CLUSTER) not in row.split("GUIDED")[1]
 
 
 def test_run_live_refreshes_and_ends_when_the_gcs_stops(flown, capsys):

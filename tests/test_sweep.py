@@ -122,8 +122,10 @@ def test_plan_is_paired_and_seed_major() -> None:
 
 def test_scenario_2_cases() -> None:
     tasks = sweep.plan_sweep("scenario-2", runs=2)
-    assert [(t.case_id, t.scenario.planner.comm_aware) for t in tasks[:2]] == [("comm-off", False),
-                                                                               ("comm-on", True)]
+    # off, the thesis' beta alone, and beta with the relay roles; seed-major, so each seed's three are adjacent
+    assert [(t.case_id, t.scenario.planner.comm_aware, t.scenario.planner.relays_max) for t in tasks[:3]] == [
+        ("comm-off", False, 2), ("comm-on-norelay", True, 0), ("comm-on", True, 2)]
+    assert {t.seed for t in tasks[:3]} == {0}
     s = tasks[0].scenario
     assert (s.uavs.count, s.targets.count, s.channel.lossless) == (5, 9, False)
     assert all(t.fim_series for t in tasks)
@@ -305,7 +307,10 @@ def test_keep_runs_writes_each_run_directory(pool: LocalExecutor, tmp_path: Path
 
 def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_path: Path) -> None:
     table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path)
-    assert [c["comm_aware"] for c in table["cases"]] == [False, True]
+    assert [(c["case"], c["comm_aware"], c["relays_max"]) for c in table["cases"]] == [
+        ("comm-off", False, 2), ("comm-on-norelay", True, 0), ("comm-on", True, 2)]
+    assert [(c["baseline"], c["treatment"]) for c in table["comparisons"]] == [
+        ("comm-off", "comm-on-norelay"), ("comm-off", "comm-on"), ("comm-on-norelay", "comm-on")]
     for c in table["cases"]:
         assert c["runs"] == RUNS and c["errors"] == 0
         per_uav = c["link_probability_per_uav"]
@@ -322,7 +327,8 @@ def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_pat
         assert len(json.dumps(r)) < 4000  # a small row per run
     for name in ("fig24_link_probability.png", "fig25_fim.png", "report.md", "results.csv"):
         assert (tmp_path / name).is_file()
-    assert "55 %" in (tmp_path / "report.md").read_text()
+    report = (tmp_path / "report.md").read_text()
+    assert "55 %" in report and "beta only (thesis)" in report and "with relays" in report
     assert not list(tmp_path.glob("runs/*"))  # run directories were temporary
 
 

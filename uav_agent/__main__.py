@@ -37,6 +37,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
@@ -133,12 +135,14 @@ class AgentService(svc.Service):
                 self.log.info("peer %d active at t=%.1f s", u, now)
         self._peers_active = active
         a = self.core.assignment
+        relay = np.all(np.isfinite(a.uav_relay_ne), axis=1)
         key = (tuple(int(u) for u in a.uav_ids), tuple(int(c) for c in a.uav_cluster),
-               tuple(int(f) for f in a.uav_focus))
+               tuple(int(f) for f in a.uav_focus), tuple(bool(r) for r in relay))
         if key != self._allocation:
             self._allocation = key
             self.log.info("allocation at t=%.1f s: %s", now, ", ".join(
-                f"UAV {u} -> cluster {c} (focus target {f})" for u, c, f in zip(*key)) or "none")
+                f"UAV {u} -> relay at [{p[0]:.0f}, {p[1]:.0f}]" if r else f"UAV {u} -> cluster {c} (focus target {f})"
+                for u, c, f, r, p in zip(*key, a.uav_relay_ne)) or "none")
 
     def status_extra(self) -> dict[str, Any]:
         a = self.core.assignment
@@ -151,6 +155,8 @@ class AgentService(svc.Service):
                 "allocation": {"team": [int(u) for u in a.uav_ids],
                                "cluster": {str(u): int(c) for u, c in zip(a.uav_ids, a.uav_cluster)},
                                "focus": {str(u): int(f) for u, f in zip(a.uav_ids, a.uav_focus)},
+                               "relay": {str(u): [float(p[0]), float(p[1])] for u, p in zip(a.uav_ids, a.uav_relay_ne)
+                                         if np.all(np.isfinite(p))},
                                "clusters": clusters},
                 "rejected": dict(self.core.rejected)}
 

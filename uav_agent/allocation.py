@@ -12,7 +12,10 @@ target estimates (thesis, Figure 9):
    below a threshold, at most ``w2_max``): :func:`w2_weight`;
 3. the allocation of UAVs to clusters (thesis, Algorithms 1-2): the
    clusters of highest uncertainty first, and among those the assignment
-   of least total travel distance: :func:`allocate`.
+   of least total travel distance: :func:`allocate`;
+4. with communication awareness on a lossy radio, before step 3, the
+   relay roles of :mod:`uav_agent.relays` (not in the thesis): spare UAVs
+   that hold the team's link to the ground station.
 
 :func:`assign_team` composes them into an :class:`Assignment`.  The whole
 computation is deterministic (inputs sorted by id, stable orderings, a
@@ -31,10 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+import sklearn
 from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import DBSCAN
 
 from cotrack.config import PlannerConfig
+from uav_agent.relays import RelayContext, plan_relays
 
 __all__ = [
     "cluster_targets",
@@ -96,7 +101,10 @@ def cluster_targets(pos_ne: ArrayLike, eps_m: float) -> NDArray[np.int64]:
     # algorithm="kd_tree": the default ("auto") takes scikit-learn's OpenMP brute-force
     # path, whose idle threads then spin for milliseconds after every call (measured: ~4 ms
     # of CPU per call on 2 cores), every period on every agent; the clusters are the same.
-    raw = DBSCAN(eps=float(eps_m), min_samples=1, algorithm="kd_tree").fit(p).labels_.astype(np.int64)
+    # The inputs are checked above, so scikit-learn's own validation (a third of the call's
+    # ~1.5 ms on 9 points, measured) is skipped; it runs every period on every agent.
+    with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
+        raw = DBSCAN(eps=float(eps_m), min_samples=1, algorithm="kd_tree").fit(p).labels_.astype(np.int64)
     return _renumber(raw)
 
 
@@ -297,6 +305,10 @@ class Assignment:
         largest det of position covariance; ``-1`` without a cluster.
     cluster_load : ndarray of int, shape (C,)
         UAVs on each cluster.
+    uav_relay_ne : ndarray, shape (U, 2)
+        Relay point ``[north, east]`` of each relay UAV (cluster ``-1``,
+        ``w2 = w2_max``, focus ``-1``), NaN for the others
+        (:mod:`uav_agent.relays`).
     """
 
     uav_ids: NDArray[np.int64]
@@ -308,6 +320,7 @@ class Assignment:
     uav_w2: NDArray[np.float64]
     uav_focus: NDArray[np.int64]
     cluster_load: NDArray[np.int64]
+    uav_relay_ne: NDArray[np.float64]
 
     @property
     def n_clusters(self) -> int:
@@ -321,17 +334,24 @@ class Assignment:
         k = int(hit[0])
         return int(self.uav_cluster[k]), float(self.uav_w2[k]), int(self.uav_focus[k])
 
+    def relay_point(self, uav_id: int) -> NDArray[np.float64] | None:
+        """``[north, east]`` this UAV relays from, or None when it is not a relay."""
+        hit = np.flatnonzero(self.uav_ids == uav_id)
+        if hit.size == 0 or not np.all(np.isfinite(self.uav_relay_ne[hit[0]])):
+            return None
+        return self.uav_relay_ne[hit[0]].copy()
+
     @staticmethod
     def empty(uav_ids: ArrayLike = ()) -> "Assignment":
         """No clusters: every UAV unassigned with ``w2 = 0``."""
         u = np.sort(np.asarray(uav_ids, dtype=np.int64).reshape(-1))
         z = np.zeros(0, dtype=np.int64)
         return Assignment(u, z, z, np.zeros((0, 2)), np.zeros(0), np.full(u.size, -1, dtype=np.int64),
-                          np.zeros(u.size), np.full(u.size, -1, dtype=np.int64), z)
+                          np.zeros(u.size), np.full(u.size, -1, dtype=np.int64), z, np.full((u.size, 2), np.nan))
 
 
 def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x: ArrayLike, P: ArrayLike,
-                cfg: PlannerConfig) -> Assignment:
+                cfg: PlannerConfig, *, relay: RelayContext | None = None) -> Assignment:
     """Cluster the targets, weigh the clusters and allocate the UAVs (thesis, Figure 9, Algorithms 1-2).
 
     Parameters
@@ -347,6 +367,10 @@ def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x:
         Their covariances.
     cfg : PlannerConfig
         ``dbscan_eps_m`` and the eq 53 parameters.
+    relay : RelayContext, optional
+        Relay roles on (:func:`uav_agent.relays.relay_context`): the UAVs
+        nearest the relay points (least total distance) become relays, the
+        others are allocated to the clusters as above.
 
     Returns
     -------
@@ -377,13 +401,23 @@ def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x:
     if n_c == 0:
         a = Assignment.empty(uid)
         return Assignment(a.uav_ids, tid, labels, a.centres, a.info, a.uav_cluster, a.uav_w2, a.uav_focus,
-                          a.cluster_load)
+                          a.cluster_load, a.uav_relay_ne)
     centres = cluster_centres(p_ne[ok_t], labels[ok_t], n_c)
     info = cluster_info(P_pos, labels, n_c)
 
     ok_u = np.all(np.isfinite(une), axis=1)
+    relay_ne = np.full((uid.size, 2), np.nan)
+    if relay is not None:
+        pts = plan_relays(int(ok_u.sum()), centres, _priority(info), relay)
+        if pts.shape[0]:
+            ok = np.flatnonzero(ok_u)
+            d = np.hypot(*(une[ok][:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+            rows, cols = linear_sum_assignment(d)
+            relay_ne[ok[rows]] = pts[cols]
+    is_relay = np.all(np.isfinite(relay_ne), axis=1)
+    trk = ok_u & ~is_relay
     uav_cluster = np.full(uid.size, -1, dtype=np.int64)
-    uav_cluster[ok_u] = allocate(une[ok_u], centres, info)
+    uav_cluster[trk] = allocate(une[trk], centres, info)
     load = np.bincount(uav_cluster[uav_cluster >= 0], minlength=n_c).astype(np.int64)
 
     uav_w2 = np.zeros(uid.size)
@@ -397,4 +431,5 @@ def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x:
     focus_idx = np.argmax(np.where(member, det[None, :], -np.inf), axis=1)
     cluster_focus = tid[focus_idx]
     uav_focus = np.where(has, cluster_focus[np.maximum(uav_cluster, 0)], -1).astype(np.int64)
-    return Assignment(uid, tid, labels, centres, info, uav_cluster, uav_w2, uav_focus, load)
+    uav_w2[is_relay] = cfg.w2_max    # the relay's drive to its point (eq 51 with the point as goal)
+    return Assignment(uid, tid, labels, centres, info, uav_cluster, uav_w2, uav_focus, load, relay_ne)

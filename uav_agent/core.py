@@ -44,6 +44,7 @@ from cotrack.mavlink.dialect import load_dialect
 from cotrack.nodes import GCS, Outgoing, stamp, vehicle
 from cotrack.worldgen import Initial, initial_conditions
 from uav_agent.allocation import Assignment, assign_team
+from uav_agent.relays import relay_context
 from uav_agent.peers import PeerPlan, PeerTable
 from uav_agent.planner import OwnState, Plan, Planner, TargetBelief
 
@@ -98,6 +99,7 @@ class AgentCore:
         self.peers = PeerTable(self.uav_id, self.team_ids, p.plan_timeout_periods * p.period_s,
                                roll_limit=scenario.uavs.roll_limit_rad)
         self.planner = Planner(scenario, initial.city, self.uav_id)
+        self.relay = relay_context(scenario)
         k = self.team_ids.index(self.uav_id)
         # Staggered control periods: UAV k plans at k * period / U into each period.
         self.next_plan_t = (k * self.period / len(self.team_ids)) if p.stagger else 0.0
@@ -305,7 +307,7 @@ class AgentCore:
         ids = [self.uav_id] + [f.uav_id for f in forecasts]
         ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
         t0 = time.perf_counter()
-        self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner)
+        self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay)
         plan = self.planner.plan(now, own, forecasts, belief, self.assignment)
         self.planner_s.append(time.perf_counter() - t0)
         self.plan, self.plan_t = plan, now

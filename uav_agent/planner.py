@@ -113,6 +113,7 @@ from cotrack.config import ChannelConfig, Scenario
 from cotrack.estimation import RoadGrid, position_information, process_noise, road_grid, transition
 from cotrack.world import City, line_of_sight
 from uav_agent.allocation import POS, Assignment
+from uav_agent.relays import RELAY_CLUSTER
 from uav_agent.peers import PeerForecast
 
 __all__ = [
@@ -214,7 +215,8 @@ class Plan:
     w2 : float
         Weight used (0 for objective ``j1``).
     cluster : int
-        This UAV's cluster (-1: none).
+        This UAV's cluster (-1: none, ``RELAY_CLUSTER`` = -2: a relay,
+        :mod:`uav_agent.relays`).
     n_candidates : int
         Roll sequences evaluated (after keep-in).
     elapsed_s : float
@@ -952,7 +954,9 @@ class Planner:
         cluster, w2, focus = (assignment.for_uav(self.own_id) if assignment is not None else (-1, 0.0, -1))
         w2 = float(np.clip(w2, 0.0, 1.0)) if (self.use_j2 and math.isfinite(w2)) else 0.0
         fidx = np.flatnonzero(tg.ids == focus)
-        if fidx.size == 0:
+        # a relay's J2 goal is its relay point (uav_agent.relays), a tracker's its cluster's J2 target
+        relay_pt = assignment.relay_point(self.own_id) if (assignment is not None and w2 > 0.0) else None
+        if relay_pt is None and fidx.size == 0:
             w2, focus = 0.0, -1
 
         # gimbal options: every target, then the centre of every cluster of >= 2 targets
@@ -1045,10 +1049,14 @@ class Planner:
         # ---- J2 (eq 51, normalised)
         j2_steps = np.zeros((C, m))
         if w2 > 0.0 and C > 0:
-            f = int(fidx[0])
-            d_now = math.hypot(own.n - tg.x[f, 0], own.e - tg.x[f, 2])
+            if relay_pt is not None:
+                goal_now, goal_k = relay_pt, np.broadcast_to(relay_pt, (m, 2))
+            else:
+                f = int(fidx[0])
+                goal_now, goal_k = tg.x[f, POS], tg.ends_ne[:, f]
+            d_now = math.hypot(own.n - goal_now[0], own.e - goal_now[1])
             d0 = max(d_now, self.r_turn)
-            dk = np.hypot(ends[..., 0] - tg.ends_ne[None, :, f, 0], ends[..., 1] - tg.ends_ne[None, :, f, 1])
+            dk = np.hypot(ends[..., 0] - goal_k[None, :, 0], ends[..., 1] - goal_k[None, :, 1])
             j2_steps = d0 / np.maximum(dk, self.r_turn)
         j1, j2 = j1_steps.sum(axis=1), j2_steps.sum(axis=1)
         score = (1.0 - w2) * j1 + w2 * j2
@@ -1249,6 +1257,8 @@ class Planner:
             assignment = self._search_weight(assignment, lost)
             sc = self.score_candidates(own, peers, plan_belief, assignment)
             cluster = assignment.for_uav(self.own_id)[0] if assignment is not None else -1
+            if assignment is not None and assignment.relay_point(self.own_id) is not None:
+                cluster = RELAY_CLUSTER
             score = np.where(np.isfinite(sc.score), sc.score, -np.inf)
             if sc.index.size == 0:
                 return self._fallback(own, t0, cluster, reason="fallback")

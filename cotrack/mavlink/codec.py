@@ -59,6 +59,7 @@ __all__ = [
     "AGENT_COMPID",
     "GCS_COMPID",
     "SIM_COMPID",
+    "RELAY_CLUSTER",
     "MAX_DETECTIONS",
     "MAX_BEARINGS",
     "MAX_TRUTH",
@@ -110,6 +111,9 @@ RADIO_COMPID = 68  # MAV_COMP_ID_TELEMETRY_RADIO
 AGENT_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER
 SIM_COMPID = 25  # MAV_COMP_ID_USER1
+
+#: COTRACK_PLAN.cluster_id of a UAV flying as a relay (uav_agent.relays); -1 is "no cluster".
+RELAY_CLUSTER = -2
 
 
 def _check_uav(n: int) -> int:

@@ -84,7 +84,7 @@
       <field type="float" name="altitude" units="m">UAV altitude at plan start (-down).</field>
       <field type="float[8]" name="roll_cmd" units="rad">Roll command of each plan step.</field>
       <field type="int16_t[8]" name="gimbal_target">Target id the gimbal points at in each plan step, -1 for none.</field>
-      <field type="int16_t" name="cluster_id">Target cluster assigned to this UAV, -1 for none.</field>
+      <field type="int16_t" name="cluster_id">Target cluster assigned to this UAV, -1 for none, -2 when the UAV flies as a relay.</field>
       <field type="float" name="w2">Weight w2 of the approach term J2 in the plan's objective (eq 53 corrected).</field>
     </message>
     <message id="58003" name="COTRACK_TARGET_ESTIMATE">

@@ -1,0 +1,162 @@
+"""Tests of uav_agent.relays: relay placement, the relay count, the relay role in the allocation and planner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cotrack.aircraft import AircraftState, step_aircraft
+from cotrack.channel import best_paths, path_probability_batch
+from cotrack.config import load_scenario
+from cotrack.mavlink.codec import RELAY_CLUSTER
+from cotrack.world import build_city
+from uav_agent.allocation import assign_team
+from uav_agent.planner import OwnState, Planner, TargetBelief
+from uav_agent.relays import place_relays, plan_relays, relay_context, tracker_points
+
+SC = load_scenario("urban-5x9")
+CTX = relay_context(SC)
+
+
+def _ned(ne, alt=CTX.alt_m if CTX is not None else 0.0):
+    ne = np.atleast_2d(np.asarray(ne, dtype=float))
+    return np.column_stack([ne, np.full(ne.shape[0], -alt)])
+
+
+def _delivering_ref(trackers_ne, relays_ne):
+    """The trackers' summed best-path probability by networkx-equivalent Dijkstra (channel.best_paths)."""
+    nodes = np.vstack([CTX.gs_ned, _ned(trackers_ne), _ned(relays_ne)]) if len(relays_ne) else \
+        np.vstack([CTX.gs_ned, _ned(trackers_ne)])
+    prob, _ = best_paths(nodes, CTX.channel, gs_index=0)
+    return float(prob[1:1 + len(trackers_ne)].sum())
+
+
+def test_context_only_with_comm_awareness_j2_and_a_lossy_radio():
+    assert CTX is not None
+    assert relay_context(load_scenario("urban-2x3")) is None                       # lossless (Scenario I)
+    assert relay_context(SC.replace(**{"planner.comm_aware": False})) is None       # the thesis' baseline
+    assert relay_context(SC.replace(**{"planner.objective": "j1"})) is None         # the drive is J2
+    assert relay_context(SC.replace(**{"planner.relays_max": 0})) is None
+    # candidate points keep a turn radius inside the keep-in box, so a relay can orbit there
+    n0, n1, e0, e1 = SC.keep_in_box()
+    r_turn = SC.uavs.speed_mps ** 2 / (9.80665 * np.tan(SC.uavs.roll_limit_rad))
+    g = CTX.grid_ne
+    assert g[:, 0].min() >= n0 + r_turn - 1e-9 and g[:, 0].max() <= n1 - r_turn + 1e-9
+    assert g[:, 1].min() >= e0 + r_turn - 1e-9 and g[:, 1].max() <= e1 - r_turn + 1e-9
+
+
+def test_one_relay_is_the_best_grid_point_between_tracker_and_ground_station():
+    tracker = np.array([[450.0, 250.0]])
+    pts, value = place_relays(_ned(tracker), 1, CTX)
+    # exhaustive check over every grid point with the independent Dijkstra
+    ref = np.array([_delivering_ref(tracker, [p]) for p in CTX.grid_ne])
+    assert value == pytest.approx(ref.max(), rel=1e-9)
+    assert value == pytest.approx(_delivering_ref(tracker, pts), rel=1e-9)
+    # on the line from the ground station to the tracker, near its middle
+    gs = CTX.gs_ned[:2]
+    assert abs(pts[0, 1] - 250.0) <= 50.0
+    assert gs[0] + 0.3 * (tracker[0, 0] - gs[0]) < pts[0, 0] < gs[0] + 0.7 * (tracker[0, 0] - gs[0])
+    assert value > _delivering_ref(tracker, []) + 0.3
+
+
+def test_two_relays_are_near_the_best_pair():
+    trackers = np.array([[450.0, 100.0], [470.0, 400.0], [430.0, 250.0]])
+    pts, value = place_relays(_ned(trackers), 2, CTX)
+    assert value == pytest.approx(_delivering_ref(trackers, pts), rel=1e-9)
+    # every pair of a coarser grid (every other point), all at once
+    sub = CTX.grid_ne[::2]
+    i, j = np.triu_indices(sub.shape[0], k=1)
+    k = i.size
+    nodes = np.empty((k, 1 + 3 + 2, 3))
+    nodes[:, 0] = CTX.gs_ned
+    nodes[:, 1:4] = _ned(trackers)
+    nodes[:, 4] = _ned(sub[i])
+    nodes[:, 5] = _ned(sub[j])
+    best_pair = path_probability_batch(nodes, CTX.channel)[:, 1:4].sum(axis=1).max()
+    assert value >= 0.99 * best_pair
+    one, v1 = place_relays(_ned(trackers), 1, CTX)
+    assert value > v1
+
+
+def test_relays_only_while_they_pay():
+    prio = np.arange(3)
+    # clusters close to the ground station: every UAV's direct link is good, no relay
+    near = np.array([[-150.0, 250.0], [-100.0, 200.0], [-120.0, 300.0]])
+    assert plan_relays(5, near, prio, CTX).shape == (0, 2)
+    # no cluster yet, or a lone UAV: nothing to relay for
+    assert plan_relays(5, np.zeros((0, 2)), np.zeros(0, dtype=int), CTX).shape == (0, 2)
+    assert plan_relays(1, near, prio, CTX).shape == (0, 2)
+    # clusters on the far side: relays, each accepted one worth at least min_gain more delivering trackers
+    far = np.array([[470.0, 100.0], [480.0, 400.0], [450.0, 250.0]])
+    pts = plan_relays(5, far, prio, CTX)
+    r = pts.shape[0]
+    assert 1 <= r <= min(CTX.max_relays, 4)
+    value = _delivering_ref(tracker_points(far, prio, 5 - r), pts)
+    for fewer in range(r):
+        p_f, v_f = place_relays(_ned(tracker_points(far, prio, 5 - fewer)), fewer, CTX) if fewer else \
+            (None, _delivering_ref(tracker_points(far, prio, 5), []))
+        assert value >= v_f + CTX.min_gain - 1e-9
+    # relays_max caps them
+    capped = relay_context(SC.replace(**{"planner.relays_max": 1}))
+    assert plan_relays(5, far, prio, capped).shape[0] <= 1
+
+
+def _far_targets(n=9, seed=3):
+    rng = np.random.default_rng(seed)
+    ne = np.column_stack([rng.uniform(380.0, 500.0, n), rng.uniform(0.0, 500.0, n)])
+    x = np.zeros((n, 4))
+    x[:, 0], x[:, 2] = ne[:, 0], ne[:, 1]
+    P = np.tile(np.diag([400.0, 1.0, 400.0, 1.0]), (n, 1, 1))
+    return np.arange(n), x, P
+
+
+def test_assign_team_gives_the_relay_role_to_the_nearest_uavs():
+    ids, x, P = _far_targets()
+    uav_ne = np.array([[450.0, 100.0], [460.0, 300.0], [60.0, 250.0], [430.0, 450.0], [420.0, 200.0]])
+    a = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner, relay=CTX)
+    relay = np.all(np.isfinite(a.uav_relay_ne), axis=1)
+    assert relay.any() and relay[2]                       # the southern UAV relays
+    assert np.all(a.uav_cluster[relay] == -1) and np.all(a.uav_focus[relay] == -1)
+    assert np.all(a.uav_w2[relay] == SC.planner.w2_max)
+    assert np.all(a.uav_cluster[~relay] >= 0)             # the others all track
+    assert np.allclose(a.relay_point(3), a.uav_relay_ne[2]) and a.relay_point(1) is None
+    # the relay roles go to the UAVs of least total distance to the points
+    pts = a.uav_relay_ne[relay]
+    d_given = np.hypot(*(uav_ne[relay] - pts).T).sum()
+    for other in np.flatnonzero(~relay):
+        swapped = relay.copy()
+        swapped[other], swapped[np.flatnonzero(relay)[0]] = True, False
+        d_other = min(np.hypot(*(uav_ne[swapped] - q).T).sum() for q in (pts, pts[::-1]))
+        assert d_given <= d_other + 1e-9
+    # without the context: the thesis' allocation, nobody relays
+    b = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner)
+    assert not np.isfinite(b.uav_relay_ne).any() and np.all(b.uav_cluster >= 0)
+
+
+def test_relay_closes_on_its_point_and_then_orbits_near_it():
+    """Closed loop: the relay flies its first planned roll each period (eqs 1-5), the point fixed."""
+    city = build_city(SC.map, np.random.default_rng(0))
+    pl = Planner(SC, city, 3)
+    ids, x, P = _far_targets()
+    belief = TargetBelief(ids, x, P)
+    uav_ne = np.array([[450.0, 100.0], [460.0, 300.0], [300.0, 250.0], [430.0, 450.0], [420.0, 200.0]])
+    a = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner, relay=CTX)
+    point = a.relay_point(3)
+    assert point is not None
+    alt = 120.0
+    st = AircraftState(n=[300.0], e=[250.0], chi=[0.0], roll=[0.0], alt=[alt])   # heading north, away
+    kw = dict(speed=SC.uavs.speed_mps, roll_gain=SC.uavs.roll_gain, roll_limit=SC.uavs.roll_limit_rad)
+    d0 = float(np.hypot(300.0 - point[0], 250.0 - point[1]))
+    dist = []
+    for k in range(60):
+        own = OwnState(float(st.n[0]), float(st.e[0]), float(st.chi[0]), float(st.roll[0]), alt)
+        plan = pl.plan(2.0 * k, own, [], belief, a)
+        assert plan.cluster == RELAY_CLUSTER and plan.w2 == pytest.approx(SC.planner.w2_max)
+        for _ in range(20):
+            st = step_aircraft(st, [plan.roll_cmds[0]], 0.1, **kw)
+        dist.append(float(np.hypot(st.n[0] - point[0], st.e[0] - point[1])))
+    r_turn = SC.uavs.speed_mps ** 2 / (9.80665 * np.tan(SC.uavs.roll_limit_rad))
+    # there in about the straight-line time plus a turn, then never more than a few turn radii away
+    arrive = int(np.argmax(np.array(dist) <= 3.0 * r_turn))
+    assert dist[arrive] <= 3.0 * r_turn and 2.0 * arrive <= d0 / SC.uavs.speed_mps + 30.0
+    assert max(dist[arrive:]) <= 4.0 * r_turn, (arrive, r_turn, dist)
