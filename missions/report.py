@@ -58,15 +58,15 @@ CSV_COLUMNS = ["sweep", "case", "sensing_range_m", "objective", "comm_aware", "r
                "fim_trace_cumulative_std"]
 
 # The thesis' colours: red J1 / comm-aware, blue J1 + J2 / not comm-aware; green the relay roles (ours).
-_COLOUR = {"j1": "tab:red", "j1+j2": "tab:blue", "comm-off": "tab:blue", "comm-on-norelay": "tab:red",
-           "comm-on": "tab:green"}
-#: Scenario II's cases as the report and figures name them.
-_S2_LABEL = {"comm-off": "comm-aware off", "comm-on-norelay": "comm-aware on, beta only (thesis)",
-             "comm-on": "comm-aware on, with relays"}
+_COLOUR = {"j1": "tab:red", "j1+j2": "tab:blue", "comm-off": "tab:blue", "comm-on": "tab:red",
+           "comm-on-relays": "tab:green"}
 
 
 def _s2_label(c: dict[str, Any]) -> str:
-    return _S2_LABEL.get(c["case"], c["case"])
+    """Scenario II's case as the report and figures name it, from its parameters."""
+    if not c["comm_aware"]:
+        return "comm-aware off"
+    return "comm-aware on, with relays" if c.get("relays_max") else "comm-aware on, beta only (thesis)"
 
 
 def _fmt(v: Any) -> str:
@@ -215,7 +215,7 @@ def _num(v: Any, fmt: str = ".3g") -> str:
 def _comm_cell(c: dict[str, Any]) -> str:
     if not c["comm_aware"]:
         return "off"
-    return "on, no relays" if c.get("relays_max") == 0 else "on"
+    return "on, relays" if c.get("relays_max") else "on"
 
 
 def _case_table(table: dict[str, Any]) -> list[str]:
@@ -259,9 +259,9 @@ def _scenario_2_section(table: dict[str, Any]) -> list[str]:
     th = THESIS["scenario-2"]
     cases = table["cases"]
     lines = ["## Against the thesis (Figures 24, 25)", "", f"Thesis ({th['runs']} environments): {th['summary']}.",
-             "", "`comm-on-norelay` is the thesis' method (beta of eq 47 in J1, over the planning horizon); "
-                 "`comm-on` adds the relay roles of `uav_agent.relays` (spare UAVs fly to relay points chosen "
-                 "for the trackers' links; not in the thesis).", "",
+             "", "`comm-on` is the thesis' method (beta of eq 47 in J1, over the planning horizon); "
+                 "`comm-on-relays` adds the relay roles of `uav_agent.relays` (spare UAVs fly to relay points "
+                 "chosen for the trackers' links; not in the thesis).", "",
              "| quantity | " + " | ".join(f"{_s2_label(c)} (`{c['case']}`)" for c in cases) + " | thesis off | thesis on |",
              "|---|" + "---|" * (len(cases) + 2)]
 

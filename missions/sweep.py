@@ -13,8 +13,8 @@ Sweeps
     preset ``urban-5x9`` (5 UAVs, 9 targets far from the ground station,
     lossy multi-hop radio); communication awareness off (``comm-off``), on
     as in the thesis (beta of eq 47 alone, ``planner.relays_max = 0``:
-    ``comm-on-norelay``) and on with the relay roles of
-    :mod:`uav_agent.relays` (the preset's default, ``comm-on``): 3 cases.
+    ``comm-on``) and on with the relay roles of :mod:`uav_agent.relays`
+    (the preset's default, ``comm-on-relays``): 3 cases.
 
 Environment ``i`` is ``mission.seed = i`` for ``i = 0 .. N-1`` (the map,
 the targets and the UAV starts all derive from it, see
@@ -73,6 +73,7 @@ import numpy as np
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from missions import stats
 from missions.executors import ExecutorError, SweepExecutor, make_executor
+from uav_agent.relays import relay_context
 
 __all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "sweep_names",
            "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
@@ -137,8 +138,8 @@ def _scenario_1_cases() -> tuple[Case, ...]:
 
 def _scenario_2_cases() -> tuple[Case, ...]:
     return (Case("comm-off", {"planner.comm_aware": False}),
-            Case("comm-on-norelay", {"planner.comm_aware": True, "planner.relays_max": 0}),
-            Case("comm-on", {"planner.comm_aware": True}))
+            Case("comm-on", {"planner.comm_aware": True, "planner.relays_max": 0}),
+            Case("comm-on-relays", {"planner.comm_aware": True}))
 
 
 SWEEPS: dict[str, SweepSpec] = {
@@ -462,8 +463,10 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def _case_params(s: Scenario) -> dict[str, Any]:
+    # the relays that can fly: 0 where the role is off (no comm-awareness, lossless radio, j1)
     return {"sensing_range_m": float(s.camera.range_m), "objective": s.planner.objective,
-            "comm_aware": bool(s.planner.comm_aware), "relays_max": int(s.planner.relays_max)}
+            "comm_aware": bool(s.planner.comm_aware),
+            "relays_max": int(s.planner.relays_max) if relay_context(s) is not None else 0}
 
 
 def _round(v: Any, digits: int = 6) -> Any:
@@ -560,7 +563,7 @@ def _comparisons(spec: SweepSpec, by_case: dict[str, list[dict[str, Any]]],
                         "mcnemar_p": _round(stats.mcnemar_exact(only_a, only_b), 6)})
     elif spec.name == "scenario-2":
         # the thesis' comparison (off against beta alone), ours (off against relays), and what the relays add
-        for a, b in (("comm-off", "comm-on-norelay"), ("comm-off", "comm-on"), ("comm-on-norelay", "comm-on")):
+        for a, b in (("comm-off", "comm-on"), ("comm-off", "comm-on-relays"), ("comm-on", "comm-on-relays")):
             if a not in by_case or b not in by_case:
                 continue
             pairs = _pairs(by_case[a], by_case[b])

@@ -182,17 +182,24 @@ def test_j2_single_j1_circles_j1_j2_reaches_the_target(tmp_path):
 
 
 def test_relay_2x1_comm_awareness_raises_link_probability_and_fim():
-    """Thesis Scenario II cases 1-2 (Figures 17-20)."""
+    """Thesis Scenario II cases 1-2 (Figures 17-20): the thesis' beta alone, then with the relay roles."""
     out = {}
-    for aware in (False, True):
-        s = load_scenario("relay-2x1", {"planner.comm_aware": aware, "mission.duration_s": 120.0})
+    for case, over in (("off", {"planner.comm_aware": False}),
+                       ("beta", {"planner.comm_aware": True, "planner.relays_max": 0}),
+                       ("relays", {"planner.comm_aware": True})):
+        s = load_scenario("relay-2x1", {**over, "mission.duration_s": 120.0})
         m = Mission(s)
+        relayed = False
         for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
             m.step(k * m.dt)
-        out[aware] = m.gcs.station.summary()
-    mean = {a: np.mean(list(v["link_probability"].values())) for a, v in out.items()}
-    assert mean[True] > mean[False] + 0.1
-    assert out[True]["fim_trace_cumulative"] > out[False]["fim_trace_cumulative"]
+            relayed |= any(a.assignment.relay_point(u) is not None for u, a in m.agents.items())
+        out[case] = (m.gcs.station.summary(), relayed)
+    mean = {c: np.mean(list(v[0]["link_probability"].values())) for c, v in out.items()}
+    fim = {c: v[0]["fim_trace_cumulative"] for c, v in out.items()}
+    assert mean["beta"] > mean["off"] + 0.1 and fim["beta"] > fim["off"]
+    # one UAV of two relays for the other, far from the ground station: the link rises further
+    assert out["relays"][1] and not out["beta"][1] and not out["off"][1]
+    assert mean["relays"] > mean["beta"] + 0.05 and fim["relays"] > fim["off"]
 
 
 def test_cli_run_and_bad_scenario(tmp_path):

@@ -12,7 +12,7 @@ from cotrack.mavlink.codec import RELAY_CLUSTER
 from cotrack.world import build_city
 from uav_agent.allocation import assign_team
 from uav_agent.planner import OwnState, Planner, TargetBelief
-from uav_agent.relays import place_relays, plan_relays, relay_context, tracker_points
+from uav_agent.relays import place_relays, plan_relays, relay_context
 
 SC = load_scenario("urban-5x9")
 CTX = relay_context(SC)
@@ -79,26 +79,81 @@ def test_two_relays_are_near_the_best_pair():
 
 
 def test_relays_only_while_they_pay():
-    prio = np.arange(3)
     # clusters close to the ground station: every UAV's direct link is good, no relay
     near = np.array([[-150.0, 250.0], [-100.0, 200.0], [-120.0, 300.0]])
-    assert plan_relays(5, near, prio, CTX).shape == (0, 2)
+    assert plan_relays(5, near, CTX).shape == (0, 2)
     # no cluster yet, or a lone UAV: nothing to relay for
-    assert plan_relays(5, np.zeros((0, 2)), np.zeros(0, dtype=int), CTX).shape == (0, 2)
-    assert plan_relays(1, near, prio, CTX).shape == (0, 2)
-    # clusters on the far side: relays, each accepted one worth at least min_gain more delivering trackers
+    assert plan_relays(5, np.zeros((0, 2)), CTX).shape == (0, 2)
+    assert plan_relays(1, near, CTX).shape == (0, 2)
+    # clusters on the far side: relays; the value of R relays is (U - R) / C times the centres' summed
+    # link probability (the trackers spread over the clusters), by the independent Dijkstra
     far = np.array([[470.0, 100.0], [480.0, 400.0], [450.0, 250.0]])
-    pts = plan_relays(5, far, prio, CTX)
+    pts = plan_relays(5, far, CTX)
     r = pts.shape[0]
     assert 1 <= r <= min(CTX.max_relays, 4)
-    value = _delivering_ref(tracker_points(far, prio, 5 - r), pts)
+
+    def value(k_relays, relays):
+        return (5 - k_relays) / far.shape[0] * _delivering_ref(far, relays)
+
+    v = value(r, pts)
     for fewer in range(r):
-        p_f, v_f = place_relays(_ned(tracker_points(far, prio, 5 - fewer)), fewer, CTX) if fewer else \
-            (None, _delivering_ref(tracker_points(far, prio, 5), []))
-        assert value >= v_f + CTX.min_gain - 1e-9
-    # relays_max caps them
+        best_fewer = place_relays(_ned(far), fewer, CTX)[0] if fewer else []
+        assert v >= value(fewer, best_fewer) + CTX.min_gain - 1e-9     # each accepted relay paid its way
+    if r < min(CTX.max_relays, 4):                                     # and one more would not have
+        more, _ = place_relays(_ned(far), r + 1, CTX)
+        assert value(r + 1, more) < v + CTX.min_gain
+    # relays_max caps them, and so does the team: never all of it
     capped = relay_context(SC.replace(**{"planner.relays_max": 1}))
-    assert plan_relays(5, far, prio, capped).shape[0] <= 1
+    assert plan_relays(5, far, capped).shape[0] <= 1
+    many = relay_context(SC.replace(**{"planner.relays_max": 10, "planner.relay_min_gain": 0.0}))
+    assert plan_relays(2, far[:1], many).shape[0] <= 1
+    # the cluster order does not matter (no priority in the model)
+    assert np.array_equal(plan_relays(5, far[::-1], CTX), pts)
+
+
+def test_a_kept_relay_holds_its_point_and_role_while_clusters_shift():
+    """Hysteresis: with the last period's relays as start, the role stays and the point rarely moves.
+
+    (Without ``previous`` the same perturbations move the point in 7 of the 20 periods, with it in 1.)
+    """
+    ids, x, P = _far_targets()
+    uav_ne = np.array([[450.0, 100.0], [460.0, 300.0], [60.0, 250.0], [430.0, 450.0], [420.0, 200.0]])
+    a = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner, relay=CTX)
+    relay = np.all(np.isfinite(a.uav_relay_ne), axis=1)
+    assert relay.sum() == 1
+    rng = np.random.default_rng(5)
+    moved = {True: 0, False: 0}
+    prev = {True: a, False: a}
+    for _ in range(20):
+        x2 = x.copy()
+        x2[:, [0, 2]] += rng.normal(0.0, 20.0, (x.shape[0], 2))       # estimates wander
+        P2 = P * rng.uniform(0.5, 2.0, (x.shape[0], 1, 1))             # priorities reshuffle
+        une2 = uav_ne + rng.normal(0.0, 60.0, uav_ne.shape)            # everyone flies on
+        for keep in (True, False):
+            b = assign_team(np.arange(1, 6), une2, ids, x2, P2, SC.planner, relay=CTX,
+                            previous=prev[keep] if keep else None)
+            if keep:
+                assert np.array_equal(np.isfinite(b.uav_relay_ne[:, 0]), relay)   # the role never moves
+            moved[keep] += not np.allclose(b.uav_relay_ne[relay], prev[keep].uav_relay_ne[relay])
+            prev[keep] = b
+    assert moved[False] >= 5 and moved[True] <= moved[False] // 3, moved
+
+
+def test_assign_team_with_relays_is_order_free_and_skips_lost_uavs():
+    ids, x, P = _far_targets()
+    uav_ne = np.array([[450.0, 100.0], [460.0, 300.0], [60.0, 250.0], [430.0, 450.0], [420.0, 200.0]])
+    a = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner, relay=CTX)
+    perm = np.array([3, 0, 4, 2, 1])
+    tperm = np.random.default_rng(1).permutation(ids.size)
+    b = assign_team(np.arange(1, 6)[perm], uav_ne[perm], ids[tperm], x[tperm], P[tperm], SC.planner, relay=CTX)
+    assert np.array_equal(a.uav_ids, b.uav_ids) and np.array_equal(a.uav_cluster, b.uav_cluster)
+    assert np.array_equal(a.uav_relay_ne, b.uav_relay_ne, equal_nan=True)
+    # a UAV without a finite position neither relays nor tracks; the others still get the role
+    bad = uav_ne.copy()
+    bad[2] = np.nan
+    c = assign_team(np.arange(1, 6), bad, ids, x, P, SC.planner, relay=CTX)
+    assert c.relay_point(3) is None and c.uav_cluster[2] == -1
+    assert np.isfinite(c.uav_relay_ne).all(axis=1).sum() == np.isfinite(a.uav_relay_ne).all(axis=1).sum()
 
 
 def _far_targets(n=9, seed=3):

@@ -124,7 +124,7 @@ def test_scenario_2_cases() -> None:
     tasks = sweep.plan_sweep("scenario-2", runs=2)
     # off, the thesis' beta alone, and beta with the relay roles; seed-major, so each seed's three are adjacent
     assert [(t.case_id, t.scenario.planner.comm_aware, t.scenario.planner.relays_max) for t in tasks[:3]] == [
-        ("comm-off", False, 2), ("comm-on-norelay", True, 0), ("comm-on", True, 2)]
+        ("comm-off", False, 2), ("comm-on", True, 0), ("comm-on-relays", True, 2)]
     assert {t.seed for t in tasks[:3]} == {0}
     s = tasks[0].scenario
     assert (s.uavs.count, s.targets.count, s.channel.lossless) == (5, 9, False)
@@ -307,10 +307,11 @@ def test_keep_runs_writes_each_run_directory(pool: LocalExecutor, tmp_path: Path
 
 def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_path: Path) -> None:
     table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path)
+    # relays_max: the relays that can fly (none without communication awareness)
     assert [(c["case"], c["comm_aware"], c["relays_max"]) for c in table["cases"]] == [
-        ("comm-off", False, 2), ("comm-on-norelay", True, 0), ("comm-on", True, 2)]
+        ("comm-off", False, 0), ("comm-on", True, 0), ("comm-on-relays", True, 2)]
     assert [(c["baseline"], c["treatment"]) for c in table["comparisons"]] == [
-        ("comm-off", "comm-on-norelay"), ("comm-off", "comm-on"), ("comm-on-norelay", "comm-on")]
+        ("comm-off", "comm-on"), ("comm-off", "comm-on-relays"), ("comm-on", "comm-on-relays")]
     for c in table["cases"]:
         assert c["runs"] == RUNS and c["errors"] == 0
         per_uav = c["link_probability_per_uav"]

@@ -39,7 +39,7 @@ from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import DBSCAN
 
 from cotrack.config import PlannerConfig
-from uav_agent.relays import RelayContext, plan_relays
+from uav_agent.relays import RelayContext, assign_relays, plan_relays
 
 __all__ = [
     "cluster_targets",
@@ -351,7 +351,8 @@ class Assignment:
 
 
 def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x: ArrayLike, P: ArrayLike,
-                cfg: PlannerConfig, *, relay: RelayContext | None = None) -> Assignment:
+                cfg: PlannerConfig, *, relay: RelayContext | None = None,
+                previous: "Assignment | None" = None) -> Assignment:
     """Cluster the targets, weigh the clusters and allocate the UAVs (thesis, Figure 9, Algorithms 1-2).
 
     Parameters
@@ -371,6 +372,10 @@ def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x:
         Relay roles on (:func:`uav_agent.relays.relay_context`): the UAVs
         nearest the relay points (least total distance) become relays, the
         others are allocated to the clusters as above.
+    previous : Assignment, optional
+        This UAV's assignment of the last period: its relays and their
+        points are the start of this one's (the hysteresis of
+        :mod:`uav_agent.relays`).
 
     Returns
     -------
@@ -408,12 +413,13 @@ def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x:
     ok_u = np.all(np.isfinite(une), axis=1)
     relay_ne = np.full((uid.size, 2), np.nan)
     if relay is not None:
-        pts = plan_relays(int(ok_u.sum()), centres, _priority(info), relay)
-        if pts.shape[0]:
-            ok = np.flatnonzero(ok_u)
-            d = np.hypot(*(une[ok][:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
-            rows, cols = linear_sum_assignment(d)
-            relay_ne[ok[rows]] = pts[cols]
+        prev_ids, prev_pts = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        if previous is not None:
+            was = np.all(np.isfinite(previous.uav_relay_ne), axis=1)
+            prev_ids, prev_pts = previous.uav_ids[was], previous.uav_relay_ne[was]
+        pts = plan_relays(int(ok_u.sum()), centres, relay, previous=prev_pts)
+        ok = np.flatnonzero(ok_u)
+        relay_ne[ok] = assign_relays(uid[ok], une[ok], pts, prev_ids)
     is_relay = np.all(np.isfinite(relay_ne), axis=1)
     trk = ok_u & ~is_relay
     uav_cluster = np.full(uid.size, -1, dtype=np.int64)

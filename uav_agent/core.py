@@ -307,7 +307,8 @@ class AgentCore:
         ids = [self.uav_id] + [f.uav_id for f in forecasts]
         ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
         t0 = time.perf_counter()
-        self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay)
+        self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay,
+                                      previous=self.assignment)
         plan = self.planner.plan(now, own, forecasts, belief, self.assignment)
         self.planner_s.append(time.perf_counter() - t0)
         self.plan, self.plan_t = plan, now

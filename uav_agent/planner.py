@@ -111,9 +111,9 @@ from cotrack.aircraft import G, predict_positions
 from cotrack.channel import path_probability_batch
 from cotrack.config import ChannelConfig, Scenario
 from cotrack.estimation import RoadGrid, position_information, process_noise, road_grid, transition
+from cotrack.mavlink.codec import RELAY_CLUSTER
 from cotrack.world import City, line_of_sight
 from uav_agent.allocation import POS, Assignment
-from uav_agent.relays import RELAY_CLUSTER
 from uav_agent.peers import PeerForecast
 
 __all__ = [

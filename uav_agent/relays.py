@@ -6,25 +6,36 @@ seconds.  A relay position several hundred metres away pays off only after
 tens of seconds, so that term alone rarely moves a UAV into a relay chain
 (measured: Scenario II case 3 lifts the mean link probability from 53 % to
 60 %, the thesis reports about 85 %).  This module adds the long-range part
-as an explicit role, computed by every UAV from the same team state as the
-cluster allocation (so no negotiation):
+as an explicit role, computed by every UAV from the team state it holds,
+as the cluster allocation is (no negotiation: UAVs whose estimates differ
+may differ on the roles for a period, as they may on the clusters):
 
-1. the trackers are modelled at the centres of the clusters they will fly
-   to (:func:`tracker_points`);
-2. relay points are placed on a grid over the keep-in box to maximise the
-   trackers' summed best-path probability to the ground station (eqs
-   30-33): the expected number of trackers whose bearings arrive, a proxy
-   for the information delivered, since every tracker gathers about the
-   same.  Greedily one relay at a time, then refined by coordinate ascent
+1. the trackers are modelled as spread evenly over the clusters: with
+   ``K`` trackers and ``C`` clusters each cluster centre holds ``K / C`` of
+   them, so the expected number of trackers whose bearings reach the
+   ground station is ``K / C`` times the sum over the centres of their
+   best-path probability (eqs 30-33) -- a proxy for the information
+   delivered, since every tracker gathers about the same.  (Not the
+   allocation's top-``K`` clusters: their order by uncertainty reshuffles
+   from period to period and the relay points jumped with it.)
+2. relay points are placed on a grid over the keep-in box to maximise that
+   sum, greedily one relay at a time, then refined by coordinate ascent
    (:func:`place_relays`);
-3. a UAV turned relay is a tracker less, so a further relay is added only
-   while that expected number still grows by at least
+3. a UAV turned relay is a tracker less (``K = U - R``), so a further
+   relay is added only while the expected number still grows by at least
    ``planner.relay_min_gain``, up to ``planner.relays_max``
    (:func:`plan_relays`).  Maximising the team's mean link probability
    instead (the thesis' Figure 24 metric, relays counted) takes two relays
-   out of five UAVs and loses ground-station information (measured in
-   docs/results/scenario-2);
+   out of five UAVs and loses ground-station information (measured, see
+   docs/architecture.md);
 4. the UAVs nearest the relay points take them (least total distance).
+
+Each step is computed afresh every control period, but from the previous
+period's relays where there were some (hysteresis, so that roles do not
+flap while cluster priorities and centres shift): a relay is kept while it
+helps at all (a new one must pay ``min_gain``), the points move only when
+that gains more than :data:`MOVE_TOL`, and a UAV that is a relay counts its
+distance to a relay point at :data:`HOLD_FACTOR` of its length.
 
 A relay has no cluster; the planner drives it to its point with the J2
 term (eq 51, the point instead of a target) and weight ``w2_max``, and its
@@ -39,19 +50,24 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import linear_sum_assignment
 
 from cotrack.aircraft import G
 from cotrack.channel import path_probability_batch
 from cotrack.config import ChannelConfig, Scenario
-from cotrack.mavlink.codec import RELAY_CLUSTER
 from cotrack.worldgen import uav_altitudes
 
-__all__ = ["RELAY_CLUSTER", "RelayContext", "relay_context", "tracker_points", "place_relays", "plan_relays"]
+__all__ = ["RelayContext", "relay_context", "place_relays", "plan_relays", "assign_relays", "MOVE_TOL",
+           "HOLD_FACTOR"]
 
 _F64 = NDArray[np.float64]
 
 #: Coordinate-ascent passes over the relays after the greedy placement (two settle a chain of two).
 REFINE_PASSES = 2
+#: A kept relay point moves only when that adds more than this to the trackers' summed link probability.
+MOVE_TOL = 0.02
+#: A UAV already relaying counts its distance to a relay point at this fraction (it keeps the role).
+HOLD_FACTOR = 0.5
 
 
 @dataclass(frozen=True)
@@ -69,8 +85,12 @@ class RelayContext:
         Altitude (positive up) of every UAV in the link model: the mean of
         the team's altitudes, so every UAV places the same relay points.
     channel : ChannelConfig
+        The radio (eqs 28-30).
     max_relays : int
+        ``planner.relays_max``.
     min_gain : float
+        ``planner.relay_min_gain``: what a new relay must add to the
+        trackers' summed best-path probability.
     """
 
     gs_ned: _F64
@@ -84,12 +104,24 @@ class RelayContext:
 def relay_context(scenario: Scenario) -> RelayContext | None:
     """The scenario's relay setting, or None when relays are off.
 
-    Off when ``planner.relays_max`` is 0, without communication awareness
-    (the thesis' baseline), without J2 (the relay's drive is the J2 term)
-    and on a lossless radio (nothing to relay).
+    Parameters
+    ----------
+    scenario : Scenario
+        Uses ``planner`` (``relays_max``, ``relay_min_gain``,
+        ``relay_grid_m``, ``comm_aware``, ``objective``, ``w2_max``),
+        ``uavs``, ``channel``, ``ground_station`` and ``keep_in_box()``.
+
+    Returns
+    -------
+    RelayContext or None
+        None when ``planner.relays_max`` is 0, without communication
+        awareness (the thesis' baseline), without J2 or with ``w2_max = 0``
+        (the relay's drive is the J2 term), on a lossless radio (nothing to
+        relay) and when the keep-in box is too small for an orbit.
     """
     pc = scenario.planner
-    if pc.relays_max <= 0 or not pc.comm_aware or pc.objective != "j1+j2" or scenario.channel.lossless:
+    if (pc.relays_max <= 0 or not pc.comm_aware or pc.objective != "j1+j2" or pc.w2_max <= 0.0
+            or scenario.channel.lossless):
         return None
     uc = scenario.uavs
     r_turn = uc.speed_mps ** 2 / (G * np.tan(uc.roll_limit_rad))
@@ -106,30 +138,8 @@ def relay_context(scenario: Scenario) -> RelayContext | None:
                         int(pc.relays_max), float(pc.relay_min_gain))
 
 
-def tracker_points(centres: ArrayLike, priority: ArrayLike, n_trackers: int) -> _F64:
-    """Where ``n_trackers`` trackers will be: cluster centres in priority order, cycling.
-
-    Parameters
-    ----------
-    centres : array_like, shape (C, 2)
-    priority : array_like of int, shape (C,)
-        Cluster indices, most uncertain first (the allocation's order).
-    n_trackers : int
-
-    Returns
-    -------
-    ndarray, shape (n_trackers, 2)
-        Empty when there is no cluster.
-    """
-    c = np.asarray(centres, dtype=float).reshape(-1, 2)
-    order = np.asarray(priority, dtype=np.int64).reshape(-1)
-    if c.shape[0] == 0 or n_trackers <= 0:
-        return np.zeros((0, 2))
-    return c[order[np.arange(n_trackers) % order.size]]
-
-
 def _delivering(trackers_ned: _F64, relays_ned: _F64, ctx: RelayContext) -> _F64:
-    """Summed best-path probability of the trackers (eqs 31-33), per relay set.
+    """Summed best-path probability of the ``trackers`` nodes (thesis, eqs 30-33), per relay set.
 
     ``relays_ned`` has shape ``(B, R, 3)``: ``B`` alternative relay sets.
     """
@@ -142,52 +152,71 @@ def _delivering(trackers_ned: _F64, relays_ned: _F64, ctx: RelayContext) -> _F64
     return path_probability_batch(nodes, ctx.channel, gs_index=0)[:, 1:k + 1].sum(axis=1)
 
 
-def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext) -> tuple[_F64, float]:
-    """Relay points maximising the team's mean link probability (thesis, eqs 30-33).
+def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
+                 start: ArrayLike | None = None) -> tuple[_F64, float]:
+    """Relay points maximising the trackers' summed best-path probability (thesis, eqs 30-33).
 
     Parameters
     ----------
     trackers_ned : array_like, shape (K, 3)
-        The trackers' (modelled) positions.
+        Where the trackers are modelled (the cluster centres at the team's
+        altitude, :func:`plan_relays`).
     n_relays : int
     ctx : RelayContext
+    start : array_like, shape (n_relays, 2), optional
+        The relays' previous points: the ascent starts from the grid points
+        nearest them and a point moves only when that gains more than
+        :data:`MOVE_TOL`; without it, greedy placement then ascent.
 
     Returns
     -------
     points : ndarray, shape (n_relays, 2)
         ``[north, east]``; ties go to the first grid point.
     delivering : float
-        The trackers' summed best-path probability with those relays.
+        The summed best-path probability of the ``trackers_ned`` nodes with
+        those relays.
     """
     trk = np.asarray(trackers_ned, dtype=float).reshape(-1, 3)
     grid = np.concatenate([ctx.grid_ne, np.full((ctx.grid_ne.shape[0], 1), -ctx.alt_m)], axis=1)
     g = grid.shape[0]
 
-    def best_with(others: list[int]) -> int:
+    def values_with(others: list[int]) -> _F64:
         sets = np.concatenate([np.broadcast_to(grid[others], (g, len(others), 3)), grid[:, None]], axis=1)
-        return int(np.argmax(_delivering(trk, sets, ctx)))
+        return _delivering(trk, sets, ctx)
 
-    chosen: list[int] = []
-    for _ in range(n_relays):                          # greedy: one relay at a time
-        chosen.append(best_with(chosen))
-    for _ in range(REFINE_PASSES if n_relays > 1 else 0):   # coordinate ascent: each given the others
-        for i in range(n_relays):
-            chosen[i] = best_with(chosen[:i] + chosen[i + 1:])
+    if start is not None and np.asarray(start).reshape(-1, 2).shape[0] == n_relays:
+        s = np.asarray(start, dtype=float).reshape(-1, 2)
+        chosen = [int(np.argmin(np.hypot(*(ctx.grid_ne - p).T))) for p in s]
+        for _ in range(REFINE_PASSES):             # ascent from the previous points, with a dead band
+            for i in range(n_relays):
+                v = values_with(chosen[:i] + chosen[i + 1:])
+                best = int(np.argmax(v))
+                if v[best] > v[chosen[i]] + MOVE_TOL:
+                    chosen[i] = best
+    else:
+        chosen = []
+        for _ in range(n_relays):                      # greedy: one relay at a time
+            chosen.append(int(np.argmax(values_with(chosen))))
+        for _ in range(REFINE_PASSES if n_relays > 1 else 0):   # coordinate ascent: each given the others
+            for i in range(n_relays):
+                chosen[i] = int(np.argmax(values_with(chosen[:i] + chosen[i + 1:])))
     pts = grid[chosen]
     return pts[:, :2].copy(), float(_delivering(trk, pts[None], ctx)[0])
 
 
-def plan_relays(n_uavs: int, centres: ArrayLike, priority: ArrayLike, ctx: RelayContext) -> _F64:
+def plan_relays(n_uavs: int, centres: ArrayLike, ctx: RelayContext, previous: ArrayLike | None = None) -> _F64:
     """Relay points for a team of ``n_uavs``: as many as pay their ``min_gain`` (see module text).
 
     Parameters
     ----------
     n_uavs : int
+        UAVs taking part (this one and the peers it hears).
     centres : array_like, shape (C, 2)
         Cluster centres.
-    priority : array_like of int, shape (C,)
-        Clusters most uncertain first.
     ctx : RelayContext
+    previous : array_like, shape (P, 2), optional
+        Last period's relay points: up to ``P`` relays are kept while they
+        add anything (more must add ``min_gain``), and placed from there.
 
     Returns
     -------
@@ -198,16 +227,49 @@ def plan_relays(n_uavs: int, centres: ArrayLike, priority: ArrayLike, ctx: Relay
     c = np.asarray(centres, dtype=float).reshape(-1, 2)
     if c.shape[0] == 0 or n_uavs < 2:
         return np.zeros((0, 2))
-
-    def trackers(k: int) -> _F64:
-        pts = tracker_points(c, priority, k)
-        return np.concatenate([pts, np.full((k, 1), -ctx.alt_m)], axis=1)
-
+    nodes = np.concatenate([c, np.full((c.shape[0], 1), -ctx.alt_m)], axis=1)
+    share = 1.0 / c.shape[0]                      # trackers per cluster, per tracker
+    prev = np.zeros((0, 2)) if previous is None else np.asarray(previous, dtype=float).reshape(-1, 2)
     best_pts = np.zeros((0, 2))
-    best = float(_delivering(trackers(n_uavs), np.zeros((1, 0, 3)), ctx)[0])
+    best = n_uavs * share * float(_delivering(nodes, np.zeros((1, 0, 3)), ctx)[0])
     for r in range(1, min(ctx.max_relays, n_uavs - 1) + 1):
-        pts, mean = place_relays(trackers(n_uavs - r), r, ctx)
-        if mean < best + ctx.min_gain:
+        pts, total = place_relays(nodes, r, ctx, start=prev if prev.shape[0] == r else None)
+        value = (n_uavs - r) * share * total     # expected trackers whose bearings arrive
+        need = 0.0 if r <= prev.shape[0] else ctx.min_gain     # hysteresis: keeping is cheaper than adding
+        if not value > best + need:
             break
-        best_pts, best = pts, mean
+        best_pts, best = pts, value
     return best_pts
+
+
+def assign_relays(uav_ids: ArrayLike, uav_ne: ArrayLike, points: ArrayLike,
+                  holders: ArrayLike = ()) -> NDArray[np.float64]:
+    """Give the relay points to the UAVs of least total distance (Hungarian), keeping current relays.
+
+    Parameters
+    ----------
+    uav_ids : array_like of int, shape (U,)
+    uav_ne : array_like, shape (U, 2)
+        Finite positions.
+    points : array_like, shape (R, 2)
+        ``R <= U``.
+    holders : array_like of int
+        Ids of the UAVs that were relays: their distances count at
+        :data:`HOLD_FACTOR`.
+
+    Returns
+    -------
+    ndarray, shape (U, 2)
+        Each UAV's relay point, NaN for the others.
+    """
+    ids = np.asarray(uav_ids, dtype=np.int64).reshape(-1)
+    une = np.asarray(uav_ne, dtype=float).reshape(-1, 2)
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    out = np.full((ids.size, 2), np.nan)
+    if pts.shape[0] == 0 or ids.size == 0:
+        return out
+    d = np.hypot(*(une[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+    d *= np.where(np.isin(ids, np.asarray(holders, dtype=np.int64)), HOLD_FACTOR, 1.0)[:, None]
+    rows, cols = linear_sum_assignment(d)
+    out[rows] = pts[cols]
+    return out
