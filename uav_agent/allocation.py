@@ -33,8 +33,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
 import sklearn
+from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import DBSCAN
 
@@ -352,7 +352,7 @@ class Assignment:
 
 def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x: ArrayLike, P: ArrayLike,
                 cfg: PlannerConfig, *, relay: RelayContext | None = None,
-                previous: "Assignment | None" = None) -> Assignment:
+                previous: Assignment | None = None) -> Assignment:
     """Cluster the targets, weigh the clusters and allocate the UAVs (thesis, Figure 9, Algorithms 1-2).
 
     Parameters

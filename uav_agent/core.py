@@ -44,9 +44,9 @@ from cotrack.mavlink.dialect import load_dialect
 from cotrack.nodes import GCS, Outgoing, stamp, vehicle
 from cotrack.worldgen import Initial, initial_conditions
 from uav_agent.allocation import Assignment, assign_team
-from uav_agent.relays import relay_context
 from uav_agent.peers import PeerPlan, PeerTable
 from uav_agent.planner import OwnState, Plan, Planner, TargetBelief
+from uav_agent.relays import relay_context
 
 __all__ = ["AgentCore"]
 
