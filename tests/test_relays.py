@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cotrack.aircraft import AircraftState, step_aircraft
+from cotrack.aircraft import AircraftState, step_aircraft, turn_radius
 from cotrack.channel import best_paths, path_probability_batch
 from cotrack.config import load_scenario
 from cotrack.mavlink.codec import RELAY_CLUSTER
@@ -39,7 +39,7 @@ def test_context_only_with_comm_awareness_j2_and_a_lossy_radio():
     assert relay_context(SC.replace(**{"planner.relays_max": 0})) is None
     # candidate points keep a turn radius inside the keep-in box, so a relay can orbit there
     n0, n1, e0, e1 = SC.keep_in_box()
-    r_turn = SC.uavs.speed_mps ** 2 / (9.80665 * np.tan(SC.uavs.roll_limit_rad))
+    r_turn = float(turn_radius(SC.uavs.speed_mps, SC.uavs.roll_limit_rad))
     g = CTX.grid_ne
     assert g[:, 0].min() >= n0 + r_turn - 1e-9 and g[:, 0].max() <= n1 - r_turn + 1e-9
     assert g[:, 1].min() >= e0 + r_turn - 1e-9 and g[:, 1].max() <= e1 - r_turn + 1e-9
@@ -119,7 +119,7 @@ def test_a_kept_relay_holds_its_point_and_role_while_clusters_shift():
     ids, x, P = _far_targets()
     uav_ne = np.array([[450.0, 100.0], [460.0, 300.0], [60.0, 250.0], [430.0, 450.0], [420.0, 200.0]])
     a = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner, relay=CTX)
-    relay = np.all(np.isfinite(a.uav_relay_ne), axis=1)
+    relay = a.relay_mask
     assert relay.sum() == 1
     rng = np.random.default_rng(5)
     moved = {True: 0, False: 0}
@@ -169,7 +169,7 @@ def test_assign_team_gives_the_relay_role_to_the_nearest_uavs():
     ids, x, P = _far_targets()
     uav_ne = np.array([[450.0, 100.0], [460.0, 300.0], [60.0, 250.0], [430.0, 450.0], [420.0, 200.0]])
     a = assign_team(np.arange(1, 6), uav_ne, ids, x, P, SC.planner, relay=CTX)
-    relay = np.all(np.isfinite(a.uav_relay_ne), axis=1)
+    relay = a.relay_mask
     assert relay.any() and relay[2]                       # the southern UAV relays
     assert np.all(a.uav_cluster[relay] == -1) and np.all(a.uav_focus[relay] == -1)
     assert np.all(a.uav_w2[relay] == SC.planner.w2_max)
@@ -210,7 +210,7 @@ def test_relay_closes_on_its_point_and_then_orbits_near_it():
         for _ in range(20):
             st = step_aircraft(st, [plan.roll_cmds[0]], 0.1, **kw)
         dist.append(float(np.hypot(st.n[0] - point[0], st.e[0] - point[1])))
-    r_turn = SC.uavs.speed_mps ** 2 / (9.80665 * np.tan(SC.uavs.roll_limit_rad))
+    r_turn = float(turn_radius(SC.uavs.speed_mps, SC.uavs.roll_limit_rad))
     # there in about the straight-line time plus a turn, then never more than a few turn radii away
     arrive = int(np.argmax(np.array(dist) <= 3.0 * r_turn))
     assert dist[arrive] <= 3.0 * r_turn and 2.0 * arrive <= d0 / SC.uavs.speed_mps + 30.0

@@ -37,8 +37,6 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
@@ -135,7 +133,7 @@ class AgentService(svc.Service):
                 self.log.info("peer %d active at t=%.1f s", u, now)
         self._peers_active = active
         a = self.core.assignment
-        relay = np.all(np.isfinite(a.uav_relay_ne), axis=1)
+        relay = a.relay_mask
         key = (tuple(int(u) for u in a.uav_ids), tuple(int(c) for c in a.uav_cluster),
                tuple(int(f) for f in a.uav_focus), tuple(bool(r) for r in relay))
         if key != self._allocation:
@@ -155,8 +153,8 @@ class AgentService(svc.Service):
                 "allocation": {"team": [int(u) for u in a.uav_ids],
                                "cluster": {str(u): int(c) for u, c in zip(a.uav_ids, a.uav_cluster)},
                                "focus": {str(u): int(f) for u, f in zip(a.uav_ids, a.uav_focus)},
-                               "relay": {str(u): [float(p[0]), float(p[1])] for u, p in zip(a.uav_ids, a.uav_relay_ne)
-                                         if np.all(np.isfinite(p))},
+                               "relay": {str(u): [float(p[0]), float(p[1])]
+                                         for u, p in zip(a.uav_ids[a.relay_mask], a.uav_relay_ne[a.relay_mask])},
                                "clusters": clusters},
                 "rejected": dict(self.core.rejected)}
 

@@ -326,6 +326,11 @@ class Assignment:
     def n_clusters(self) -> int:
         return int(self.centres.shape[0])
 
+    @property
+    def relay_mask(self) -> NDArray[np.bool_]:
+        """Which UAVs fly as relays (a finite ``uav_relay_ne`` row), shape (U,)."""
+        return np.all(np.isfinite(self.uav_relay_ne), axis=1)
+
     def for_uav(self, uav_id: int) -> tuple[int, float, int]:
         """``(cluster, w2, focus target id)`` of one UAV; ``(-1, 0.0, -1)`` when it is not in the team."""
         hit = np.flatnonzero(self.uav_ids == uav_id)
@@ -337,7 +342,7 @@ class Assignment:
     def relay_point(self, uav_id: int) -> NDArray[np.float64] | None:
         """``[north, east]`` this UAV relays from, or None when it is not a relay."""
         hit = np.flatnonzero(self.uav_ids == uav_id)
-        if hit.size == 0 or not np.all(np.isfinite(self.uav_relay_ne[hit[0]])):
+        if hit.size == 0 or not self.relay_mask[hit[0]]:
             return None
         return self.uav_relay_ne[hit[0]].copy()
 
@@ -415,7 +420,7 @@ def assign_team(uav_ids: ArrayLike, uav_ne: ArrayLike, target_ids: ArrayLike, x:
     if relay is not None:
         prev_ids, prev_pts = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         if previous is not None:
-            was = np.all(np.isfinite(previous.uav_relay_ne), axis=1)
+            was = previous.relay_mask
             prev_ids, prev_pts = previous.uav_ids[was], previous.uav_relay_ne[was]
         pts = plan_relays(int(ok_u.sum()), centres, relay, previous=prev_pts)
         ok = np.flatnonzero(ok_u)

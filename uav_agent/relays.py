@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from cotrack.aircraft import G
+from cotrack.aircraft import turn_radius
 from cotrack.channel import path_probability_batch
 from cotrack.config import ChannelConfig, Scenario
 from cotrack.worldgen import uav_altitudes
@@ -124,7 +124,7 @@ def relay_context(scenario: Scenario) -> RelayContext | None:
             or scenario.channel.lossless):
         return None
     uc = scenario.uavs
-    r_turn = uc.speed_mps ** 2 / (G * np.tan(uc.roll_limit_rad))
+    r_turn = float(turn_radius(uc.speed_mps, uc.roll_limit_rad))
     n0, n1, e0, e1 = scenario.keep_in_box()
     step = float(pc.relay_grid_m)
     ns = np.arange(n0 + r_turn, n1 - r_turn + 1e-9, step)
@@ -184,8 +184,8 @@ def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
         sets = np.concatenate([np.broadcast_to(grid[others], (g, len(others), 3)), grid[:, None]], axis=1)
         return _delivering(trk, sets, ctx)
 
-    if start is not None and np.asarray(start).reshape(-1, 2).shape[0] == n_relays:
-        s = np.asarray(start, dtype=float).reshape(-1, 2)
+    s = None if start is None else np.asarray(start, dtype=float).reshape(-1, 2)
+    if s is not None and s.shape[0] == n_relays:
         chosen = [int(np.argmin(np.hypot(*(ctx.grid_ne - p).T))) for p in s]
         for _ in range(REFINE_PASSES):             # ascent from the previous points, with a dead band
             for i in range(n_relays):
