@@ -179,8 +179,10 @@ def _journal_rows(path: Path) -> list[dict[str, str]]:
 def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str, dict]:
     """Run the killing missions named in ``which`` at once (each its own port block and directory).
 
-    * ``agent``: agent 2 SIGKILLed after the plan time-out, restarted 1 s later; stopped (SIGTERM)
-      :data:`AFTER_RESTART_S` after agent 1 hears it again;
+    * ``agent``: agent 2 SIGKILLed after the plan time-out, restarted 2 s later (so its vehicle flies
+      the failsafe orbit for several seconds even when the new process starts fast; with 1 s a fresh
+      CI clone once saw only 4.5 s of orbit); stopped (SIGTERM) :data:`AFTER_RESTART_S` after agent 1
+      hears it again;
     * ``gcs``: the gcs SIGKILLed at 10 s, its files copied as the kill left them, restarted 1 s later;
       stopped :data:`AFTER_RESTART_S` after the restarted station's first journal line;
     * ``sim``: the simulator SIGKILLed at 6 s; the others, with ``--sim-timeout 5``, are watched.
@@ -190,7 +192,7 @@ def _drive(tmp_path_factory, scenario_file, which: tuple[str, ...]) -> dict[str,
     """
     s = load_scenario(scenario_file)
     timeout = s.planner.plan_timeout_periods * s.planner.period_s
-    options = {"agent": (["--duration", "400", "--restart", "--restart-delay", "1"], 11),
+    options = {"agent": (["--duration", "400", "--restart", "--restart-delay", "2"], 11),
                "gcs": (["--duration", "400", "--restart", "--restart-delay", "1"], 23),
                "sim": (["--duration", "60", "--sim-timeout", "5"], 37)}
     runs = {k: _Run(scenario_file, tmp_path_factory.mktemp(f"{k}-kill"), *options[k]) for k in which}
