@@ -462,38 +462,22 @@ def figure_data(core: Any, s: Scenario, initial: Any, uav_rows: list[tuple[float
                 target_rows: list[tuple[float, dict[int, tuple[float, float]]]]) -> dict[str, Any]:
     """The trace dictionary of :func:`missions.figures.write_all` from what the gcs saw.
 
-    Same content as the in-process runner's, with the truth tracks taken
-    from the truth feed (the vehicles' LOCAL_POSITION_NED and
-    COTRACK_TARGET_TRUTH) and w2 from the plans the station recorded.
+    Same content as the in-process runner's (:meth:`gcs.core.GcsCore.figure_data`),
+    with the truth tracks taken from the truth feed (the vehicles'
+    LOCAL_POSITION_NED and COTRACK_TARGET_TRUTH) and w2 from the plans the
+    station recorded.
     """
+    from missions.figures import mission_title
+
     ts = core.station.time_series()
-    city = initial.city
     tids = [int(t) for t in initial.target_ids]
-    uav_ids = [int(u) for u in initial.uav_ids]
-    final = core.station.estimate(ts["t"][-1] if len(ts["t"]) else 0.0)
-    est_ne = np.array([[final[t][0][0], final[t][0][2]] if t in final else [np.nan, np.nan] for t in tids])
-    est_cov = np.array([final[t][1][np.ix_([0, 2], [0, 2])] if t in final else np.full((2, 2), np.nan)
-                        for t in tids])
-    uav_ne = np.array([row for _t, row in uav_rows], dtype=float).reshape(-1, len(uav_ids), 2)
+    n_uav = len(core.uav_ids)
+    uav_ne = np.array([row for _t, row in uav_rows], dtype=float).reshape(-1, n_uav, 2)
     target_ne = np.array([[rows.get(t, (np.nan, np.nan)) for t in tids] for _t, rows in target_rows],
                          dtype=float).reshape(-1, len(tids), 2)
-    paths = []
-    for u in uav_ids:
-        labels = core.radio.path_to_station(u)
-        paths.append([0 if lab == "station" else uav_ids.index(int(lab)) + 1 for lab in labels])
     w2 = {int(u): (np.asarray(p["t"]), np.asarray(p["w2"])) for u, p in ts["plans"].items() if len(p["t"])}
-    link_p = ts["link_probability"] if len(ts["link_probability"]) else np.full((1, len(uav_ids)), np.nan)
-    return {
-        "buildings": city.buildings, "road_spacing_m": city.road_spacing_m, "size_m": city.size_m,
-        "uav_ne": uav_ne, "target_ne": target_ne, "final_est_ne": est_ne, "final_est_cov": est_cov,
-        "ground_station_ne": np.array(s.ground_station.position_m), "relay_paths": paths,
-        "title": f"{s.name} (SITL), seed {s.mission.seed}, {s.planner.objective}, "
-                 f"comm-aware {'on' if s.planner.comm_aware else 'off'}",
-        "t": ts["t"], "uncertainty": ts["uncertainty_m"], "threshold_m": s.mission.failure_uncertainty_m,
-        "target_ids": tids, "uncertainty_definition": core.station.summary()["uncertainty_definition"],
-        "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
-        "w2": w2,
-    }
+    t_final = ts["t"][-1] if len(ts["t"]) else 0.0
+    return core.figure_data(uav_ne, target_ne, w2, t_final, mission_title(s, " (SITL)"))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -98,6 +98,7 @@ class GcsCore:
         self.uav_ids = tuple(int(u) for u in np.asarray(initial.uav_ids).reshape(-1))
         self.radio = Radio(scenario, self.uav_ids, rng)
         self.station = Station(scenario, initial, record=record)
+        self.initial = initial
         self.rejected: Counter[str] = Counter()
         self.forwarded = 0
         self._uav_set = frozenset(self.uav_ids)
@@ -237,6 +238,44 @@ class GcsCore:
         return out
 
     # ------------------------------------------------------------ results
+
+    def figure_data(self, uav_ne: np.ndarray, target_ne: np.ndarray,
+                    w2: dict[int, tuple[np.ndarray, np.ndarray]], t_final: float,
+                    title: str) -> dict[str, Any]:
+        """The trace dictionary of :func:`missions.figures.write_all`, from the station's records.
+
+        Parameters
+        ----------
+        uav_ne, target_ne : ndarray, shape (K, U, 2) and (K, T, 2)
+            True tracks (the caller's: the simulator's state in-process, the
+            truth feed in the SITL).
+        w2 : dict
+            ``{uav_id: (t, w2)}`` of the plans (thesis Figure 15).
+        t_final : float
+            Time of the final estimates drawn with their ellipses.
+        title : str
+        """
+        s, ts = self.scenario, self.station.time_series()
+        city = self.initial.city
+        tids = [int(t) for t in self.initial.target_ids]
+        uav_ids = list(self.uav_ids)
+        final = self.station.estimate(t_final)
+        est_ne = np.array([[final[t][0][0], final[t][0][2]] if t in final else [np.nan, np.nan] for t in tids])
+        est_cov = np.array([final[t][1][np.ix_([0, 2], [0, 2])] if t in final else np.full((2, 2), np.nan)
+                            for t in tids])
+        # relay paths as indices: 0 the station, k the k-th UAV
+        paths = [[0 if lab == "station" else uav_ids.index(int(lab)) + 1 for lab in self.radio.path_to_station(u)]
+                 for u in uav_ids]
+        link_p = ts["link_probability"] if len(ts["link_probability"]) else np.full((1, len(uav_ids)), np.nan)
+        return {
+            "buildings": city.buildings, "road_spacing_m": city.road_spacing_m, "size_m": city.size_m,
+            "uav_ne": uav_ne, "target_ne": target_ne, "final_est_ne": est_ne, "final_est_cov": est_cov,
+            "ground_station_ne": np.array(s.ground_station.position_m), "relay_paths": paths, "title": title,
+            "t": ts["t"], "uncertainty": ts["uncertainty_m"], "threshold_m": s.mission.failure_uncertainty_m,
+            "target_ids": tids, "uncertainty_definition": self.station.summary()["uncertainty_definition"],
+            "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
+            "w2": w2,
+        }
 
     def summary(self) -> dict[str, Any]:
         """The station's mission summary plus the radio's counters and this core's rejections."""

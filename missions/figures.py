@@ -25,7 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Rectangle
 
-__all__ = ["plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all"]
+__all__ = ["plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all", "mission_title"]
 
 _UAV_COLOURS = ["tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
                 "tab:olive", "tab:cyan", "tab:gray", "tab:blue"]
@@ -181,3 +181,9 @@ def write_all(out_dir: Path, trace: dict[str, Any]) -> list[Path]:
     if trace.get("w2"):
         paths.append(plot_w2(out_dir / "w2.png", trace["w2"]))
     return paths
+
+
+def mission_title(s: Any, suffix: str = "") -> str:
+    """Figure title of a mission (a :class:`cotrack.config.Scenario`): name, seed, objective, comm-awareness."""
+    return (f"{s.name}{suffix}, seed {s.mission.seed}, {s.planner.objective}, "
+            f"comm-aware {'on' if s.planner.comm_aware else 'off'}")

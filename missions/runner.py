@@ -239,30 +239,9 @@ def _write_replay_files(m: Mission, out: Path) -> None:
 
 
 def _figure_data(m: Mission, s: Scenario, uav_track: np.ndarray, target_track: np.ndarray) -> dict[str, Any]:
-    ts = m.gcs.station.time_series()
-    city = m.initial.city
-    final = m.gcs.station.estimate(s.mission.duration_s)
-    tids = [int(t) for t in m.initial.target_ids]
-    est_ne = np.array([[final[t][0][0], final[t][0][2]] if t in final else [np.nan, np.nan] for t in tids])
-    est_cov = np.array([final[t][1][np.ix_([0, 2], [0, 2])] if t in final else np.full((2, 2), np.nan)
-                        for t in tids])
-    uav_ids = [int(u) for u in m.initial.uav_ids]
-    paths = []
-    for u in uav_ids:
-        labels = m.gcs.radio.path_to_station(u)
-        paths.append([0 if lab == "station" else uav_ids.index(int(lab)) + 1 for lab in labels])
+    from missions.figures import mission_title  # matplotlib, only where figures are drawn
+
     w2 = {u: (np.array([r[0] for r in a.plan_log]), np.array([r[2] for r in a.plan_log]))
           for u, a in m.agents.items() if a.plan_log}
-    link_p = ts["link_probability"] if len(ts["link_probability"]) else np.full((1, len(uav_ids)), np.nan)
-    link_t = ts["link_t"] if len(ts["link_t"]) else np.zeros(1)
-    return {
-        "buildings": city.buildings, "road_spacing_m": city.road_spacing_m, "size_m": city.size_m,
-        "uav_ne": uav_track, "target_ne": target_track, "final_est_ne": est_ne, "final_est_cov": est_cov,
-        "ground_station_ne": np.array(s.ground_station.position_m), "relay_paths": paths,
-        "title": f"{s.name}, seed {s.mission.seed}, {s.planner.objective}, "
-                 f"comm-aware {'on' if s.planner.comm_aware else 'off'}",
-        "t": ts["t"], "uncertainty": ts["uncertainty_m"], "threshold_m": s.mission.failure_uncertainty_m,
-        "target_ids": tids, "uncertainty_definition": m.gcs.station.summary()["uncertainty_definition"],
-        "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
-        "w2": w2,
-    }
+    return m.gcs.figure_data(uav_track, target_track, w2, s.mission.duration_s, mission_title(s))
+

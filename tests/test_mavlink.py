@@ -253,6 +253,32 @@ def test_cache_location_and_repair(tmp_path, monkeypatch):
     assert not stale.exists() and live.exists()
 
 
+def test_bytecode_is_cached_even_when_python_writes_none(tmp_path, monkeypatch):
+    """A process started with PYTHONDONTWRITEBYTECODE=1 leaves the dialect's bytecode for the next one."""
+    import importlib.util
+    cache = tmp_path / "cache"
+    env = {**os.environ, "COTRACK_CACHE_DIR": str(cache), "PYTHONDONTWRITEBYTECODE": "1"}
+    code = "from cotrack.mavlink.dialect import load_dialect; print(load_dialect().__file__)"
+    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert first.returncode == 0, first.stderr
+    src = Path(first.stdout.strip())
+    pyc = Path(importlib.util.cache_from_source(str(src)))
+    assert pyc.is_file() and pyc.read_bytes()[:4] == importlib.util.MAGIC_NUMBER
+    stamp = pyc.stat().st_mtime_ns
+    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert second.returncode == 0, second.stderr
+    assert pyc.stat().st_mtime_ns == stamp  # reused, not rewritten
+    # a regenerated (newer) source gets fresh bytecode; a read-only folder is no error
+    os.utime(src, ns=(stamp + 10**9, stamp + 10**9))
+    assert dialect_mod.ensure_bytecode(src) == pyc and pyc.stat().st_mtime_ns != stamp
+    pyc.unlink()
+
+    def read_only(*args, **kwargs):
+        raise PermissionError(13, "Read-only file system")
+    monkeypatch.setattr(dialect_mod.py_compile, "compile", read_only)
+    assert dialect_mod.ensure_bytecode(src) is None and not pyc.exists()
+
+
 def test_mavlink2_is_switched_on_before_mavutil():
     env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
     code = ("import cotrack.mavlink, os; from pymavlink import mavutil; "

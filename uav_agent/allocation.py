@@ -98,13 +98,16 @@ def cluster_targets(pos_ne: ArrayLike, eps_m: float) -> NDArray[np.int64]:
         return np.zeros(0, dtype=np.int64)
     if not np.all(np.isfinite(p)):
         raise ValueError("target positions must be finite")
-    # algorithm="kd_tree": the default ("auto") takes scikit-learn's OpenMP brute-force
-    # path, whose idle threads then spin for milliseconds after every call (measured: ~4 ms
-    # of CPU per call on 2 cores), every period on every agent; the clusters are the same.
+    # The distances are given precomputed: the default ("auto") takes scikit-learn's OpenMP
+    # brute-force path, whose idle threads then spin for milliseconds after every call
+    # (measured: ~4 ms of CPU per call on 2 cores), and a k-d tree costs more to build than
+    # a (T, T) matrix of a few targets (measured per call on 3-20 targets, 2 cores: kd_tree
+    # 670 us of CPU, precomputed 470 us, same labels); this runs every period on every agent.
     # The inputs are checked above, so scikit-learn's own validation (a third of the call's
-    # ~1.5 ms on 9 points, measured) is skipped; it runs every period on every agent.
+    # cost, measured) is skipped.
+    dist = np.sqrt(np.square(p[:, None, :] - p[None, :, :]).sum(axis=-1))
     with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
-        raw = DBSCAN(eps=float(eps_m), min_samples=1, algorithm="kd_tree").fit(p).labels_.astype(np.int64)
+        raw = DBSCAN(eps=float(eps_m), min_samples=1, metric="precomputed").fit(dist).labels_.astype(np.int64)
     return _renumber(raw)
 
 

@@ -19,6 +19,12 @@ its final name. A rename is atomic, so a reader either finds no module or a
 complete one, and writers racing each other rename identical content over one
 another. The presence of ``cotrack.py`` is the only "done" signal, and it is
 renamed last.
+
+The module's bytecode is written beside it (``__pycache__``, atomically, by
+:mod:`py_compile`) the first time it is loaded, even where Python is told not
+to write bytecode (``PYTHONDONTWRITEBYTECODE``, common in container images):
+compiling the 1.8 MB source costs about a second of CPU, in every process
+that starts, and the SITL starts seven at once.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import hashlib
 import importlib.util
 import io
 import os
+import py_compile
 import re
 import shutil
 import sys
@@ -47,6 +54,7 @@ __all__ = [
     "generate_module",
     "ensure_generated",
     "import_generated",
+    "ensure_bytecode",
     "load_dialect",
     "install_dialect",
     "pymavlink_dialects_dir",
@@ -293,9 +301,31 @@ def load_dialect() -> ModuleType:
         return _load_dialect_once()
 
 
+def ensure_bytecode(path: Path | str) -> Path | None:
+    """Write the bytecode of the module at ``path`` where the import system looks for it, if missing.
+
+    ``py_compile`` writes through a temporary file and a rename, so processes
+    racing here each replace the file with the same content.  The import
+    system validates it against the source's size and modification time as
+    usual.  None (and nothing written) when the cache folder is read-only or
+    the source does not compile; the import then compiles in memory.
+    """
+    src = Path(path)
+    pyc = Path(importlib.util.cache_from_source(str(src)))
+    if pyc.is_file() and pyc.stat().st_mtime >= src.stat().st_mtime:
+        return pyc
+    try:
+        py_compile.compile(str(src), cfile=str(pyc), doraise=True)
+    except (OSError, py_compile.PyCompileError):
+        return None
+    return pyc
+
+
 @functools.cache
 def _load_dialect_once() -> ModuleType:
     path = ensure_generated()
+    with contextlib.suppress(OSError):
+        ensure_bytecode(path)
     try:
         return import_generated(path)
     except (SyntaxError, ImportError, AttributeError, NameError):
