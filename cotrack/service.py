@@ -518,6 +518,9 @@ class Service:
         self.fatal: str | None = None
         #: Files checked for write errors by :meth:`check_outputs` (the tlog, journals, traces).
         self.outputs: list[Any] = [self.tlog] if self.tlog is not None else []
+        #: (CPU seconds, simulated time) when the mission clock first moved, and the last simulated time ticked
+        self._cpu_at_start: tuple[float, float] | None = None
+        self._sim_t_last = 0.0
 
     # ------------------------------------------------------------ sockets
 
@@ -705,6 +708,25 @@ class Service:
 
     # ------------------------------------------------------------ statistics
 
+    def note_tick(self, sim_t: float) -> None:
+        """Record a tick at ``sim_t``: the CPU used from the first tick after 0 on is the mission's.
+
+        Start-up (imports, the world, the dialect) costs a second or more of
+        CPU per process; CPU per simulated second over the mission alone is
+        what a speedup needs (``mission_cpu_s`` in :meth:`process_stats`).
+        """
+        if self._cpu_at_start is None and sim_t > 0.0:
+            self._cpu_at_start = (time.process_time(), float(sim_t))
+        self._sim_t_last = float(sim_t)
+
+    def _mission_cpu(self) -> dict[str, float | None]:
+        if self._cpu_at_start is None:
+            return {"mission_cpu_s": None, "mission_sim_s": None, "cpu_ms_per_sim_s": None}
+        cpu = time.process_time() - self._cpu_at_start[0]
+        sim = self._sim_t_last - self._cpu_at_start[1]
+        return {"mission_cpu_s": round(cpu, 3), "mission_sim_s": round(sim, 3),
+                "cpu_ms_per_sim_s": round(1e3 * cpu / sim, 3) if sim > 0.0 else None}
+
     def process_stats(self) -> dict[str, Any]:
         """Packets in/out, drops by reason, CPU seconds and peak memory of this process."""
         ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -738,6 +760,7 @@ class Service:
             "cpu_user_s": round(ru.ru_utime, 3),
             "cpu_system_s": round(ru.ru_stime, 3),
             "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
+            **self._mission_cpu(),
             "peak_rss_mb": round(peak_kb / 1024.0, 1),
             "wall_s": round(time.monotonic() - self.t_start, 3),
             "links": links,

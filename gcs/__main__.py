@@ -190,6 +190,7 @@ class GcsService(svc.Service):
         out = self.core.tick(now)
         self.route(out)
         self.tick_wall.add(time.perf_counter() - t0)
+        self.note_tick(now)
         self.clock.ticked = now
         frame = self.time_report(now)
         if frame is not None:

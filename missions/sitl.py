@@ -178,7 +178,8 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
 
 #: Per-process fields copied into ``summary["processes"]``.
 PROCESS_FIELDS = ("pid", "exit_code", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s",
-                  "cpu_user_s", "cpu_system_s", "peak_rss_mb", "wall_s")
+                  "cpu_user_s", "cpu_system_s", "mission_cpu_s", "mission_sim_s", "cpu_ms_per_sim_s",
+                  "peak_rss_mb", "wall_s")
 
 
 def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]], *,
@@ -708,7 +709,10 @@ def _print_summary(summary: dict[str, Any], out: str | None) -> None:
           f"(achieved {sitl.get('achieved_speedup')}x), failsafe entries {summary.get('failsafe_entries')}")
     for name, p in summary.get("processes", {}).items():
         print(f"  {name:12s} pid {p.get('pid')}: {p.get('packets_in')} in / {p.get('packets_out')} out, "
-              f"{p.get('dropped_total')} dropped, CPU {p.get('cpu_s')} s, peak {p.get('peak_rss_mb')} MB")
+              f"{p.get('dropped_total')} dropped, CPU {p.get('cpu_s')} s"
+              + (f" ({p['cpu_ms_per_sim_s']:.1f} ms per simulated s in the mission)"
+                 if p.get("cpu_ms_per_sim_s") is not None else "")
+              + f", peak {p.get('peak_rss_mb')} MB")
     if out:
         print(f"  summary, tlogs, logs and figures in {out}/")
 
@@ -841,11 +845,17 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
         missed, latency = _control_deadlines(d, s, lockstep)
         keeps = (late / 1e3 < frame / sp and lag_p95 is not None and lag_p95 <= frame + 1e-9 and drops == 0
                  and missed == 0 and latency["p95"] is not None and latency["p95"] <= frame * 1e3 + 1e-6)
-        return {"speedup": sp, "lockstep": lockstep, "achieved_speedup": sitl["achieved_speedup"],
+        # cores the mission kept busy: CPU per simulated second (start-up excluded) times the speedup
+        per_sim = [v.get("cpu_ms_per_sim_s") for v in summary["processes"].values()]
+        achieved = sitl["achieved_speedup"]
+        busy = (round(sum(per_sim) / 1e3 * achieved, 2)
+                if per_sim and None not in per_sim and achieved is not None else None)
+        return {"speedup": sp, "lockstep": lockstep, "achieved_speedup": achieved,
                 "frame_lateness_p95_ms": late, "tick_lag_p95_s": lag_p95, "on_time": on_time, "dropped": drops,
-                "missed_periods": missed, "command_latency_ms": latency,
+                "missed_periods": missed, "command_latency_ms": latency, "cpu_cores_busy": busy,
                 "keeps_up": bool(keeps), "rmse_m": summary["rmse_m"],
-                "processes": {k: {"cpu_s": v.get("cpu_s"), "peak_rss_mb": v.get("peak_rss_mb")}
+                "processes": {k: {"cpu_s": v.get("cpu_s"), "cpu_ms_per_sim_s": v.get("cpu_ms_per_sim_s"),
+                                  "peak_rss_mb": v.get("peak_rss_mb")}
                               for k, v in summary["processes"].items()}}
 
     runs = []

@@ -354,6 +354,7 @@ class SimService(svc.Service):
         t0 = time.perf_counter()
         self.route(self.core.tick(self.now))
         self.tick_wall.add(time.perf_counter() - t0)
+        self.note_tick(self.now)
         if self.trace is not None:
             self.trace.write(self.core.truth_snapshot())
 

@@ -167,6 +167,10 @@ def test_mission_completes_and_every_process_exits(mission):
         assert p["packets_in"] > 0 and p["packets_out"] > 0, name
         assert p["dropped_total"] == 0, (name, p["dropped"])
         assert 0 < p["cpu_s"] < 60 and 20 < p["peak_rss_mb"] < 2000, name
+        # the mission's CPU is counted from the first tick after 0: part of the total, over the mission's frames
+        assert 0 < p["mission_cpu_s"] < p["cpu_s"], name
+        assert DURATION - 0.5 <= p["mission_sim_s"] <= DURATION, name
+        assert p["cpu_ms_per_sim_s"] == pytest.approx(1e3 * p["mission_cpu_s"] / p["mission_sim_s"], rel=0.01), name
         assert not pid_alive(p["pid"]), name
     assert mission["summary"]["sitl"]["complete"] is True
     assert mission["summary"]["sim_s"] == pytest.approx(DURATION)

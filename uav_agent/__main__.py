@@ -93,6 +93,7 @@ class AgentService(svc.Service):
         t0 = time.perf_counter()
         self.route(self.core.tick(now))
         dt = time.perf_counter() - t0
+        self.note_tick(now)
         self.tick_wall.add(dt)
         self.clock.ticked = now
         if len(self.core.planner_s) != plans:

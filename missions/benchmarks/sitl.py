@@ -9,7 +9,11 @@ reached their vehicles within one camera frame), at that speedup
 ``missed_periods`` and ``command_latency_ms`` (median and p95, simulated
 time) and ``process_peak_mb`` (peak resident memory of each process), and
 ``cores``, with ``first_failing`` (the next speedup tried and its figures)
-and the per-speedup runs beside.
+and the per-speedup runs beside.  Each run also gives ``cpu_cores_busy``:
+the processes' CPU per simulated second over the mission (start-up
+excluded) times the achieved speedup, i.e. how many of the machine's cores
+the SITL kept busy; where it nears ``cores`` the services queue for the CPU
+and trail the simulator.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ def run(scenario: str | None = None, duration: float = 30.0,
     # where it stops keeping up, and by how much (at max_speedup both figures are 0 / within a frame)
     fail = next((r for r in result["runs"] if not r["keeps_up"] and (best is None or r["speedup"] > best)), None)
     result["first_failing"] = ({"speedup": fail["speedup"], "missed_periods": fail["missed_periods"],
-                                "command_latency_ms": {k: fail["command_latency_ms"][k] for k in ("median", "p95")}}
+                                "command_latency_ms": {k: fail["command_latency_ms"][k] for k in ("median", "p95")},
+                                "tick_lag_p95_s": fail["tick_lag_p95_s"], "cpu_cores_busy": fail["cpu_cores_busy"]}
                                if fail else None)
     return result
