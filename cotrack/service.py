@@ -518,9 +518,9 @@ class Service:
         self.fatal: str | None = None
         #: Files checked for write errors by :meth:`check_outputs` (the tlog, journals, traces).
         self.outputs: list[Any] = [self.tlog] if self.tlog is not None else []
-        #: (CPU seconds, simulated time) when the mission clock first moved, and the last simulated time ticked
+        #: (CPU seconds, simulated time) at the first tick past 0 and at the last tick (:meth:`note_tick`)
         self._cpu_at_start: tuple[float, float] | None = None
-        self._sim_t_last = 0.0
+        self._cpu_last: tuple[float, float] | None = None
 
     # ------------------------------------------------------------ sockets
 
@@ -709,21 +709,25 @@ class Service:
     # ------------------------------------------------------------ statistics
 
     def note_tick(self, sim_t: float) -> None:
-        """Record a tick at ``sim_t``: the CPU used from the first tick after 0 on is the mission's.
+        """Record a tick at ``sim_t``: the CPU of the ticks after the first one past 0 is the mission's.
 
         Start-up (imports, the world, the dialect) costs a second or more of
-        CPU per process; CPU per simulated second over the mission alone is
-        what a speedup needs (``mission_cpu_s`` in :meth:`process_stats`).
+        CPU per process, and the outputs written at the end (figures) more;
+        CPU per simulated second between the first and the last tick is what
+        a speedup needs (``mission_cpu_s`` in :meth:`process_stats`).  Called
+        after each tick's work, so the window ``(t_first, t_last]`` holds the
+        work of the ticks in it.
         """
+        mark = (time.process_time(), float(sim_t))
         if self._cpu_at_start is None and sim_t > 0.0:
-            self._cpu_at_start = (time.process_time(), float(sim_t))
-        self._sim_t_last = float(sim_t)
+            self._cpu_at_start = mark
+        self._cpu_last = mark
 
     def _mission_cpu(self) -> dict[str, float | None]:
-        if self._cpu_at_start is None:
+        if self._cpu_at_start is None or self._cpu_last is None:
             return {"mission_cpu_s": None, "mission_sim_s": None, "cpu_ms_per_sim_s": None}
-        cpu = time.process_time() - self._cpu_at_start[0]
-        sim = self._sim_t_last - self._cpu_at_start[1]
+        cpu = self._cpu_last[0] - self._cpu_at_start[0]
+        sim = self._cpu_last[1] - self._cpu_at_start[1]
         return {"mission_cpu_s": round(cpu, 3), "mission_sim_s": round(sim, 3),
                 "cpu_ms_per_sim_s": round(1e3 * cpu / sim, 3) if sim > 0.0 else None}
 

@@ -424,7 +424,7 @@ _NullLink: Any = _NullLinkType()
 
 #: Per-process fields of the launcher's ``processes`` table.
 _PROCESS_KEYS = ("pid", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s", "cpu_user_s",
-                 "cpu_system_s", "peak_rss_mb", "wall_s")
+                 "cpu_system_s", "mission_cpu_s", "mission_sim_s", "cpu_ms_per_sim_s", "peak_rss_mb", "wall_s")
 
 
 def _finite(v: Any) -> float | None:

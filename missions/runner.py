@@ -244,4 +244,3 @@ def _figure_data(m: Mission, s: Scenario, uav_track: np.ndarray, target_track: n
     w2 = {u: (np.array([r[0] for r in a.plan_log]), np.array([r[2] for r in a.plan_log]))
           for u, a in m.agents.items() if a.plan_log}
     return m.gcs.figure_data(uav_track, target_track, w2, s.mission.duration_s, mission_title(s))
-

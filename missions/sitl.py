@@ -846,10 +846,11 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
         keeps = (late / 1e3 < frame / sp and lag_p95 is not None and lag_p95 <= frame + 1e-9 and drops == 0
                  and missed == 0 and latency["p95"] is not None and latency["p95"] <= frame * 1e3 + 1e-6)
         # cores the mission kept busy: CPU per simulated second (start-up excluded) times the speedup
+        # (None unless every process reported it: a missing one would understate the load)
         per_sim = [v.get("cpu_ms_per_sim_s") for v in summary["processes"].values()]
         achieved = sitl["achieved_speedup"]
         busy = (round(sum(per_sim) / 1e3 * achieved, 2)
-                if per_sim and None not in per_sim and achieved is not None else None)
+                if len(per_sim) == s.uavs.count + 2 and None not in per_sim and achieved is not None else None)
         return {"speedup": sp, "lockstep": lockstep, "achieved_speedup": achieved,
                 "frame_lateness_p95_ms": late, "tick_lag_p95_s": lag_p95, "on_time": on_time, "dropped": drops,
                 "missed_periods": missed, "command_latency_ms": latency, "cpu_cores_busy": busy,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import multiprocessing
 import os
 import shutil
@@ -258,19 +259,40 @@ def test_bytecode_is_cached_even_when_python_writes_none(tmp_path, monkeypatch):
     import importlib.util
     cache = tmp_path / "cache"
     env = {**os.environ, "COTRACK_CACHE_DIR": str(cache), "PYTHONDONTWRITEBYTECODE": "1"}
-    code = "from cotrack.mavlink.dialect import load_dialect; print(load_dialect().__file__)"
-    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert first.returncode == 0, first.stderr
-    src = Path(first.stdout.strip())
+    # which loaders compiled source in the process: py_compile's ("<py_compile>") or an import's (module name)
+    probe = ("import json, importlib.machinery as m; calls = []; f = m.SourceFileLoader.source_to_code\n"
+             "m.SourceFileLoader.source_to_code = lambda self, *a, **k: calls.append(self.name) or f(self, *a, **k)\n"
+             "from cotrack.mavlink.dialect import load_dialect\n"
+             "print(json.dumps([load_dialect().__file__, calls]))")
+
+    def run() -> tuple[Path, list[str]]:
+        r = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        path, calls = json.loads(r.stdout.strip().splitlines()[-1])
+        return Path(path), calls
+
+    src, calls = run()
+    assert "<py_compile>" in calls and dialect_mod.MODULE_NAME not in calls  # written once, then imported
     pyc = Path(importlib.util.cache_from_source(str(src)))
-    assert pyc.is_file() and pyc.read_bytes()[:4] == importlib.util.MAGIC_NUMBER
+
+    def header_matches_source() -> bool:  # what the import system checks before it uses the file
+        head, st = pyc.read_bytes()[:16], src.stat()
+        return (head[:4] == importlib.util.MAGIC_NUMBER and int.from_bytes(head[4:8], "little") == 0
+                and int.from_bytes(head[8:12], "little") == int(st.st_mtime) & 0xFFFFFFFF
+                and int.from_bytes(head[12:16], "little") == st.st_size)
+
+    assert pyc.is_file() and header_matches_source()
     stamp = pyc.stat().st_mtime_ns
-    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert second.returncode == 0, second.stderr
-    assert pyc.stat().st_mtime_ns == stamp  # reused, not rewritten
-    # a regenerated (newer) source gets fresh bytecode; a read-only folder is no error
-    os.utime(src, ns=(stamp + 10**9, stamp + 10**9))
-    assert dialect_mod.ensure_bytecode(src) == pyc and pyc.stat().st_mtime_ns != stamp
+    _, calls = run()  # the next process imports the module without compiling it
+    assert "<py_compile>" not in calls and dialect_mod.MODULE_NAME not in calls, calls
+    assert pyc.stat().st_mtime_ns == stamp
+    # a source replaced after the bytecode was written (a racing generator renaming identical content
+    # over it) gets fresh bytecode, even though the bytecode file is the newer one
+    os.utime(src, ns=(stamp - 10**9, stamp - 10**9))
+    assert not header_matches_source()
+    assert dialect_mod.ensure_bytecode(src) == pyc and header_matches_source()
+    stamp = pyc.stat().st_mtime_ns
+    assert dialect_mod.ensure_bytecode(src) == pyc and pyc.stat().st_mtime_ns == stamp  # current: left alone
     pyc.unlink()
 
     def read_only(*args, **kwargs):

@@ -169,7 +169,7 @@ def test_mission_completes_and_every_process_exits(mission):
         assert 0 < p["cpu_s"] < 60 and 20 < p["peak_rss_mb"] < 2000, name
         # the mission's CPU is counted from the first tick after 0: part of the total, over the mission's frames
         assert 0 < p["mission_cpu_s"] < p["cpu_s"], name
-        assert DURATION - 0.5 <= p["mission_sim_s"] <= DURATION, name
+        assert DURATION - 0.5 <= p["mission_sim_s"] <= DURATION, name  # the first tick past 0 to the last
         assert p["cpu_ms_per_sim_s"] == pytest.approx(1e3 * p["mission_cpu_s"] / p["mission_sim_s"], rel=0.01), name
         assert not pid_alive(p["pid"]), name
     assert mission["summary"]["sitl"]["complete"] is True

@@ -82,7 +82,7 @@ def cluster_targets(pos_ne: ArrayLike, eps_m: float) -> NDArray[np.int64]:
         Estimated target positions ``[north, east]``, metres, all finite.
     eps_m : float
         Neighbourhood radius (``PlannerConfig.dbscan_eps_m``, one city
-        block): two targets closer than this share a cluster, and clusters
+        block): two targets at most this far apart share a cluster, and clusters
         chain through such pairs (``min_samples = 1``).
 
     Returns

@@ -23,8 +23,9 @@ renamed last.
 The module's bytecode is written beside it (``__pycache__``, atomically, by
 :mod:`py_compile`) the first time it is loaded, even where Python is told not
 to write bytecode (``PYTHONDONTWRITEBYTECODE``, common in container images):
-compiling the 1.8 MB source costs about a second of CPU, in every process
-that starts, and the SITL starts seven at once.
+compiling the 1.8 MB source costs about 0.3 s of CPU (2-core development
+machine) and 10 MB of peak memory in every process that starts, and the SITL
+starts seven at once.
 """
 
 from __future__ import annotations
@@ -302,23 +303,43 @@ def load_dialect() -> ModuleType:
 
 
 def ensure_bytecode(path: Path | str) -> Path | None:
-    """Write the bytecode of the module at ``path`` where the import system looks for it, if missing.
+    """Write the bytecode of the module at ``path`` where the import system looks for it, unless it is current.
 
-    ``py_compile`` writes through a temporary file and a rename, so processes
-    racing here each replace the file with the same content.  The import
-    system validates it against the source's size and modification time as
-    usual.  None (and nothing written) when the cache folder is read-only or
-    the source does not compile; the import then compiles in memory.
+    Current means what the import system itself checks (PEP 552, timestamp
+    mode): the magic number of this Python, and the source's modification
+    time and size recorded in the header.  (Comparing file times is not
+    enough: a second generator renaming identical content over the source
+    after the first compiled it leaves a newer bytecode file with a stale
+    header, which the import would reject, and without written bytecode it
+    would compile in memory at every start.)  ``py_compile`` writes through a
+    temporary file and a rename, so processes racing here each replace the
+    file with the same content.  None (and nothing written) when the cache
+    folder is read-only or the source does not compile; the import then
+    compiles in memory.
     """
     src = Path(path)
     pyc = Path(importlib.util.cache_from_source(str(src)))
-    if pyc.is_file() and pyc.stat().st_mtime >= src.stat().st_mtime:
+    if _bytecode_current(src, pyc):
         return pyc
     try:
         py_compile.compile(str(src), cfile=str(pyc), doraise=True)
     except (OSError, py_compile.PyCompileError):
         return None
     return pyc
+
+
+def _bytecode_current(src: Path, pyc: Path) -> bool:
+    """Whether ``pyc``'s header matches this Python and ``src``'s current mtime and size."""
+    try:
+        with open(pyc, "rb") as f:
+            head = f.read(16)
+        st = src.stat()
+    except OSError:
+        return False
+    if len(head) < 16 or head[:4] != importlib.util.MAGIC_NUMBER:
+        return False
+    flags, mtime, size = (int.from_bytes(head[i:i + 4], "little") for i in (4, 8, 12))
+    return flags == 0 and mtime == int(st.st_mtime) & 0xFFFFFFFF and size == st.st_size & 0xFFFFFFFF
 
 
 @functools.cache
