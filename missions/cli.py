@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -95,6 +96,19 @@ def cmd_scenario_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _speedup_list(text: str) -> tuple[float, ...]:
+    """``--speedups``: comma-separated positive finite numbers, strictly ascending."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"speedups must be positive and finite: {text!r}")
+    if any(b <= a for a, b in zip(values, values[1:])):
+        raise argparse.ArgumentTypeError(f"speedups must be strictly ascending: {text!r}")
+    return values
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     import importlib
 
@@ -109,6 +123,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         options["runs"] = args.runs
     if args.duration is not None:
         options["duration"] = args.duration
+    if args.speedups is not None:
+        if topic != "sitl":
+            raise UserError("--speedups is for `cotrack bench sitl`")
+        options["speedups"] = args.speedups
     result = mod.run(**options)
     if args.json:
         _print_json(result)
@@ -255,7 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one)")
     p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator)")
     p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator, sweep)")
-    p.add_argument("--duration", type=float, help="simulated seconds (mission)")
+    p.add_argument("--duration", type=float, help="simulated seconds (mission, sitl: per speedup)")
+    p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
+                   help="speedups to try, ascending (sitl; default 2,4,6,7,8,9,10,12,15)")
     p.set_defaults(func=cmd_bench)
 
     # Subcommands that live beside the code they drive.

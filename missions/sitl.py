@@ -822,7 +822,10 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
     dict
         ``cores``, ``scenario``, ``duration_s``, ``runs`` (per speedup:
         achieved speedup, frame lateness, tick lag, on-time share, drops,
-        per-process CPU seconds and peak RSS), ``max_speedup_keeping_up``,
+        per-process CPU seconds and peak RSS, cores kept busy),
+        ``max_speedup_keeping_up`` (the highest speedup at and below which
+        every tried speedup kept up), ``passed_above_first_failure`` (the
+        speedups that kept up above a failed one: the noise near the limit),
         ``lockstep`` (achieved speedup, CPU, memory) when asked.
     """
     import tempfile
@@ -860,19 +863,30 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 
                               for k, v in summary["processes"].items()}}
 
     runs = []
-    best = None
     result: dict[str, Any] = {"cores": os.cpu_count(), "scenario": name, "duration_s": duration}
     with tempfile.TemporaryDirectory(prefix="cotrack-sitl-bench-") as tmp:
         root = Path(out) if out is not None else Path(tmp)
-        for sp in speedups:
-            r = one(root / f"x{sp:g}", sp, False)
-            runs.append(r)
-            if r["keeps_up"] and (best is None or sp > best):
-                best = sp
+        for sp in sorted(speedups):
+            runs.append(one(root / f"x{sp:g}", sp, False))
         if lockstep_speedup:
             result["lockstep"] = one(root / "lockstep", lockstep_speedup, True)
-    result.update({"runs": runs, "max_speedup_keeping_up": best})
+    best, above = sustained_speedup(runs)
+    result.update({"runs": runs, "max_speedup_keeping_up": best, "passed_above_first_failure": above})
     return result
+
+
+def sustained_speedup(runs: Sequence[dict[str, Any]]) -> tuple[float | None, list[float]]:
+    """The highest speedup at and below which every run kept up, and the passes above the first failure.
+
+    Near the limit a run may pass above one that failed (the p95 command lag
+    flips between one frame and two from run to run); a single lucky pass is
+    not a speed the SITL keeps.  ``runs``: dicts with ``speedup`` and
+    ``keeps_up``, in any order.
+    """
+    ordered = sorted(runs, key=lambda r: r["speedup"])
+    first_fail = next((i for i, r in enumerate(ordered) if not r["keeps_up"]), len(ordered))
+    best = ordered[first_fail - 1]["speedup"] if first_fail > 0 else None
+    return best, [r["speedup"] for r in ordered[first_fail:] if r["keeps_up"]]
 
 
 if __name__ == "__main__":

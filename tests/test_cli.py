@@ -67,3 +67,16 @@ def test_install_dialect_copies_module_and_xmls(tmp_path):
     target = tmp_path / "v20"
     path = install_dialect(target)
     assert path.exists() and (target / "cotrack.xml").exists() and (target / "common.xml").exists()
+
+
+@pytest.mark.parametrize("value, why", [("2,x", "comma-separated"), ("4,2", "ascending"), ("0,2", "positive"),
+                                        ("2,inf", "positive")])
+def test_bench_speedups_are_checked(value, why, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "sitl", "--speedups", value])
+    assert exc.value.code == 2 and why in capsys.readouterr().err
+
+
+def test_bench_speedups_only_for_sitl(capsys):
+    assert main(["bench", "mission", "--speedups", "2,4"]) == 2
+    assert "--speedups is for `cotrack bench sitl`" in capsys.readouterr().err

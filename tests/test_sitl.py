@@ -31,7 +31,7 @@ import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import load_scenario
 from cotrack.mavlink.transport import port_is_free
 from cotrack import service as svc
-from missions.sitl import _control_deadlines, merge_summary, pid_alive
+from missions.sitl import _control_deadlines, merge_summary, pid_alive, sustained_speedup
 
 SCENARIO = "urban-2x3"
 DURATION = 24.0
@@ -638,3 +638,14 @@ def test_merge_summary_fills_the_other_processes_figures():
     assert m["component_s"]["estimation"] == pytest.approx(3.0 - allms.sum() / 1e3, abs=1e-6)
     assert m["component_s"]["sim"] == 1.5 and m["component_s"]["routing"] == 0.5
     assert m["processes"]["sim_bridge"]["exit_code"] == 0 and m["wall_s"] == 12.346
+
+
+def test_sustained_speedup_stops_at_the_first_failure():
+    def runs(*pairs):
+        return [{"speedup": sp, "keeps_up": ok} for sp, ok in pairs]
+    # a pass above a failure (noise near the limit) is reported, not counted
+    assert sustained_speedup(runs((2, True), (6, True), (7, False), (9, True), (10, False))) == (6, [9])
+    assert sustained_speedup(runs((10, False), (2, True), (4, True))) == (4, [])  # any order
+    assert sustained_speedup(runs((2, False), (4, True))) == (None, [4])
+    assert sustained_speedup(runs((2, True), (4, True))) == (4, [])
+    assert sustained_speedup([]) == (None, [])

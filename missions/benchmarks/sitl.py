@@ -2,10 +2,12 @@
 
 Runs the scenario (default urban-5x9: sim_bridge, gcs and 5 agent processes)
 once per speedup in real time with :func:`missions.sitl.benchmark` and
-reports ``max_speedup`` (the highest speedup at which the simulator met its
-frame schedule, every service's tick trailed it by at most one frame, no
-datagram was lost, no control period was missed and the attitude commands
-reached their vehicles within one camera frame), at that speedup
+reports ``max_speedup`` (the highest speedup at and below which every tried
+speedup kept up: the simulator met its frame schedule, every service's tick
+trailed it by at most one frame, no datagram was lost, no control period
+was missed and the attitude commands reached their vehicles within one
+camera frame; a pass above a failure is listed in
+``passed_above_first_failure``, not counted), at that speedup
 ``missed_periods`` and ``command_latency_ms`` (median and p95, simulated
 time) and ``process_peak_mb`` (peak resident memory of each process), and
 ``cores``, with ``first_failing`` (the next speedup tried and its figures)
@@ -27,7 +29,7 @@ __all__ = ["run"]
 
 
 def run(scenario: str | None = None, duration: float = 30.0,
-        speedups: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0, 15.0)) -> dict[str, Any]:
+        speedups: tuple[float, ...] = (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0, 12.0, 15.0)) -> dict[str, Any]:
     result = benchmark(scenario or "urban-5x9", speedups=speedups, duration=duration)
     best = result["max_speedup_keeping_up"]
     at_best = next((r for r in result["runs"] if r["speedup"] == best), None)
