@@ -196,10 +196,21 @@ def test_mavproxy_sees_the_vehicle_and_switches_it_to_loiter(tmp_path):
         wait(lambda: printed(r"Detected vehicle 1:1|online system 1"), "MAVProxy to detect vehicle 1", 25)
         wait(lambda: printed(r"Mode GUIDED"), "MAVProxy to show mode GUIDED", 10)
 
-        # 2. Its position: the GLOBAL_POSITION_INT MAVProxy holds is the one the vehicle sent.
+        # 2. Its position: the GLOBAL_POSITION_INT MAVProxy holds is the one the vehicle sent.  `status`
+        # prints only messages MAVProxy has received, and right after the first HEARTBEAT it may have none
+        # yet (seen 1 run in 3): ask again every second, as an operator would.
+        pattern = (r"GLOBAL_POSITION_INT \{time_boot_ms : (\d+), lat : (-?\d+), lon : (-?\d+), "
+                   r"alt : (-?\d+), relative_alt : (-?\d+)")
         pos = say("status GLOBAL_POSITION_INT")
-        m = wait(lambda: printed(r"GLOBAL_POSITION_INT \{time_boot_ms : (\d+), lat : (-?\d+), lon : (-?\d+), "
-                                 r"alt : (-?\d+), relative_alt : (-?\d+)", pos), "the position status", 10)
+        asked = [time.monotonic()]
+
+        def position_status():
+            if time.monotonic() - asked[-1] >= 1.0:
+                say("status GLOBAL_POSITION_INT")
+                asked.append(time.monotonic())
+            return printed(pattern, pos)
+
+        m = wait(position_status, "the position status", 10)
         t_ms, lat, lon, _alt, rel = (int(g) for g in m.groups())
         ref = wait(lambda: clients.positions[1].get(t_ms), f"the client's GLOBAL_POSITION_INT at {t_ms} ms", 5)
         assert (ref.lat, ref.lon, ref.relative_alt) == (lat, lon, rel)

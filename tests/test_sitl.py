@@ -171,6 +171,8 @@ def test_mission_completes_and_every_process_exits(mission):
         assert 0 < p["mission_cpu_s"] < p["cpu_s"], name
         assert DURATION - 0.5 <= p["mission_sim_s"] <= DURATION, name  # the first tick past 0 to the last
         assert p["cpu_ms_per_sim_s"] == pytest.approx(1e3 * p["mission_cpu_s"] / p["mission_sim_s"], rel=0.01), name
+        # single-threaded: at most one core's second of CPU per wall second of the mission
+        assert 1.0 < p["cpu_ms_per_sim_s"] * mission["summary"]["sitl"]["achieved_speedup"] < 1.1e3, name
         assert not pid_alive(p["pid"]), name
     assert mission["summary"]["sitl"]["complete"] is True
     assert mission["summary"]["sim_s"] == pytest.approx(DURATION)

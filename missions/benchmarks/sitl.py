@@ -13,10 +13,10 @@ time) and ``process_peak_mb`` (peak resident memory of each process), and
 ``cores``, with ``first_failing`` (the next speedup tried and its figures)
 and the per-speedup runs beside.  Each run also gives ``cpu_cores_busy``:
 the processes' CPU per simulated second between their first tick past 0
-and their last (start-up and end-of-run outputs excluded) times the achieved
-speedup, i.e. how many of the machine's cores
-the SITL kept busy; where it nears ``cores`` the services queue for the CPU
-and trail the simulator.
+and their last (start-up and end-of-run outputs excluded) times the
+achieved speedup, i.e. how many of the machine's cores the SITL kept busy;
+where it nears ``cores`` the services queue for the CPU and trail the
+simulator.
 """
 
 from __future__ import annotations
