@@ -287,9 +287,11 @@ def test_bytecode_is_cached_even_when_python_writes_none(tmp_path, monkeypatch):
     assert "<py_compile>" not in calls and dialect_mod.MODULE_NAME not in calls, calls
     assert pyc.stat().st_mtime_ns == stamp
     # a source replaced after the bytecode was written (a racing generator renaming identical content
-    # over it) gets fresh bytecode, even though the bytecode file is the newer one
-    os.utime(src, ns=(stamp - 10**9, stamp - 10**9))
-    assert not header_matches_source()
+    # over it) gets fresh bytecode, even though the bytecode file is the newer one: here the source's time
+    # moves 10 s back, so it differs from the header's whole second and stays older than the bytecode file
+    t_src = src.stat().st_mtime_ns - 10 * 10**9
+    os.utime(src, ns=(t_src, t_src))
+    assert not header_matches_source() and pyc.stat().st_mtime_ns > t_src
     assert dialect_mod.ensure_bytecode(src) == pyc and header_matches_source()
     stamp = pyc.stat().st_mtime_ns
     assert dialect_mod.ensure_bytecode(src) == pyc and pyc.stat().st_mtime_ns == stamp  # current: left alone
