@@ -103,7 +103,7 @@ __all__ = [
     "HEARTBEAT_PERIOD_S", "MISSION_COMPLETE", "EXIT_OK", "EXIT_ERROR", "EXIT_USAGE",
     "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
     "READY_STATES", "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
-    "write_json", "SUMMARY_SCHEMA", "EXIT_PEER_LOST", "Deadline",
+    "write_json", "SUMMARY_SCHEMA", "EXIT_PEER_LOST", "Deadline", "PROCESS_STAT_KEYS",
 ]
 
 DEFAULT_BASE_PORT = 14600
@@ -464,6 +464,13 @@ class StampClock:
 # --------------------------------------------------------------------------
 
 
+#: The fields of :meth:`Service.process_stats` that make a process's row in a mission summary's
+#: ``processes`` table (the gcs's own summary and the launcher's, which adds ``exit_code``).
+PROCESS_STAT_KEYS = ("pid", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s", "cpu_user_s",
+                     "cpu_system_s", "mission_cpu_s", "mission_sim_s", "cpu_ms_per_sim_s", "peak_rss_mb",
+                     "wall_s")
+
+
 class Service:
     """Sockets, tlog, keep-alives, status file, statistics and signals of one service process.
 
@@ -732,7 +739,10 @@ class Service:
                 "cpu_ms_per_sim_s": round(1e3 * cpu / sim, 3) if sim > 0.0 else None}
 
     def process_stats(self) -> dict[str, Any]:
-        """Packets in/out, drops by reason, CPU seconds and peak memory of this process."""
+        """Packets in/out, drops by reason, CPU seconds and peak memory of this process.
+
+        :data:`PROCESS_STAT_KEYS` of it make a process's row in a mission summary.
+        """
         ru = resource.getrusage(resource.RUSAGE_SELF)
         links = {name: link.counters() for name, link in self.links.items()}
         dropped: Counter[str] = Counter()

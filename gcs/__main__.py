@@ -387,7 +387,7 @@ class GcsService(svc.Service):
         summary = sitl_summary(self.core, self.s, sim_s=self.clock.now, wall_s=time.perf_counter() - wall0,
                                routing_s=stats["busy_s"], complete=complete, base_port=self.plan.base,
                                speedup=self.speedup)
-        summary["processes"] = {self.name: {k: stats[k] for k in _PROCESS_KEYS}}
+        summary["processes"] = {self.name: {k: stats[k] for k in svc.PROCESS_STAT_KEYS}}
         svc.write_json(out / "summary.json", summary)
         if not complete:  # stopped early (SIGTERM): the summary so far, and out quickly
             self.log.info("partial summary written to %s", out / "summary.json")
@@ -421,11 +421,6 @@ class _NullLinkType:
 
 
 _NullLink: Any = _NullLinkType()
-
-#: Per-process fields of the launcher's ``processes`` table.
-_PROCESS_KEYS = ("pid", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s", "cpu_user_s",
-                 "cpu_system_s", "mission_cpu_s", "mission_sim_s", "cpu_ms_per_sim_s", "peak_rss_mb", "wall_s")
-
 
 def _finite(v: Any) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
@@ -470,15 +465,12 @@ def figure_data(core: Any, s: Scenario, initial: Any, uav_rows: list[tuple[float
     """
     from missions.figures import mission_title
 
-    ts = core.station.time_series()
     tids = [int(t) for t in initial.target_ids]
     n_uav = len(core.uav_ids)
     uav_ne = np.array([row for _t, row in uav_rows], dtype=float).reshape(-1, n_uav, 2)
     target_ne = np.array([[rows.get(t, (np.nan, np.nan)) for t in tids] for _t, rows in target_rows],
                          dtype=float).reshape(-1, len(tids), 2)
-    w2 = {int(u): (np.asarray(p["t"]), np.asarray(p["w2"])) for u, p in ts["plans"].items() if len(p["t"])}
-    t_final = ts["t"][-1] if len(ts["t"]) else 0.0
-    return core.figure_data(uav_ne, target_ne, w2, t_final, mission_title(s, " (SITL)"))
+    return core.figure_data(uav_ne, target_ne, mission_title(s, " (SITL)"))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -239,9 +239,9 @@ class GcsCore:
 
     # ------------------------------------------------------------ results
 
-    def figure_data(self, uav_ne: np.ndarray, target_ne: np.ndarray,
-                    w2: dict[int, tuple[np.ndarray, np.ndarray]], t_final: float,
-                    title: str) -> dict[str, Any]:
+    def figure_data(self, uav_ne: np.ndarray, target_ne: np.ndarray, title: str, *,
+                    w2: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+                    t_final: float | None = None) -> dict[str, Any]:
         """The trace dictionary of :func:`missions.figures.write_all`, from the station's records.
 
         Parameters
@@ -249,13 +249,19 @@ class GcsCore:
         uav_ne, target_ne : ndarray, shape (K, U, 2) and (K, T, 2)
             True tracks (the caller's: the simulator's state in-process, the
             truth feed in the SITL).
-        w2 : dict
-            ``{uav_id: (t, w2)}`` of the plans (thesis Figure 15).
-        t_final : float
-            Time of the final estimates drawn with their ellipses.
         title : str
+        w2 : dict, optional
+            ``{uav_id: (t, w2)}`` of the plans (thesis Figure 15); default the
+            plans the station recorded.
+        t_final : float, optional
+            Time of the final estimates drawn with their ellipses; default the
+            last sample's.
         """
         s, ts = self.scenario, self.station.time_series()
+        if w2 is None:
+            w2 = {int(u): (np.asarray(p["t"]), np.asarray(p["w2"])) for u, p in ts["plans"].items() if len(p["t"])}
+        if t_final is None:
+            t_final = ts["t"][-1] if len(ts["t"]) else 0.0
         city = self.initial.city
         tids = [int(t) for t in self.initial.target_ids]
         uav_ids = list(self.uav_ids)

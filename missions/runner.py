@@ -243,4 +243,4 @@ def _figure_data(m: Mission, s: Scenario, uav_track: np.ndarray, target_track: n
 
     w2 = {u: (np.array([r[0] for r in a.plan_log]), np.array([r[2] for r in a.plan_log]))
           for u, a in m.agents.items() if a.plan_log}
-    return m.gcs.figure_data(uav_track, target_track, w2, s.mission.duration_s, mission_title(s))
+    return m.gcs.figure_data(uav_track, target_track, mission_title(s), w2=w2, t_final=s.mission.duration_s)

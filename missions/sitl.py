@@ -176,10 +176,8 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
 # Summary
 # --------------------------------------------------------------------------
 
-#: Per-process fields copied into ``summary["processes"]``.
-PROCESS_FIELDS = ("pid", "exit_code", "packets_in", "packets_out", "dropped", "dropped_total", "cpu_s",
-                  "cpu_user_s", "cpu_system_s", "mission_cpu_s", "mission_sim_s", "cpu_ms_per_sim_s",
-                  "peak_rss_mb", "wall_s")
+#: Per-process fields copied into ``summary["processes"]``: the service's own, with its exit code after the pid.
+PROCESS_FIELDS = (svc.PROCESS_STAT_KEYS[0], "exit_code", *svc.PROCESS_STAT_KEYS[1:])
 
 
 def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]], *,
