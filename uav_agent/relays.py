@@ -46,6 +46,7 @@ those runs are the thesis' method unchanged.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,23 @@ class RelayContext:
     max_relays: int
     min_gain: float
 
+    @functools.cached_property
+    def grid_ned(self) -> _F64:
+        """``grid_ne`` at the link model's altitude, NED metres, shape (G, 3) (built once)."""
+        return _at_altitude(self.grid_ne, self.alt_m)
+
+
+def _at_altitude(points_ne: _F64, alt_m: float) -> _F64:
+    """``[north, east]`` points as NED positions at altitude ``alt_m`` (positive up)."""
+    return np.concatenate([points_ne, np.full((points_ne.shape[0], 1), -alt_m)], axis=1)
+
+
+def _requested(scenario: Scenario) -> bool:
+    """Whether the scenario asks for relay roles (see :func:`relay_context` for when it does not)."""
+    pc = scenario.planner
+    return (pc.relays_max > 0 and pc.comm_aware and pc.objective == "j1+j2" and pc.w2_max > 0.0
+            and not scenario.channel.lossless)
+
 
 def relay_context(scenario: Scenario) -> RelayContext | None:
     """The scenario's relay setting, or None when relays are off.
@@ -119,10 +137,9 @@ def relay_context(scenario: Scenario) -> RelayContext | None:
         (the relay's drive is the J2 term), on a lossless radio (nothing to
         relay) and when the keep-in box is too small for an orbit.
     """
-    pc = scenario.planner
-    if (pc.relays_max <= 0 or not pc.comm_aware or pc.objective != "j1+j2" or pc.w2_max <= 0.0
-            or scenario.channel.lossless):
+    if not _requested(scenario):
         return None
+    pc = scenario.planner
     uc = scenario.uavs
     r_turn = float(turn_radius(uc.speed_mps, uc.roll_limit_rad))
     n0, n1, e0, e1 = scenario.keep_in_box()
@@ -177,7 +194,7 @@ def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
         those relays.
     """
     trk = np.asarray(trackers_ned, dtype=float).reshape(-1, 3)
-    grid = np.concatenate([ctx.grid_ne, np.full((ctx.grid_ne.shape[0], 1), -ctx.alt_m)], axis=1)
+    grid = ctx.grid_ned
     g = grid.shape[0]
 
     def values_with(others: list[int]) -> _F64:
@@ -227,7 +244,7 @@ def plan_relays(n_uavs: int, centres: ArrayLike, ctx: RelayContext, previous: Ar
     c = np.asarray(centres, dtype=float).reshape(-1, 2)
     if c.shape[0] == 0 or n_uavs < 2:
         return np.zeros((0, 2))
-    nodes = np.concatenate([c, np.full((c.shape[0], 1), -ctx.alt_m)], axis=1)
+    nodes = _at_altitude(c, ctx.alt_m)
     share = 1.0 / c.shape[0]                      # trackers per cluster, per tracker
     prev = np.zeros((0, 2)) if previous is None else np.asarray(previous, dtype=float).reshape(-1, 2)
     best_pts = np.zeros((0, 2))
