@@ -30,6 +30,7 @@ polynomial instead of factorial.  The tests compare both.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,17 +99,32 @@ def cluster_targets(pos_ne: ArrayLike, eps_m: float) -> NDArray[np.int64]:
         return np.zeros(0, dtype=np.int64)
     if not np.all(np.isfinite(p)):
         raise ValueError("target positions must be finite")
-    # The distances are given precomputed: the default ("auto") takes scikit-learn's OpenMP
-    # brute-force path, whose idle threads then spin for milliseconds after every call
-    # (measured: ~4 ms of CPU per call on 2 cores), and a k-d tree costs more to build than
-    # a (T, T) matrix of a few targets (measured per call on 3-20 targets, 2 cores: kd_tree
-    # 670 us of CPU, precomputed 470 us, same labels); this runs every period on every agent.
-    # The inputs are checked above, so scikit-learn's own validation (a third of the call's
-    # cost, measured) is skipped.
+    # DBSCAN with min_samples = 1 depends only on which pairs are within eps (every target is a
+    # core point; clusters are the connected groups, labelled in index order), so its labels are
+    # kept per neighbourhood pattern: consecutive periods rarely change it (measured: 2 patterns
+    # in 181 calls on urban-2x3, 25 in 151 on urban-5x9), and each call costs more than the rest
+    # of the allocation (scikit-learn validates its input three times).
     dist = np.sqrt(np.square(p[:, None, :] - p[None, :, :]).sum(axis=-1))
+    return np.array(_dbscan_labels(p.shape[0], (dist <= float(eps_m)).tobytes()), dtype=np.int64)
+
+
+@functools.lru_cache(maxsize=1024)
+def _dbscan_labels(n: int, neighbours: bytes) -> tuple[int, ...]:
+    """Renumbered DBSCAN labels (min_samples 1) of ``n`` points with the boolean (n, n) neighbour matrix.
+
+    DBSCAN runs on the precomputed distances 0 (neighbours) and 2 (not) with
+    ``eps = 1``: the same neighbourhoods as the real distances, hence the
+    same labels. Precomputed, because the default ("auto") takes
+    scikit-learn's OpenMP brute-force path, whose idle threads then spin for
+    milliseconds after every call (measured: ~4 ms of CPU per call on 2
+    cores), and a k-d tree costs more to build than a (T, T) matrix of a few
+    targets. The input is checked by the caller, so scikit-learn's parameter
+    validation is skipped.
+    """
+    d = np.where(np.frombuffer(neighbours, dtype=bool).reshape(n, n), 0.0, 2.0)
     with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
-        raw = DBSCAN(eps=float(eps_m), min_samples=1, metric="precomputed").fit(dist).labels_.astype(np.int64)
-    return _renumber(raw)
+        raw = DBSCAN(eps=1.0, min_samples=1, metric="precomputed").fit(d).labels_.astype(np.int64)
+    return tuple(_renumber(raw).tolist())
 
 
 def cluster_centres(pos_ne: ArrayLike, labels: ArrayLike, n_clusters: int | None = None) -> NDArray[np.float64]:
