@@ -62,11 +62,22 @@ _COLOUR = {"j1": "tab:red", "j1+j2": "tab:blue", "comm-off": "tab:blue", "comm-o
            "comm-on-relays": "tab:green"}
 
 
+def _comm_kind(c: dict[str, Any]) -> str:
+    """A case's communication setting from its parameters: ``off``, ``on`` (beta only, the thesis) or ``relays``."""
+    if not c["comm_aware"]:
+        return "off"
+    return "relays" if c.get("relays_max") else "on"
+
+
+#: How the report and figures name each communication setting: in prose, and in the case table.
+_COMM_LABELS = {"off": "comm-aware off", "on": "comm-aware on, beta only (thesis)",
+                "relays": "comm-aware on, with relays"}
+_COMM_CELLS = {"off": "off", "on": "on", "relays": "on, relays"}
+
+
 def _s2_label(c: dict[str, Any]) -> str:
     """Scenario II's case as the report and figures name it, from its parameters."""
-    if not c["comm_aware"]:
-        return "comm-aware off"
-    return "comm-aware on, with relays" if c.get("relays_max") else "comm-aware on, beta only (thesis)"
+    return _COMM_LABELS[_comm_kind(c)]
 
 
 def _fmt(v: Any) -> str:
@@ -212,12 +223,6 @@ def _num(v: Any, fmt: str = ".3g") -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
-def _comm_cell(c: dict[str, Any]) -> str:
-    if not c["comm_aware"]:
-        return "off"
-    return "on, relays" if c.get("relays_max") else "on"
-
-
 def _case_table(table: dict[str, Any]) -> list[str]:
     lines = ["| case | sensing range [m] | objective | comm-aware | runs | errors | successes | success rate "
              "| 95 % CI | link p mean | link p std | cum. FIM mean [1/m^2] |",
@@ -226,7 +231,7 @@ def _case_table(table: dict[str, Any]) -> list[str]:
         ci = c["success_ci"]
         ci_s = "n/a" if ci[0] is None else f"{100 * ci[0]:.1f}-{100 * ci[1]:.1f} %"
         lines.append(f"| {c['case']} | {c['sensing_range_m']:g} | {c['objective']} | "
-                     f"{_comm_cell(c)} | {c['runs']} | {c['errors']} | {c['successes']} | "
+                     f"{_COMM_CELLS[_comm_kind(c)]} | {c['runs']} | {c['errors']} | {c['successes']} | "
                      f"{_pct(c['success_rate'])} | {ci_s} | {_num(c['link_probability_mean'], '.3f')} | "
                      f"{_num(c['link_probability_std'], '.3f')} | {_num(c['fim_trace_cumulative_mean'], '.4g')} |")
     return lines
