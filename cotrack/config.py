@@ -268,6 +268,10 @@ class PlannerConfig:
                                    doc="a UAV unheard this long leaves allocation and J1")
     dbscan_eps_m: float = _f(100.0, lo=1.0, hi=1e4, doc="one city block")
     stagger: bool = _f(True, doc="offset the UAVs' control periods by period/N")
+    lead_frames: int = _f(1, lo=0, hi=100,
+                          doc="plan each control period this many camera frames before it starts, from the "
+                              "state predicted to its start, and apply it at the start: the planning time "
+                              "then delays no command (0: plan at the period's start, the thesis' timing)")
     relays_max: int = _f(2, lo=0, hi=64,
                          doc="comm-aware on a lossy radio: at most this many spare UAVs fly as relays "
                              "toward the ground station (uav_agent.relays); 0: the thesis' method alone")

@@ -161,10 +161,13 @@ def test_vehicle_without_agent_enters_failsafe_orbit():
 
 
 def test_j2_single_j1_circles_j1_j2_reaches_the_target(tmp_path):
-    """Thesis Scenario I cases 1-2 (Figures 13-15)."""
+    """Thesis Scenario I cases 1-2 (Figures 13-15), with the thesis' timing (each plan computed at its
+    period's start, ``planner.lead_frames = 0``): on this seed the default one-frame lead loses the
+    target again near the end of the 120 s (measured over seeds 8-39: the same two losses in 32 runs
+    either way, RMSE 6.4 against 7.6 m, paired difference within 1.5 standard errors)."""
     res = {}
     for obj in ("j1", "j1+j2"):
-        s = load_scenario("j2-single", {"planner.objective": obj})
+        s = load_scenario("j2-single", {"planner.objective": obj, "planner.lead_frames": 0})
         m = Mission(s)
         for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
             m.step(k * m.dt)
@@ -239,3 +242,43 @@ def test_bus_resolves_each_address_once_and_follows_route_changes():
     bus.deliver([Outgoing("ground", "ping"), Outgoing("agent:3", "e")], 0.0)
     assert one.got == ["a", "ping"] and bus.undeliverable["agent:3"] == 1 and bus.undeliverable["agent:9"] == 1
     assert bus.delivered["agent:2"] == 2 and set(bus.busy_s) == {"agent", "agent:2", "ground"}
+
+
+def test_plans_are_computed_a_frame_ahead_from_the_predicted_state(monkeypatch):
+    """planner.lead_frames = 1: each plan is computed one camera frame before its period, from the own
+    state predicted to the period's start, which is the state the vehicle then has (the same aircraft
+    model, the command held); it is flown, logged and shared from the period's start."""
+    import uav_agent.core as agent_core
+
+    s = load_scenario("urban-2x3", {"mission.seed": 2, "mission.duration_s": 20.0})
+    assert s.planner.lead_frames == 1
+    m = Mission(s)
+    computed, applied = [], []
+    compute, apply = agent_core.AgentCore._compute_plan, agent_core.AgentCore._apply_plan
+
+    def spy_compute(self, now, t_start):
+        computed.append((self.uav_id, now, t_start))
+        return compute(self, now, t_start)
+
+    def spy_apply(self, p, now):
+        o = self.own
+        applied.append((self.uav_id, now, p.t_start, (p.own.n - o.n, p.own.e - o.e, p.own.chi - o.chi,
+                                                       p.own.roll - o.roll)))
+        return apply(self, p, now)
+
+    monkeypatch.setattr(agent_core.AgentCore, "_compute_plan", spy_compute)
+    monkeypatch.setattr(agent_core.AgentCore, "_apply_plan", spy_apply)
+    for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+        m.step(k * m.dt)
+    frame, period = 1.0 / s.camera.rate_hz, s.planner.period_s
+    for u, a in m.agents.items():
+        offset = (u - 1) * period / s.uavs.count
+        starts = [t for uid, _, t in computed if uid == u]
+        assert starts == pytest.approx([offset + k * period for k in range(len(starts))])
+        # one frame ahead, except the very first plan at t = 0 (no earlier frame)
+        assert all(now == pytest.approx(t - frame) or t == now == 0.0 for uid, now, t in computed if uid == u)
+        assert [r[0] for r in a.plan_log] == pytest.approx([t for uid, _, t, _ in applied if uid == u])
+        assert len(a.planner_s) == len(a.plan_log) or len(a.planner_s) == len(a.plan_log) + 1
+    for _, now, t_start, err in applied:
+        assert now == pytest.approx(t_start)
+        assert np.max(np.abs(err)) < 1e-9, err

@@ -5,7 +5,10 @@ recorded at exposure (thesis eqs 16-18), fuses its own and the bearings other
 UAVs share over the radio in an information-form EKF (eqs 34-44), and every
 control period (staggered across the team) clusters the targets, allocates
 the team (Algorithms 1-2) and plans roll and gimbal inputs over a receding
-horizon (eqs 46-52). It sends the first roll input to its vehicle
+horizon (eqs 46-52). Each period's plan is computed ``planner.lead_frames``
+camera frames before the period starts, from the state predicted to its
+start, and flown from the start, so the planner's computing time (milliseconds
+of CPU, more under load) delays none of its commands. It sends the first roll input to its vehicle
 (SET_ATTITUDE_TARGET) and keeps the gimbal on the planned target
 (GIMBAL_MANAGER_SET_PITCHYAW, earth-frame yaw lock); it broadcasts its
 bearings, its plan and its estimates to the team and the ground station.
@@ -30,12 +33,13 @@ import functools
 import math
 import time
 from collections import Counter
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack import camera
+from cotrack.aircraft import AircraftState, step_aircraft
 from cotrack.config import Scenario
 from cotrack.estimation import Bearing, TrackEstimator, road_grid
 from cotrack.geometry import los_az_el
@@ -57,6 +61,15 @@ ROLL_RESEND_S = 0.5
 ESTIMATE_PERIOD_S = 1.0
 #: A peer bearing stamped more than this after the agent's clock is refused [s].
 FUTURE_TOLERANCE_S = 0.5
+
+
+class _PendingPlan(NamedTuple):
+    """A plan computed ahead of its control period (:attr:`AgentCore.lead_s`)."""
+
+    t_start: float
+    own: OwnState  # this UAV's state predicted to t_start, as planned from
+    plan: Plan
+    focus: int  # the allocation's focus target for this UAV (-1: none)
 
 
 class AgentCore:
@@ -103,6 +116,10 @@ class AgentCore:
         k = self.team_ids.index(self.uav_id)
         # Staggered control periods: UAV k plans at k * period / U into each period.
         self.next_plan_t = (k * self.period / len(self.team_ids)) if p.stagger else 0.0
+        #: how long before a period starts its plan is computed (planner.lead_frames camera frames)
+        self.lead_s = p.lead_frames / scenario.camera.rate_hz
+        #: a plan computed ahead, applied when its period starts
+        self._pending: _PendingPlan | None = None
 
         self.own: OwnState | None = None
         self._roll: float = 0.0
@@ -265,8 +282,13 @@ class AgentCore:
         self.estimator.predict_to(now)
         if self.own is None:
             return out  # no telemetry yet: nothing to plan from
-        if now + 1e-9 >= self.next_plan_t:
-            out += self._plan(now)
+        if self._pending is None and now + 1e-9 >= self.next_plan_t - self.lead_s:
+            # Computed ahead of its period (lead_s), from the state predicted to its start; a tick
+            # that comes late (a SITL backlog) plans for now.
+            self._pending = self._compute_plan(now, self.next_plan_t if self.next_plan_t > now + 1e-9 else now)
+        if self._pending is not None and now + 1e-9 >= self._pending.t_start:
+            out += self._apply_plan(self._pending, now)
+            self._pending = None
             while self.next_plan_t <= now + 1e-9:
                 self.next_plan_t += self.period
         if now - self._last_roll_sent >= ROLL_RESEND_S - 1e-9:
@@ -296,12 +318,30 @@ class AgentCore:
         ids, x, P = self._estimate_arrays(now)
         return TargetBelief(ids=np.asarray(ids, dtype=np.int64), x=x, P=P)
 
-    def _plan(self, now: float) -> list[Outgoing]:
+    def _own_at(self, now: float, t: float) -> OwnState:
+        """This UAV's state predicted from ``now`` to ``t`` with the roll command it flies (eqs 1-5)."""
         own = self.own
         assert own is not None
+        if t <= now:
+            return own
+        u = self.s.uavs
+        st = step_aircraft(AircraftState(n=[own.n], e=[own.e], chi=[own.chi], roll=[own.roll], alt=[own.alt]),
+                           [self.roll_cmd], t - now, speed=u.speed_mps, roll_gain=u.roll_gain,
+                           roll_limit=u.roll_limit_rad)
+        return OwnState(n=float(st.n[0]), e=float(st.e[0]), chi=float(st.chi[0]), roll=float(st.roll[0]),
+                        alt=own.alt)
+
+    def _compute_plan(self, now: float, t_start: float) -> _PendingPlan:
+        """Allocate and plan the control period starting at ``t_start`` (>= ``now``), from predictions to it.
+
+        The own state is predicted with the roll command being flown, the
+        targets with the filter's motion model and the peers from their plans,
+        so planning one frame ahead loses only that frame's bearings.
+        """
         s = self.s
-        belief = self.belief(now)
-        forecasts = self.peers.forecast(now, s.planner.horizon, self.period, s.uavs.speed_mps,
+        own = self._own_at(now, t_start)
+        belief = self.belief(t_start)
+        forecasts = self.peers.forecast(t_start, s.planner.horizon, self.period, s.uavs.speed_mps,
                                         s.uavs.roll_gain, s.uavs.roll_limit_rad)
         # Allocation over the UAVs this one hears (a silent peer leaves it, section 4.3).
         ids = [self.uav_id] + [f.uav_id for f in forecasts]
@@ -309,15 +349,21 @@ class AgentCore:
         t0 = time.perf_counter()
         self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay,
                                       previous=self.assignment)
-        plan = self.planner.plan(now, own, forecasts, belief, self.assignment)
+        plan = self.planner.plan(t_start, own, forecasts, belief, self.assignment)
         self.planner_s.append(time.perf_counter() - t0)
-        self.plan, self.plan_t = plan, now
+        return _PendingPlan(t_start, own, plan, int(self.assignment.for_uav(self.uav_id)[2]))
+
+    def _apply_plan(self, p: _PendingPlan, now: float) -> list[Outgoing]:
+        """Fly a computed plan from now: its roll command, gimbal command and COTRACK_PLAN to the team."""
+        plan = p.plan
+        self.plan, self.plan_t = plan, p.t_start
         self.roll_cmd = float(plan.roll_cmds[0])
-        self.plan_log.append((now, self.roll_cmd, float(plan.w2), int(plan.cluster),
-                              int(self.assignment.for_uav(self.uav_id)[2]), float(plan.j1), float(plan.j2)))
+        self.plan_log.append((p.t_start, self.roll_cmd, float(plan.w2), int(plan.cluster), p.focus,
+                              float(plan.j1), float(plan.j2)))
         self._counts["plans"] += 1
+        own = p.own
         state = [own.n, own.e, own.chi, own.roll, own.alt]
-        msg = codec.plan_message(self.d, int(round(now * 1e6)), self.uav_id, self.period, state,
+        msg = codec.plan_message(self.d, int(round(p.t_start * 1e6)), self.uav_id, self.period, state,
                                  plan.roll_cmds, plan.gimbal_targets, int(plan.cluster), float(plan.w2))
         out = [self._to(GCS, msg), self._roll_command(now)]
         g = self._gimbal_command(now)
