@@ -491,6 +491,9 @@ def _check_cross(s: Scenario, source: str) -> None:
         fail("map.road_half_width_m", "roads leave no room for buildings")
     if s.gimbal.el_limits_deg[0] >= s.gimbal.el_limits_deg[1]:
         fail("gimbal.el_limits_deg", "min must be below max")
+    if s.planner.lead_frames / s.camera.rate_hz >= s.planner.period_s:
+        fail("planner.lead_frames", f"must plan less than a control period ahead ({s.planner.period_s:g} s = "
+                                    f"{s.planner.period_s * s.camera.rate_hz:g} camera frames)")
 
 
 def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:

@@ -661,7 +661,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
         p_s = s.planner.period_s
         offset = a.team_ids.index(u) * p_s / len(a.team_ids) if s.planner.stagger else 0.0
         expected = int(math.floor((sim_s - offset) / p_s + 1e-9)) + 1 if sim_s >= offset else 0
-        got = len(a.planner_s)
+        got = len(a.plan_log)  # plans flown (one more may be computed, a frame ahead of the next period)
         deadline[f"uav_agent.{u}"].update({"plans": got, "periods": expected,
                                            "missed_periods": max(0, expected - got)})
     ok = not raised and not violations and not missed and \

@@ -108,3 +108,9 @@ def test_cli_lists_presets():
     assert r.returncode == 0
     for name in EXPECTED_PRESETS:
         assert name in r.stdout
+
+
+def test_plan_lead_must_be_shorter_than_a_period():
+    assert load_scenario("urban-2x3", {"planner.lead_frames": 19}).planner.lead_frames == 19
+    with pytest.raises(ConfigError, match=r"planner.lead_frames: must plan less than a control period ahead"):
+        load_scenario("urban-2x3", {"planner.lead_frames": 20})

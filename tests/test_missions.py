@@ -244,15 +244,10 @@ def test_bus_resolves_each_address_once_and_follows_route_changes():
     assert bus.delivered["agent:2"] == 2 and set(bus.busy_s) == {"agent", "agent:2", "ground"}
 
 
-def test_plans_are_computed_a_frame_ahead_from_the_predicted_state(monkeypatch):
-    """planner.lead_frames = 1: each plan is computed one camera frame before its period, from the own
-    state predicted to the period's start, which is the state the vehicle then has (the same aircraft
-    model, the command held); it is flown, logged and shared from the period's start."""
+def _spy_plans(monkeypatch):
+    """Record every plan computed (uav, now, t_start) and applied (uav, now, t_start, own-state error)."""
     import uav_agent.core as agent_core
 
-    s = load_scenario("urban-2x3", {"mission.seed": 2, "mission.duration_s": 20.0})
-    assert s.planner.lead_frames == 1
-    m = Mission(s)
     computed, applied = [], []
     compute, apply = agent_core.AgentCore._compute_plan, agent_core.AgentCore._apply_plan
 
@@ -268,17 +263,88 @@ def test_plans_are_computed_a_frame_ahead_from_the_predicted_state(monkeypatch):
 
     monkeypatch.setattr(agent_core.AgentCore, "_compute_plan", spy_compute)
     monkeypatch.setattr(agent_core.AgentCore, "_apply_plan", spy_apply)
+    return computed, applied
+
+
+@pytest.mark.parametrize("uavs", [2, 3])
+def test_plans_are_computed_a_frame_ahead_from_the_predicted_state(monkeypatch, uavs):
+    """planner.lead_frames = 1: each plan is computed one camera frame before the tick that starts its
+    period, from the own state predicted to that tick, which is the state the vehicle then has (the
+    same aircraft model, the command held); it is flown, logged and shared from that tick. With 3 UAVs
+    the staggered starts (k 2/3 s) fall between frames: the plan starts at the next frame."""
+    s = load_scenario("urban-2x3", {"mission.seed": 2, "mission.duration_s": 20.0, "uavs.count": uavs})
+    assert s.planner.lead_frames == 1
+    computed, applied = _spy_plans(monkeypatch)
+    m = Mission(s)
     for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
         m.step(k * m.dt)
     frame, period = 1.0 / s.camera.rate_hz, s.planner.period_s
     for u, a in m.agents.items():
         offset = (u - 1) * period / s.uavs.count
-        starts = [t for uid, _, t in computed if uid == u]
-        assert starts == pytest.approx([offset + k * period for k in range(len(starts))])
+        starts = np.array([t for uid, _, t in computed if uid == u])
+        due = offset + period * np.arange(starts.size)
+        assert np.all((starts >= due - 1e-9) & (starts < due + frame - 1e-9)), (starts, due)
         # one frame ahead, except the very first plan at t = 0 (no earlier frame)
         assert all(now == pytest.approx(t - frame) or t == now == 0.0 for uid, now, t in computed if uid == u)
         assert [r[0] for r in a.plan_log] == pytest.approx([t for uid, _, t, _ in applied if uid == u])
-        assert len(a.planner_s) == len(a.plan_log) or len(a.planner_s) == len(a.plan_log) + 1
+        assert len(a.planner_s) - len(a.plan_log) in (0, 1)  # the last may be computed, not yet flown
     for _, now, t_start, err in applied:
         assert now == pytest.approx(t_start)
         assert np.max(np.abs(err)) < 1e-9, err
+
+
+def test_a_late_or_failing_plan_is_neither_stale_nor_retried(monkeypatch):
+    """A tick that skips the frame a plan was computed for plans afresh for its own time; a plan whose
+    application raises is dropped (the tick error is counted) and the next period is planned as usual."""
+    import uav_agent.core as agent_core
+
+    s = load_scenario("urban-2x3", {"mission.seed": 1, "mission.duration_s": 10.0})
+    m = Mission(s)
+    a = m.agents[1]
+    computed, applied = _spy_plans(monkeypatch)
+    skip = (2.0, 2.3)  # agent 1 gets no tick in (2.0, 2.3): its 2.0 s plan was computed at 1.9
+    tick = agent_core.AgentCore.tick
+    monkeypatch.setattr(agent_core.AgentCore, "tick",
+                        lambda self, now: [] if self is a and skip[0] - 1e-9 <= now < skip[1] - 1e-9
+                        else tick(self, now))
+    for k in range(31):
+        m.step(k * m.dt)
+    late = [r for r in applied if r[0] == 1 and r[1] == pytest.approx(2.3)]
+    assert late and late[0][2] == pytest.approx(2.3) and np.max(np.abs(late[0][3])) < 1e-9
+    assert (1, pytest.approx(2.3), pytest.approx(2.3)) in [(u, n, t) for u, n, t in computed]
+    assert a.plan_log[-1][0] == pytest.approx(2.3)
+
+    boom = {"left": 1}
+    apply = agent_core.AgentCore._apply_plan
+
+    def failing(self, p, now):
+        if self is a and boom["left"]:
+            boom["left"] -= 1
+            raise RuntimeError("injected")
+        return apply(self, p, now)
+
+    monkeypatch.setattr(agent_core.AgentCore, "_apply_plan", failing)
+    n_plans = len(a.plan_log)
+    for k in range(31, 101):
+        m.step(k * m.dt)
+    assert a.rejected["tick_error:RuntimeError"] == 1
+    times = [r[0] for r in a.plan_log[n_plans:]]
+    assert times == pytest.approx([6.0, 8.0, 10.0])  # 4.0 failed once and is not flown again
+    assert m.sim.counters()["failsafe_entries"] == 0  # the roll command kept flowing
+
+
+def test_j2_single_with_the_default_timing_reaches_and_keeps_the_target():
+    """The thesis' Scenario I cases 1-2 property with the one-frame plan lead, over seeds: J1+J2 always
+    reaches the target and w2 is 0 for most of the rest of the mission (measured on seeds 8-39: the
+    share of the last two thirds' plans with w2 > 0 is 5.9 % on average with the lead, 3.0 % without)."""
+    share = []
+    for seed in range(6):
+        s = load_scenario("j2-single", {"mission.seed": seed})
+        m = Mission(s)
+        for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+            m.step(k * m.dt)
+        assert m.gcs.station.summary()["success"], seed
+        w2 = np.array([r[2] for r in m.agents[1].plan_log])
+        assert w2[0] > 0.3 and (w2 == 0.0).any(), seed
+        share.append(float((w2[len(w2) // 3:] > 0.0).mean()))
+    assert np.median(share) < 0.1, share

@@ -89,17 +89,18 @@ class AgentService(svc.Service):
     # ------------------------------------------------------------ loop
 
     def _tick(self, now: float) -> None:
-        plans = len(self.core.planner_s)
+        computed, flown = len(self.core.planner_s), len(self.core.plan_log)
         t0 = time.perf_counter()
         self.route(self.core.tick(now))
         dt = time.perf_counter() - t0
         self.note_tick(now)
         self.tick_wall.add(dt)
         self.clock.ticked = now
-        if len(self.core.planner_s) != plans:
+        if len(self.core.planner_s) != computed:  # this tick planned (a frame ahead of the period)
             self.plan_wall.add(dt)
             if dt > self.s.planner.period_s / self.speedup:
                 self.plans_over_budget += 1
+        if len(self.core.plan_log) != flown:  # a period started with its plan
             self._report_team(now)
         frame = self.time_report(now)
         if frame is not None:  # to the simulator and to the radio (both pace --lockstep on it)
@@ -149,7 +150,7 @@ class AgentService(svc.Service):
         for tid, lab in zip(a.target_ids.tolist(), a.labels.tolist()):
             if lab >= 0:
                 clusters.setdefault(str(lab), []).append(int(tid))
-        return {"peers_active": self._peers_active or [], "plans": len(self.core.planner_s),
+        return {"peers_active": self._peers_active or [], "plans": len(self.core.plan_log),
                 "plans_over_budget": self.plans_over_budget,
                 "allocation": {"team": [int(u) for u in a.uav_ids],
                                "cluster": {str(u): int(c) for u, c in zip(a.uav_ids, a.uav_cluster)},
@@ -227,7 +228,7 @@ class AgentService(svc.Service):
             "tick_wall_ms": self.tick_wall.summary(1e3, 3),
             "busy_s": round(math.fsum(self.tick_wall.values), 6),
             # a plan whose tick outlasts a control period of wall time cannot be flown in time
-            "control": {"plans": len(self.core.planner_s), "plan_tick_wall_ms": self.plan_wall.summary(1e3, 3),
+            "control": {"plans": len(self.core.plan_log), "plan_tick_wall_ms": self.plan_wall.summary(1e3, 3),
                         "budget_ms": round(1e3 * self.s.planner.period_s / self.speedup, 3),
                         "plans_over_budget": self.plans_over_budget},
             "peers_active": self._peers_active or [],

@@ -116,8 +116,10 @@ class AgentCore:
         k = self.team_ids.index(self.uav_id)
         # Staggered control periods: UAV k plans at k * period / U into each period.
         self.next_plan_t = (k * self.period / len(self.team_ids)) if p.stagger else 0.0
+        #: one camera frame: the ticks' spacing [s]
+        self.frame_s = 1.0 / scenario.camera.rate_hz
         #: how long before a period starts its plan is computed (planner.lead_frames camera frames)
-        self.lead_s = p.lead_frames / scenario.camera.rate_hz
+        self.lead_s = p.lead_frames * self.frame_s
         #: a plan computed ahead, applied when its period starts
         self._pending: _PendingPlan | None = None
 
@@ -283,14 +285,17 @@ class AgentCore:
         if self.own is None:
             return out  # no telemetry yet: nothing to plan from
         if self._pending is None and now + 1e-9 >= self.next_plan_t - self.lead_s:
-            # Computed ahead of its period (lead_s), from the state predicted to its start; a tick
-            # that comes late (a SITL backlog) plans for now.
-            self._pending = self._compute_plan(now, self.next_plan_t if self.next_plan_t > now + 1e-9 else now)
+            self._pending = self._compute_plan(now, self._apply_time(now))
         if self._pending is not None and now + 1e-9 >= self._pending.t_start:
-            out += self._apply_plan(self._pending, now)
-            self._pending = None
-            while self.next_plan_t <= now + 1e-9:
-                self.next_plan_t += self.period
+            p, self._pending = self._pending, None
+            try:
+                if now - p.t_start > 0.5 * self.frame_s:
+                    # the tick it was computed for never came (a SITL backlog): plan for now instead
+                    p = self._compute_plan(now, now)
+                out += self._apply_plan(p, now)
+            finally:  # a failing plan is not retried on every tick: the next period plans afresh
+                while self.next_plan_t <= now + 1e-9:
+                    self.next_plan_t += self.period
         if now - self._last_roll_sent >= ROLL_RESEND_S - 1e-9:
             out.append(self._roll_command(now))
         if now - self._last_gimbal_sent >= 1.0 / self.s.camera.rate_hz - 1e-9:
@@ -317,6 +322,20 @@ class AgentCore:
     def belief(self, now: float) -> TargetBelief:
         ids, x, P = self._estimate_arrays(now)
         return TargetBelief(ids=np.asarray(ids, dtype=np.int64), x=x, P=P)
+
+    def _apply_time(self, now: float) -> float:
+        """The tick at which the plan computed at ``now`` starts: the first frame at or after ``next_plan_t``.
+
+        Ticks come once per camera frame, so that is ``now`` plus whole frames;
+        a period start on a frame (every shipped preset: 1, 2, 5 or 10 UAVs
+        staggered over 2 s at 10 Hz) is used as it is, so lead 0 plans at
+        ``now`` exactly as before.
+        """
+        ahead = self.next_plan_t - now
+        if ahead <= 1e-9:
+            return now
+        t = now + math.ceil(ahead / self.frame_s - 1e-6) * self.frame_s
+        return self.next_plan_t if abs(t - self.next_plan_t) <= 1e-6 else t
 
     def _own_at(self, now: float, t: float) -> OwnState:
         """This UAV's state predicted from ``now`` to ``t`` with the roll command it flies (eqs 1-5)."""
