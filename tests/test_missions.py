@@ -38,8 +38,9 @@ def urban_runs(tmp_path_factory):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): with the road-aware filter RMSE is 12.6-17.7 m "
-                                       "on seeds 1-4 but 27 m on seed 0 (a target unseen from 65 s to the end)")
+@pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): RMSE 12.1-19.6 m on seeds 1-4 but 23.2 m on "
+                                       "seed 0 (a target unseen from about 65 s to the end); on seeds 10-29 the "
+                                       "median is 24.7 m and 4 of 20 are under 20 m")
 def test_urban_2x3_tracks_all_targets_on_five_seeds(urban_runs):
     for seed, (summary, _) in urban_runs.items():
         assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
