@@ -7,11 +7,12 @@ control period (staggered across the team) clusters the targets, allocates
 the team (Algorithms 1-2) and plans roll and gimbal inputs over a receding
 horizon (eqs 46-52). Each period's plan is computed ``planner.lead_frames``
 camera frames before the period starts, from the state predicted to its
-start, and flown from the start, so the planner's computing time (milliseconds
-of CPU, more under load) delays none of its commands. It sends the first roll input to its vehicle
-(SET_ATTITUDE_TARGET) and keeps the gimbal on the planned target
-(GIMBAL_MANAGER_SET_PITCHYAW, earth-frame yaw lock); it broadcasts its
-bearings, its plan and its estimates to the team and the ground station.
+start, and flown from the start, so the planner's computing time
+(milliseconds of CPU, more under load) delays none of its commands. It
+sends the first roll input to its vehicle (SET_ATTITUDE_TARGET) and keeps
+the gimbal on the planned target (GIMBAL_MANAGER_SET_PITCHYAW, earth-frame
+yaw lock); it broadcasts its bearings, its plan and its estimates to the
+team and the ground station.
 
 Messages it acts on (anything else is counted in :attr:`AgentCore.rejected`):
 
