@@ -124,8 +124,11 @@ class AgentService(svc.Service):
         self.route(self.core.handle(msg, self.clock.now))
 
     def _report_team(self, now: float) -> None:
-        """Log the peers whose plans stopped or resumed, and a new team allocation (after a plan)."""
-        active = self.core.peers.active(now)
+        """Log the peers whose plans stopped or resumed, and a new team allocation (when a plan is flown).
+
+        Both as the flown plan was made: its peers and its allocation (computed a frame ahead).
+        """
+        active = sorted(self.core.plan_peers)
         if self._peers_active is not None:
             timeout = self.core.peers.timeout_s
             for u in sorted(set(self._peers_active) - set(active)):

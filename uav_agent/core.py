@@ -70,7 +70,8 @@ class _PendingPlan(NamedTuple):
     t_start: float
     own: OwnState  # this UAV's state predicted to t_start, as planned from
     plan: Plan
-    focus: int  # the allocation's focus target for this UAV (-1: none)
+    assignment: Assignment  # the team allocation it was planned with
+    peers: tuple[int, ...]  # the active peers it was planned with (their forecasts)
 
 
 class AgentCore:
@@ -135,6 +136,8 @@ class AgentCore:
         self._last_estimate_sent = -math.inf
         self._last_gimbal_sent = -math.inf
         self.assignment: Assignment = Assignment.empty(self.team_ids)
+        #: the active peers the flown plan was made with (their forecasts), sorted by id
+        self.plan_peers: list[int] = []
 
         self.rejected: Counter[str] = Counter()
         self._counts: Counter[str] = Counter()
@@ -367,19 +370,21 @@ class AgentCore:
         ids = [self.uav_id] + [f.uav_id for f in forecasts]
         ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
         t0 = time.perf_counter()
-        self.assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay,
-                                      previous=self.assignment)
-        plan = self.planner.plan(t_start, own, forecasts, belief, self.assignment)
+        # `previous` is the allocation being flown (hysteresis); this one is flown from t_start
+        assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay,
+                                 previous=self.assignment)
+        plan = self.planner.plan(t_start, own, forecasts, belief, assignment)
         self.planner_s.append(time.perf_counter() - t0)
-        return _PendingPlan(t_start, own, plan, int(self.assignment.for_uav(self.uav_id)[2]))
+        return _PendingPlan(t_start, own, plan, assignment, tuple(ids[1:]))
 
     def _apply_plan(self, p: _PendingPlan, now: float) -> list[Outgoing]:
         """Fly a computed plan from now: its roll command, gimbal command and COTRACK_PLAN to the team."""
         plan = p.plan
         self.plan, self.plan_t = plan, p.t_start
+        self.assignment, self.plan_peers = p.assignment, sorted(p.peers)
         self.roll_cmd = float(plan.roll_cmds[0])
-        self.plan_log.append((p.t_start, self.roll_cmd, float(plan.w2), int(plan.cluster), p.focus,
-                              float(plan.j1), float(plan.j2)))
+        self.plan_log.append((p.t_start, self.roll_cmd, float(plan.w2), int(plan.cluster),
+                              int(p.assignment.for_uav(self.uav_id)[2]), float(plan.j1), float(plan.j2)))
         self._counts["plans"] += 1
         own = p.own
         state = [own.n, own.e, own.chi, own.roll, own.alt]
