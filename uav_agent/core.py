@@ -302,7 +302,7 @@ class AgentCore:
                     self.next_plan_t += self.period
         if now - self._last_roll_sent >= ROLL_RESEND_S - 1e-9:
             out.append(self._roll_command(now))
-        if now - self._last_gimbal_sent >= 1.0 / self.s.camera.rate_hz - 1e-9:
+        if now - self._last_gimbal_sent >= self.frame_s - 1e-9:
             g = self._gimbal_command(now)
             if g is not None:
                 out.append(g)
