@@ -1287,6 +1287,7 @@ class TrackEstimator:
         if not new:
             return 0
         start = len(self._epochs)
+        rows: set[int] = set()
         for f in new:
             k = self._epoch_index(f.t)
             if k is None:
@@ -1294,10 +1295,11 @@ class TrackEstimator:
                 self.rejected["too_late"] += 1
                 continue
             self._epochs[k].pending.append(f)
+            rows.add(f.row)
             if k < start:
                 start = k
         if start < len(self._epochs):
-            self._rerun(start)
+            self._rerun(start, rows)
         n_ok = 0
         for f in new:
             if f.alive:
@@ -1331,25 +1333,54 @@ class TrackEstimator:
         times.insert(k, t)
         return k
 
-    def _rerun(self, start: int) -> None:
-        """Bring epochs ``start..`` up to date in time order (predict, re-linearise, fuse)."""
+    def _rerun(self, start: int, rows: set[int]) -> None:
+        """Bring epochs ``start..`` up to date in time order (predict, re-linearise, fuse).
+
+        Targets are independent rows (block-diagonal covariance), so after
+        the epoch where new bearings joined only their ``rows`` change: the
+        later epochs re-predict and re-fuse those rows and keep every other
+        row as it was.  A stale (newly inserted) epoch needs every row's
+        prior and is computed whole.
+        """
         eps = self._epochs
+        idx = sorted(rows)
         for k in range(start, len(eps)):
             ep = eps[k]
-            if k > start or ep.stale:
-                prev = eps[k - 1]
+            prev = eps[k - 1] if k > 0 else ep
+            if ep.stale:
                 ep.x0, ep.P0 = self._predict(prev.x, prev.P, ep.t - prev.t)
-                if self._last_birth_t >= ep.t - TIME_TOL_S:  # a target may be born here
-                    for row, tb in enumerate(self._birth_t):
-                        if abs(tb - ep.t) <= TIME_TOL_S:
-                            ep.x0[row], ep.P0[row] = self._birth[row]
+                self._set_births(ep, range(len(self._ids)))
                 ep.pending = [f for f in ep.fused if f.alive] + ep.pending
                 ep.fused = []
                 ep.acc = {}
                 ep.x, ep.P = ep.x0, ep.P0
                 ep.stale = False
+            elif k > start:
+                xs, Ps = self._predict(prev.x[idx], prev.P[idx], ep.t - prev.t)
+                had_post = ep.x is not ep.x0
+                ep.x0, ep.P0 = ep.x0.copy(), ep.P0.copy()
+                ep.x0[idx], ep.P0[idx] = xs, Ps
+                self._set_births(ep, idx)
+                if had_post:  # the other rows keep their posteriors; these restart from the prior
+                    ep.x, ep.P = ep.x.copy(), ep.P.copy()
+                    ep.x[idx], ep.P[idx] = ep.x0[idx], ep.P0[idx]
+                else:
+                    ep.x, ep.P = ep.x0, ep.P0
+                redo = [f for f in ep.fused if f.alive and f.row in rows]
+                if redo:
+                    ep.fused = [f for f in ep.fused if f.alive and f.row not in rows]
+                    for r in idx:
+                        ep.acc.pop(r, None)
+                    ep.pending = redo + ep.pending
             if ep.pending:
                 self._fuse(ep)
+
+    def _set_births(self, ep: _Epoch, rows: Iterable[int]) -> None:
+        """Put the birth prior into the rows of targets born at ``ep``'s time."""
+        if self._last_birth_t >= ep.t - TIME_TOL_S:  # a target may be born here
+            for row in rows:
+                if abs(self._birth_t[row] - ep.t) <= TIME_TOL_S:
+                    ep.x0[row], ep.P0[row] = self._birth[row]
 
     def _fuse(self, ep: _Epoch) -> None:
         """Add the pending bearings' information and update the rows they touch."""

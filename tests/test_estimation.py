@@ -401,6 +401,54 @@ def test_many_targets_batched_equal_single():
         assert _close(est[i][0], x, 1e-9) and _close(est[i][1], P, 1e-9)
 
 
+
+def test_late_bearings_re_run_only_their_targets():
+    # targets are independent rows: a late bearing re-runs its own target's history,
+    # leaves every other target's exactly as it was, and the result equals time order
+    rng = np.random.default_rng(31)
+    truths = [np.array([rng.uniform(-50, 50), rng.normal(), rng.uniform(-50, 50), rng.normal()]) for _ in range(5)]
+    stream = []
+    for k in range(1, 31):
+        for u in (0, 1):
+            t = 0.1 * k + 0.03 * u
+            p = _circle(np.array(t))[()] * (1.0 + 0.5 * u)
+            stream += [_bearing(transition(t) @ xt, p, rng, t, uav=u, tid=i)
+                       for i, xt in enumerate(truths) if (i + k + u) % 3]
+
+    def run(batches, predict_every=None):
+        est = TrackEstimator(_cfg(late_window_s=2.0), 0.0)
+        for i, xt in enumerate(truths):
+            est.add_target(i, xt + [10, 0, -10, 0], np.diag([400.0, 4.0, 400.0, 4.0]), 0.0)
+        for bs in batches:
+            if predict_every is not None:
+                est.predict_to(math.floor(max(b.t for b in bs) / predict_every) * predict_every)
+            assert est.ingest(bs) == len(bs)
+        return est
+
+    ref = run([[b] for b in stream])
+    # UAV 1's bearings of even targets arrive 0.45 s late, in per-frame batches, between empty epochs
+    late_key = [b.t + (0.45 if b.uav_id == 1 and b.target_id % 2 == 0 else 0.0) for b in stream]
+    order = np.argsort(late_key, kind="stable")
+    batches = [[stream[i]] for i in order]
+    est = run(batches, predict_every=0.1)
+    for t in (est.time - 1.5, est.time - 0.55, est.time, est.time + 5.0):
+        got, want = est.estimate(t), ref.estimate(t)
+        for i in range(len(truths)):
+            assert _close(got[i][0], want[i][0], 1e-9) and _close(got[i][1], want[i][1], 1e-9)
+    # one more late bearing of target 0 (at a new time: an inserted epoch) and one at an existing time
+    times = list(est._times)
+    before = {t: est.estimate(t) for t in times}
+    t_new, t_old = times[-5] + 0.01, times[-3]
+    p = _circle(np.array(t_new))[()]
+    assert est.ingest([_bearing(transition(t_new) @ truths[0], p, rng, t_new, uav=2, tid=0),
+                       _bearing(transition(t_old) @ truths[0], p, rng, t_old, uav=2, tid=0)]) == 2
+    for t in times:
+        after = est.estimate(t)
+        for i in range(1, len(truths)):
+            assert np.array_equal(after[i][0], before[t][i][0]) and np.array_equal(after[i][1], before[t][i][1])
+        if t > t_new:
+            assert not np.array_equal(after[0][0], before[t][0][0])
+
 def test_init_from_bearing_hits_the_ground_point():
     est = TrackEstimator(_cfg(), 0.0)
     p = np.array([0.0, 100.0, -100.0])
