@@ -266,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
 
+    from missions.sitl import BENCH_SPEEDUPS
+
     p = sub.add_parser("bench", help="run a performance benchmark",
                        description="Run a benchmark and print its figures (always with the core count).")
     p.add_argument("topic", choices=BENCH_TOPICS, help="what to measure")
@@ -275,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator, sweep)")
     p.add_argument("--duration", type=float, help="simulated seconds (mission, sitl: per speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
-                   help="speedups to try, ascending (sitl; default 2,4,6,7,8,9,10,12,15)")
+                   help="speedups to try, ascending (sitl; default "
+                        f"{','.join(f'{v:g}' for v in BENCH_SPEEDUPS)})")
     p.set_defaults(func=cmd_bench)
 
     # Subcommands that live beside the code they drive.

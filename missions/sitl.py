@@ -57,7 +57,7 @@ import numpy as np
 from cotrack import service as svc
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
-           "EXIT_CHILD_FAILED", "pid_alive"]
+           "BENCH_SPEEDUPS", "EXIT_CHILD_FAILED", "pid_alive"]
 
 #: A child died, or a service did not come up in time.
 EXIT_CHILD_FAILED = 1
@@ -800,7 +800,11 @@ def _control_deadlines(run_dir: Path, s: Any, lockstep: bool = False) -> tuple[i
                     "per_uav": per}
 
 
-def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = (2.0, 5.0, 10.0, 15.0, 20.0, 30.0),
+#: The speedups ``cotrack bench sitl`` tries by default: steps of one around the 10x target.
+BENCH_SPEEDUPS: tuple[float, ...] = (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0, 12.0, 15.0)
+
+
+def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = BENCH_SPEEDUPS,
               duration: float = 30.0, out: str | Path | None = None, lockstep_speedup: float | None = 1000.0
               ) -> dict[str, Any]:
     """How fast the SITL runs on this machine: one real-time mission per speedup, plus one in lockstep.

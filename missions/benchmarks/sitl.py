@@ -23,13 +23,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from missions.sitl import benchmark
+from missions.sitl import BENCH_SPEEDUPS, benchmark
 
 __all__ = ["run"]
 
 
 def run(scenario: str | None = None, duration: float = 30.0,
-        speedups: tuple[float, ...] = (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0, 12.0, 15.0)) -> dict[str, Any]:
+        speedups: tuple[float, ...] = BENCH_SPEEDUPS) -> dict[str, Any]:
     result = benchmark(scenario or "urban-5x9", speedups=speedups, duration=duration)
     best = result["max_speedup_keeping_up"]
     at_best = next((r for r in result["runs"] if r["speedup"] == best), None)
