@@ -131,7 +131,7 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    m = Mission(s)
+    m = Mission(s, record=out is not None)  # the filter record is only written out
     uav_ids = [int(u) for u in m.initial.uav_ids]
     target_ids = [int(t) for t in m.initial.target_ids]
     trace = _TraceWriter(out / "trace.csv", uav_ids, target_ids) if out is not None else None
