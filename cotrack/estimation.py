@@ -1041,7 +1041,8 @@ class TrackEstimator:
     ``cfg.late_window_s``) is fused at its own time: it joins (or creates)
     its epoch and every later epoch is re-run from there, with its stored
     bearings re-linearised at the new priors, which is exactly what fusing
-    everything in time order gives.  Older bearings are dropped
+    everything in time order gives; only the late bearings' targets are
+    re-run (the rows are independent), the others keep their history.  Older bearings are dropped
     (``rejected['too_late']``).  Extra empty epochs change nothing beyond
     rounding because ``F(a) F(b) = F(a + b)`` and ``Q`` is additive.
 
