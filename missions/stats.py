@@ -19,10 +19,10 @@ Small pure functions on numpy arrays:
 from __future__ import annotations
 
 import math
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats as _st
 
 __all__ = ["z_value", "wilson_interval", "mean_std", "quantile_band", "mcnemar_exact",
            "paired_mean_difference"]
@@ -30,11 +30,19 @@ __all__ = ["z_value", "wilson_interval", "mean_std", "quantile_band", "mcnemar_e
 _F64 = NDArray[np.float64]
 
 
+def _scipy_stats() -> ModuleType:
+    """scipy.stats, imported on first use: it costs ~0.6 s, and every ``cotrack`` command
+    (``--help`` included) imports this module through the sweep's subcommand."""
+    from scipy import stats
+
+    return stats
+
+
 def z_value(confidence: float = 0.95) -> float:
     """Two-sided standard normal quantile ``z = Phi^-1((1 + confidence) / 2)`` (1.95996 for 95 %)."""
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must lie in (0, 1) (got {confidence!r})")
-    return float(_st.norm.ppf(0.5 * (1.0 + confidence)))
+    return float(_scipy_stats().norm.ppf(0.5 * (1.0 + confidence)))
 
 
 def wilson_interval(successes: ArrayLike, n: ArrayLike, confidence: float = 0.95) -> tuple[_F64, _F64]:
@@ -147,7 +155,7 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     n = int(only_a) + int(only_b)
     if n == 0:
         return 1.0
-    return float(min(1.0, 2.0 * _st.binom.cdf(min(only_a, only_b), n, 0.5)))
+    return float(min(1.0, 2.0 * _scipy_stats().binom.cdf(min(only_a, only_b), n, 0.5)))
 
 
 def paired_mean_difference(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> tuple[float, float, float]:
@@ -166,5 +174,5 @@ def paired_mean_difference(a: ArrayLike, b: ArrayLike, confidence: float = 0.95)
     if d.size < 2:
         return mean, math.nan, math.nan
     sem = float(d.std(ddof=1)) / math.sqrt(d.size)
-    t = float(_st.t.ppf(0.5 * (1.0 + confidence), d.size - 1))
+    t = float(_scipy_stats().t.ppf(0.5 * (1.0 + confidence), d.size - 1))
     return mean, mean - t * sem, mean + t * sem
