@@ -351,21 +351,30 @@ def test_the_other_uav_is_never_disturbed(agent_killed):
     assert a1["control"]["plans_over_budget"] == 0
 
 
+#: Bearings of a target after the restart that count as "seen again" (one second of one camera's frames).
+SEEN_AGAIN = 10
+
+
 def test_the_restarted_agent_rejoins_with_a_fresh_filter_that_reconverges(agent_killed):
     """Its filter starts again from the prior predicted to its first frame and, for each target seen again
-    (by itself or its peer) early enough to judge, comes back to the old track's level within seconds of
-    that target's first bearing."""
+    (by itself or its peer: SEEN_AGAIN bearings) early enough to judge, comes back to the old track's
+    level within seconds."""
     r = agent_killed
     from gcs.station import uncertainty_m
 
     msgs = _tlog_messages(r["out"] / "gcs.tlog")
     mine = [m for m in msgs if m.get_type() == "COTRACK_TARGET_ESTIMATE" and m.source_sysid == 102]
     t_back = min(m.time_usec / 1e6 for m in mine if m.time_usec / 1e6 > r["t_kill"])
-    seen: dict[int, float] = {}  # target -> first bearing of it (either UAV) after the restarted agent is back
+    # target -> when it had been seen again: its SEEN_AGAIN-th bearing (either UAV) after the restarted
+    # agent is back (a glimpse of a frame or two narrows a fresh prior to ~20 m, not to the old track's level)
+    count: dict[int, int] = {}
+    seen: dict[int, float] = {}
     for m in msgs:
         if m.get_type() == "COTRACK_BEARING" and m.time_usec / 1e6 >= t_back:
             for tid, _az, _el in codec.bearings_from_message(m):
-                seen.setdefault(tid, m.time_usec / 1e6)
+                count[tid] = count.get(tid, 0) + 1
+                if count[tid] == SEEN_AGAIN:
+                    seen[tid] = m.time_usec / 1e6
     checked = 0
     for tid in (1, 2):
         series = sorted({(m.time_usec / 1e6, float(uncertainty_m(codec.unpack_cov4(m.covariance))))
@@ -375,7 +384,7 @@ def test_the_restarted_agent_rejoins_with_a_fresh_filter_that_reconverges(agent_
         assert before and len(restart) >= 10, tid
         assert restart[0][1] > 5 * before[-1], tid  # a fresh filter, not the old track
         if tid in seen and seen[tid] + 10.0 <= restart[-1][0]:
-            # within 10 s of its first bearing the fresh track is back near the old one's level (it may
+            # within 10 s of being seen again the fresh track is back near the old one's level (it may
             # lose the target again afterwards: which UAV looks where is the planner's choice)
             after = [u for t, u in restart if seen[tid] <= t <= seen[tid] + 10.0]
             level = max(float(np.median(before[1:] or before)), 5.0)  # the old track's typical level
