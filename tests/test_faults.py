@@ -351,7 +351,8 @@ def test_the_other_uav_is_never_disturbed(agent_killed):
     assert a1["control"]["plans_over_budget"] == 0
 
 
-#: Bearings of a target after the restart that count as "seen again" (one second of one camera's frames).
+#: Bearings of a target in the gcs's tlog after the restart that count as "seen again" (at most a second
+#: of one camera's frames; fewer if the tlog holds a relayed copy beside the original).
 SEEN_AGAIN = 10
 
 
