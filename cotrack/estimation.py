@@ -1042,9 +1042,10 @@ class TrackEstimator:
     its epoch and every later epoch is re-run from there, with its stored
     bearings re-linearised at the new priors, which is exactly what fusing
     everything in time order gives; only the late bearings' targets are
-    re-run (the rows are independent), the others keep their history.  Older bearings are dropped
-    (``rejected['too_late']``).  Extra empty epochs change nothing beyond
-    rounding because ``F(a) F(b) = F(a + b)`` and ``Q`` is additive.
+    re-run (the rows are independent), the others keep their history.
+    Older bearings are dropped (``rejected['too_late']``).  Extra empty
+    epochs change nothing beyond rounding because ``F(a) F(b) = F(a + b)``
+    and ``Q`` is additive.
 
     :meth:`estimate` predicts from the history without mutating it;
     :meth:`predict_to` appends an empty epoch (mutating forward only, which

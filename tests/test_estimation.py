@@ -401,7 +401,6 @@ def test_many_targets_batched_equal_single():
         assert _close(est[i][0], x, 1e-9) and _close(est[i][1], P, 1e-9)
 
 
-
 def test_late_bearings_re_run_only_their_targets():
     # targets are independent rows: a late bearing re-runs its own target's history,
     # leaves every other target's exactly as it was, and the result equals time order
@@ -448,6 +447,7 @@ def test_late_bearings_re_run_only_their_targets():
             assert np.array_equal(after[i][0], before[t][i][0]) and np.array_equal(after[i][1], before[t][i][1])
         if t > t_new:
             assert not np.array_equal(after[0][0], before[t][0][0])
+
 
 def test_init_from_bearing_hits_the_ground_point():
     est = TrackEstimator(_cfg(), 0.0)
