@@ -266,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
 
-    from missions.sitl import BENCH_SPEEDUPS
+    from missions import sitl  # its default speedups for the help; it registers its subcommand below
 
     p = sub.add_parser("bench", help="run a performance benchmark",
                        description="Run a benchmark and print its figures (always with the core count).")
@@ -278,12 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="simulated seconds (mission, sitl: per speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
                    help="speedups to try, ascending (sitl; default "
-                        f"{','.join(f'{v:g}' for v in BENCH_SPEEDUPS)})")
+                        f"{','.join(f'{v:g}' for v in sitl.BENCH_SPEEDUPS)})")
     p.set_defaults(func=cmd_bench)
 
     # Subcommands that live beside the code they drive.
     from gcs import monitor
-    from missions import fuzz, sitl, sweep
+    from missions import fuzz, sweep
 
     sitl.register(sub)
     sweep.register(sub)
