@@ -561,6 +561,39 @@ def _road_predict_row(x: _F64, P: _F64, dt: float, q: float, g: RoadGrid) -> tup
     return _cv_row(x, P, r, q)
 
 
+def _touches_line(a: float, b: float, sp: float) -> bool:
+    """Whether ``[min(a, b), max(a, b)]`` (widened by :data:`_ROAD_TOL_M`) touches a multiple of ``sp``.
+
+    ``ceil(lo / sp) <= floor(hi / sp)`` as numpy evaluates it: False when
+    either end is NaN, infinite ends compared as they are.
+    """
+    lo = (a if a < b else b) - _ROAD_TOL_M
+    hi = (b if a < b else a) + _ROAD_TOL_M
+    if not (lo == lo and hi == hi and a == a and b == b):
+        return False
+    u, v = lo / sp, hi / sp
+    cu = float(math.ceil(u)) if math.isfinite(u) else u
+    fv = float(math.floor(v)) if math.isfinite(v) else v
+    return cu <= fv
+
+
+def _rows_near_roads(x: list[list[float]], xp: list[list[float]], sp: float, size: float) -> list[int]:
+    """Rows whose straight prediction may meet a road event: a moving axis whose swept
+    interval touches a road line (the boundaries are road lines), or a mean off the map.
+
+    Plain floats: for the few targets of a filter this is several times
+    cheaper than the dozen numpy calls of the same test.
+    """
+    rows = []
+    for i, (r0, r1) in enumerate(zip(x, xp)):
+        n0, vn, e0, ve = r0
+        if (n0 < 0.0 or e0 < 0.0 or n0 > size or e0 > size
+                or (vn != 0.0 and _touches_line(n0, r1[0], sp))
+                or (ve != 0.0 and _touches_line(e0, r1[2], sp))):
+            rows.append(i)
+    return rows
+
+
 def predict_roads(x: _F64, P: _F64, dt: float, q: float, grid: RoadGrid) -> tuple[_F64, _F64]:
     """Batched road-aware prediction: constant velocity between road events (eqs 36, 38 extended).
 
@@ -599,15 +632,7 @@ def predict_roads(x: _F64, P: _F64, dt: float, q: float, grid: RoadGrid) -> tupl
     xp, Pp = predict_arrays(x, P, dt, q)
     if not dt > 0.0 or x.shape[0] == 0:
         return xp, Pp
-    sp, size, tol = grid.spacing_m, grid.size_m, _ROAD_TOL_M
-    p0 = x[:, 0::2]
-    p1 = xp[:, 0::2]
-    lo = np.minimum(p0, p1) - tol
-    hi = np.maximum(p0, p1) + tol
-    # a moving axis whose swept interval touches a road line (the boundaries are road lines)
-    touch = (x[:, 1::2] != 0.0) & (np.ceil(lo / sp) <= np.floor(hi / sp))
-    rows = np.flatnonzero(touch.any(axis=1) | (p0 < 0.0).any(axis=1) | (p0 > size).any(axis=1))
-    for i in rows:
+    for i in _rows_near_roads(x.tolist(), xp.tolist(), grid.spacing_m, grid.size_m):
         out = _road_predict_row(x[i], P[i], dt, q, grid)
         if out is not None:
             xp[i], Pp[i] = out

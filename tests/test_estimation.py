@@ -10,6 +10,7 @@ import pytest
 from scipy.stats import chi2
 
 from cotrack import camera
+from cotrack import estimation as est_mod
 from cotrack.aircraft import gimbal_command
 from cotrack.config import CameraConfig, EstimatorConfig, GimbalConfig, load_scenario
 from cotrack.estimation import (
@@ -643,6 +644,33 @@ def test_predict_roads_is_constant_velocity_away_from_road_lines():
     x0 = np.array([[200.0, 0.0, 300.0, 0.0]])
     P0 = np.diag([1e4, 25.0, 1e4, 25.0])[None]
     assert np.array_equal(predict_roads(x0, P0, 5.0, 0.1, GRID)[0], predict_arrays(x0, P0, 5.0, 0.1)[0])
+
+
+def test_rows_near_roads_equals_its_array_definition():
+    """The plain-float pre-test of predict_roads selects exactly the rows of its numpy definition.
+
+    Definition: a moving axis whose swept interval, widened by the road
+    tolerance, contains a multiple of the spacing, or a mean off the map;
+    checked on random states with values on lines, at the map edge, NaN and
+    infinities mixed in.
+    """
+    sp, size, tol = GRID.spacing_m, GRID.size_m, est_mod._ROAD_TOL_M
+    rng = np.random.default_rng(23)
+    special = np.array([0.0, sp, 2 * sp, size, -1e-12, size + 1e-9, np.nan, np.inf, -np.inf, 0.0])
+    for _ in range(300):
+        n = int(rng.integers(1, 12))
+        x = rng.uniform(-50.0, size + 50.0, (n, 4))
+        x[:, 1::2] = rng.choice([0.0, 1.0, -3.0, 12.0], (n, 2)) * rng.uniform(0.5, 1.5, (n, 2))
+        xp = x + rng.uniform(-30.0, 30.0, (n, 4))
+        for arr in (x, xp):
+            mask = rng.random((n, 4)) < 0.15
+            arr[mask] = rng.choice(special, int(mask.sum()))
+        p0, p1 = x[:, 0::2], xp[:, 0::2]
+        with np.errstate(invalid="ignore"):
+            lo, hi = np.minimum(p0, p1) - tol, np.maximum(p0, p1) + tol
+            touch = (x[:, 1::2] != 0.0) & (np.ceil(lo / sp) <= np.floor(hi / sp))
+        want = np.flatnonzero(touch.any(axis=1) | (p0 < 0.0).any(axis=1) | (p0 > size).any(axis=1))
+        assert est_mod._rows_near_roads(x.tolist(), xp.tolist(), sp, size) == want.tolist()
 
 
 def test_predict_roads_is_independent_of_the_partition_of_time():
