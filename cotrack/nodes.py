@@ -29,6 +29,7 @@ is not lossy.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -77,8 +78,6 @@ def stamp(msg: Any, src_system: int, src_component: int) -> Any:
     over in memory needs it too, because receivers act on
     ``msg.get_srcSystem()`` and ``msg.get_srcComponent()``.
     """
-    import sys
-
     # The header class lives in the (generated) dialect module the message comes from.
     header_cls = sys.modules[type(msg).__module__].MAVLink_header
     msg._header = header_cls(msg.get_msgId(), srcSystem=src_system, srcComponent=src_component)

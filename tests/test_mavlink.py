@@ -484,6 +484,10 @@ def test_helpers_refuse_inconsistent_input():
         codec.bearing_messages(None, 0, 1, [0, 0, 0], 0.1, [1, 2], [0.1], [0.1, 0.2])
     with pytest.raises(ValueError):
         codec.bearing_messages(None, 0, 1, [0, 0, 0], 0.1, [70000], [0.1], [0.2])
+    with pytest.raises(ValueError, match=r"in 0\.\.65535"):
+        codec.bearing_messages(None, 0, 1, [0, 0, 0], 0.1, [3, -1], [0.1, 0.1], [0.2, 0.2])
+    with pytest.raises(ValueError, match="integers"):
+        codec.bearing_messages(None, 0, 1, [0, 0, 0], 0.1, [1.5], [0.1], [0.2])
     with pytest.raises(ValueError):
         codec.plan_message(None, 0, 1, 1.0, np.zeros(5), np.zeros(9))
     with pytest.raises(ValueError):

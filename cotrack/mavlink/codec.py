@@ -565,7 +565,8 @@ def _ids(target_ids: ArrayLike, lo: int = 0, hi: int = 65535) -> NDArray[np.int6
         if not np.all(ids == np.round(ids)):
             raise ValueError("target ids must be integers")
     ids = ids.astype(np.int64)
-    if ids.size and (ids.min() < lo or ids.max() > hi):
+    vals = ids.tolist()  # a handful of ids: Python's min/max beat numpy's reductions
+    if vals and (min(vals) < lo or max(vals) > hi):
         raise ValueError(f"target ids must be in {lo}..{hi}")
     return ids
 
