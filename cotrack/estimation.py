@@ -569,7 +569,7 @@ def _touches_line(a: float, b: float, sp: float) -> bool:
     """
     lo = (a if a < b else b) - _ROAD_TOL_M
     hi = (b if a < b else a) + _ROAD_TOL_M
-    if not (lo == lo and hi == hi and a == a and b == b):
+    if lo != lo or hi != hi:  # a NaN end makes one of them NaN
         return False
     u, v = lo / sp, hi / sp
     cu = float(math.ceil(u)) if math.isfinite(u) else u
@@ -578,11 +578,12 @@ def _touches_line(a: float, b: float, sp: float) -> bool:
 
 
 def _rows_near_roads(x: list[list[float]], xp: list[list[float]], sp: float, size: float) -> list[int]:
-    """Rows whose straight prediction may meet a road event: a moving axis whose swept
-    interval touches a road line (the boundaries are road lines), or a mean off the map.
+    """Rows whose straight prediction may meet a road event.
 
-    Plain floats: for the few targets of a filter this is several times
-    cheaper than the dozen numpy calls of the same test.
+    That is a moving axis whose swept interval touches a road line (the map
+    boundaries are road lines), or a mean off the map.  Plain floats: for
+    the few targets of a filter this is several times cheaper than the
+    dozen numpy calls of the same test.
     """
     rows = []
     for i, (r0, r1) in enumerate(zip(x, xp)):
