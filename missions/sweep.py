@@ -73,7 +73,6 @@ import numpy as np
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from missions import stats
 from missions.executors import ExecutorError, SweepExecutor, make_executor
-from uav_agent.relays import relay_context
 
 __all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "sweep_names",
            "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
@@ -463,6 +462,10 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def _case_params(s: Scenario) -> dict[str, Any]:
+    # Imported here, not at the top: it pulls scipy.optimize and networkx (0.5 s),
+    # which `cotrack --help` and `cotrack sweep --help` do not need.
+    from uav_agent.relays import relay_context
+
     # the relays that can fly: 0 where the role is off (no comm-awareness, lossless radio, j1)
     return {"sensing_range_m": float(s.camera.range_m), "objective": s.planner.objective,
             "comm_aware": bool(s.planner.comm_aware),
