@@ -98,6 +98,9 @@ class GcsService(svc.Service):
         self.agent_addr: dict[int, tuple[str, int]] = {}   # agent UAV n -> its radio socket address
         self.agent_heard: dict[int, float] = {}
         self.sim_addrs: set[tuple[str, int]] = set()
+        # What the core answered to the radio messages of one drain, routed together (_flush): the
+        # simulator's telemetry of one frame then goes to the forward as one datagram, not one per message.
+        self._out: list[Any] = []
         self.heard_sim: float | None = None
         self.clock = svc.StampClock()
         self.agent_synced: dict[int, float] = {}
@@ -184,7 +187,14 @@ class GcsService(svc.Service):
             return True
         return False
 
+    def _flush(self) -> None:
+        """Route what the core answered since the last flush, in the order it answered."""
+        if self._out:
+            out, self._out = self._out, []
+            self.route(out)
+
     def _tick(self, now: float) -> None:
+        self._flush()  # the answers to earlier messages leave before the tick's
         self._pending_since = None
         t0 = time.perf_counter()
         out = self.core.tick(now)
@@ -264,7 +274,7 @@ class GcsService(svc.Service):
                 self.agent_synced[n] = max(self.agent_synced.get(n, -1.0), int(msg.time_boot_ms) / 1e3)
                 return
             self.counts[f"from_agent:{n}"] += 1
-            self.route(self.core.handle(msg, self.clock.now))
+            self._out.extend(self.core.handle(msg, self.clock.now))
             return
         if svc.is_sim_source(src, self.uav_ids):
             if not self._pin("sim", addr, self.args.peer_timeout, "simulator"):
@@ -280,7 +290,7 @@ class GcsService(svc.Service):
                 self._tick(due)
             self._record_truth(msg, mtype, src)
             self.vehicle_tap.observe(msg)  # mode and roll for the monitor (the core keeps neither)
-        self.route(self.core.handle(msg, self.clock.now))
+        self._out.extend(self.core.handle(msg, self.clock.now))
 
     def _ready(self) -> tuple[bool, list[str]]:
         missing = [f"agent {n}" for n in self.uav_ids if n not in self.agent_addr]
@@ -353,6 +363,7 @@ class GcsService(svc.Service):
             if link is self.radio:
                 for msg, addr in link.poll():
                     self._on_radio(msg, addr)
+                self._flush()
             elif link is self.forward or link is self.monitor:
                 for msg, _addr in link.poll():
                     self._relay(msg, link.name)

@@ -230,6 +230,10 @@ def test_vehicle_answers_on_its_port_and_through_the_forward(mission):
         for src, pid, v in seen["fwd_param"])
     assert {src for src, t in seen["fwd_hb"] if t == 1} == set(range(1, N_UAV + 1))
     assert mission["stats"]["gcs"]["events"].get("relayed_commands", 0) >= 1
+    # What one drain of the radio port brings (a simulator frame's telemetry of every vehicle) is
+    # forwarded as one datagram, not one per message.
+    fwd = mission["stats"]["gcs"]["links"]["forward"]
+    assert fwd["datagrams_out"] * 4 < fwd["messages_out"], fwd
     # The monitor port gets the same `ground` traffic: vehicle telemetry and the station's
     # COTRACK_LINK_STATUS (58005) and estimates (58003), unknown to the common dialect.
     mon = seen["monitor"]
