@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import logging
 import math
 import os
@@ -86,13 +85,13 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import ConfigError, Scenario, load_scenario
+from cotrack.files import write_json  # re-exported: the services' and the launcher's JSON files
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import (DEFAULT_HOST, EndpointPool, MavLink, Poller, PortInUseError, TlogWriter,
                                        UdpListener, UdpSender, port_is_free)
@@ -308,29 +307,6 @@ def setup_logging(name: str, level: str) -> logging.Logger:
     root.addHandler(h)
     root.setLevel(getattr(logging, level.upper(), logging.INFO))
     return logging.getLogger(name)
-
-
-def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` atomically (a reader never sees half a file)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-        tmp.replace(p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # a full disk: leave no empty temporary file behind
-        raise
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (set, frozenset, tuple)):
-        return list(o)
-    raise TypeError(type(o).__name__)
 
 
 # --------------------------------------------------------------------------

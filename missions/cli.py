@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from cotrack.config import ConfigError
+from cotrack.files import json_default, os_error_text
 
 EXIT_USAGE = 2
 
@@ -28,17 +29,7 @@ class UserError(Exception):
 
 
 def _print_json(obj: Any) -> None:
-    print(json.dumps(obj, indent=2, sort_keys=False, default=_json_default))
-
-
-def _json_default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    print(json.dumps(obj, indent=2, sort_keys=False, default=json_default))
 
 
 def _scenario_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -132,7 +123,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         _print_json(result)
     else:
         for k, v in result.items():
-            print(f"{k:24s} {json.dumps(v, default=_json_default)}")
+            print(f"{k:24s} {json.dumps(v, default=json_default)}")
     return 0
 
 
@@ -324,6 +315,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Output piped into `head` and closed: not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # a full disk, a read-only place: one line, not a traceback
+        print(f"cotrack: error: {os_error_text(exc)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -25,23 +25,26 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Rectangle
 
-__all__ = ["plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all", "mission_title"]
+from cotrack.files import write_atomic
+
+__all__ = ["new_figure", "save_png", "plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all",
+           "mission_title"]
 
 _UAV_COLOURS = ["tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
                 "tab:olive", "tab:cyan", "tab:gray", "tab:blue"]
 
 
-def _figure(w: float = 7.0, h: float = 6.0) -> Figure:
+def new_figure(w: float = 7.0, h: float = 6.0) -> Figure:
+    """A figure of ``w`` x ``h`` inches on the Agg canvas (no display, no pyplot state)."""
     fig = Figure(figsize=(w, h), dpi=110)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
+def save_png(fig: Figure, path: Path) -> Path:
+    """Lay ``fig`` out and write it to ``path`` as PNG, whole (:func:`cotrack.files.write_atomic`)."""
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
 def _ellipse(ax: Any, centre_ne: np.ndarray, cov_ne: np.ndarray, n_sigma: float = 3.0, **kw: Any) -> None:
@@ -72,7 +75,7 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
     relay_paths : per UAV, node indices of its best path (0 = ground station,
         u + 1 = UAV u) at the final time
     """
-    fig = _figure()
+    fig = new_figure()
     ax = fig.add_subplot(1, 1, 1)
     hmax = max(float(buildings[:, 4].max()), 1.0) if len(buildings) else 1.0
     for b in buildings:
@@ -109,13 +112,13 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
     ax.set_ylabel("north [m]")
     ax.set_title(title)
     ax.legend(loc="best", fontsize=7)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, threshold_m: float,
                      target_ids: list[int], definition: str, agents: np.ndarray | None = None) -> Path:
     """Uncertainty of each target over time (ground station; agents dashed)."""
-    fig = _figure(7.0, 4.0)
+    fig = new_figure(7.0, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     for k, tid in enumerate(target_ids):
         ax.plot(t, uncertainty[:, k], lw=1.2, label=f"target {tid}")
@@ -128,13 +131,13 @@ def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, thresho
     ax.set_ylabel("uncertainty [m]")
     ax.set_title("Uncertainty at the ground station\n" + textwrap.shorten(definition, 110), fontsize=8)
     ax.legend(fontsize=7, ncol=2)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_links(path: Path, t: np.ndarray, link_p: np.ndarray, uav_ids: list[int],
                fim_t: np.ndarray | None = None, fim_cum: np.ndarray | None = None) -> Path:
     """Probability of successful transmission to the ground station, and cumulative FIM."""
-    fig = _figure(7.0, 6.0 if fim_cum is not None else 4.0)
+    fig = new_figure(7.0, 6.0 if fim_cum is not None else 4.0)
     ax = fig.add_subplot(2 if fim_cum is not None else 1, 1, 1)
     for k, u in enumerate(uav_ids):
         ax.plot(t, link_p[:, k], lw=1.0, color=_UAV_COLOURS[k % len(_UAV_COLOURS)],
@@ -148,12 +151,12 @@ def plot_links(path: Path, t: np.ndarray, link_p: np.ndarray, uav_ids: list[int]
         ax2.plot(fim_t, fim_cum, color="tab:blue")
         ax2.set_xlabel("time [s]")
         ax2.set_ylabel("cumulative trace of FIM")
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_w2(path: Path, per_uav: dict[int, tuple[np.ndarray, np.ndarray]]) -> Path:
     """The J2 weight w2 of each UAV over time (eq 53 corrected)."""
-    fig = _figure(7.0, 3.5)
+    fig = new_figure(7.0, 3.5)
     ax = fig.add_subplot(1, 1, 1)
     for k, (u, (t, w2)) in enumerate(sorted(per_uav.items())):
         ax.step(t, w2, where="post", color=_UAV_COLOURS[k % len(_UAV_COLOURS)], label=f"UAV {u}")
@@ -161,7 +164,7 @@ def plot_w2(path: Path, per_uav: dict[int, tuple[np.ndarray, np.ndarray]]) -> Pa
     ax.set_xlabel("time [s]")
     ax.set_ylabel("w2")
     ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def write_all(out_dir: Path, trace: dict[str, Any]) -> list[Path]:

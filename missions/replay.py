@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ import numpy as np
 from cotrack.config import EstimatorConfig
 from cotrack.estimation import (Bearing, RoadGrid, TraceBearing, TraceInit, TraceStart, TraceUnfuse,
                                 TrackEstimator, latest_updates, replay)
+from cotrack.files import write_atomic
 
 __all__ = ["write_estimator_trace", "replay_dir"]
 
@@ -45,27 +47,29 @@ def write_estimator_trace(est: TrackEstimator, out_dir: Path) -> None:
     meta = {"t0": start.t0 if start else 0.0,
             "cfg": dataclasses.asdict(start.cfg if start else est.cfg),
             "roads": dataclasses.asdict(roads) if roads is not None else None}
-    (out_dir / "estimator.json").write_text(json.dumps(meta, indent=2) + "\n")
+    write_atomic(out_dir / "estimator.json", json.dumps(meta, indent=2) + "\n")
     unfused = {id(r.bearing) for r in records if isinstance(r, TraceUnfuse)}
-    with (out_dir / "priors.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(_STATE_COLS)
-        for r in records:
-            if isinstance(r, TraceInit):
-                w.writerow([_g(r.t), r.target_id, *map(_g, np.ravel(r.x)), *map(_g, np.ravel(r.P))])
-    with (out_dir / "bearings.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(_BEARING_COLS)
-        for r in records:
-            if isinstance(r, TraceBearing) and id(r.bearing) not in unfused:
-                b = r.bearing
-                w.writerow([_g(b.t), b.uav_id, *map(_g, b.p_uav_ned), _g(b.az), _g(b.el), _g(b.sigma),
-                            b.target_id])
-    with (out_dir / "estimates.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(_STATE_COLS)
-        for (t, tid), (x, P) in sorted(latest_updates(records).items()):
-            w.writerow([_g(t), tid, *map(_g, np.ravel(x)), *map(_g, np.ravel(P))])
+    _write_csv(out_dir / "priors.csv", _STATE_COLS,
+               ([_g(r.t), r.target_id, *map(_g, np.ravel(r.x)), *map(_g, np.ravel(r.P))]
+                for r in records if isinstance(r, TraceInit)))
+    _write_csv(out_dir / "bearings.csv", _BEARING_COLS,
+               ([_g(b.t), b.uav_id, *map(_g, b.p_uav_ned), _g(b.az), _g(b.el), _g(b.sigma), b.target_id]
+                for b in (r.bearing for r in records
+                          if isinstance(r, TraceBearing) and id(r.bearing) not in unfused)))
+    _write_csv(out_dir / "estimates.csv", _STATE_COLS,
+               ([_g(t), tid, *map(_g, np.ravel(x)), *map(_g, np.ravel(P))]
+                for (t, tid), (x, P) in sorted(latest_updates(records).items())))
+
+
+def _write_csv(path: Path, header: list[str], rows: Iterable[list[Any]]) -> None:
+    """One CSV file, whole (:func:`cotrack.files.write_atomic`)."""
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+
+    write_atomic(path, write)
 
 
 def _read_states(path: Path) -> list[tuple[float, int, np.ndarray, np.ndarray]]:

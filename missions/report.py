@@ -30,8 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+
+from cotrack.files import write_atomic
+from missions.figures import new_figure, save_png
 
 __all__ = ["THESIS", "CSV_COLUMNS", "results_csv", "plot_success_rate", "plot_link_probability", "plot_fim",
            "report_markdown", "write_outputs"]
@@ -115,18 +116,8 @@ def results_csv(table: dict[str, Any]) -> str:
 # ------------------------------------------------------------------ figures
 
 
-def _figure(w: float = 6.4, h: float = 4.4) -> Figure:
-    fig = Figure(figsize=(w, h), dpi=110)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp")
-    fig.savefig(tmp, format="png")
-    tmp.replace(path)
-    return path
+#: The report's figures, inches.
+_SIZE = (6.4, 4.4)
 
 
 def _nan(v: Any) -> float:
@@ -135,7 +126,7 @@ def _nan(v: Any) -> float:
 
 def plot_success_rate(path: Path, table: dict[str, Any]) -> Path:
     """Success rate [%] against sensing range with 95 % Wilson error bars, one line per objective (Figure 16)."""
-    fig = _figure()
+    fig = new_figure(*_SIZE)
     ax = fig.add_subplot(1, 1, 1)
     objectives = [o for o in ("j1", "j1+j2") if any(c["objective"] == o for c in table["cases"])]
     for j, obj in enumerate(objectives):
@@ -156,12 +147,12 @@ def plot_success_rate(path: Path, table: dict[str, Any]) -> Path:
     ax.set_title(f"{table['sweep']}: {table['runs_per_case']} environments per point, 95 % Wilson intervals",
                  fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_link_probability(path: Path, table: dict[str, Any]) -> Path:
     """Per-UAV mean link probability to the ground station with std error bars, comm-aware off / on (Figure 24)."""
-    fig = _figure()
+    fig = new_figure(*_SIZE)
     ax = fig.add_subplot(1, 1, 1)
     uavs = _uav_ids(table)
     x = np.arange(1, len(uavs) + 1, dtype=float)
@@ -181,12 +172,12 @@ def plot_link_probability(path: Path, table: dict[str, Any]) -> Path:
     ax.grid(True, alpha=0.3)
     ax.set_title(f"{table['sweep']}: mean and std over {table['runs_per_case']} environments", fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_fim(path: Path, table: dict[str, Any]) -> Path:
     """Cumulative FIM trace at the ground station: mean and 10-90 % band per case (Figure 25)."""
-    fig = _figure()
+    fig = new_figure(*_SIZE)
     ax = fig.add_subplot(1, 1, 1)
     for c in table["cases"]:
         series = c.get("fim_trace_series")
@@ -204,7 +195,7 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
     ax.grid(True, alpha=0.3)
     ax.set_title(f"{table['sweep']}: ground station, {table['runs_per_case']} environments", fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 _PLOTS = {"success": ("fig16_success_rate.png", plot_success_rate),
@@ -340,13 +331,6 @@ def report_markdown(table: dict[str, Any], figures: Sequence[str] = ()) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_text(path: Path, text: str) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
-
-
 def write_outputs(out_dir: str | Path, table: dict[str, Any], figures: Sequence[str] = ()) -> list[Path]:
     """Write ``results.csv``, ``results.json``, the figures named in ``figures`` and ``report.md`` (last).
 
@@ -356,12 +340,12 @@ def write_outputs(out_dir: str | Path, table: dict[str, Any], figures: Sequence[
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    written = [_write_text(out / "results.csv", results_csv(table)),
-               _write_text(out / "results.json", json.dumps(table, indent=2) + "\n")]
+    written = [write_atomic(out / "results.csv", results_csv(table)),
+               write_atomic(out / "results.json", json.dumps(table, indent=2) + "\n")]
     names = []
     for key in figures:
         fname, fn = _PLOTS[key]
         written.append(fn(out / fname, table))
         names.append(fname)
-    written.append(_write_text(out / "report.md", report_markdown(table, names)))
+    written.append(write_atomic(out / "report.md", report_markdown(table, names)))
     return written

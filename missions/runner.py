@@ -21,8 +21,6 @@ at the camera frame period. It writes, into ``out_dir``:
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from collections.abc import Callable
@@ -33,6 +31,8 @@ import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, config_sha256
+from cotrack.files import write_json
+from cotrack.mavlink.transport import LineWriter
 from cotrack.worldgen import initial_conditions, rng_streams
 from gcs.core import GcsCore
 from gcs.station import mission_summary_head
@@ -82,11 +82,14 @@ def _component_seconds(m: Mission) -> dict[str, float]:
 
 
 class _TraceWriter:
-    """``trace.csv``, one row per frame, flushed every simulated second."""
+    """``trace.csv``, one row per frame, written in whole rows at least every wall second.
+
+    A run killed half-way, or stopped by a full disk, leaves whole rows only
+    (:class:`~cotrack.mavlink.transport.LineWriter`); a write error is raised
+    as the ``OSError`` of the file at the row that met it.
+    """
 
     def __init__(self, path: Path, uav_ids: list[int], target_ids: list[int]) -> None:
-        self.f = path.open("w", newline="")
-        self.w = csv.writer(self.f)
         cols = ["t"]
         for u in uav_ids:
             cols += [f"uav{u}_{c}" for c in ("n", "e", "alt", "chi", "roll", "roll_cmd", "failsafe", "link_p")]
@@ -94,17 +97,21 @@ class _TraceWriter:
             cols += [f"target{tid}_{c}" for c in ("n", "vn", "e", "ve", "est_n", "est_vn", "est_e", "est_ve",
                                                    "unc_m")]
         cols.append("fim_trace_cumulative")  # the ground station's cumulative Fisher information (its tick)
-        self.w.writerow(cols)
-        self.rows = 0
+        self.file = LineWriter(path, header=",".join(cols), flush_interval_s=1.0)
 
     def write(self, row: list[float]) -> None:
-        self.w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
-        self.rows += 1
-        if self.rows % 10 == 0:
-            self.f.flush()
+        self.file.write_line(",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in row))
+        self.check()
+
+    def check(self) -> None:
+        """Raise the write error, if any, as the file's ``OSError``."""
+        err = self.file.error
+        if err is not None:
+            raise OSError(err.errno, err.strerror or str(err), str(self.file.path))
 
     def close(self) -> None:
-        self.f.close()
+        """Write the last rows and close (never raises: :meth:`check` says whether they fitted)."""
+        self.file.close()
 
 
 def _finite(v: float) -> float | None:
@@ -168,8 +175,10 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
             trace.close()
 
     summary = _summary(m, s, wall0)
+    if trace is not None:
+        trace.check()  # the last rows, written at close
     if out is not None:
-        _write_json(out / "summary.json", summary)
+        write_json(out / "summary.json", summary)  # whole, never half a summary
         _write_replay_files(m, out)
         if figures:
             from missions.figures import write_all
@@ -216,20 +225,6 @@ def _summary(m: Mission, s: Scenario, wall0: float) -> dict[str, Any]:
                      **{f"agent{u}": dict(a.rejected) for u, a in m.agents.items()}},
     }
     return out
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-    tmp.replace(path)  # never a half-written summary
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
 
 
 def _write_replay_files(m: Mission, out: Path) -> None:

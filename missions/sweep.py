@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import errno
 import functools
 import importlib
 import json
@@ -71,6 +72,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
+from cotrack.files import os_error_text, write_atomic
 from missions import stats
 from missions.executors import ExecutorError, SweepExecutor, make_executor
 
@@ -391,13 +393,26 @@ class _RowWriter:
 
     def __init__(self, path: Path) -> None:
         _repair_tail(path)
+        self.path = path
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
     def write(self, row: dict[str, Any]) -> None:
+        """Append one row, or raise the file's ``OSError`` leaving it at its last whole line."""
         data = _json_line(row)
-        n = os.write(self.fd, data)
-        if n != len(data):  # a short write to a regular file: disk full; the reader drops the partial line
-            raise OSError(f"short write to {RUNS_FILE} ({n} of {len(data)} bytes)")
+        start = os.lseek(self.fd, 0, os.SEEK_END)
+        try:
+            done = 0
+            while done < len(data):  # a short write (the disk filled up): the next one says why
+                n = os.write(self.fd, data[done:])
+                if n <= 0:  # a regular file never does this, but a loop must not spin
+                    raise OSError(errno.EIO, "write returned 0")
+                done += n
+        except OSError as exc:
+            try:
+                os.ftruncate(self.fd, start)  # no partial line for the next append to continue
+            except OSError:
+                pass
+            raise OSError(exc.errno, exc.strerror or str(exc), str(self.path)) from exc
         os.fsync(self.fd)
 
     def close(self) -> None:
@@ -450,12 +465,6 @@ def _meta(spec: SweepSpec, scen: dict[str, Scenario], duration: float | None) ->
             "duration_s": next(iter(scen.values())).mission.duration_s,
             "cases": {c.case_id: c.overrides for c in spec.cases},
             "config_sha256_seed0": {cid: config_sha256(s) for cid, s in scen.items()}}
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 # ------------------------------------------------------------------ aggregation
@@ -664,7 +673,7 @@ def _init_dir(out: Path, meta: dict[str, Any]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for name in FINAL_FILES:
         (out / name).unlink(missing_ok=True)
-    _write_atomic(out / META_FILE, json.dumps(meta, indent=2) + "\n")
+    write_atomic(out / META_FILE, json.dumps(meta, indent=2) + "\n")
 
 
 def _progress_bar(total: int, done: int, label: str) -> Any:
@@ -817,6 +826,9 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
     except KeyboardInterrupt:
         executor.cancel()
         raise SweepInterrupted(already + n, total, runs_path) from None
+    except BaseException:  # runs.jsonl could not be written (a full disk): stop the missions, not wait for them
+        executor.cancel()
+        raise
     finally:
         writer.close()
         if bar is not None:
@@ -913,6 +925,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
         return 130
+    except OSError as exc:  # a full disk: one line; what runs.jsonl holds is kept for --resume
+        print(f"cotrack: error: {os_error_text(exc)}; the runs finished so far are kept: run it again with "
+              f"--resume once there is room", file=sys.stderr)
+        return 1
     finally:
         restore()
     if args.json:

@@ -21,6 +21,7 @@ two static targets 420 m apart (two clusters), lossless radio.
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import math
 import os
@@ -589,6 +590,39 @@ def test_record_files_cut_back_to_the_last_whole_record(tmp_path):
     with LineWriter(lines, header="t,x", append=True, flush_interval_s=0.0) as w:
         w.write_row([5, 6])
     assert lines.read_text() == "t,x\n1,2\n5,6\n"
+
+
+class _FillingDisk:
+    """``os`` for :mod:`cotrack.mavlink.transport`, whose ``write`` stores ``room`` more bytes, then ENOSPC."""
+
+    def __init__(self, room: int) -> None:
+        self.room = room
+
+    def __getattr__(self, name: str):
+        return getattr(os, name)
+
+    def write(self, fd: int, data) -> int:
+        if self.room <= 0:
+            del data  # the traceback keeps this frame: it must not keep a view of the writer's buffer
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = os.write(fd, bytes(data[:self.room]))
+        self.room -= n
+        return n
+
+
+def test_record_files_keep_the_whole_records_that_fit_when_the_disk_fills_inside_a_write(tmp_path, monkeypatch):
+    """A buffered batch that only partly fits keeps its whole records (not none of them), cut at the last."""
+    from cotrack.mavlink import transport
+
+    path = tmp_path / "trace.csv"
+    w = LineWriter(path, header="t,x", flush_interval_s=1e9)  # every row buffered until close
+    for k in range(10):
+        w.write_row([k, 10 + k])  # "k,1k\n": 5 bytes each, the header 4
+    monkeypatch.setattr(transport, "os", _FillingDisk(4 + 3 * 5 + 2))  # header, 3 rows, 2 bytes of a 4th
+    w.close()
+    assert path.read_text() == "t,x\n0,10\n1,11\n2,12\n"
+    assert isinstance(w.error, OSError) and w.error.errno == errno.ENOSPC
+    assert w.records == 4 and w.lost == 7  # header and three rows on disk, seven rows lost
 
 
 def test_full_bank_peer_plans_survive_the_wire():

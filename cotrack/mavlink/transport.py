@@ -512,13 +512,27 @@ class _RecordFile:
                     raise OSError(errno.EIO, "write returned 0")
                 done += n
         except OSError as exc:
+            # Keep the whole records that did fit (the disk filled up inside this write).
             view.release()
+            kept, n_kept = self._whole_records(bytes(self._buf[:done]))
+            self._size += kept
+            self._pending -= n_kept
             self._fail(exc)
             return
         view.release()
         self._size += done
         self._buf.clear()
         self._pending = 0
+
+    def _whole_records(self, data: bytes) -> tuple[int, int]:
+        """Bytes and number of the whole records at the start of ``data``."""
+        pos = n = 0
+        while pos < len(data):
+            end = self.record_end(data, pos)
+            if end is None:
+                break
+            pos, n = end, n + 1
+        return pos, n
 
     def _fail(self, exc: OSError) -> None:
         """Stop after a write error, leaving the file at its last whole record."""

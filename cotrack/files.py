@@ -1,0 +1,89 @@
+"""Output files written whole: a reader never sees half of one, a full disk leaves no debris.
+
+Every summary, status, statistics, table, report and figure of cotrack goes
+through :func:`write_atomic` (or :func:`write_json`): the content is written
+to a temporary file beside the target and renamed over it, so a reader (the
+launcher polling a status file, a person opening ``summary.json`` of a run
+killed half-way) sees the old file or the new one, never a mix. When the
+write fails (``ENOSPC``: disk full, a read-only place) the temporary file is
+removed and the error is raised again naming the target, for the one-line
+message of :func:`os_error_text`. Append-only records (tlogs, CSV traces,
+journals) are :class:`cotrack.mavlink.transport.LineWriter` and
+:class:`~cotrack.mavlink.transport.TlogWriter`, which keep whole records.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["write_atomic", "write_json", "json_default", "os_error_text"]
+
+
+def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object]) -> Path:
+    """Write ``path`` whole: ``data`` (text, bytes, or a function that writes the given file) into a
+    temporary file beside it, then renamed over it.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to create or replace; missing parent directories are created.
+    data : str, bytes or callable
+        The content, or ``writer(tmp_path)`` that writes it (e.g. a figure's ``savefig``).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    OSError
+        The write or the rename failed; the temporary file is gone and the error's
+        ``filename`` is ``path`` (the temporary name would only confuse).
+    """
+    p = Path(path)
+    tmp = p.with_name(f"{p.name}.{os.getpid()}.tmp")  # the pid: two processes never share one
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(data, str):
+            tmp.write_text(data)
+        elif isinstance(data, (bytes, bytearray)):
+            tmp.write_bytes(data)
+        else:
+            data(tmp)
+        tmp.replace(p)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror or str(exc), str(p)) from exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return p
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps`` ``default=``: numpy scalars and arrays, sets and frozensets as plain JSON."""
+    import numpy as np  # here: `cotrack --help` imports this module and needs no numpy
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, frozenset)):
+        return list(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON with :func:`write_atomic` (see :func:`json_default`)."""
+    return write_atomic(path, json.dumps(obj, indent=2, default=json_default) + "\n")
+
+
+def os_error_text(exc: OSError) -> str:
+    """One line for a user, as Unix tools say it: ``PATH: No space left on device`` (no path if none)."""
+    reason = exc.strerror or str(exc)
+    return f"{exc.filename}: {reason}" if exc.filename else reason

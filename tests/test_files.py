@@ -1,0 +1,101 @@
+"""Output files written whole (cotrack/files.py), and what a full disk does to the in-process commands.
+
+A full disk is emulated without root with ``RLIMIT_FSIZE`` in a child process
+(writes past the limit fail with ``EFBIG``, "File too large", exactly where
+``ENOSPC`` would), and at unit level by a writer that raises ``ENOSPC``.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cotrack.files import json_default, os_error_text, write_atomic, write_json
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_write_atomic_replaces_whole_and_returns_the_path(tmp_path: Path) -> None:
+    p = tmp_path / "a" / "b.txt"  # missing parents are created
+    assert write_atomic(p, "one\n") == p and p.read_text() == "one\n"
+    write_atomic(p, b"two\n")
+    write_atomic(p, lambda tmp: tmp.write_text("three\n"))
+    assert p.read_text() == "three\n" and sorted(x.name for x in p.parent.iterdir()) == ["b.txt"]
+
+
+def test_a_failed_write_keeps_the_old_file_leaves_no_temporary_and_names_the_target(tmp_path: Path) -> None:
+    p = tmp_path / "summary.json"
+    write_json(p, {"ok": 1})
+
+    def full_disk(tmp: Path) -> None:
+        tmp.write_text("half")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with pytest.raises(OSError) as info:
+        write_atomic(p, full_disk)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(p)
+    assert os_error_text(info.value) == f"{p}: No space left on device"
+    assert json.loads(p.read_text()) == {"ok": 1} and [x.name for x in tmp_path.iterdir()] == ["summary.json"]
+    with pytest.raises(KeyboardInterrupt):  # any interruption: still no temporary file
+        write_atomic(p, lambda tmp: (tmp.write_text("x"), (_ for _ in ()).throw(KeyboardInterrupt)))
+    assert [x.name for x in tmp_path.iterdir()] == ["summary.json"]
+
+
+def test_json_default_converts_numpy_and_sets_and_refuses_the_rest() -> None:
+    text = json.dumps({"a": np.float64(1.5), "b": np.arange(3), "c": {2}, "d": np.int32(4)}, default=json_default)
+    assert json.loads(text) == {"a": 1.5, "b": [0, 1, 2], "c": [2], "d": 4}
+    with pytest.raises(TypeError, match="object is not JSON serialisable"):
+        json.dumps(object(), default=json_default)
+    assert os_error_text(OSError(errno.EIO, "Input/output error")) == "Input/output error"
+
+
+def _with_file_size_limit(limit: int, code: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    """Run ``code`` in a child whose files cannot grow past ``limit`` bytes (a disk that fills up)."""
+    prelude = ("import resource, signal, sys\n"
+               "from cotrack.mavlink.dialect import load_dialect\n"
+               "load_dialect()  # its cache is generated (and bigger than the limit) on a fresh machine\n"
+               "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of the signal\n"
+               f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, timeout=300,
+                          cwd=cwd, env=env)
+
+
+def test_cotrack_run_on_a_full_disk_says_so_in_one_line_and_keeps_whole_trace_rows(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = _with_file_size_limit(40_000, "from missions.cli import main\n"
+                                      f"sys.exit(main(['run', 'demo', '--out', {str(out)!r}, '--quiet']))\n",
+                              tmp_path)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip() == f"cotrack: error: {out / 'trace.csv'}: File too large"
+    text = (out / "trace.csv").read_text()
+    lines = text.splitlines()
+    assert text.endswith("\n") and len(lines) > 10  # the rows that fitted, every one whole
+    assert len({len(line.split(",")) for line in lines}) == 1
+    assert not (out / "summary.json").exists() and not list(out.glob("*.tmp"))
+
+
+def test_sweep_on_a_full_disk_stops_at_once_keeps_whole_rows_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    args = ["scenario-1", "--runs", "6", "--duration", "3", "--workers", "1", "--cases", "range150-j1",
+            "--no-figures", "--out", str(out)]
+    r = _with_file_size_limit(2_000, f"from missions.sweep import main\nsys.exit(main({args!r}))\n", tmp_path)
+    assert r.returncode == 1, r.stderr
+    err = r.stderr.strip()
+    assert err.startswith(f"cotrack: error: {out / 'runs.jsonl'}: File too large;") and "--resume" in err
+    assert len(err.splitlines()) == 1
+    text = (out / "runs.jsonl").read_text()
+    kept = [json.loads(line) for line in text.splitlines()]
+    assert text.endswith("\n") and 1 <= len(kept) < 6
+    assert not (out / "results.csv").exists() and not (out / "report.md").exists()
+    done = subprocess.run([sys.executable, "-m", "missions.sweep", *args, "--resume"], capture_output=True,
+                          text=True, timeout=300, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 0, done.stderr
+    assert f"{6 - len(kept)} runs in" in done.stdout and (out / "report.md").exists()
