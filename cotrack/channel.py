@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cotrack.config import ChannelConfig
+from cotrack.files import write_atomic
 
 __all__ = [
     "link_probability",
@@ -453,7 +454,4 @@ def plot_link_curve(cfg: ChannelConfig, path: str | Path,
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper right")
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, metadata={"Software": None})
-    return out
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", metadata={"Software": None}))

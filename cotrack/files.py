@@ -14,13 +14,19 @@ journals) are :class:`cotrack.mavlink.transport.LineWriter` and
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_atomic", "write_json", "json_default", "os_error_text"]
+__all__ = ["write_atomic", "write_json", "json_default", "os_error_text", "DISK_FULL_ERRNOS", "is_disk_full"]
+
+#: Errors that say there is no room for output (disk full, quota, file size limit), not that one file is bad.
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 
 
 def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object]) -> Path:
@@ -46,7 +52,8 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
         ``filename`` is ``path`` (the temporary name would only confuse).
     """
     p = Path(path)
-    tmp = p.with_name(f"{p.name}.{os.getpid()}.tmp")  # the pid: two processes never share one
+    # pid and thread: two processes, or two missions of one Dask worker, never share a temporary file
+    tmp = p.with_name(f"{p.name}.{os.getpid()}.{threading.get_native_id()}.tmp")
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         if isinstance(data, str):
@@ -57,12 +64,18 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
             data(tmp)
         tmp.replace(p)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise OSError(exc.errno, exc.strerror or str(exc), str(p)) from exc
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise
     return p
+
+
+def _discard(tmp: Path) -> None:
+    """Remove a temporary file if it is there; never hide the error that brought us here."""
+    with contextlib.suppress(OSError):
+        tmp.unlink()
 
 
 def json_default(o: Any) -> Any:
@@ -81,6 +94,11 @@ def json_default(o: Any) -> Any:
 def write_json(path: str | Path, obj: Any) -> Path:
     """Write ``obj`` as indented JSON with :func:`write_atomic` (see :func:`json_default`)."""
     return write_atomic(path, json.dumps(obj, indent=2, default=json_default) + "\n")
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` is an ``OSError`` of :data:`DISK_FULL_ERRNOS` (no output can be written)."""
+    return isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS
 
 
 def os_error_text(exc: OSError) -> str:

@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from cotrack.config import ConfigError
-from cotrack.files import json_default, os_error_text
+from cotrack.files import is_disk_full, json_default, os_error_text
 
 EXIT_USAGE = 2
 
@@ -315,7 +315,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Output piped into `head` and closed: not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except OSError as exc:  # a full disk, a read-only place: one line, not a traceback
+    except OSError as exc:
+        # An output that cannot be written (a full disk, a read-only place, a file where a folder
+        # should be): one line naming it. Any other OSError is a bug to see with its traceback.
+        if exc.filename is None and not is_disk_full(exc):
+            raise
         print(f"cotrack: error: {os_error_text(exc)}", file=sys.stderr)
         return 1
 

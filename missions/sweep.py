@@ -72,7 +72,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
-from cotrack.files import os_error_text, write_atomic
+from cotrack.files import is_disk_full, os_error_text, write_atomic
 from missions import stats
 from missions.executors import ExecutorError, SweepExecutor, make_executor
 
@@ -378,6 +378,8 @@ def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
             fim = fim_series_from_run(run_dir, task.scenario) if task.fim_series else None
         return _ok_row(task, summary, fim, time.perf_counter() - t0)
     except Exception as exc:  # recorded as an error row, reported, retried by --resume
+        if is_disk_full(exc):
+            raise  # not this mission's fault: every later one would fail the same way, so the sweep stops
         return _error_row(task, exc, time.perf_counter() - t0)
 
 
@@ -407,13 +409,13 @@ class _RowWriter:
                 if n <= 0:  # a regular file never does this, but a loop must not spin
                     raise OSError(errno.EIO, "write returned 0")
                 done += n
+            os.fsync(self.fd)  # some file systems (NFS) report a full disk only here
         except OSError as exc:
             try:
                 os.ftruncate(self.fd, start)  # no partial line for the next append to continue
             except OSError:
                 pass
             raise OSError(exc.errno, exc.strerror or str(exc), str(self.path)) from exc
-        os.fsync(self.fd)
 
     def close(self) -> None:
         if self.fd >= 0:
@@ -813,6 +815,8 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
     try:
         for outcome in executor.run_unordered(_worker_fn(runner), pending):
             task = pending[outcome.index]
+            if outcome.error is not None and is_disk_full(outcome.error):
+                raise outcome.error  # a worker found no room for a run's files (see run_one)
             if outcome.error is not None:
                 row = _error_row(task, outcome.error, 0.0)
             else:
@@ -925,7 +929,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
         return 130
-    except OSError as exc:  # a full disk: one line; what runs.jsonl holds is kept for --resume
+    except OSError as exc:
+        if not is_disk_full(exc):
+            raise
+        # One line; what runs.jsonl holds is kept for --resume.
         print(f"cotrack: error: {os_error_text(exc)}; the runs finished so far are kept: run it again with "
               f"--resume once there is room", file=sys.stderr)
         return 1

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cotrack.files import json_default, os_error_text, write_atomic, write_json
+from cotrack.files import is_disk_full, json_default, os_error_text, write_atomic, write_json
+from missions.executors import Outcome, SweepExecutor
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -54,6 +55,8 @@ def test_json_default_converts_numpy_and_sets_and_refuses_the_rest() -> None:
     with pytest.raises(TypeError, match="object is not JSON serialisable"):
         json.dumps(object(), default=json_default)
     assert os_error_text(OSError(errno.EIO, "Input/output error")) == "Input/output error"
+    assert is_disk_full(OSError(errno.ENOSPC, "x")) and is_disk_full(OSError(errno.EFBIG, "x"))
+    assert not is_disk_full(OSError(errno.ENOENT, "x")) and not is_disk_full(ValueError("x"))
 
 
 def _with_file_size_limit(limit: int, code: str, cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -86,7 +89,9 @@ def test_sweep_on_a_full_disk_stops_at_once_keeps_whole_rows_and_resumes(tmp_pat
     out = tmp_path / "sweep"
     args = ["scenario-1", "--runs", "6", "--duration", "3", "--workers", "1", "--cases", "range150-j1",
             "--no-figures", "--out", str(out)]
-    r = _with_file_size_limit(2_000, f"from missions.sweep import main\nsys.exit(main({args!r}))\n", tmp_path)
+    limit = 2_500  # bytes per file: sweep.json (1.6 kB) fits, runs.jsonl holds three rows of about 700
+    r = _with_file_size_limit(limit, f"from missions.sweep import main\nsys.exit(main({args!r}))\n", tmp_path)
+    assert (out / "sweep.json").stat().st_size < limit, "sweep.json grew past the limit: raise it"
     assert r.returncode == 1, r.stderr
     err = r.stderr.strip()
     assert err.startswith(f"cotrack: error: {out / 'runs.jsonl'}: File too large;") and "--resume" in err
@@ -99,3 +104,83 @@ def test_sweep_on_a_full_disk_stops_at_once_keeps_whole_rows_and_resumes(tmp_pat
                           text=True, timeout=300, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert done.returncode == 0, done.stderr
     assert f"{6 - len(kept)} runs in" in done.stdout and (out / "report.md").exists()
+
+
+class _Recording(SweepExecutor):
+    """Runs the tasks in this process, in order, and records whether it was cancelled."""
+
+    kind = "recording-test"
+
+    def __init__(self) -> None:
+        self.cancelled = False
+
+    @property
+    def workers(self) -> int:
+        return 1
+
+    def run_unordered(self, fn, items):
+        for i, item in enumerate(items):
+            if self.cancelled:
+                return
+            try:  # as the process pool and Dask hand over a task's exception
+                yield Outcome(i, value=fn(item))
+            except Exception as exc:
+                yield Outcome(i, error=exc)
+
+    def cancel(self) -> None:
+        self.cancelled = True
+
+    def close(self) -> None:
+        pass
+
+
+class _NoRoomForRunFiles:
+    """A runner whose run directories have no room: what a full /tmp does to a Scenario II mission."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, scenario, out_dir, **kw):
+        self.calls += 1
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(Path(out_dir) / "trace.csv"))
+
+
+def test_a_worker_that_finds_no_room_stops_the_sweep_and_cancels_the_rest(tmp_path: Path) -> None:
+    """Disk full inside a mission is no error row of that environment: the sweep cancels and says why."""
+    from missions import sweep
+
+    ex, runner = _Recording(), _NoRoomForRunFiles()
+    with pytest.raises(OSError) as info:
+        sweep.run_sweep("scenario-1", runs=4, duration=3.0, executor=ex, runner=runner, out=tmp_path,
+                        cases=["range150-j1"], figures=False, keep_runs=True)
+    assert info.value.errno == errno.ENOSPC and info.value.filename.endswith("trace.csv")
+    assert ex.cancelled and runner.calls == 1
+    assert sweep.read_rows(tmp_path / sweep.RUNS_FILE) == []  # no error row blames the environment
+
+
+def test_an_interrupt_inside_a_buffered_write_keeps_the_file_whole_and_the_writer_usable(tmp_path: Path,
+                                                                                      monkeypatch) -> None:
+    """Ctrl-C right after a partial write (before it is counted): the torn record is cut, the rest follows."""
+    from cotrack.mavlink import transport
+    from cotrack.mavlink.transport import LineWriter
+
+    class InterruptedOnce:
+        def __getattr__(self, name):
+            return getattr(os, name)
+
+        def write(self, fd, data):
+            os.write(fd, bytes(data[:7]))  # "t,x\n0,1" of the batch reaches the file ...
+            monkeypatch.setattr(transport, "os", os)
+            del data
+            raise KeyboardInterrupt  # ... and the interrupt comes before the count
+
+    path = tmp_path / "t.csv"
+    w = LineWriter(path, header="t,x", flush_interval_s=1e9)
+    for k in range(3):
+        w.write_row([k, 10 + k])
+    monkeypatch.setattr(transport, "os", InterruptedOnce())
+    with pytest.raises(KeyboardInterrupt):
+        w.flush()
+    assert path.read_text() == "t,x\n"  # the torn row is cut
+    w.close()  # no BufferError; the rest is written once
+    assert path.read_text() == "t,x\n0,10\n1,11\n2,12\n" and w.error is None and w.records == 4

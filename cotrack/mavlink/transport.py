@@ -414,9 +414,11 @@ class _RecordFile:
     Records are buffered and written with ``os.write`` in whole records, so a
     process killed at any instant leaves only complete records on disk. A
     write error (``ENOSPC``: disk full, ``EIO``, ...) never raises: the file
-    is cut back to its last whole record, :attr:`error` keeps the exception,
-    and later records are counted in :attr:`lost` and dropped; the owner
-    decides whether to stop (the services do, saying why).
+    is cut back to the last whole record that reached it, :attr:`error`
+    keeps the exception, and later records are counted in :attr:`lost` and
+    dropped; the owner decides whether to stop (the services do, saying
+    why). An interrupt inside a write (Ctrl-C) is raised after the same cut,
+    and the next flush writes the rest.
 
     Parameters
     ----------
@@ -503,29 +505,41 @@ class _RecordFile:
         self._last_flush = time.monotonic() if now is None else now
         if self._fd is None or not self._buf:
             return
-        view = memoryview(self._buf)
         done = 0
         try:
-            while done < len(view):
-                n = os.write(self._fd, view[done:])
-                if n <= 0:  # a regular file never does this, but a loop must not spin
-                    raise OSError(errno.EIO, "write returned 0")
-                done += n
-        except OSError as exc:
-            # Keep the whole records that did fit (the disk filled up inside this write).
-            view.release()
-            kept, n_kept = self._whole_records(bytes(self._buf[:done]))
+            with memoryview(self._buf) as view:
+                while done < len(view):
+                    n = os.write(self._fd, view[done:])
+                    if n <= 0:  # a regular file never does this, but a loop must not spin
+                        raise OSError(errno.EIO, "write returned 0")
+                    done += n
+        except BaseException as exc:
+            # The disk filled up (or Ctrl-C came) inside this batch: keep its whole records that reached
+            # the file, cut the torn one. The file's size says what reached it: an interrupt can come
+            # between a write and the count.
+            try:
+                done = os.fstat(self._fd).st_size - self._size
+            except OSError:
+                pass
+            kept, n_kept = self._whole_records(bytes(self._buf[:max(done, 0)]))
             self._size += kept
             self._pending -= n_kept
-            self._fail(exc)
-            return
-        view.release()
+            if isinstance(exc, OSError):
+                self._fail(exc)
+                return
+            del self._buf[:kept]  # the rest, from a record boundary, is written by the next flush
+            try:
+                os.ftruncate(self._fd, self._size)
+                os.lseek(self._fd, self._size, os.SEEK_SET)  # (an O_APPEND file writes at its end anyway)
+            except OSError:
+                pass
+            raise
         self._size += done
         self._buf.clear()
         self._pending = 0
 
     def _whole_records(self, data: bytes) -> tuple[int, int]:
-        """Bytes and number of the whole records at the start of ``data``."""
+        """Bytes and number of the whole records at the start of ``data`` (after a failed write only)."""
         pos = n = 0
         while pos < len(data):
             end = self.record_end(data, pos)
@@ -656,6 +670,10 @@ class LineWriter(_RecordFile):
     def record_end(data: bytes | memoryview, pos: int) -> int | None:
         end = bytes(data[pos:]).find(b"\n")
         return None if end < 0 else pos + end + 1
+
+    def _whole_records(self, data: bytes) -> tuple[int, int]:
+        end = data.rfind(b"\n") + 1  # one pass, not a copy per line
+        return end, data.count(b"\n", 0, end)
 
     @classmethod
     def repair(cls, path: str | Path) -> int:

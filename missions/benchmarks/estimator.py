@@ -57,6 +57,7 @@ from cotrack.estimation import (
     process_noise,
     transition,
 )
+from cotrack.files import write_atomic
 
 __all__ = ["run", "chapter3", "consistency", "timing", "q_study", "road_study"]
 
@@ -256,7 +257,7 @@ def _figures(c: _Case, title: str, tracks_png: Path, errors_png: Path) -> None:
     ax2.set_title("(b) Fisher information")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(tracks_png, dpi=110)
+    write_atomic(tracks_png, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
     plt.close(fig)
 
     fig, axs = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
@@ -276,7 +277,7 @@ def _figures(c: _Case, title: str, tracks_png: Path, errors_png: Path) -> None:
         ax.set_xlabel("time [s]")
     fig.suptitle(f"{title}: state estimation errors and 3-sigma bounds")
     fig.tight_layout()
-    fig.savefig(errors_png, dpi=110)
+    write_atomic(errors_png, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
     plt.close(fig)
 
 
@@ -706,5 +707,5 @@ def _consistency_figure(series: dict, mc: dict, path: Path) -> None:
     a2.set_ylabel("RMSE / sqrt(PCRLB)")
     a2.set_xlabel("time [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
     plt.close(fig)
