@@ -623,6 +623,7 @@ def test_record_files_keep_the_whole_records_that_fit_when_the_disk_fills_inside
     assert path.read_text() == "t,x\n0,10\n1,11\n2,12\n"
     assert isinstance(w.error, OSError) and w.error.errno == errno.ENOSPC
     assert w.records == 4 and w.lost == 7  # header and three rows on disk, seven rows lost
+    assert w.bytes == path.stat().st_size
 
 
 def test_full_bank_peer_plans_survive_the_wire():

@@ -184,3 +184,4 @@ def test_an_interrupt_inside_a_buffered_write_keeps_the_file_whole_and_the_write
     assert path.read_text() == "t,x\n"  # the torn row is cut
     w.close()  # no BufferError; the rest is written once
     assert path.read_text() == "t,x\n0,10\n1,11\n2,12\n" and w.error is None and w.records == 4
+    assert w.bytes == path.stat().st_size

@@ -524,11 +524,11 @@ class _RecordFile:
             kept, n_kept = self._whole_records(bytes(self._buf[:max(done, 0)]))
             self._size += kept
             self._pending -= n_kept
+            del self._buf[:kept]  # the rest starts at a record boundary
             if isinstance(exc, OSError):
                 self._fail(exc)
                 return
-            del self._buf[:kept]  # the rest, from a record boundary, is written by the next flush
-            try:
+            try:  # an interrupt: the next flush writes the rest
                 os.ftruncate(self._fd, self._size)
                 os.lseek(self._fd, self._size, os.SEEK_SET)  # (an O_APPEND file writes at its end anyway)
             except OSError:
@@ -553,6 +553,7 @@ class _RecordFile:
         self.error = exc
         self.lost += self._pending
         self.records -= self._pending
+        self.bytes -= len(self._buf)
         self._buf.clear()
         self._pending = 0
         fd, self._fd = self._fd, None
