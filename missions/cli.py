@@ -172,11 +172,18 @@ def _print_summary(summary: dict[str, Any], out: str | None) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from cotrack.config import load_scenario
+    from missions.interrupts import sigterm_as_interrupt
     from missions.runner import run_mission
 
     s = load_scenario(args.scenario, _scenario_overrides(args))
     out = args.out or f"out/{s.name}"
-    summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(), figures=not args.no_figures)
+    try:
+        with sigterm_as_interrupt():  # SIGTERM like Ctrl-C: the trace keeps every row up to the stop
+            summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(),
+                                  figures=not args.no_figures)
+    except KeyboardInterrupt:
+        print(f"cotrack: interrupted; the trace up to there is in {out}/trace.csv", file=sys.stderr)
+        return 130
     if args.json:
         _print_json(summary)
     elif not args.quiet:

@@ -40,13 +40,16 @@ from missions.bus import InMemoryBus
 from sim_bridge.core import SimBridgeCore
 from uav_agent.core import AgentCore
 
-__all__ = ["run_mission", "SUMMARY_KEYS", "WALL_CLOCK_KEYS"]
+__all__ = ["run_mission", "SUMMARY_KEYS", "WALL_CLOCK_KEYS", "RUN_OUTPUTS"]
 
 SUMMARY_KEYS = ("scenario", "seed", "success", "failure_time_s", "uncertainty_definition",
                 "max_uncertainty_m", "per_target", "rmse_m", "nees_mean", "agents", "link_probability",
                 "delivery_ratio", "fim_trace_cumulative", "planner_ms", "sim_s", "wall_s", "config_sha256")
 #: Fields that depend on the machine's speed, not on the mission.
 WALL_CLOCK_KEYS = ("wall_s", "planner_ms", "component_s")
+#: What a run writes into its directory besides ``trace.csv``, all at the end.
+RUN_OUTPUTS = ("summary.json", "estimator.json", "priors.csv", "bearings.csv", "estimates.csv",
+               "map.png", "uncertainty.png", "links.png", "w2.png")
 
 
 class Mission:
@@ -138,6 +141,8 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+        for name in RUN_OUTPUTS:  # an earlier run's, which an interrupted run would leave beside its trace
+            (out / name).unlink(missing_ok=True)
     m = Mission(s, record=out is not None)  # the filter record is only written out
     uav_ids = [int(u) for u in m.initial.uav_ids]
     target_ids = [int(t) for t in m.initial.target_ids]

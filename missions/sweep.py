@@ -58,7 +58,6 @@ import importlib
 import json
 import math
 import os
-import signal
 import sys
 import tempfile
 import threading
@@ -75,6 +74,7 @@ from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from cotrack.files import is_disk_full, os_error_text, write_atomic
 from missions import stats
 from missions.executors import ExecutorError, SweepExecutor, make_executor
+from missions.interrupts import sigterm_as_interrupt
 
 __all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "sweep_names",
            "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
@@ -898,30 +898,15 @@ def _print_table(table: dict[str, Any]) -> None:
             print(f"  report: {f}")
 
 
-def _sigterm_as_interrupt() -> Callable[[], None]:
-    """While a sweep runs from the command line, SIGTERM stops it like Ctrl-C (cancel, keep runs.jsonl).
-
-    Returns the function that restores the previous handler (a no-op off the main thread).
-    """
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def interrupt(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    return lambda: signal.signal(signal.SIGTERM, previous)
-
-
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run ``cotrack sweep``; returns the exit code (2 for a bad request, 130 interrupted, 1 with error runs)."""
-    restore = _sigterm_as_interrupt()
     try:
-        table = run_sweep(args.name, runs=args.runs, workers=args.workers, scheduler=args.scheduler,
-                          out=args.out, resume=args.resume, duration=args.duration,
-                          progress=sys.stderr.isatty(), keep_runs=args.keep_runs,
-                          connect_timeout=args.connect_timeout, figures=not args.no_figures,
-                          cases=args.cases)
+        with sigterm_as_interrupt():  # SIGTERM stops it like Ctrl-C: cancel, keep runs.jsonl
+            table = run_sweep(args.name, runs=args.runs, workers=args.workers, scheduler=args.scheduler,
+                              out=args.out, resume=args.resume, duration=args.duration,
+                              progress=sys.stderr.isatty(), keep_runs=args.keep_runs,
+                              connect_timeout=args.connect_timeout, figures=not args.no_figures,
+                              cases=args.cases)
     except (SweepError, ConfigError) as exc:
         print(f"cotrack: error: {exc}", file=sys.stderr)
         return 2
@@ -936,8 +921,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"cotrack: error: {os_error_text(exc)}; the runs finished so far are kept: run it again with "
               f"--resume once there is room", file=sys.stderr)
         return 1
-    finally:
-        restore()
     if args.json:
         print(json.dumps(_table_json(table), indent=2))
     else:

@@ -185,3 +185,29 @@ def test_an_interrupt_inside_a_buffered_write_keeps_the_file_whole_and_the_write
     w.close()  # no BufferError; the rest is written once
     assert path.read_text() == "t,x\n0,10\n1,11\n2,12\n" and w.error is None and w.records == 4
     assert w.bytes == path.stat().st_size
+
+
+def test_sigterm_stops_cotrack_run_like_ctrl_c_leaving_whole_rows_and_no_stale_outputs(tmp_path: Path) -> None:
+    """A batch system's SIGTERM: exit 130 with one line, the trace flushed to its last whole row, and no
+    summary of an earlier run in the directory passing for this one's."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "summary.json").write_text('{"earlier": true}\n')
+    p = subprocess.Popen([sys.executable, "-m", "missions.cli", "run", "urban-5x9", "--duration", "600",
+                          "--out", str(out), "--quiet", "--no-figures"], stderr=subprocess.PIPE, text=True,
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    trace = out / "trace.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not trace.exists() or trace.read_text().count("\n") < 3):
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert err.strip() == f"cotrack: interrupted; the trace up to there is in {out}/trace.csv"
+    text = trace.read_text()
+    lines = text.splitlines()
+    assert text.endswith("\n") and len(lines) >= 3 and len({len(x.split(",")) for x in lines}) == 1
+    assert float(lines[-1].split(",")[0]) < 600.0 and not (out / "summary.json").exists()
