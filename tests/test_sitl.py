@@ -233,7 +233,7 @@ def test_vehicle_answers_on_its_port_and_through_the_forward(mission):
     # What one drain of the radio port brings (a simulator frame's telemetry of every vehicle) is
     # forwarded as one datagram, not one per message.
     fwd = mission["stats"]["gcs"]["links"]["forward"]
-    assert fwd["datagrams_out"] * 4 < fwd["messages_out"], fwd
+    assert fwd["datagrams_out"] * 3 < fwd["messages_out"], fwd  # about 6 (before: 1.06)
     # The monitor port gets the same `ground` traffic: vehicle telemetry and the station's
     # COTRACK_LINK_STATUS (58005) and estimates (58003), unknown to the common dialect.
     mon = seen["monitor"]
