@@ -119,6 +119,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise UserError("--speedups is for `cotrack bench sitl`")
         options["speedups"] = args.speedups
     result = mod.run(**options)
+    from missions.environment import describe_environment
+
+    result["environment"] = describe_environment()  # what the figures were measured on (CPU, BLAS kernels)
     if args.json:
         _print_json(result)
     else:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.files import write_atomic
+from missions.environment import environment_line
 from missions.figures import new_figure, save_png
 
 __all__ = ["THESIS", "CSV_COLUMNS", "results_csv", "plot_success_rate", "plot_link_probability", "plot_fim",
@@ -317,6 +318,9 @@ def report_markdown(table: dict[str, Any], figures: Sequence[str] = ()) -> str:
                 if table.get("runs_per_min_per_worker") else "")
              + (f"; the other {earlier} runs were completed by earlier invocations (`--resume`) and read from "
                 f"runs.jsonl" if earlier > 0 else "") + ".",
+             *([f"* Numerical environment: {environment_line(table['environment'])}. Rows repeat bit for bit "
+                f"on the same BLAS kernels; elsewhere a last-bit difference can change a chaotic mission's "
+                f"path, so compare other machines' sweeps statistically."] if table.get("environment") else []),
              "", "## Results", "", *_case_table(table), ""]
     if table["sweep"] == "scenario-1":
         lines += _scenario_1_section(table)

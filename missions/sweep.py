@@ -73,6 +73,7 @@ import numpy as np
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from cotrack.files import is_disk_full, os_error_text, write_atomic
 from missions import stats
+from missions.environment import describe_environment
 from missions.executors import ExecutorError, SweepExecutor, make_executor
 from missions.interrupts import sigterm_as_interrupt
 
@@ -794,6 +795,8 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         else None,
         "mission_wall_s_median": result["mission_wall_s_median"],
         "out_dir": str(out_dir),
+        # this process's; a Dask cluster's workers should match it (rows are bit-identical per environment)
+        "environment": describe_environment(),
     })
     from missions.report import write_outputs
 

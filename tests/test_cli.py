@@ -80,3 +80,12 @@ def test_bench_speedups_are_checked(value, why, capsys):
 def test_bench_speedups_only_for_sitl(capsys):
     assert main(["bench", "mission", "--speedups", "2,4"]) == 2
     assert "--speedups is for `cotrack bench sitl`" in capsys.readouterr().err
+
+
+def test_bench_json_says_what_it_was_measured_on(capsys):
+    """Every benchmark's JSON carries the CPU and the BLAS kernels beside the core count."""
+    assert main(["bench", "channel", "--json"]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    env = obj["environment"]
+    assert obj["cores"] >= 1 and env["cpu"] and env["python"].count(".") == 2
+    assert env["blas"] and all(b["library"] and b["kernel"] for b in env["blas"])

@@ -32,7 +32,7 @@ RUNS = 2
 CASES_1 = ["range150-j1", "range150-j1+j2"]
 #: Keys that depend on the machine, the executor or the directory, not on the missions.
 MACHINE_KEYS = {"wall_s", "workers", "executor", "missions_run", "runs_per_min_per_worker",
-                "mission_wall_s_median", "out_dir", "files"}
+                "mission_wall_s_median", "out_dir", "files", "environment"}
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -193,6 +193,11 @@ def test_reference_sweep_outputs(reference: dict[str, Any]) -> None:
     assert "10 s simulated" in report and "500 m" in report and "30-40" in report
     assert table["uncertainty_definition"] in report
     assert table["runs_per_min_per_worker"] > 0
+    # What the rows are bit-identical on: the versions and the BLAS kernels picked for this CPU.
+    env = table["environment"]
+    assert env["packages"]["numpy"] == np.__version__ and env["blas"] and all(b["kernel"] for b in env["blas"])
+    assert f"Numerical environment: Python {env['python']}, numpy {np.__version__}" in report
+    assert f"({env['blas'][0]['kernel']} kernels)" in report
 
 
 def test_worker_count_does_not_change_results(reference: dict[str, Any], tmp_path: Path) -> None:
