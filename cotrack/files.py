@@ -23,7 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_atomic", "write_json", "json_default", "os_error_text", "DISK_FULL_ERRNOS", "is_disk_full"]
+__all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
+           "is_disk_full"]
 
 #: Errors that say there is no room for output (disk full, quota, file size limit), not that one file is bad.
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
@@ -65,7 +66,7 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
         tmp.replace(p)
     except OSError as exc:
         _discard(tmp)
-        raise OSError(exc.errno, exc.strerror or str(exc), str(p)) from exc
+        raise naming(exc, p) from exc
     except BaseException:
         _discard(tmp)
         raise
@@ -94,6 +95,11 @@ def json_default(o: Any) -> Any:
 def write_json(path: str | Path, obj: Any) -> Path:
     """Write ``obj`` as indented JSON with :func:`write_atomic` (see :func:`json_default`)."""
     return write_atomic(path, json.dumps(obj, indent=2, default=json_default) + "\n")
+
+
+def naming(exc: OSError, path: str | Path) -> OSError:
+    """``exc`` again, with ``path`` as its file (what :func:`os_error_text` names)."""
+    return OSError(exc.errno, exc.strerror or str(exc), str(path))
 
 
 def is_disk_full(exc: BaseException) -> bool:

@@ -31,7 +31,7 @@ import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, config_sha256
-from cotrack.files import write_json
+from cotrack.files import naming, write_json
 from cotrack.mavlink.transport import LineWriter
 from cotrack.worldgen import initial_conditions, rng_streams
 from gcs.core import GcsCore
@@ -108,9 +108,8 @@ class _TraceWriter:
 
     def check(self) -> None:
         """Raise the write error, if any, as the file's ``OSError``."""
-        err = self.file.error
-        if err is not None:
-            raise OSError(err.errno, err.strerror or str(err), str(self.file.path))
+        if self.file.error is not None:
+            raise naming(self.file.error, self.file.path)
 
     def close(self) -> None:
         """Write the last rows and close (never raises: :meth:`check` says whether they fitted)."""

@@ -52,12 +52,10 @@ from __future__ import annotations
 
 import argparse
 import csv
-import errno
 import functools
 import importlib
 import json
 import math
-import os
 import sys
 import tempfile
 import threading
@@ -71,7 +69,8 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
-from cotrack.files import is_disk_full, os_error_text, write_atomic
+from cotrack.files import is_disk_full, naming, os_error_text, write_atomic
+from cotrack.mavlink.transport import LineWriter
 from missions import stats
 from missions.environment import describe_environment
 from missions.executors import ExecutorError, SweepExecutor, make_executor
@@ -387,51 +386,26 @@ def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
 # ------------------------------------------------------------------ storage
 
 
-def _json_line(row: dict[str, Any]) -> bytes:
-    return (json.dumps(row, sort_keys=True, separators=(",", ":"), allow_nan=False) + "\n").encode()
-
-
 class _RowWriter:
-    """Appends rows to ``runs.jsonl``: one ``os.write`` per line, then fsync (a kill leaves whole lines)."""
+    """Appends rows to ``runs.jsonl``, each written whole and ``fsync``-ed before the next.
+
+    A :class:`~cotrack.mavlink.transport.LineWriter`: a torn last line left by a
+    killed sweep is cut first, and a write or ``fsync`` that fails (a full
+    disk) leaves the file at its last whole, confirmed line and is raised as
+    the file's ``OSError``.
+    """
 
     def __init__(self, path: Path) -> None:
-        _repair_tail(path)
-        self.path = path
-        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self.file = LineWriter(path, append=True, flush_interval_s=0.0)
 
     def write(self, row: dict[str, Any]) -> None:
-        """Append one row, or raise the file's ``OSError`` leaving it at its last whole line."""
-        data = _json_line(row)
-        start = os.lseek(self.fd, 0, os.SEEK_END)
-        try:
-            done = 0
-            while done < len(data):  # a short write (the disk filled up): the next one says why
-                n = os.write(self.fd, data[done:])
-                if n <= 0:  # a regular file never does this, but a loop must not spin
-                    raise OSError(errno.EIO, "write returned 0")
-                done += n
-            os.fsync(self.fd)  # some file systems (NFS) report a full disk only here
-        except OSError as exc:
-            try:
-                os.ftruncate(self.fd, start)  # no partial line for the next append to continue
-            except OSError:
-                pass
-            raise OSError(exc.errno, exc.strerror or str(exc), str(self.path)) from exc
+        self.file.write_line(json.dumps(row, sort_keys=True, separators=(",", ":"), allow_nan=False))
+        self.file.sync()
+        if self.file.error is not None:
+            raise naming(self.file.error, self.file.path)
 
     def close(self) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-
-
-def _repair_tail(path: Path) -> None:
-    """Cut a half-written last line (the process was killed inside a write) so appends stay line-aligned."""
-    if not path.exists():
-        return
-    with path.open("rb+") as f:
-        data = f.read()
-        if data and not data.endswith(b"\n"):
-            f.truncate(data.rfind(b"\n") + 1)
+        self.file.close()
 
 
 def read_rows(path: str | Path) -> list[dict[str, Any]]:

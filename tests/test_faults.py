@@ -626,6 +626,36 @@ def test_record_files_keep_the_whole_records_that_fit_when_the_disk_fills_inside
     assert w.bytes == path.stat().st_size
 
 
+def test_record_file_sync_cuts_what_a_failed_fsync_could_not_confirm(tmp_path, monkeypatch):
+    """A file system that reports the full disk only at fsync (NFS): the unconfirmed record goes, the file stops."""
+    from cotrack.mavlink import transport
+
+    class FsyncFailsSecondTime:
+        calls = 0
+
+        def __getattr__(self, name):
+            return getattr(os, name)
+
+        def fsync(self, fd):
+            self.calls += 1
+            if self.calls == 2:
+                raise OSError(errno.EDQUOT, os.strerror(errno.EDQUOT))
+            os.fsync(fd)
+
+    path = tmp_path / "runs.jsonl"
+    monkeypatch.setattr(transport, "os", FsyncFailsSecondTime())
+    w = LineWriter(path, flush_interval_s=0.0)
+    w.write_line("one")
+    w.sync()
+    w.write_line("two")
+    w.sync()
+    assert path.read_text() == "one\n" and w.error.errno == errno.EDQUOT
+    assert (w.records, w.lost, w.bytes) == (1, 1, 4)
+    w.write_line("three")  # after the error: counted lost, never written
+    w.close()
+    assert path.read_text() == "one\n" and w.lost == 2
+
+
 def test_full_bank_peer_plans_survive_the_wire():
     """A plan at the roll limit, through COTRACK_PLAN (float32), is taken by the peers."""
     from uav_agent.peers import PeerPlan, PeerTable

@@ -461,6 +461,7 @@ class _RecordFile:
         self.lost = 0
         #: The write error that stopped the file, or None.
         self.error: OSError | None = None
+        self._synced = (self._size, 0)  # bytes on disk and records confirmed by the last sync()
 
     @staticmethod
     def record_end(data: bytes | memoryview, pos: int) -> int | None:
@@ -566,6 +567,27 @@ class _RecordFile:
                 os.close(fd)
             except OSError:
                 pass
+
+    def sync(self) -> None:
+        """Write what is buffered and ``fsync`` it (a journal whose every record must survive a crash).
+
+        Some file systems (NFS) report a full disk only at ``fsync``: a failure
+        then cuts what no ``sync`` had confirmed yet and stops the file like a
+        write error (:attr:`error`, :attr:`lost`).
+        """
+        self.flush()
+        if self._fd is None:
+            return
+        try:
+            os.fsync(self._fd)
+        except OSError as exc:
+            size, records = self._synced
+            self.lost += self.records - records
+            self.bytes -= self._size - size
+            self.records, self._size = records, size
+            self._fail(exc)
+            return
+        self._synced = (self._size, self.records)
 
     def flush_if_due(self) -> None:
         """Write what was buffered more than ``flush_interval_s`` ago (call it from an idle loop)."""
