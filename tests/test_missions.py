@@ -334,6 +334,76 @@ def test_a_late_or_failing_plan_is_neither_stale_nor_retried(monkeypatch):
     assert m.sim.counters()["failsafe_entries"] == 0  # the roll command kept flowing
 
 
+def _threaded(m: Mission) -> list:
+    """Give every agent of ``m`` a planner thread, as the SITL agent has (``uav_agent`` without --plan-inline)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pools = []
+    for a in m.agents.values():
+        a.plan_executor = ThreadPoolExecutor(max_workers=1)
+        pools.append(a.plan_executor)
+    return pools
+
+
+def test_plans_on_a_planner_thread_equal_the_inline_plans():
+    """With a planner thread each plan is computed from the snapshot taken a frame ahead while the
+    ticks run on, and taken (waited for) when its period starts: over a whole lossy mission every plan
+    flown, the agents' filters and the station's estimates equal those of the inline planning bit for
+    bit."""
+    s = load_scenario("relay-2x1", {"mission.seed": 3, "mission.duration_s": 30.0})
+    inline, threaded = Mission(s), Mission(s)
+    pools = _threaded(threaded)
+    try:
+        for k in range(int(round(s.mission.duration_s / inline.dt)) + 1):
+            inline.step(k * inline.dt)
+            threaded.step(k * threaded.dt)
+    finally:
+        for a in threaded.agents.values():
+            a.close()
+        for pool in pools:
+            pool.shutdown(wait=True)
+    for u, a in inline.agents.items():
+        b = threaded.agents[u]
+        assert len(a.plan_log) >= 14 and b.plan_log == a.plan_log
+        at_zero = int(b.plan_log[0][0] == 0.0)  # a plan for t = 0 has no earlier frame: computed inline
+        assert len(b.plan_wait_s) == len(b.plan_log) - at_zero and a.plan_wait_s == []
+        for ea, eb in zip(a.estimator.estimate_arrays(), b.estimator.estimate_arrays()):
+            assert np.array_equal(np.asarray(ea), np.asarray(eb))
+    for ea, eb in zip(inline.gcs.station.estimator.estimate_arrays(), threaded.gcs.station.estimator.estimate_arrays()):
+        assert np.array_equal(np.asarray(ea), np.asarray(eb))
+
+
+def test_a_plan_failing_on_the_planner_thread_is_counted_and_not_retried(monkeypatch):
+    """The planner's exception reaches the tick that starts the period: counted as a tick error, the
+    period is not flown, the next one is planned and flown as usual, and the vehicle keeps its commands."""
+    import uav_agent.planner as planner_mod
+
+    s = load_scenario("urban-2x3", {"mission.seed": 1, "mission.duration_s": 12.0})
+    m = Mission(s)
+    pools = _threaded(m)
+    a = m.agents[1]
+    plan = planner_mod.Planner.plan
+    boom = {"left": 1}
+
+    def failing(self, t_start, *args, **kw):
+        if self is a.planner and t_start > 3.0 and boom["left"]:
+            boom["left"] -= 1
+            raise RuntimeError("injected")
+        return plan(self, t_start, *args, **kw)
+
+    monkeypatch.setattr(planner_mod.Planner, "plan", failing)
+    try:
+        for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+            m.step(k * m.dt)
+    finally:
+        a.close()
+        for pool in pools:
+            pool.shutdown(wait=True)
+    assert boom["left"] == 0 and a.rejected["tick_error:RuntimeError"] == 1
+    assert [r[0] for r in a.plan_log] == pytest.approx([0.0, 2.0, 6.0, 8.0, 10.0, 12.0])  # 4.0 failed
+    assert m.sim.counters()["failsafe_entries"] == 0
+
+
 def test_j2_single_with_the_default_timing_reaches_and_keeps_the_target():
     """The thesis' Scenario I cases 1-2 property with the one-frame plan lead, over seeds: J1+J2 always
     reaches the target and w2 is 0 for most of the rest of the mission (measured on seeds 8-39: the

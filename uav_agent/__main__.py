@@ -17,6 +17,12 @@ on both links (MAV_TYPE_ONBOARD_CONTROLLER); MAV_STATE_CRITICAL after
 (the radio's last deliveries), writes its statistics (``--stats``) and
 exits 0.
 
+Plans are computed on a planner thread (``--plan-inline``: inside the tick,
+as in-process): the tick ``planner.lead_frames`` ahead of a period takes the
+plan's inputs and submits it, the frames until the period starts keep their
+commands on time, and the tick that starts it flies the result (the same plan
+as inline, bit for bit; see ``AgentCore(plan_executor=...)``).
+
 Failures: with ``--sim-timeout S`` the agent exits cleanly (code 3) when its
 vehicle has been silent for ``S`` wall seconds (default: it reports the
 loss and waits). It logs every peer whose plans stop (``PeerTable``
@@ -35,6 +41,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
@@ -45,6 +52,15 @@ from cotrack.nodes import parse_address
 from cotrack import service as svc
 
 __all__ = ["AgentService", "build_parser", "main"]
+
+#: The interpreter's thread switch interval with the planner thread on [s].
+PLAN_SWITCH_INTERVAL_S = 0.001
+
+
+def _summary_ms(values: Sequence[float]) -> dict[str, Any]:
+    series = svc.Series()
+    series.values = [float(v) for v in values]
+    return series.summary(1e3, 3)
 
 
 class AgentService(svc.Service):
@@ -60,7 +76,15 @@ class AgentService(svc.Service):
         from uav_agent.core import AgentCore
 
         self.n = n
-        self.core = AgentCore(scenario, n, initial_conditions(scenario))
+        # Plans are computed on a thread of their own (unless --plan-inline), so that the frames
+        # between a plan's start and its period keep their commands on time.
+        self.plan_executor = (None if args.plan_inline
+                              else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"planner-{n}"))
+        if self.plan_executor is not None:
+            # The frame's messages wait for the planner's GIL at most this long (default 5 ms,
+            # half a frame at 10x): the planner yields it every millisecond.
+            sys.setswitchinterval(PLAN_SWITCH_INTERVAL_S)
+        self.core = AgentCore(scenario, n, initial_conditions(scenario), plan_executor=self.plan_executor)
         self.vehicle_link = self.connect("vehicle", self.plan.host, self.plan.vehicle(n))
         self.radio_link = self.connect("radio", self.plan.host, self.plan.radio)
         self.clock = svc.StampClock()
@@ -69,7 +93,8 @@ class AgentService(svc.Service):
         self.lost = False
         self.complete = False
         self.tick_wall = svc.Series()  # wall seconds per core.tick
-        self.plan_wall = svc.Series()  # wall seconds of the ticks that planned
+        self.plan_wall = svc.Series()  # wall seconds per plan computation (allocation and planner)
+        self._plans_seen = 0  # plan computations already put into plan_wall
         #: plans whose tick took longer than a control period of wall time at the speedup
         self.plans_over_budget = 0
         self._peers_active: list[int] | None = None
@@ -89,23 +114,31 @@ class AgentService(svc.Service):
     # ------------------------------------------------------------ loop
 
     def _tick(self, now: float) -> None:
-        computed, flown = len(self.core.planner_s), len(self.core.plan_log)
+        flown = len(self.core.plan_log)
         t0 = time.perf_counter()
         self.route(self.core.tick(now))
         dt = time.perf_counter() - t0
         self.note_tick(now)
         self.tick_wall.add(dt)
         self.clock.ticked = now
-        if len(self.core.planner_s) != computed:  # this tick planned (a frame ahead of the period)
-            self.plan_wall.add(dt)
-            if dt > self.s.planner.period_s / self.speedup:
-                self.plans_over_budget += 1
+        self._note_plans()
         if len(self.core.plan_log) != flown:  # a period started with its plan
             self._report_team(now)
         frame = self.time_report(now)
         if frame is not None:  # to the simulator and to the radio (both pace --lockstep on it)
             self.vehicle_link.send_frame(frame)
             self.radio_link.send_frame(frame)
+
+    def _note_plans(self) -> None:
+        """Put the plan computations finished since the last call into ``plan_wall`` and the budget count."""
+        samples = self.core.planner_s
+        budget = self.s.planner.period_s / self.speedup
+        while self._plans_seen < len(samples):
+            dt = samples[self._plans_seen]
+            self._plans_seen += 1
+            self.plan_wall.add(dt)
+            if dt > budget:
+                self.plans_over_budget += 1
 
     def _on_message(self, link: MavLink, msg: Any) -> None:
         src = msg.get_srcSystem()
@@ -216,6 +249,10 @@ class AgentService(svc.Service):
             self.write_status("done", force=True, sim_t=round(self.clock.now, 3))
         else:
             self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
+        self.core.close()
+        if self.plan_executor is not None:
+            self.plan_executor.shutdown(wait=True)
+        self._note_plans()
         self.write_stats(self._extra_stats())
         return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
 
@@ -231,9 +268,12 @@ class AgentService(svc.Service):
             "tick_wall_ms": self.tick_wall.summary(1e3, 3),
             "busy_s": round(math.fsum(self.tick_wall.values), 6),
             # a plan whose tick outlasts a control period of wall time cannot be flown in time
-            "control": {"plans": len(self.core.plan_log), "plan_tick_wall_ms": self.plan_wall.summary(1e3, 3),
+            "control": {"plans": len(self.core.plan_log), "plan_wall_ms": self.plan_wall.summary(1e3, 3),
                         "budget_ms": round(1e3 * self.s.planner.period_s / self.speedup, 3),
-                        "plans_over_budget": self.plans_over_budget},
+                        "plans_over_budget": self.plans_over_budget,
+                        "planning": "inline" if self.plan_executor is None else "thread",
+                        # how long the ticks that started a period waited for their plan (thread only)
+                        "plan_wait_ms": _summary_ms(self.core.plan_wait_s)},
             "peers_active": self._peers_active or [],
         }
 
@@ -246,6 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, metavar="N", help="UAV number N (1-based, system id 100+N)")
     p.add_argument("--drain", type=float, default=0.5, metavar="S",
                    help="wall seconds to keep receiving after the mission ends (default 0.5)")
+    p.add_argument("--plan-inline", action="store_true",
+                   help="compute each plan inside the tick that is due, as the in-process runner does "
+                        "(default: on a planner thread, so the frames until the plan's period starts "
+                        "keep their commands on time)")
     return p
 
 

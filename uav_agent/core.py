@@ -34,6 +34,7 @@ import functools
 import math
 import time
 from collections import Counter
+from concurrent.futures import Executor, Future
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -74,6 +75,27 @@ class _PendingPlan(NamedTuple):
     peers: tuple[int, ...]  # the active peers it was planned with (their forecasts)
 
 
+class _PlanInputs(NamedTuple):
+    """Everything one plan is computed from, taken at the tick that starts it (a snapshot).
+
+    Fresh objects only (the filter's arrays are copies, the forecasts new), so
+    a plan computed from them on another thread sees no later change.
+    """
+
+    t_start: float
+    own: OwnState
+    belief: TargetBelief
+    forecasts: list[Any]
+    previous: Assignment  # the allocation being flown (hysteresis)
+
+
+class _PlanJob(NamedTuple):
+    """A plan being computed on the agent's plan executor."""
+
+    t_start: float
+    future: Future[_PendingPlan]
+
+
 class AgentCore:
     """One UAV's agent (system id ``100 + uav_id``), driven by messages and time.
 
@@ -86,9 +108,19 @@ class AgentCore:
         The scenario's initial conditions (built from the scenario when not
         given): the known city and the known initial target positions, which
         seed the filter with the scenario's prior uncertainty.
+    plan_executor : concurrent.futures.Executor, optional
+        Where plans are computed. None (the in-process runner): inside the
+        tick that is due, so the mission is a function of the simulated clock
+        alone. A single-thread executor (the SITL agent): the tick takes the
+        plan's inputs and submits it, and the tick that starts the period
+        takes the result (waiting for it if it is not ready), so the frames
+        in between keep their commands on time while the planner runs. The
+        plan is the same either way: it is computed from the same snapshot
+        (:class:`_PlanInputs`), and nothing else touches the planner.
     """
 
-    def __init__(self, scenario: Scenario, uav_id: int, initial: Initial | None = None) -> None:
+    def __init__(self, scenario: Scenario, uav_id: int, initial: Initial | None = None, *,
+                 plan_executor: Executor | None = None) -> None:
         self.s = scenario
         self.uav_id = int(uav_id)
         self.d = load_dialect()
@@ -122,8 +154,11 @@ class AgentCore:
         self.frame_s = 1.0 / scenario.camera.rate_hz
         #: how long before a period starts its plan is computed (planner.lead_frames camera frames)
         self.lead_s = p.lead_frames * self.frame_s
-        #: a plan computed ahead, applied when its period starts
-        self._pending: _PendingPlan | None = None
+        #: a plan computed ahead (or being computed on the executor), applied when its period starts
+        self._pending: _PendingPlan | _PlanJob | None = None
+        self.plan_executor = plan_executor
+        #: wall seconds the ticks that start a period waited for their plan's computation (executor only)
+        self.plan_wait_s: list[float] = []
 
         self.own: OwnState | None = None
         self._roll: float = 0.0
@@ -289,10 +324,16 @@ class AgentCore:
         if self.own is None:
             return out  # no telemetry yet: nothing to plan from
         if self._pending is None and now + 1e-9 >= self.next_plan_t - self.lead_s:
-            self._pending = self._compute_plan(now, self._apply_time(now))
+            t_start = self._apply_time(now)
+            if self.plan_executor is None or t_start <= now:  # inline (or needed now: no time to gain)
+                self._pending = self._compute_plan(now, t_start)
+            else:
+                job = self.plan_executor.submit(self._plan_from, self._plan_inputs(now, t_start))
+                self._pending = _PlanJob(t_start, job)
         if self._pending is not None and now + 1e-9 >= self._pending.t_start:
-            p, self._pending = self._pending, None
+            job, self._pending = self._pending, None
             try:
+                p = self._plan_result(job)
                 if now - p.t_start > 0.5 * self.frame_s:
                     # the tick it was computed for never came (a SITL backlog): plan for now instead
                     p = self._compute_plan(now, now)
@@ -361,21 +402,51 @@ class AgentCore:
         targets with the filter's motion model and the peers from their plans,
         so planning one frame ahead loses only that frame's bearings.
         """
+        return self._plan_from(self._plan_inputs(now, t_start))
+
+    def _plan_inputs(self, now: float, t_start: float) -> _PlanInputs:
+        """The snapshot a plan for ``t_start`` is computed from (cheap: predictions, no search)."""
         s = self.s
-        own = self._own_at(now, t_start)
-        belief = self.belief(t_start)
-        forecasts = self.peers.forecast(t_start, s.planner.horizon, self.period, s.uavs.speed_mps,
-                                        s.uavs.roll_gain, s.uavs.roll_limit_rad)
+        return _PlanInputs(t_start, self._own_at(now, t_start), self.belief(t_start),
+                           self.peers.forecast(t_start, s.planner.horizon, self.period, s.uavs.speed_mps,
+                                               s.uavs.roll_gain, s.uavs.roll_limit_rad),
+                           self.assignment)
+
+    def _plan_from(self, inputs: _PlanInputs) -> _PendingPlan:
+        """Allocation (Algorithms 1-2) and plan (eqs 46-52) from a snapshot; reads no other agent state.
+
+        May run on the plan executor's thread: it uses only ``inputs``, the
+        scenario, the relay context and the planner (which nothing else uses).
+        """
+        own, belief, forecasts = inputs.own, inputs.belief, inputs.forecasts
         # Allocation over the UAVs this one hears (a silent peer leaves it, section 4.3).
         ids = [self.uav_id] + [f.uav_id for f in forecasts]
         ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
         t0 = time.perf_counter()
         # `previous` is the allocation being flown (hysteresis); this one is flown from t_start
-        assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, s.planner, relay=self.relay,
-                                 previous=self.assignment)
-        plan = self.planner.plan(t_start, own, forecasts, belief, assignment)
-        self.planner_s.append(time.perf_counter() - t0)
-        return _PendingPlan(t_start, own, plan, assignment, tuple(ids[1:]))
+        assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, self.s.planner, relay=self.relay,
+                                 previous=inputs.previous)
+        plan = self.planner.plan(inputs.t_start, own, forecasts, belief, assignment)
+        self.planner_s.append(time.perf_counter() - t0)  # list.append is atomic: safe from the thread
+        return _PendingPlan(inputs.t_start, own, plan, assignment, tuple(ids[1:]))
+
+    def _plan_result(self, job: _PendingPlan | _PlanJob) -> _PendingPlan:
+        """The computed plan of ``job``, waiting for the executor if it is still running."""
+        if isinstance(job, _PendingPlan):
+            return job
+        t0 = time.perf_counter()
+        p = job.future.result()  # re-raises the planner's exception, if any
+        self.plan_wait_s.append(time.perf_counter() - t0)
+        return p
+
+    def close(self) -> None:
+        """Finish or cancel the plan being computed (before reading :meth:`stats`)."""
+        job, self._pending = self._pending, None
+        if isinstance(job, _PlanJob) and not job.future.cancel():
+            try:
+                job.future.result()
+            except Exception:  # a failed plan that will never be flown: nothing to report beyond the count
+                self.rejected["plan_error_at_close"] += 1
 
     def _apply_plan(self, p: _PendingPlan, now: float) -> list[Outgoing]:
         """Fly a computed plan from now: its roll command, gimbal command and COTRACK_PLAN to the team."""
