@@ -25,6 +25,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -60,11 +61,47 @@ class ConfigError(ValueError):
     """
 
 
+def flag_message(exc: ConfigError, flags: Mapping[str, str]) -> str:
+    """The message of ``exc`` naming the command-line flag that set the bad value.
+
+    ``flags`` maps a dotted key to its flag (``{"mission.seed": "--seed"}``);
+    an override error ``<override>: mission.seed: must be >= 0 (got -1)``
+    becomes ``--seed (mission.seed): must be >= 0 (got -1)``. Other errors
+    (a scenario file's) are returned as they are.
+    """
+    text = str(exc)
+    for key, flag in flags.items():
+        prefix = f"<override>: {key}: "
+        if text.startswith(prefix):
+            return f"{flag} ({key}): {text[len(prefix):]}"
+    return text
+
+
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
        choices: tuple | None = None, doc: str = "", length: int | None = None,
-       factory: bool = False) -> Any:
-    """Declare a field with its validation bounds and documentation."""
-    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc, "length": length}
+       names: tuple[str, ...] | None = None, factory: bool = False) -> Any:
+    """Declare a field with its validation bounds and documentation.
+
+    Parameters
+    ----------
+    default
+        The default value, or with ``factory`` a callable returning it.
+    lo, hi
+        Inclusive bounds of a number (of each number of a list or tuple).
+    choices
+        The allowed values of a string.
+    doc
+        What the field means, shown in the documentation.
+    length
+        The number of entries of a fixed-size list.
+    names
+        The names of the entries of a fixed-size list (or of each entry of a
+        list of them), e.g. ``("north", "east")``: a malformed entry's error
+        then says what the numbers are, not only how many.
+    factory
+        ``default`` is a default factory.
+    """
+    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc, "length": length, "names": names}
     if factory:
         return field(default_factory=default, metadata=meta)
     return field(default=default, metadata=meta)
@@ -82,6 +119,7 @@ class MapConfig:
     road_half_width_m: float = _f(10.0, lo=0.0, hi=50.0,
                                   doc="buildings stand this far back from a road's centre line")
     building_height_m: tuple[float, float] = _f((10.0, 70.0), lo=0.0, hi=1000.0, length=2,
+                                                names=("min", "max"),
                                                 doc="[min, max] of the uniformly drawn heights")
     seed: int | None = _f(None, lo=0, doc="seed of the building heights; none: derived from mission.seed")
 
@@ -92,7 +130,8 @@ class UavConfig:
 
     count: int = _f(2, lo=1, hi=50)
     start: Literal["random"] | list[tuple[float, float, float]] = _f(
-        "random", doc="'random' or a list of [north, east, heading_deg] per UAV")
+        "random", names=("north", "east", "heading_deg"),
+        doc="'random' or a list of [north, east, heading_deg] per UAV")
     start_spread_m: float = _f(150.0, lo=0.0, hi=5000.0,
                                doc="random starts lie within this distance of a target")
     speed_mps: float = _f(15.0, lo=1.0, hi=100.0, doc="constant ground speed V_g")
@@ -114,6 +153,7 @@ class GimbalConfig:
 
     az_limit_deg: float = _f(180.0, lo=0.0, hi=180.0, doc="|azimuth| limit relative to the nose")
     el_limits_deg: tuple[float, float] = _f((0.0, 90.0), lo=-90.0, hi=90.0, length=2,
+                                            names=("min", "max"),
                                             doc="[min, max] elevation; 90 looks straight down")
     gain: float = _f(5.0, lo=0.1, hi=100.0, doc="k_az = k_el of eqs 26-27 [1/s]")
     rate_limit_dps: float = _f(120.0, lo=1.0, hi=2000.0, doc="angular rate limit of each axis")
@@ -166,9 +206,11 @@ class TargetConfig:
         doc="'roads': constant speed on the road grid, forward/left/right at random at each "
             "intersection; 'straight': constant velocity (heading_deg); 'static': stands still")
     speed_mps: tuple[float, float] = _f((2.0, 5.0), lo=0.0, hi=50.0, length=2,
+                                        names=("min", "max"),
                                         doc="[min, max] of the uniformly drawn speeds")
     start: Literal["random"] | list[tuple[float, float]] = _f(
-        "random", doc="'random' (random intersections) or a list of [north, east]")
+        "random", names=("north", "east"),
+        doc="'random' (random intersections) or a list of [north, east]")
     start_min_north_m: float = _f(0.0, lo=-1e5, hi=1e5,
                                   doc="'random' starts only at intersections at least this far north (the "
                                       "ground stations of the presets are south of the city: targets far "
@@ -179,6 +221,7 @@ class TargetConfig:
 @dataclass(frozen=True)
 class GroundStationConfig:
     position_m: tuple[float, float] = _f((-275.0, 250.0), lo=-1e5, hi=1e5, length=2,
+                                         names=("north", "east"),
                                          doc="[north, east] of the ground station")
     altitude_m: float = _f(2.0, lo=0.0, hi=1000.0, doc="antenna height")
 
@@ -355,20 +398,62 @@ def _type_name(tp: Any) -> str:
 
 
 def _coerce(value: Any, tp: Any, path: str, meta: dict, source: str) -> Any:
-    """Check ``value`` against the annotation ``tp`` and the field's bounds."""
-    def fail(reason: str) -> typing.NoReturn:
-        raise ConfigError(f"{source}: {path}: {reason} (got {value!r})")
+    """Check ``value`` against the annotation ``tp`` and the field's bounds.
+
+    Parameters
+    ----------
+    value
+        The value read from the file.
+    tp
+        The field's annotation (or, below a list or tuple, its entry's).
+    path
+        The dotted key path of ``value``, e.g. ``uavs.start[0]``.
+    meta
+        The field's metadata (see :func:`_f`).
+    source
+        The file (or ``<dict>``, ``<override>``) named in the error.
+
+    Returns
+    -------
+    Any
+        ``value`` converted to ``tp`` (ints to floats, lists to tuples).
+
+    Raises
+    ------
+    ConfigError
+        ``<source>: <path>: <reason> (got <value>)``, one line.
+    """
+    def fail(reason: str, *, show: bool = True) -> typing.NoReturn:
+        raise ConfigError(f"{source}: {path}: {reason}" + (f" (got {value!r})" if show else ""))
 
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        errors = []
-        for arm in typing.get_args(tp):
+        arms = typing.get_args(tp)
+        shaped: ConfigError | None = None
+        for arm in arms:
             try:
                 return _coerce(value, arm, path, meta, source)
             except ConfigError as exc:
-                errors.append(str(exc).split(": ", 2)[-1])
-        allowed = " or ".join(_describe(a, meta) for a in typing.get_args(tp))
-        fail(f"expected {allowed}")
+                if shaped is None and _same_shape(value, arm):
+                    shaped = exc
+        # The value has the shape of one alternative (a list for a list, a
+        # number for a number): what is wrong is inside it, and that arm's
+        # own error says what (e.g. the entry with two numbers of three),
+        # while "expected 'random' or a list" would contradict the value.
+        if shaped is not None:
+            raise shaped from None
+        allowed = " or ".join(_describe(a, meta) for a in arms)
+        hint = ""
+        for arm in arms:
+            # The commonest slip: one entry written without its brackets.
+            if typing.get_origin(arm) is list and not isinstance(value, (list, tuple, dict)):
+                try:
+                    entry = _coerce(value, typing.get_args(arm)[0], path, meta, source)
+                except ConfigError:
+                    continue
+                hint = f"; a single entry is still a list: [{entry!r}]"
+                break
+        raise ConfigError(f"{source}: {path}: expected {allowed} (got {value!r}){hint}")
     if tp is type(None):
         if value is not None:
             fail("expected none")
@@ -402,8 +487,11 @@ def _coerce(value: Any, tp: Any, path: str, meta: dict, source: str) -> Any:
         return value
     if origin is tuple:
         args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)) or len(value) != len(args):
-            fail(f"expected a list of {len(args)} numbers")
+        what = f"{len(args)} numbers{_entry_names(meta, len(args))}"
+        if not isinstance(value, (list, tuple)):
+            fail(f"expected a list of {what}")
+        if len(value) != len(args):
+            fail(f"expected {what}, got {len(value)}: {value!r}", show=False)
         out = tuple(_coerce(v, a, f"{path}[{i}]", meta, source) for i, (v, a) in enumerate(zip(value, args)))
         if meta.get("length") == 2 and len(out) == 2 and all(isinstance(v, float) for v in out) \
                 and "min, max" in meta.get("doc", "") and out[0] > out[1]:
@@ -422,18 +510,57 @@ def _coerce(value: Any, tp: Any, path: str, meta: dict, source: str) -> Any:
     fail(f"unsupported type {_type_name(tp)}")
 
 
+def _entry_names(meta: dict, n: int) -> str:
+    """`` [north, east]``: the names of a fixed-size list's ``n`` numbers, or ``""``."""
+    names = meta.get("names")
+    return f" [{', '.join(names)}]" if names and len(names) == n else ""
+
+
+def _same_shape(value: Any, tp: Any) -> bool:
+    """Whether ``value`` is the kind of thing ``tp`` holds, valid or not.
+
+    A list for a list or tuple, a table for a table, a number for a number,
+    and so on.  A ``Literal`` never matches: its error ("expected one of
+    'random'") is no more specific than the union's list of alternatives.
+    """
+    origin = typing.get_origin(tp)
+    if origin in (list, tuple):
+        return isinstance(value, (list, tuple))
+    if dataclasses.is_dataclass(tp):
+        return isinstance(value, dict)
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp in (int, float):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is str:
+        return isinstance(value, str)
+    return False
+
+
 def _describe(tp: Any, meta: dict) -> str:
+    """What ``tp`` accepts, as an alternative in an "expected A or B" message."""
     origin = typing.get_origin(tp)
     if origin is Literal:
         return " or ".join(repr(a) for a in typing.get_args(tp))
     if origin is list:
+        (arg,) = typing.get_args(tp)
+        if typing.get_origin(arg) is tuple:
+            n = len(typing.get_args(arg))
+            return f"a list of [{', '.join(meta['names'])}]" if _entry_names(meta, n) \
+                else f"a list of lists of {n} numbers"
+        if arg in (int, float):
+            return "a list of numbers"
         return "a list"
     if tp is type(None):
         return "none"
     if tp in (int, float):
         lo, hi = meta.get("lo"), meta.get("hi")
-        rng = "" if lo is None and hi is None else f" in [{lo}, {hi}]"
-        return f"a number{rng}"
+        # A one-sided bound reads ">= 0", not "in [0, None]".
+        rng = (f" in [{lo}, {hi}]" if lo is not None and hi is not None
+               else f" >= {lo}" if lo is not None else f" <= {hi}" if hi is not None else "")
+        return f"{'an integer' if tp is int else 'a number'}{rng}"
     return _type_name(tp)
 
 

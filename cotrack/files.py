@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full"]
+           "is_disk_full", "usable_output_dir"]
 
 #: Errors that say there is no room for output (disk full, quota, file size limit), not that one file is bad.
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
@@ -111,3 +111,26 @@ def os_error_text(exc: OSError) -> str:
     """One line for a user, as Unix tools say it: ``PATH: No space left on device`` (no path if none)."""
     reason = exc.strerror or str(exc)
     return f"{exc.filename}: {reason}" if exc.filename else reason
+
+
+def usable_output_dir(path: str | Path) -> Path:
+    """Create ``path`` (with its parents) and check a file can be made in it; returns it.
+
+    Run before a command starts, so that a place it could never write (a
+    file where the folder goes, a read-only or forbidden place) is refused
+    at once instead of after the work.
+
+    Raises
+    ------
+    OSError
+        Naming ``path`` (:func:`os_error_text` gives the one line).
+    """
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test.{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise naming(exc, out) from None
+    return out

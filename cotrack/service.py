@@ -247,14 +247,21 @@ def _port(text: str) -> int:
 
 
 def service_parser(prog: str, description: str, *, epilog: str | None = None) -> argparse.ArgumentParser:
-    """The options every service shares (scenario, clock, ports, logs, statistics)."""
+    """The options every service shares (scenario, clock, ports, logs, statistics), worded for ``prog``.
+
+    ``prog`` is ``"sim_bridge"``, ``"uav_agent"`` or ``"gcs"``: the simulator
+    owns the clock and watches its clients, the others follow its stamps and
+    watch it, so the same option reads differently in each ``--help``.
+    """
+    is_sim = prog == "sim_bridge"
     p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", help="preset name (`cotrack scenarios`) or path of a scenario .toml file; "
                                     "every service of one SITL must get the same scenario and seed")
     p.add_argument("--speedup", type=_positive, default=1.0,
-                   help="simulated seconds per wall-clock second (the sim_bridge paces physics with it; "
-                        "default 1)")
+                   help="simulated seconds per wall-clock second: the pace of the physics (default 1)" if is_sim
+                   else "the SITL's speedup, as given to the sim_bridge: this service takes its time from the "
+                        "simulator's stamps and uses the speedup for its wall-clock budgets only (default 1)")
     p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, metavar="B",
                    help=f"base UDP port of the port plan (default {DEFAULT_BASE_PORT}): gcs radio B, "
                         f"vehicle N at B+N, monitor B+{MONITOR_OFFSET}")
@@ -271,19 +278,23 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default INFO)")
     p.add_argument("--peer-timeout", type=_positive, default=PEER_TIMEOUT_S, metavar="S",
-                   help=f"wall seconds without the simulator before MAV_STATE_CRITICAL (default "
-                        f"{PEER_TIMEOUT_S:g})")
+                   help=(f"wall seconds without a HEARTBEAT from an agent or the gcs before that peer is "
+                         f"reported lost (default {PEER_TIMEOUT_S:g})" if is_sim else
+                         f"wall seconds without the simulator (or, for the gcs, an agent) before it is "
+                         f"reported lost and MAV_STATE_CRITICAL (default {PEER_TIMEOUT_S:g})"))
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (64 hex digits or a passphrase); every service of "
                         "the SITL must use the same one (default: the scenario's mission.signing_key_file)")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop cleanly when the parent process (the launcher) goes away")
+    records = {"sim_bridge": "--tlog and --trace files", "gcs": "--tlog and --journal files"}.get(prog, "--tlog file")
     p.add_argument("--append", action="store_true",
-                   help="continue the --tlog (and journal) files instead of replacing them: a restarted "
-                        "service resumes its record (a torn last record is cut first)")
-    p.add_argument("--sim-timeout", type=_positive, metavar="S",
-                   help="agents and gcs: exit cleanly (code 3) when the simulator has been silent for S wall "
-                        "seconds (default: report it, MAV_STATE_CRITICAL, and wait for it)")
+                   help=f"continue the {records} instead of replacing them: a restarted service resumes its "
+                        "record (a torn last record is cut first)")
+    if not is_sim:
+        p.add_argument("--sim-timeout", type=_positive, metavar="S",
+                       help="exit cleanly (code 3) when the simulator has been silent for S wall seconds "
+                            "(default: report it, MAV_STATE_CRITICAL, and wait for it)")
     return p
 
 

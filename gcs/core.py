@@ -272,14 +272,17 @@ class GcsCore:
         # relay paths as indices: 0 the station, k the k-th UAV
         paths = [[0 if lab == "station" else uav_ids.index(int(lab)) + 1 for lab in self.radio.path_to_station(u)]
                  for u in uav_ids]
-        link_p = ts["link_probability"] if len(ts["link_probability"]) else np.full((1, len(uav_ids)), np.nan)
+        # The link series has its own sample times (the truth's are none without targets).
+        link_t, link_p = ts["link_t"], ts["link_probability"]
+        if not len(link_p):
+            link_t, link_p = np.zeros(1), np.full((1, len(uav_ids)), np.nan)
         return {
             "buildings": city.buildings, "road_spacing_m": city.road_spacing_m, "size_m": city.size_m,
             "uav_ne": uav_ne, "target_ne": target_ne, "final_est_ne": est_ne, "final_est_cov": est_cov,
             "ground_station_ne": np.array(s.ground_station.position_m), "relay_paths": paths, "title": title,
             "t": ts["t"], "uncertainty": ts["uncertainty_m"], "threshold_m": s.mission.failure_uncertainty_m,
             "target_ids": tids, "uncertainty_definition": self.station.summary()["uncertainty_definition"],
-            "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
+            "link_t": link_t, "link_p": link_p, "uav_ids": uav_ids, "fim_t": ts["fim_t"], "fim_cum": ts["fim_trace_cumulative"],
             "w2": w2,
         }
 

@@ -655,7 +655,9 @@ def run_live(addr: tuple[str, int], *, interval: float = DEFAULT_INTERVAL_S, tim
         try:
             if live is not None:
                 live.start()
+            t_next = time.monotonic() + interval  # the next snapshot an interval after the first, not at once
             while max_frames is None or frames < max_frames:
+                time.sleep(max(0.0, t_next - time.monotonic()))
                 t_next = time.monotonic() + interval
                 try:
                     snap = _ask(sock, addr, max(interval, 1e-3), retry_s=interval)
@@ -678,7 +680,6 @@ def run_live(addr: tuple[str, int], *, interval: float = DEFAULT_INTERVAL_S, tim
                         return EXIT_OK
                 if live is not None:
                     live.update(render(snap, source=source, stale_s=time.monotonic() - last_answer))
-                time.sleep(max(0.0, t_next - time.monotonic()))
         except KeyboardInterrupt:
             pass
         finally:

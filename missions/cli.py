@@ -32,18 +32,26 @@ def _print_json(obj: Any) -> None:
     print(json.dumps(obj, indent=2, sort_keys=False, default=json_default))
 
 
+#: The common run options and the dotted scenario keys they set.
+RUN_OPTION_KEYS = {"seed": ("--seed", "mission.seed"), "objective": ("--objective", "planner.objective"),
+                   "comm_aware": ("--comm-aware", "planner.comm_aware"),
+                   "duration": ("--duration", "mission.duration_s")}
+
+
 def _scenario_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """Map the common run options onto dotted scenario keys."""
-    over: dict[str, Any] = {}
-    if getattr(args, "seed", None) is not None:
-        over["mission.seed"] = args.seed
-    if getattr(args, "objective", None) is not None:
-        over["planner.objective"] = args.objective
-    if getattr(args, "comm_aware", None) is not None:
-        over["planner.comm_aware"] = args.comm_aware
-    if getattr(args, "duration", None) is not None:
-        over["mission.duration_s"] = args.duration
-    return over
+    return {key: getattr(args, name) for name, (_, key) in RUN_OPTION_KEYS.items()
+            if getattr(args, name, None) is not None}
+
+
+def _load_for_run(args: argparse.Namespace) -> Any:
+    """The scenario with the run options applied; a bad option value is reported by its flag."""
+    from cotrack.config import ConfigError, flag_message, load_scenario
+
+    try:
+        return load_scenario(args.scenario, _scenario_overrides(args))
+    except ConfigError as exc:
+        raise UserError(flag_message(exc, {key: flag for flag, key in RUN_OPTION_KEYS.values()})) from None
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -59,11 +67,16 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from cotrack.config import load_scenario, preset_names
+    from missions.text import plural
 
+    rows = []
     for name in preset_names():
         s = load_scenario(name)
-        print(f"{name:12s} {s.uavs.count} UAVs, {s.targets.count} targets, "
-              f"{s.mission.duration_s:g} s  {s.description}")
+        rows.append((name, plural(s.uavs.count, "UAV"), plural(s.targets.count, "target"),
+                     f"{s.mission.duration_s:g} s", s.description))
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[4])
     return 0
 
 
@@ -87,6 +100,26 @@ def cmd_scenario_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1: {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be positive and finite: {text!r}")
+    return v
+
+
 def _speedup_list(text: str) -> tuple[float, ...]:
     """``--speedups``: comma-separated positive finite numbers, strictly ascending."""
     try:
@@ -100,24 +133,28 @@ def _speedup_list(text: str) -> tuple[float, ...]:
     return values
 
 
+#: ``cotrack bench`` option -> the benchmark's ``run()`` parameter it sets.
+BENCH_OPTIONS = {"--scenario": "scenario", "--figures": "figures", "--runs": "runs", "--duration": "duration",
+                 "--speedups": "speedups"}
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     import importlib
+    import inspect
 
     topic = args.topic
     mod = importlib.import_module(f"missions.benchmarks.{topic}")
+    takes = inspect.signature(mod.run).parameters
     options: dict[str, Any] = {}
-    if args.scenario:
-        options["scenario"] = args.scenario
-    if args.figures:
-        options["figures"] = args.figures
-    if args.runs is not None:
-        options["runs"] = args.runs
-    if args.duration is not None:
-        options["duration"] = args.duration
-    if args.speedups is not None:
-        if topic != "sitl":
-            raise UserError("--speedups is for `cotrack bench sitl`")
-        options["speedups"] = args.speedups
+    for flag, name in BENCH_OPTIONS.items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if name not in takes:  # one line, not the TypeError of run(): say which options this one has
+            valid = [f for f, n in BENCH_OPTIONS.items() if n in takes]
+            raise UserError(f"{flag} does not apply to `cotrack bench {topic}` "
+                            f"(its options: {', '.join(valid) if valid else 'none'})")
+        options[name] = value
     result = mod.run(**options)
     from missions.environment import describe_environment
 
@@ -135,8 +172,9 @@ def cmd_install_dialect(args: argparse.Namespace) -> int:
 
     try:
         path = install_dialect(args.dir)
-    except OSError as exc:
-        raise UserError(f"cannot install the dialect into {args.dir or 'pymavlink dialects/v20'}: {exc}") from None
+    except OSError as exc:  # the OSError names a temporary file of the atomic copy: say the directory
+        raise UserError(f"cannot install the dialect into {args.dir or 'pymavlink dialects/v20'}: "
+                        f"{exc.strerror or exc}") from None
     print(f"installed {path}: use `mavlogdump.py --dialect cotrack` and `mavproxy.py --dialect cotrack`")
     return 0
 
@@ -157,7 +195,7 @@ def cmd_keygen(args: argparse.Namespace) -> int:
 BENCH_TOPICS = ("world", "channel", "estimator", "planner", "mission", "sweep", "sitl")
 
 
-def _print_summary(summary: dict[str, Any], out: str | None) -> None:
+def _print_summary(summary: dict[str, Any], out: str | None, no_figures: bool = False) -> None:
     ok = "SUCCESS" if summary["success"] else f"FAILURE at {summary['failure_time_s']} s"
     print(f"{summary['scenario']} seed {summary['seed']}: {ok}")
     print(f"  max uncertainty {summary['max_uncertainty_m']:.1f} m, RMSE {summary['rmse_m']:.1f} m, "
@@ -170,27 +208,31 @@ def _print_summary(summary: dict[str, Any], out: str | None) -> None:
           f"{summary['planner_ms']['median'] or 0:.2f} ms, {summary['sim_s']:g} s simulated in "
           f"{summary['wall_s']:.1f} s")
     if out:
-        print(f"  summary, trace and figures in {out}/")
+        print(f"  summary, trace{'' if no_figures else ' and figures'} in {out}/")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from cotrack.config import load_scenario
-    from missions.interrupts import sigterm_as_interrupt
+    from cotrack.files import usable_output_dir
+    from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
     from missions.runner import run_mission
 
-    s = load_scenario(args.scenario, _scenario_overrides(args))
+    s = _load_for_run(args)
     out = args.out or f"out/{s.name}"
+    try:
+        usable_output_dir(out)
+    except OSError as exc:  # refused before the mission, like a bad option (exit 2)
+        raise UserError(f"cannot use the output directory {out}: {exc.strerror or exc}") from None
     try:
         with sigterm_as_interrupt():  # SIGTERM like Ctrl-C: the trace keeps every row up to the stop
             summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(),
                                   figures=not args.no_figures)
-    except KeyboardInterrupt:
-        print(f"cotrack: interrupted; the trace up to there is in {out}/trace.csv", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"cotrack: {stopped_by(exc)}; the trace up to there is in {out}/trace.csv", file=sys.stderr)
+        return exit_code(exc)
     if args.json:
         _print_json(summary)
     elif not args.quiet:
-        _print_summary(summary, out)
+        _print_summary(summary, out, no_figures=args.no_figures)
     return 0
 
 
@@ -221,12 +263,22 @@ def cmd_replay(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------ parser
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("cotrack")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cotrack",
         description="Communication-aware cooperative multi-target tracking with fixed-wing UAVs "
                     "and gimbaled cameras (J. Oh, master's thesis, 2021), as a MAVLink SITL system.",
     )
+    parser.add_argument("--version", action="version", version=f"cotrack {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("scenarios", help="list the embedded scenario presets",
@@ -264,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Re-run the ground station's filter from the bearings recorded in DIR "
                                    "and check it reproduces the recorded estimates (exit 1 if not).")
     p.add_argument("dir", help="output directory of `cotrack run`")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
     p.set_defaults(func=cmd_replay)
 
     from missions import sitl  # its default speedups for the help; it registers its subcommand below
@@ -275,8 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one)")
     p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator)")
-    p.add_argument("--runs", type=int, help="Monte Carlo runs (estimator, sweep)")
-    p.add_argument("--duration", type=float, help="simulated seconds (mission, sitl: per speedup)")
+    p.add_argument("--runs", type=_positive_int, help="Monte Carlo runs (estimator, sweep); "
+                                                        "mission: repeat and report the fastest")
+    p.add_argument("--duration", type=_positive_float, help="simulated seconds (mission, sitl: per speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
                    help="speedups to try, ascending (sitl; default "
                         f"{','.join(f'{v:g}' for v in sitl.BENCH_SPEEDUPS)})")

@@ -33,6 +33,8 @@ from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
+from missions.text import plural
+
 __all__ = ["Outcome", "ExecutorError", "SweepExecutor", "LocalExecutor", "DaskExecutor", "make_executor",
            "available_cores"]
 
@@ -84,7 +86,7 @@ class SweepExecutor(ABC):
         """Release the workers or the connection (idempotent)."""
 
     def describe(self) -> str:
-        return f"{self.kind}, {self.workers} workers"
+        return f"{self.kind}, {plural(self.workers, 'worker')}"
 
     def __enter__(self) -> "SweepExecutor":
         return self
@@ -135,7 +137,7 @@ class LocalExecutor(SweepExecutor):
         return self._workers
 
     def describe(self) -> str:
-        return f"local process pool ({self._context.get_start_method()}), {self._workers} workers"
+        return f"local process pool ({self._context.get_start_method()}), {plural(self._workers, 'worker')}"
 
     def run_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Outcome]:
         if not items:
@@ -224,7 +226,8 @@ class DaskExecutor(SweepExecutor):
 
     def describe(self) -> str:
         n_proc = len(self.client.nthreads())
-        return f"dask cluster {self._address}, {n_proc} worker processes, {self.workers} threads"
+        return (f"dask cluster {self._address}, {plural(n_proc, 'worker process', 'worker processes')}, "
+                f"{plural(self.workers, 'thread')}")
 
     def run_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Outcome]:
         from distributed import as_completed as dask_as_completed

@@ -32,6 +32,9 @@ __all__ = ["new_figure", "save_png", "plot_map", "plot_uncertainty", "plot_links
 
 _UAV_COLOURS = ["tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
                 "tab:olive", "tab:cyan", "tab:gray", "tab:blue"]
+#: Per-UAV line styles beside the colours: UAVs with equal values (a lossless radio puts every link at 1.0)
+#: draw one line over another, and a solid line under a dashed one stays visible between the dashes.
+_UAV_STYLES = ["-", "--", "-.", ":"]
 
 
 def new_figure(w: float = 7.0, h: float = 6.0) -> Figure:
@@ -41,10 +44,37 @@ def new_figure(w: float = 7.0, h: float = 6.0) -> Figure:
     return fig
 
 
-def save_png(fig: Figure, path: Path) -> Path:
-    """Lay ``fig`` out and write it to ``path`` as PNG, whole (:func:`cotrack.files.write_atomic`)."""
+def save_png(fig: Figure, path: Path, *, tight_bbox: bool = False) -> Path:
+    """Lay ``fig`` out and write it to ``path`` as PNG, whole (:func:`cotrack.files.write_atomic`).
+
+    Parameters
+    ----------
+    fig : Figure
+    path : Path
+    tight_bbox : bool
+        Save the bounding box of what is drawn (``bbox_inches="tight"``), so a
+        legend placed outside the axes is never cut off at the figure's edge;
+        the image size then follows the content.
+    """
     fig.tight_layout()
-    return write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
+    extra = {"bbox_inches": "tight", "pad_inches": 0.1} if tight_bbox else {}
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", **extra))
+
+
+def _uav_style(k: int) -> dict[str, Any]:
+    """Colour and line style of the ``k``-th UAV's line (see :data:`_UAV_STYLES`)."""
+    return {"color": _UAV_COLOURS[k % len(_UAV_COLOURS)], "ls": _UAV_STYLES[k % len(_UAV_STYLES)]}
+
+
+def _legend_right(ax: Any, **kw: Any) -> None:
+    """Legend outside the axes, to their right: it cannot cover a line, a marker or an axis label."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=7, **kw)
+
+
+def _legend_above(ax: Any, n_entries: int, **kw: Any) -> None:
+    """Legend in a row above the axes (for stacked axes, which a legend at the side would make unequally wide)."""
+    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, fontsize=7, title_fontsize=7,
+              ncol=max(1, min(n_entries, 4)), **kw)
 
 
 def _ellipse(ax: Any, centre_ne: np.ndarray, cov_ne: np.ndarray, n_sigma: float = 3.0, **kw: Any) -> None:
@@ -103,22 +133,27 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
         ax.plot(ground_station_ne[1], ground_station_ne[0], "^", color="navy", ms=10, label="ground station", zorder=5)
         if relay_paths:
             nodes = np.vstack([ground_station_ne[None, :], uav_ne[-1]])
+            labelled = False
             for hops in relay_paths:
                 if len(hops) >= 2:
                     pts = nodes[hops]
-                    ax.plot(pts[:, 1], pts[:, 0], "--", color="navy", lw=0.8, alpha=0.7)
+                    ax.plot(pts[:, 1], pts[:, 0], "--", color="navy", lw=0.8, alpha=0.7,
+                            label=None if labelled else "link path to ground station (final)")
+                    labelled = True
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.set_title(title)
-    ax.legend(loc="best", fontsize=7)
-    return save_png(fig, path)
+    # Outside: inside the axes no corner is free for every map (the ground station sits at an edge,
+    # often a corner, and its links cross the free space).
+    _legend_right(ax)
+    return save_png(fig, path, tight_bbox=True)
 
 
 def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, threshold_m: float,
                      target_ids: list[int], definition: str, agents: np.ndarray | None = None) -> Path:
     """Uncertainty of each target over time (ground station; agents dashed)."""
-    fig = new_figure(7.0, 4.0)
+    fig = new_figure(7.0, 4.4)
     ax = fig.add_subplot(1, 1, 1)
     for k, tid in enumerate(target_ids):
         ax.plot(t, uncertainty[:, k], lw=1.2, label=f"target {tid}")
@@ -129,9 +164,11 @@ def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, thresho
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("uncertainty [m]")
-    ax.set_title("Uncertainty at the ground station\n" + textwrap.shorten(definition, 110), fontsize=8)
-    ax.legend(fontsize=7, ncol=2)
-    return save_png(fig, path)
+    # The whole definition, wrapped: it is what "uncertainty" and "failure" mean in this figure.
+    ax.set_title("Uncertainty at the ground station\n" + textwrap.fill(definition, 90), fontsize=8)
+    # Outside: the threshold line runs along the top and the curves fill the rest.
+    _legend_right(ax, ncol=2 if len(target_ids) > 12 else 1)
+    return save_png(fig, path, tight_bbox=True)
 
 
 def plot_links(path: Path, t: np.ndarray, link_p: np.ndarray, uav_ids: list[int],
@@ -140,18 +177,29 @@ def plot_links(path: Path, t: np.ndarray, link_p: np.ndarray, uav_ids: list[int]
     fig = new_figure(7.0, 6.0 if fim_cum is not None else 4.0)
     ax = fig.add_subplot(2 if fim_cum is not None else 1, 1, 1)
     for k, u in enumerate(uav_ids):
-        ax.plot(t, link_p[:, k], lw=1.0, color=_UAV_COLOURS[k % len(_UAV_COLOURS)],
-                label=f"UAV {u} (mean {np.nanmean(link_p[:, k]):.2f})")
+        ax.plot(t, link_p[:, k], lw=1.2, **_uav_style(k), label=f"UAV {u} (mean {np.nanmean(link_p[:, k]):.2f})")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("P(success) to ground station")
-    ax.legend(fontsize=7)
+    _legend_above(ax, len(uav_ids), title=_overlap_note(link_p))
     if fim_cum is not None and fim_t is not None:
-        ax2 = fig.add_subplot(2, 1, 2)
+        ax2 = fig.add_subplot(2, 1, 2, sharex=ax)  # one time axis: the panels line up
         ax2.plot(fim_t, fim_cum, color="tab:blue")
         ax2.set_xlabel("time [s]")
-        ax2.set_ylabel("cumulative trace of FIM")
-    return save_png(fig, path)
+        ax2.set_ylabel("cumulative trace of FIM [1/m$^2$]")
+    return save_png(fig, path, tight_bbox=True)
+
+
+def _overlap_note(link_p: np.ndarray) -> str | None:
+    """A legend title when every UAV's line is the same (they would be drawn as one), else None."""
+    v = np.asarray(link_p, dtype=float)
+    if v.ndim != 2 or v.shape[1] < 2 or v.shape[0] == 0:
+        return None
+    if not np.array_equal(v, np.repeat(v[:, :1], v.shape[1], axis=1), equal_nan=True):
+        return None
+    if np.all(v == 1.0):
+        return "every UAV at 1.0 throughout (lines overlap)"
+    return "every UAV the same (lines overlap)"
 
 
 def plot_w2(path: Path, per_uav: dict[int, tuple[np.ndarray, np.ndarray]]) -> Path:
@@ -159,12 +207,12 @@ def plot_w2(path: Path, per_uav: dict[int, tuple[np.ndarray, np.ndarray]]) -> Pa
     fig = new_figure(7.0, 3.5)
     ax = fig.add_subplot(1, 1, 1)
     for k, (u, (t, w2)) in enumerate(sorted(per_uav.items())):
-        ax.step(t, w2, where="post", color=_UAV_COLOURS[k % len(_UAV_COLOURS)], label=f"UAV {u}")
+        ax.step(t, w2, where="post", lw=1.2, **_uav_style(k), label=f"UAV {u}")
     ax.set_ylim(-0.02, 1.0)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("w2")
-    ax.legend(fontsize=7)
-    return save_png(fig, path)
+    _legend_above(ax, len(per_uav))  # the weights sit at 0 and at the top: no free corner
+    return save_png(fig, path, tight_bbox=True)
 
 
 def write_all(out_dir: Path, trace: dict[str, Any]) -> list[Path]:
@@ -178,7 +226,7 @@ def write_all(out_dir: Path, trace: dict[str, Any]) -> list[Path]:
                  title=trace.get("title", "")),
         plot_uncertainty(out_dir / "uncertainty.png", trace["t"], trace["uncertainty"],
                          trace["threshold_m"], trace["target_ids"], trace["uncertainty_definition"]),
-        plot_links(out_dir / "links.png", trace["t"], trace["link_p"], trace["uav_ids"],
+        plot_links(out_dir / "links.png", trace.get("link_t", trace["t"]), trace["link_p"], trace["uav_ids"],
                    trace.get("fim_t"), trace.get("fim_cum")),
     ]
     if trace.get("w2"):

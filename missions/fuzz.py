@@ -1264,9 +1264,17 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             print(f"{prog}: error: --signing-key: {exc}", file=sys.stderr)
             return 2
-    if args.flood is not None and (args.target != "gcs" or not args.flood > 0):
-        print(f"{prog}: error: --flood FACTOR (positive) goes with the gcs target", file=sys.stderr)
+    if args.flood is not None and args.target != "gcs":
+        print(f"{prog}: error: --flood goes with the gcs target (got {args.target})", file=sys.stderr)
         return 2
+    # Counts and rates a run cannot use: refused before anything starts, naming the option.
+    for flag, value, whole in (("--flood", args.flood, False), ("--rate", args.rate, False),
+                               ("--speedup", args.speedup, False), ("--per-frame", args.per_frame, True),
+                               ("--max-packets", args.max_packets, True)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            kind = "a positive whole number" if whole else "positive and finite"
+            print(f"{prog}: error: {flag} must be {kind} (got {value})", file=sys.stderr)
+            return 2
     try:
         if args.flood is not None:
             result = flood(args.scenario, factor=args.flood, seconds=args.seconds, speedup=args.speedup,

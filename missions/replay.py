@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
+import math
+import typing
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -32,6 +35,10 @@ __all__ = ["write_estimator_trace", "replay_dir"]
 
 _BEARING_COLS = ["t", "uav_id", "p_n", "p_e", "p_d", "az", "el", "sigma", "target_id"]
 _STATE_COLS = ["t", "target_id"] + [f"x{i}" for i in range(4)] + [f"P{i}{j}" for i in range(4) for j in range(4)]
+# columns written as integers (ids); every other column is a float written by _g
+_INT_COLS = frozenset({"uav_id", "target_id"})
+
+_T = TypeVar("_T")
 
 
 def _g(v: float) -> str:
@@ -72,17 +79,154 @@ def _write_csv(path: Path, header: list[str], rows: Iterable[list[Any]]) -> None
     write_atomic(path, write)
 
 
-def _read_states(path: Path) -> list[tuple[float, int, np.ndarray, np.ndarray]]:
+def _parse_row(row: list[str], columns: list[str], where: str) -> list[Any]:
+    """One CSV row as :func:`write_estimator_trace` writes it: ints in the id columns, finite floats elsewhere.
+
+    Parameters
+    ----------
+    row : list of str
+        The fields, as :func:`csv.reader` splits them.
+    columns : list of str
+        The file's header.
+    where : str
+        ``"<file>: line <n>"``, the start of any error message.
+
+    Raises
+    ------
+    ValueError
+        Wrong number of fields, or a field that is not an integer / a finite number.
+    """
+    if len(row) != len(columns):
+        raise ValueError(f"{where}: expected {len(columns)} fields, got {len(row)}")
+    values: list[Any] = []
+    for name, text in zip(columns, row):
+        is_int = name in _INT_COLS
+        try:
+            v = int(text) if is_int else float(text)
+        except ValueError:
+            v = math.nan
+        # the writer never records a non-finite value (the filter refuses them), so one is damage
+        if not math.isfinite(v):
+            raise ValueError(f"{where}: {name}: expected {'an integer' if is_int else 'a finite number'}, "
+                             f"got {text!r}")
+        values.append(v)
+    return values
+
+
+def _read_csv(path: Path, columns: list[str]) -> list[tuple[int, list[Any]]]:
+    """Every data row of a file of :func:`_write_csv`, parsed, with its line number.
+
+    Raises
+    ------
+    ValueError
+        Naming the file (and the line): not UTF-8, another header, a cut-short last line
+        or a malformed row (:func:`_parse_row`).
+    """
+    try:
+        with path.open(newline="") as f:
+            text = f.read()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc})") from None
+    # _write_csv ends every row with a line break and writes the file whole, so a last
+    # line without one was cut short: its last field may still parse, as a wrong number.
+    if text and not text.endswith("\n"):
+        last = text.count("\n") + 1
+        raise ValueError(f"{path}: line {last}: incomplete (no line break at the end of the file: cut short?)")
+    r = csv.reader(io.StringIO(text, newline=""))
     rows = []
-    with path.open(newline="") as f:
-        r = csv.reader(f)
-        header = next(r)
-        if header != _STATE_COLS:
-            raise ValueError(f"{path}: unexpected columns")
+    try:
+        header = next(r, None)
+        if header != columns:
+            got = "an empty file" if header is None else repr(",".join(header))
+            raise ValueError(f"{path}: line 1: expected the header {','.join(columns)!r}, got {got}")
+        first = 2  # the line a row starts on (a quoted field could span lines)
         for row in r:
-            vals = [float(v) for v in row]
-            rows.append((vals[0], int(vals[1]), np.array(vals[2:6]), np.array(vals[6:22]).reshape(4, 4)))
+            rows.append((first, _parse_row(row, columns, f"{path}: line {first}")))
+            first = r.line_num + 1
+    except csv.Error as exc:
+        raise ValueError(f"{path}: line {r.line_num}: {exc}") from None
     return rows
+
+
+def _read_states(path: Path) -> list[tuple[int, float, int, np.ndarray, np.ndarray]]:
+    """``(line, t, target_id, x, P)`` of each row of ``priors.csv`` or ``estimates.csv``."""
+    return [(line, v[0], v[1], np.array(v[2:6]), np.array(v[6:22]).reshape(4, 4))
+            for line, v in _read_csv(path, _STATE_COLS)]
+
+
+def _json_value(value: Any, tp: Any, where: str) -> Any:
+    """``value`` of a JSON object checked against the field type ``tp`` (floats also as JSON integers).
+
+    Types other than float, int and bool are left to the dataclass.
+    """
+    if tp is bool:
+        ok, kind = isinstance(value, bool), "true or false"
+    elif tp is int:
+        ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif tp is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        kind = "a finite number"
+    else:
+        return value
+    if not ok:
+        raise ValueError(f"{where}: expected {kind}, got {json.dumps(value)[:60]}")
+    return float(value) if tp is float else value
+
+
+def _check_keys(data: Any, names: list[str], where: str) -> dict[str, Any]:
+    """``data`` if it is a JSON object with exactly the keys ``names`` (the writer writes them all)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {json.dumps(data)[:60]}")
+    unknown = [k for k in data if k not in names]
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(names)})")
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise ValueError(f"{where}: missing key {missing[0]!r}")
+    return data
+
+
+def _dataclass_from_json(cls: type[_T], data: Any, where: str) -> _T:
+    """The dataclass ``cls`` from the object :func:`dataclasses.asdict` wrote, every key checked."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    hints = typing.get_type_hints(cls)
+    _check_keys(data, names, where)
+    kwargs = {n: _json_value(data[n], hints[n], f"{where}: {n}") for n in names}
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a dataclass's own check (RoadGrid: the spacing divides the size)
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def _read_start(path: Path) -> TraceStart:
+    """The :class:`TraceStart` record ``estimator.json`` holds (``t0``, ``cfg``, ``roads``)."""
+    try:
+        meta = json.loads(path.read_bytes())
+    except ValueError as exc:  # JSONDecodeError, or UnicodeDecodeError on bytes that are no text
+        raise ValueError(f"{path}: bad JSON: {exc}") from None
+    _check_keys(meta, ["t0", "cfg", "roads"], str(path))
+    cfg = _dataclass_from_json(EstimatorConfig, meta["cfg"], f"{path}: cfg")
+    roads = None if meta["roads"] is None else _dataclass_from_json(RoadGrid, meta["roads"], f"{path}: roads")
+    return TraceStart(_json_value(meta["t0"], float, f"{path}: t0"), cfg, roads)
+
+
+def _read_priors(path: Path, cfg: EstimatorConfig) -> list[TraceInit]:
+    """``priors.csv`` as :class:`TraceInit` records, each prior one the filter accepts."""
+    inits = []
+    seen: set[int] = set()
+    for line, t, tid, x, P in _read_states(path):
+        where = f"{path}: line {line}"
+        if tid in seen:
+            raise ValueError(f"{where}: target {tid} has a second prior")
+        seen.add(tid)
+        # The replay's add_target would refuse a prior that is not finite or not positive definite
+        # without naming the file: the same check on a throwaway filter, here, names the line.
+        try:
+            TrackEstimator(cfg, t).add_target(tid, x, P, t)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        inits.append(TraceInit(t, tid, x, P))
+    return inits
 
 
 def replay_dir(run_dir: str | Path) -> dict[str, Any]:
@@ -97,33 +241,25 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
     Raises
     ------
     FileNotFoundError, ValueError
-        When the directory lacks the record or a file is malformed.
+        When the directory lacks the record or a file is malformed: one line naming the file
+        (and the line of a CSV file) and what is wrong.
     """
     d = Path(run_dir)
     for name in ("estimator.json", "priors.csv", "bearings.csv", "estimates.csv"):
         if not (d / name).is_file():
             raise FileNotFoundError(f"{d / name}: missing (is {d} the output directory of `cotrack run`?)")
-    meta = json.loads((d / "estimator.json").read_text())
-    cfg = EstimatorConfig(**meta["cfg"])
-    roads = RoadGrid(**meta["roads"]) if meta.get("roads") else None
-    records: list[Any] = [TraceStart(float(meta["t0"]), cfg, roads)]
-    records += [TraceInit(t, tid, x, P) for t, tid, x, P in _read_states(d / "priors.csv")]
+    start = _read_start(d / "estimator.json")
+    cfg = start.cfg
+    records: list[Any] = [start, *_read_priors(d / "priors.csv", cfg)]
     n_b = 0
-    with (d / "bearings.csv").open(newline="") as f:
-        r = csv.reader(f)
-        if next(r) != _BEARING_COLS:
-            raise ValueError(f"{d / 'bearings.csv'}: unexpected columns")
-        for row in r:
-            t, uav, pn, pe, pd, az, el, sig, tid = row
-            b = Bearing(float(t), int(uav), np.array([float(pn), float(pe), float(pd)]), float(az), float(el),
-                        float(sig), int(tid))
-            records.append(TraceBearing(b))
-            n_b += 1
+    for _, (t, uav, pn, pe, pd, az, el, sig, tid) in _read_csv(d / "bearings.csv", _BEARING_COLS):
+        records.append(TraceBearing(Bearing(t, uav, np.array([pn, pe, pd]), az, el, sig, tid)))
+        n_b += 1
     rebuilt = latest_updates(replay(records, cfg).trace)
     recorded = _read_states(d / "estimates.csv")
     dx = dP = 0.0
     missing = 0
-    for t, tid, x, P in recorded:
+    for _, t, tid, x, P in recorded:
         got = rebuilt.get((round(t, 6), tid))
         if got is None:
             missing += 1

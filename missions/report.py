@@ -34,9 +34,10 @@ import numpy as np
 from cotrack.files import write_atomic
 from missions.environment import environment_line
 from missions.figures import new_figure, save_png
+from missions.text import plural
 
-__all__ = ["THESIS", "CSV_COLUMNS", "results_csv", "plot_success_rate", "plot_link_probability", "plot_fim",
-           "report_markdown", "write_outputs"]
+__all__ = ["THESIS", "CSV_COLUMNS", "results_csv", "plot_success_rate", "link_legend_label",
+           "plot_link_probability", "plot_fim", "report_markdown", "write_outputs"]
 
 #: What the thesis reports (J. Oh, 2021): section 5.1 / Figure 16 and section 5.2 / Figures 24-25, conclusion.
 THESIS: dict[str, Any] = {
@@ -145,14 +146,30 @@ def plot_success_rate(path: Path, table: dict[str, Any]) -> Path:
     ax.set_xticks(ranges)
     ax.set_xlim(ranges[0] - 30.0, ranges[-1] + 30.0)
     ax.grid(True, alpha=0.3)
-    ax.set_title(f"{table['sweep']}: {table['runs_per_case']} environments per point, 95 % Wilson intervals",
-                 fontsize=9)
+    ax.set_title(f"{table['sweep']}: {plural(table['runs_per_case'], 'environment')} per point, "
+                 f"95 % Wilson intervals", fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
     return save_png(fig, path)
 
 
+def link_legend_label(c: dict[str, Any]) -> str:
+    """Figure 24's legend entry of a case: its setting, the mean link probability and its std over environments.
+
+    A std the table holds as None (fewer than two runs, see
+    :func:`missions.stats.mean_std`) reads ``n/a``, as in ``report.md``'s
+    table, not 0.00: one environment measures no spread.
+    """
+    overall = (f"mean {c['link_probability_mean']:.2f}, std {_num(c['link_probability_std'], '.2f')}"
+               if c["link_probability_mean"] is not None else "no data")
+    return f"{_s2_label(c)} ({overall})"
+
+
 def plot_link_probability(path: Path, table: dict[str, Any]) -> Path:
-    """Per-UAV mean link probability to the ground station with std error bars, comm-aware off / on (Figure 24)."""
+    """Per-UAV mean link probability to the ground station with std error bars, comm-aware off / on (Figure 24).
+
+    A UAV whose std is undefined (fewer than two environments) gets no error
+    bar rather than a zero-length one, which would read as no spread.
+    """
     fig = new_figure(*_SIZE)
     ax = fig.add_subplot(1, 1, 1)
     uavs = _uav_ids(table)
@@ -162,16 +179,16 @@ def plot_link_probability(path: Path, table: dict[str, Any]) -> Path:
         m = np.array([_nan(c["link_probability_per_uav"].get(u, {}).get("mean")) for u in uavs])
         s = np.array([_nan(c["link_probability_per_uav"].get(u, {}).get("std")) for u in uavs])
         dx = 0.08 * (i - 0.5 * (n - 1))
-        overall = (f"mean {c['link_probability_mean']:.2f}, std {c['link_probability_std'] or 0:.2f}"
-                   if c["link_probability_mean"] is not None else "no data")
-        ax.errorbar(x + dx, m, yerr=np.nan_to_num(s), marker="o", capsize=4, color=_COLOUR.get(c["case"]),
-                    label=f"{_s2_label(c)} ({overall})")
+        # NaN entries of yerr draw no bar (and no caps); with none defined, no error bars at all.
+        ax.errorbar(x + dx, m, yerr=s if np.any(np.isfinite(s)) else None, marker="o", capsize=4,
+                    color=_COLOUR.get(c["case"]), label=link_legend_label(c))
     ax.set_xticks(x)
     ax.set_xticklabels([f"UAV {u}" for u in uavs])
     ax.set_ylabel("time-averaged P(successful transmission to GS)")
     ax.set_ylim(0, 1.05)
     ax.grid(True, alpha=0.3)
-    ax.set_title(f"{table['sweep']}: mean and std over {table['runs_per_case']} environments", fontsize=9)
+    ax.set_title(f"{table['sweep']}: mean and std over {plural(table['runs_per_case'], 'environment')}",
+                 fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
     return save_png(fig, path)
 
@@ -194,7 +211,8 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
     ax.set_xlabel("time [s]")
     ax.set_ylabel(r"cumulative $\sum$ trace of position FIM [1/m$^2$]")
     ax.grid(True, alpha=0.3)
-    ax.set_title(f"{table['sweep']}: ground station, {table['runs_per_case']} environments", fontsize=9)
+    ax.set_title(f"{table['sweep']}: ground station, {plural(table['runs_per_case'], 'environment')}",
+                 fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
     return save_png(fig, path)
 
@@ -247,8 +265,9 @@ def _scenario_1_section(table: dict[str, Any]) -> list[str]:
     if diffs:
         inside = sum(lo <= d <= hi for d in diffs)
         lines += ["", f"Here J1 + J2 changes the success rate by {min(diffs):+.1f} to {max(diffs):+.1f} points "
-                      f"across sensing ranges ({inside} of {len(diffs)} ranges inside the thesis' 30-40 points, "
-                      f"reading its \"30-40 %\" as percentage points; the relative change is listed too)."]
+                      f"across sensing ranges ({inside} of {plural(len(diffs), 'range')} inside the thesis' "
+                      f"30-40 points, reading its \"30-40 %\" as percentage points; the relative change is "
+                      f"listed too)."]
     return lines
 
 
@@ -278,12 +297,14 @@ def _scenario_2_section(table: dict[str, Any]) -> list[str]:
         ci = c["link_probability_difference_ci"]
         fci = c["fim_difference_ci"]
         d = c["link_probability_difference"]
-        lines.append(f"* Paired over {c['pairs']} environments, `{c['treatment']}` - `{c['baseline']}`: link "
-                     f"probability {'n/a' if d is None else f'{100 * d:+.1f}'} points (95 % t-interval "
+        lines.append(f"* Paired over {plural(c['pairs'], 'environment')}, `{c['treatment']}` - "
+                     f"`{c['baseline']}`: link probability {'n/a' if d is None else f'{100 * d:+.1f}'} points "
+                     f"(95 % t-interval "
                      f"{'n/a' if ci[0] is None else f'{100 * ci[0]:+.1f} to {100 * ci[1]:+.1f}'}); cumulative FIM "
                      f"{_num(c['fim_difference'], '.4g')} "
                      f"({'n/a' if fci[0] is None else f'{fci[0]:.4g} to {fci[1]:.4g}'}), higher with "
-                     f"`{c['treatment']}` in {c['fim_higher_with_treatment']} of {c['pairs']} environments.")
+                     f"`{c['treatment']}` in {c['fim_higher_with_treatment']} of "
+                     f"{plural(c['pairs'], 'environment')}.")
     lines += ["", "Figure 25 here shows the mean and the 10-90 % band over all environments (the thesis shows one); "
                   "its series is read from each run's trace "
                   "(`missions.sweep.fim_series_from_run`, the station's own running sums)."]
@@ -304,20 +325,21 @@ def report_markdown(table: dict[str, Any], figures: Sequence[str] = ()) -> str:
     # runs read from runs.jsonl rather than run by this invocation (a resumed sweep)
     earlier = sum(c["runs"] + c["errors"] for c in table["cases"]) - int(table.get("missions_run") or 0)
     lines = [f"# Sweep {table['sweep']}", "", table["title"] + ".", "",
-             f"* Preset `{table['preset']}`; {n} random environments per case (`mission.seed` = 0..{n - 1}), "
-             f"the same environments in every case (paired).",
+             f"* Preset `{table['preset']}`; {plural(n, 'random environment')} per case "
+             f"(`mission.seed` = 0..{n - 1}), the same {'environment' if n == 1 else 'environments'} in every "
+             f"case (paired).",
              f"* Mission length: {table['duration_s']:g} s simulated.",
              f"* Success: the ground station's uncertainty of every target stays at or below "
              f"`mission.failure_uncertainty_m` = {table['failure_uncertainty_m']:g} m for the whole mission; "
              f"uncertainty = {table['uncertainty_definition'] or 'n/a'}.",
              "* Success-rate intervals: 95 % Wilson score intervals; standard deviations are over environments "
              "(ddof = 1).",
-             f"* Ran on {table.get('executor', 'n/a')}: {table.get('missions_run', 0)} missions in "
+             f"* Ran on {table.get('executor', 'n/a')}: {plural(table.get('missions_run', 0), 'mission')} in "
              f"{table.get('wall_s', 0):.1f} s"
              + (f", {table['runs_per_min_per_worker']:.2f} runs per minute per worker"
                 if table.get("runs_per_min_per_worker") else "")
-             + (f"; the other {earlier} runs were completed by earlier invocations (`--resume`) and read from "
-                f"runs.jsonl" if earlier > 0 else "") + ".",
+             + (f"; the other {plural(earlier, 'run')} {'was' if earlier == 1 else 'were'} completed by earlier "
+                f"invocations (`--resume`) and read from runs.jsonl" if earlier > 0 else "") + ".",
              *([f"* Numerical environment: {environment_line(table['environment'])}. Rows repeat bit for bit "
                 f"on the same BLAS kernels; elsewhere a last-bit difference can change a chaotic mission's "
                 f"path, so compare other machines' sweeps statistically."] if table.get("environment") else []),

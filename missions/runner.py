@@ -182,12 +182,14 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
     if trace is not None:
         trace.check()  # the last rows, written at close
     if out is not None:
-        write_json(out / "summary.json", summary)  # whole, never half a summary
         _write_replay_files(m, out)
         if figures:
             from missions.figures import write_all
 
             write_all(out, _figure_data(m, s, uav_track, target_track))
+        # Last, whole (atomic): a summary on disk says the run and all its outputs are complete; a run
+        # stopped before (a full disk, a signal) leaves none (the start removed the earlier run's).
+        write_json(out / "summary.json", summary)
     return summary
 
 

@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from cotrack import service as svc
+from cotrack.files import usable_output_dir
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
            "BENCH_SPEEDUPS", "EXIT_CHILD_FAILED", "pid_alive"]
@@ -383,10 +384,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
                             f"--base-port 0 picks a free block)", 2)
     out_dir = Path(out) if out is not None else Path("out") / f"{s.name}-sitl"
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / f".write-test.{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        usable_output_dir(out_dir)
     except OSError as exc:
         raise SitlError(f"cannot use the output directory {out_dir}: {exc.strerror or exc}", 2) from None
     key_source = "--signing-key"
@@ -660,12 +658,12 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"{prog}: error: --forward: {exc}", file=sys.stderr)
         return svc.EXIT_USAGE
-    if not args.speedup > 0:
-        print(f"{prog}: error: --speedup must be positive (got {args.speedup})", file=sys.stderr)
-        return svc.EXIT_USAGE
-    if args.sim_timeout is not None and not args.sim_timeout > 0:
-        print(f"{prog}: error: --sim-timeout must be positive (got {args.sim_timeout})", file=sys.stderr)
-        return svc.EXIT_USAGE
+    # Checked here, before any service starts (a child would refuse them only after the launch).
+    for flag, value in (("--speedup", args.speedup), ("--startup-timeout", args.startup_timeout),
+                        ("--sim-timeout", args.sim_timeout)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            print(f"{prog}: error: {flag} must be positive and finite (got {value})", file=sys.stderr)
+            return svc.EXIT_USAGE
     if args.max_restarts < 0 or args.restart_delay < 0:
         print(f"{prog}: error: --max-restarts and --restart-delay must not be negative", file=sys.stderr)
         return svc.EXIT_USAGE

@@ -68,13 +68,14 @@ from typing import Any
 
 import numpy as np
 
-from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
+from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
 from cotrack.files import is_disk_full, naming, os_error_text, write_atomic
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
 from missions.environment import describe_environment
 from missions.executors import ExecutorError, SweepExecutor, make_executor
-from missions.interrupts import sigterm_as_interrupt
+from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
+from missions.text import plural
 
 __all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "sweep_names",
            "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
@@ -97,11 +98,16 @@ class SweepError(ValueError):
 
 
 class SweepInterrupted(Exception):
-    """Ctrl-C during a sweep: the finished runs are in ``runs.jsonl``, nothing final was written."""
+    """Ctrl-C or SIGTERM during a sweep: the finished runs are in ``runs.jsonl``, nothing final was written.
 
-    def __init__(self, done: int, total: int, runs_path: Path) -> None:
-        super().__init__(f"interrupted: {done} of {total} runs recorded in {runs_path}")
+    ``exit_code`` is the shell's for the signal (130 Ctrl-C, 143 SIGTERM).
+    """
+
+    def __init__(self, done: int, total: int, runs_path: Path, signal_exc: KeyboardInterrupt | None = None) -> None:
+        how = stopped_by(signal_exc) if signal_exc is not None else "interrupted"
+        super().__init__(f"{how}: {done} of {plural(total, 'run')} recorded in {runs_path}")
         self.done, self.total, self.runs_path = done, total, runs_path
+        self.exit_code = exit_code(signal_exc) if signal_exc is not None else 130
 
 
 # ------------------------------------------------------------------ sweep definitions
@@ -198,8 +204,8 @@ def _case_scenarios(spec: SweepSpec, duration: float | None) -> dict[str, Scenar
             over["mission.duration_s"] = duration
         try:
             out[c.case_id] = load_scenario(spec.preset, over)
-        except ConfigError as exc:
-            raise SweepError(str(exc)) from None
+        except ConfigError as exc:  # the only override a user sets is --duration
+            raise SweepError(flag_message(exc, {"mission.duration_s": "--duration"})) from None
     return out
 
 
@@ -623,8 +629,8 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
         raise SweepError(f"{out}: not a directory")
     rows = read_rows(runs_path)
     if rows and not resume:
-        raise SweepError(f"{runs_path} already holds {len(rows)} runs: pass --resume to complete that sweep, "
-                         f"or choose another --out")
+        raise SweepError(f"{runs_path} already holds {plural(len(rows), 'run')}: pass --resume to complete "
+                         f"that sweep, or choose another --out")
     if not rows:
         return rows
     if not meta_path.exists():
@@ -785,7 +791,7 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
     writer = _RowWriter(runs_path)
     bar = task_id = None
     if progress and pending:
-        bar, task_id = _progress_bar(total, already, f"{name} ({executor.workers} workers)")
+        bar, task_id = _progress_bar(total, already, f"{name} ({plural(executor.workers, 'worker')})")
     walls: list[float] = []
     n = 0
     t0 = time.perf_counter()
@@ -804,9 +810,9 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
                 walls.append(float(row.get("wall_s", 0.0)))
             if bar is not None:
                 bar.update(task_id, advance=1)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         executor.cancel()
-        raise SweepInterrupted(already + n, total, runs_path) from None
+        raise SweepInterrupted(already + n, total, runs_path, exc) from None
     except BaseException:  # runs.jsonl could not be written (a full disk): stop the missions, not wait for them
         executor.cancel()
         raise
@@ -859,24 +865,36 @@ def _table_json(table: dict[str, Any]) -> dict[str, Any]:
     return {**{k: table[k] for k in first}, **{k: v for k, v in table.items() if k not in first}}
 
 
+def _case_line(c: dict[str, Any]) -> str:
+    """One case of the console table (a case of :func:`aggregate`'s ``cases``).
+
+    A standard deviation the table holds as None (fewer than two runs, see
+    :func:`missions.stats.mean_std`) reads ``n/a``, as in ``report.md``:
+    printing it as 0.000 would claim a spread of zero that was never measured.
+    """
+    rate = "n/a" if c["success_rate"] is None else f"{100 * c['success_rate']:5.1f} %"
+    ci = c["success_ci"]
+    ci_s = "" if ci[0] is None else f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+    std = c["link_probability_std"]
+    lp = "" if c["link_probability_mean"] is None else \
+        f"  link p {c['link_probability_mean']:.3f} +- {'n/a' if std is None else f'{std:.3f}'}"
+    err = f"  {plural(c['errors'], 'error')}" if c["errors"] else ""
+    return f"  {c['case']:16s} success {c['successes']:3d}/{c['runs']:<3d} {rate}{ci_s}{lp}{err}"
+
+
 def _print_table(table: dict[str, Any]) -> None:
-    print(f"{table['sweep']}: {table['runs_per_case']} environments per case, "
+    print(f"{table['sweep']}: {plural(table['runs_per_case'], 'environment')} per case, "
           f"{table['duration_s']:g} s missions, {table['executor']}")
     for c in table["cases"]:
-        rate = "n/a" if c["success_rate"] is None else f"{100 * c['success_rate']:5.1f} %"
-        ci = c["success_ci"]
-        ci_s = "" if ci[0] is None else f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
-        lp = "" if c["link_probability_mean"] is None else \
-            f"  link p {c['link_probability_mean']:.3f} +- {c['link_probability_std'] or 0:.3f}"
-        err = f"  {c['errors']} errors" if c["errors"] else ""
-        print(f"  {c['case']:16s} success {c['successes']:3d}/{c['runs']:<3d} {rate}{ci_s}{lp}{err}")
+        print(_case_line(c))
     for f in table.get("files", []):
         if f.endswith("report.md"):
             print(f"  report: {f}")
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """Run ``cotrack sweep``; returns the exit code (2 for a bad request, 130 interrupted, 1 with error runs)."""
+    """Run ``cotrack sweep``; returns the exit code (2 for a bad request, 130 Ctrl-C, 143 SIGTERM, 1 with error
+    runs)."""
     try:
         with sigterm_as_interrupt():  # SIGTERM stops it like Ctrl-C: cancel, keep runs.jsonl
             table = run_sweep(args.name, runs=args.runs, workers=args.workers, scheduler=args.scheduler,
@@ -890,7 +908,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except SweepInterrupted as exc:
         print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
-        return 130
+        return exc.exit_code
+    except KeyboardInterrupt as exc:  # before the missions started
+        print(f"cotrack: {stopped_by(exc)}", file=sys.stderr)
+        return exit_code(exc)
     except OSError as exc:
         if not is_disk_full(exc):
             raise
@@ -906,7 +927,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         for e in c["error_messages"]:
             print(f"cotrack: run {c['case']} seed {e['seed']} failed: {e['error']}", file=sys.stderr)
     rate = table["runs_per_min_per_worker"]
-    final = (f"{table['missions_run']} runs in {table['wall_s']:.1f} s on {table['workers']} workers: "
+    final = (f"{plural(table['missions_run'], 'run')} in {table['wall_s']:.1f} s on "
+             f"{plural(table['workers'], 'worker')}: "
              + (f"{rate:.2f} runs per minute per worker" if rate is not None else "nothing left to run"))
     print(final, file=sys.stderr if args.json else sys.stdout)
     return 1 if table["errors"] else 0

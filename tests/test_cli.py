@@ -77,9 +77,35 @@ def test_bench_speedups_are_checked(value, why, capsys):
     assert exc.value.code == 2 and why in capsys.readouterr().err
 
 
-def test_bench_speedups_only_for_sitl(capsys):
-    assert main(["bench", "mission", "--speedups", "2,4"]) == 2
-    assert "--speedups is for `cotrack bench sitl`" in capsys.readouterr().err
+@pytest.mark.parametrize("argv, flag, valid", [
+    (["bench", "mission", "--speedups", "2,4"], "--speedups", "--scenario, --runs, --duration"),
+    (["bench", "world", "--runs", "5"], "--runs", "--scenario"),
+    (["bench", "channel", "--duration", "10"], "--duration", "--scenario"),
+    (["bench", "mission", "--figures", "x"], "--figures", "--scenario, --runs, --duration"),
+])
+def test_bench_refuses_options_its_benchmark_does_not_take(argv, flag, valid, capsys):
+    """One line naming the option and the benchmark's own options, exit 2, before anything runs."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{flag} does not apply to `cotrack bench {argv[1]}` (its options: {valid})" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("flag, value", [("--runs", "0"), ("--runs", "-1"), ("--duration", "0"),
+                                         ("--duration", "nan")])
+def test_bench_counts_and_durations_are_positive(flag, value, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "mission", flag, value])
+    assert exc.value.code == 2 and flag in capsys.readouterr().err
+
+
+def test_version_and_scenarios_listing(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("cotrack ")
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    assert "1 UAV " in out and "1 target " in out and "1 UAVs" not in out and "1 targets" not in out
 
 
 def test_bench_json_says_what_it_was_measured_on(capsys):
@@ -89,3 +115,28 @@ def test_bench_json_says_what_it_was_measured_on(capsys):
     env = obj["environment"]
     assert obj["cores"] >= 1 and env["cpu"] and env["python"].count(".") == 2
     assert env["blas"] and all(b["library"] and b["kernel"] for b in env["blas"])
+
+
+@pytest.mark.parametrize("argv, says", [(["--duration", "-5"], "cotrack: error: --duration (mission.duration_s): must be >= 0.1"),
+                                        (["--seed", "-1"], "cotrack: error: --seed (mission.seed): must be >= 0")])
+def test_run_names_the_flag_of_a_bad_value(argv, says, capsys, tmp_path):
+    assert main(["run", "urban-2x3", "--out", str(tmp_path / "r"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().startswith(says) and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()  # refused before anything was made
+
+
+def test_run_refuses_an_unusable_output_place_before_the_mission(capsys, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    for out in (blocker, blocker / "run"):
+        assert main(["run", "demo", "--out", str(out), "--duration", "1", "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"cotrack: error: cannot use the output directory {out}:") and "\n" not in err
+    assert blocker.read_text() == "x"
+
+
+def test_run_without_figures_does_not_claim_them(capsys, tmp_path):
+    assert main(["run", "demo", "--duration", "2", "--no-figures", "--out", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr().out
+    assert f"summary, trace in {tmp_path / 'r'}/" in out and "and figures" not in out

@@ -63,6 +63,59 @@ def test_bad_values_name_the_key(data, key):
     assert "\n" not in msg
 
 
+def test_zero_uavs_is_refused_with_the_key_and_bound(tmp_path):
+    f = tmp_path / "zu.toml"
+    f.write_text('base = "urban-2x3"\n[uavs]\ncount = 0\n')
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(f)
+    msg = str(exc.value)
+    assert msg.startswith(f"{f}: uavs.count: ") and "must be >= 1" in msg and "(got 0)" in msg
+    assert "\n" not in msg
+
+
+def test_malformed_start_entry_gives_the_entry_and_its_shape(tmp_path):
+    # A list, so the error is about its entry, never "expected 'random' or a list".
+    f = tmp_path / "st.toml"
+    f.write_text("[uavs]\ncount = 1\nstart = [[0.0, 0.0]]\n")
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(f)
+    msg = str(exc.value)
+    assert msg.startswith(f"{f}: uavs.start[0]: ")
+    assert "expected 3 numbers [north, east, heading_deg], got 2" in msg and "[0.0, 0.0]" in msg
+    assert "'random'" not in msg and "\n" not in msg
+    # The second entry is the bad one: its index is named.
+    with pytest.raises(ConfigError, match=r"uavs\.start\[1\]: expected 3 numbers \[north, east, heading_deg\], got 2"):
+        scenario_from_dict({"uavs": {"count": 2, "start": [[0, 0, 90], [1, 1]]}})
+    with pytest.raises(ConfigError, match=r"uavs\.start\[0\]\[2\]: expected a number \(got 'x'\)"):
+        scenario_from_dict({"uavs": {"count": 1, "start": [[0, 0, "x"]]}})
+    with pytest.raises(ConfigError, match=r"targets\.start\[0\]: expected 2 numbers \[north, east\], got 3"):
+        scenario_from_dict({"targets": {"count": 1, "motion": "static", "start": [[0, 0, 0]]}})
+
+
+def test_scalar_where_a_list_is_expected_says_so(tmp_path):
+    f = tmp_path / "hd.toml"
+    f.write_text('[targets]\ncount = 1\nmotion = "straight"\nheading_deg = 400.0\n')
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(f)
+    msg = str(exc.value)
+    assert msg.startswith(f"{f}: targets.heading_deg: ")
+    assert "expected a list of numbers or none (got 400.0)" in msg and "[400.0]" in msg
+    assert "\n" not in msg
+    with pytest.raises(ConfigError, match=r"uavs\.start: expected 'random' or a list of "
+                                          r"\[north, east, heading_deg\] \(got 5\)"):
+        scenario_from_dict({"uavs": {"start": 5}})
+
+
+def test_valid_start_and_heading_lists_still_load():
+    s = scenario_from_dict({"uavs": {"count": 2, "start": [[0, 0, 90], [10.5, -20, 0]]},
+                            "targets": {"count": 2, "motion": "straight", "start": [[100, 0], [0, 100]],
+                                        "heading_deg": [400.0, -90]}})
+    assert s.uavs.start == [(0.0, 0.0, 90.0), (10.5, -20.0, 0.0)]
+    assert s.targets.start == [(100.0, 0.0), (0.0, 100.0)]
+    assert s.targets.heading_deg == [400.0, -90.0]
+    assert scenario_from_dict({"uavs": {"start": "random"}, "targets": {"heading_deg": None}}).uavs.start == "random"
+
+
 def test_file_errors(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[camera]\nrange_m = 'far'\n")

@@ -19,6 +19,7 @@ import pytest
 
 from cotrack.files import is_disk_full, json_default, os_error_text, write_atomic, write_json
 from missions.executors import Outcome, SweepExecutor
+from missions.text import plural
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -103,7 +104,7 @@ def test_sweep_on_a_full_disk_stops_at_once_keeps_whole_rows_and_resumes(tmp_pat
     done = subprocess.run([sys.executable, "-m", "missions.sweep", *args, "--resume"], capture_output=True,
                           text=True, timeout=300, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert done.returncode == 0, done.stderr
-    assert f"{6 - len(kept)} runs in" in done.stdout and (out / "report.md").exists()
+    assert f"{plural(6 - len(kept), 'run')} in" in done.stdout and (out / "report.md").exists()
 
 
 class _Recording(SweepExecutor):
@@ -188,7 +189,8 @@ def test_an_interrupt_inside_a_buffered_write_keeps_the_file_whole_and_the_write
 
 
 def test_sigterm_stops_cotrack_run_like_ctrl_c_leaving_whole_rows_and_no_stale_outputs(tmp_path: Path) -> None:
-    """A batch system's SIGTERM: exit 130 with one line, the trace flushed to its last whole row, and no
+    """A batch system's SIGTERM: exit 143 (128 + SIGTERM, as a shell reports it) with one line, the trace
+    flushed to its last whole row, and no
     summary of an earlier run in the directory passing for this one's."""
     import signal
     import time
@@ -205,9 +207,33 @@ def test_sigterm_stops_cotrack_run_like_ctrl_c_leaving_whole_rows_and_no_stale_o
         time.sleep(0.2)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 130, err
-    assert err.strip() == f"cotrack: interrupted; the trace up to there is in {out}/trace.csv"
+    assert p.returncode == 143, err
+    assert err.strip() == f"cotrack: stopped by SIGTERM; the trace up to there is in {out}/trace.csv"
     text = trace.read_text()
     lines = text.splitlines()
     assert text.endswith("\n") and len(lines) >= 3 and len({len(x.split(",")) for x in lines}) == 1
     assert float(lines[-1].split(",")[0]) < 600.0 and not (out / "summary.json").exists()
+
+
+def test_a_run_whose_last_outputs_fail_leaves_no_summary(tmp_path: Path, monkeypatch) -> None:
+    """summary.json is written last: a run whose figures (or filter record) met a full disk has none, so
+    no summary says "success" beside missing outputs; the trace keeps its rows."""
+    import errno
+
+    import missions.figures as figures
+    from cotrack.config import load_scenario
+    from missions.runner import RUN_OUTPUTS, run_mission
+
+    def full(out, data):
+        raise OSError(errno.ENOSPC, "No space left on device", str(out / "map.png"))
+
+    monkeypatch.setattr(figures, "write_all", full)
+    out = tmp_path / "run"
+    with pytest.raises(OSError) as exc:
+        run_mission(load_scenario("demo", {"mission.duration_s": 5.0}), out, figures=True)
+    assert exc.value.errno == errno.ENOSPC
+    assert not (out / "summary.json").exists() and (out / "bearings.csv").exists()
+    assert (out / "trace.csv").read_text().count("\n") > 10
+    monkeypatch.undo()
+    run_mission(load_scenario("demo", {"mission.duration_s": 5.0}), out, figures=True)
+    assert all((out / name).exists() for name in RUN_OUTPUTS)

@@ -281,3 +281,22 @@ def test_load_10x20_flood(tmp_path):
     print(json.dumps({k: r[k] for k in ("normal_radio_rate_hz", "rate_hz", "agents_missed_periods", "gcs_tick_lag",
                                         "frames_missed")}))
     assert r["agents_missed_periods"] == 0, r["agents"]
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["cores", "--seconds", "2", "--per-frame", "0"], "--per-frame must be a positive whole number"),
+    (["cores", "--seconds", "2", "--max-packets", "-3"], "--max-packets must be a positive whole number"),
+    (["gcs", "--seconds", "2", "--flood", "0"], "--flood must be positive and finite"),
+    (["gcs", "--seconds", "2", "--rate", "inf"], "--rate must be positive and finite"),
+    (["sim_bridge", "--seconds", "2", "--flood", "5"], "--flood goes with the gcs target (got sim_bridge)"),
+])
+def test_fuzz_refuses_values_it_cannot_use_before_starting(argv, says, capsys):
+    """One line naming the option, exit 2, and no fuzzing run (these return at once)."""
+    import argparse
+
+    p = argparse.ArgumentParser()
+    fz.register(p.add_subparsers(dest="command"))
+    args = p.parse_args(["fuzz", *argv])
+    assert args.func(args) == 2
+    err = capsys.readouterr().err
+    assert says in err and len(err.strip().splitlines()) == 1

@@ -419,3 +419,110 @@ def test_j2_single_with_the_default_timing_reaches_and_keeps_the_target():
         assert w2[0] > 0.3 and (w2 == 0.0).any(), seed
         share.append(float((w2[len(w2) // 3:] > 0.0).mean()))
     assert np.median(share) < 0.1, share
+
+
+# ------------------------------------------------ replay of a damaged record
+
+
+@pytest.fixture(scope="module")
+def replay_record(tmp_path_factory):
+    """A real record (urban-2x3, 10 s, roads on), made once and copied by each case."""
+    d = tmp_path_factory.mktemp("record")
+    run_mission(load_scenario("urban-2x3", {"mission.seed": 0, "mission.duration_s": 10.0}), d, figures=False)
+    return d
+
+
+def _cli_replay(d: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "missions.cli", "replay", str(d)], capture_output=True, text=True)
+
+
+def _edit_json(path: Path, edit) -> None:
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+
+
+def _edit_csv_line(path: Path, line: int, edit) -> None:
+    """Replace the fields of 1-based ``line`` of a record's CSV file by ``edit(fields)``."""
+    lines = path.read_bytes().decode().split("\r\n")  # _write_csv ends each row with \r\n
+    lines[line - 1] = ",".join(edit(lines[line - 1].split(",")))
+    path.write_bytes("\r\n".join(lines).encode())
+
+
+def _tear(path: Path, size: int) -> int:
+    """Keep the first ``size`` bytes (``head -c``); the line the cut falls in."""
+    data = path.read_bytes()
+    assert len(data) > size and data[size - 1:size] != b"\n", "the cut must fall inside a line"
+    path.write_bytes(data[:size])
+    return data[:size].count(b"\n") + 1
+
+
+def _write(path: Path, text: str) -> None:
+    # a damage without a line number: write_text's return (the characters written) would read as one
+    path.write_text(text)
+
+
+def _set_field(i: int, value: str):
+    return lambda fields: fields[:i] + [value] + fields[i + 1:]
+
+
+# (file damaged, damage returning the line it damaged or None, words the message must hold)
+_DAMAGE = {
+    "empty-json-object": ("estimator.json", lambda p: _write(p, "{}\n"), "missing key"),
+    "unknown-cfg-key": ("estimator.json", lambda p: _edit_json(p, lambda m: m["cfg"].update(bogus=1)),
+                        "unknown key 'bogus'"),
+    "missing-cfg-key": ("estimator.json", lambda p: _edit_json(p, lambda m: m["cfg"].pop("step_s")),
+                        "missing key 'step_s'"),
+    "cfg-value-not-a-number": ("estimator.json", lambda p: _edit_json(p, lambda m: m["cfg"].update(step_s="x")),
+                               "step_s"),
+    "bad-json": ("estimator.json", lambda p: _write(p, p.read_text()[:40]), "bad JSON"),
+    "torn-bearings": ("bearings.csv", lambda p: _tear(p, 3000), "incomplete"),
+    "non-numeric-bearing": ("bearings.csv", lambda p: _edit_csv_line(p, 4, _set_field(5, "abc")) or 4, "az"),
+    "non-integer-target": ("bearings.csv", lambda p: _edit_csv_line(p, 6, _set_field(8, "1.5")) or 6,
+                           "target_id"),
+    "short-estimate-row": ("estimates.csv", lambda p: _edit_csv_line(p, 3, lambda f: f[:-1]) or 3,
+                           "expected 22 fields, got 21"),
+    "bad-header": ("priors.csv", lambda p: _edit_csv_line(p, 1, _set_field(2, "y0")) or 1, "header"),
+    "prior-not-positive-definite": ("priors.csv", lambda p: _edit_csv_line(p, 2, _set_field(6, "-1.0")) or 2,
+                                    "positive definite"),
+    "missing-file": ("priors.csv", lambda p: p.unlink(), "missing"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_DAMAGE))
+def test_replay_of_a_damaged_record_names_the_file_and_line(replay_record, tmp_path, case):
+    import shutil
+
+    name, damage, words = _DAMAGE[case]
+    d = tmp_path / "run"
+    shutil.copytree(replay_record, d)
+    line = damage(d / name)
+    r = _cli_replay(d)
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith("cotrack: error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert str(d / name) in r.stderr and words in r.stderr, r.stderr
+    if line is not None:
+        assert f"line {line}:" in r.stderr, r.stderr
+
+
+def test_replay_of_an_intact_copy_of_the_record_succeeds(replay_record, tmp_path):
+    """The control of the damage cases: the copy itself replays (so each failure above is its damage)."""
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(replay_record, d)
+    r = _cli_replay(d)
+    assert r.returncode == 0 and "reproduced" in r.stdout, (r.stdout, r.stderr)
+
+
+def test_a_mission_without_targets_runs_and_writes_every_output(tmp_path):
+    """targets.count = 0 is a valid scenario (the UAVs fly, the radio works, nothing is scored): the run
+    ends normally with all its outputs; the link figure uses the link series' own times (there are no
+    truth samples)."""
+    from missions.runner import RUN_OUTPUTS
+
+    s = load_scenario("urban-2x3", {"targets.count": 0, "mission.duration_s": 5.0})
+    summary = run_mission(s, tmp_path, figures=True)
+    assert summary["success"] and summary["rmse_m"] is None and summary["per_target"] == {}
+    assert all((tmp_path / name).stat().st_size > 0 for name in RUN_OUTPUTS if name != "w2.png")

@@ -441,3 +441,20 @@ def test_run_live_refreshes_and_ends_when_the_gcs_stops(flown, capsys):
                             console=Console(file=io.StringIO(), width=160))
     assert code == 0
     assert "stopped answering" in capsys.readouterr().err
+
+
+def test_run_live_json_lines_are_an_interval_apart(flown, capsys):
+    """``--json`` streams one snapshot per interval, starting with the first: never two at once."""
+    m, tap, _rolls, now, _snap = flown
+    asked: list[float] = []
+
+    def answer():
+        asked.append(time.monotonic())
+        return mon.monitor_snapshot(m.gcs, now + 0.1 * len(asked), vehicles=tap)
+
+    with _ServerThread(answer) as st:
+        code = mon.run_live(("127.0.0.1", st.server.port), interval=0.2, timeout=5, max_frames=3, json_lines=True)
+    assert code == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3 and len({json.loads(x)["t"] for x in lines}) == 3
+    assert len(asked) == 3 and min(b - a for a, b in zip(asked, asked[1:])) >= 0.18

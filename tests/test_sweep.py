@@ -141,6 +141,57 @@ def test_aggregate_independent_of_row_order(reference: dict[str, Any]) -> None:
     assert comparable(reference["table"]) == {**comparable(reference["table"]), **a}
 
 
+def _synthetic_row(case: str, seed: int, link: dict[str, float], fim: float) -> dict[str, Any]:
+    """A completed Scenario II row as :func:`sweep.run_one` writes it (no mission run)."""
+    return {"case": case, "seed": seed, "ok": True, "success": True, "failure_time_s": None,
+            "agents_success": True, "link_probability": link, "fim_trace_cumulative": fim,
+            "fim_t": [2.0, 4.0], "fim": [fim / 2, fim], "uncertainty_definition": "test definition"}
+
+
+def test_one_run_per_case_has_an_undefined_std_shown_as_n_a(tmp_path: Path) -> None:
+    """One environment measures no spread: the std is None (JSON null), "n/a" on the console and in Fig 24."""
+    from missions import report
+
+    cases = ["comm-off", "comm-on", "comm-on-relays"]
+    rows = [_synthetic_row(c, 0, {"1": 0.25, "2": 0.35}, 1.5) for c in cases]
+    table = sweep.aggregate("scenario-2", rows, 1, DURATION)
+    for c in table["cases"]:
+        assert c["runs"] == 1 and c["link_probability_mean"] == pytest.approx(0.3)
+        assert c["link_probability_std"] is None and c["fim_trace_cumulative_std"] is None
+        assert all(v["std"] is None for v in c["link_probability_per_uav"].values())
+        line = sweep._case_line(c)
+        assert line.endswith("link p 0.300 +- n/a") and "0.000" not in line
+        assert report.link_legend_label(c).endswith("(mean 0.30, std n/a)")
+    # --json prints the table with json.dumps: null, never 0
+    assert all(c["link_probability_std"] is None for c in json.loads(json.dumps(table))["cases"])
+    # the same n/a as report.md's table and the empty cell of results.csv
+    assert "| 0.300 | n/a |" in report.report_markdown(table)
+    assert report.results_csv(table).splitlines()[1].split(",")[14] == ""
+    # Figure 24 draws (without error bars) rather than failing on the undefined std
+    assert report.plot_link_probability(tmp_path / "fig24.png", table).read_bytes()[:4] == b"\x89PNG"
+    # with two environments the std is a number, printed as before
+    rows += [_synthetic_row(c, 1, {"1": 0.45, "2": 0.55}, 2.5) for c in cases]
+    two = sweep.aggregate("scenario-2", rows, 2, DURATION)["cases"][0]
+    assert two["link_probability_std"] == pytest.approx(np.std([0.3, 0.5], ddof=1), abs=1e-6)
+    assert sweep._case_line(two).endswith("link p 0.400 +- 0.141")
+    assert report.link_legend_label(two).endswith("(mean 0.40, std 0.14)")
+
+
+def test_counts_in_messages_agree_in_number() -> None:
+    from missions.executors import LocalExecutor
+    from missions.text import plural
+
+    assert [plural(n, "environment") for n in (0, 1, 2)] == ["0 environments", "1 environment",
+                                                             "2 environments"]
+    assert plural(1, "worker") == "1 worker" and plural(3, "worker") == "3 workers"
+    assert plural(1, "process", "processes") == "1 process" and plural(2, "process", "processes") == "2 processes"
+    assert LocalExecutor(workers=1).describe().endswith(", 1 worker")
+    c = {"case": "comm-off", "success_rate": 1.0, "success_ci": [0.2, 1.0], "link_probability_mean": None,
+         "link_probability_std": None, "errors": 1, "successes": 1, "runs": 1}
+    assert sweep._case_line(c).endswith("  1 error")
+    assert sweep._case_line({**c, "errors": 2}).endswith("  2 errors")
+
+
 def test_fim_series_is_the_station_sum_of_each_control_period(tmp_path: Path) -> None:
     """The series read from a run's trace is the ground station's own running sum, one value per period."""
     s = load_scenario("relay-2x1", {"mission.duration_s": 12.0})
@@ -251,7 +302,8 @@ def test_resume_after_a_kill_mid_write(reference: dict[str, Any], pool: LocalExe
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str, Any], pool: LocalExecutor,
                                                              tmp_path: Path, sig: signal.Signals) -> None:
-    """Stop a real `python -m missions.sweep` after its first run: exit 130, no table; --resume completes it."""
+    """Stop a real `python -m missions.sweep` after its first run: exit 128 + the signal (130 Ctrl-C, 143
+    SIGTERM, as a shell reports it), no table; --resume completes it."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "missions.sweep", "scenario-1", "--runs", str(RUNS), "--duration",
            str(DURATION), "--workers", "1", "--cases", ",".join(CASES_1), "--out", str(tmp_path)]
@@ -271,8 +323,8 @@ def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130, err.decode()
-    assert b"interrupted" in err and b"--resume" in err
+    assert proc.returncode == 128 + int(sig), err.decode()
+    assert (b"interrupted" if sig == signal.SIGINT else b"stopped by SIGTERM") in err and b"--resume" in err
     done = len(sweep.read_rows(runs))
     assert 1 <= done < RUNS * len(CASES_1)
     assert not (tmp_path / "report.md").exists() and not (tmp_path / "results.csv").exists()
