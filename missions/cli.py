@@ -88,16 +88,24 @@ def cmd_scenario_show(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({**data, "config_sha256": config_sha256(s)})
         return 0
-    for table, values in data.items():
-        if isinstance(values, dict):
-            print(f"[{table}]")
-            for k, v in values.items():
-                print(f"{k} = {json.dumps(v)}")
-            print()
-        else:
-            print(f"{table} = {json.dumps(values)}")
+    print(scenario_toml(data), end="")
     print(f"# config_sha256 = {config_sha256(s)}")
     return 0
+
+
+def scenario_toml(data: dict[str, Any]) -> str:
+    """A resolved scenario as a TOML file that loads back to the same scenario.
+
+    TOML has no null: a value that is none is written as a comment (a key left
+    out is none, its default).
+    """
+    def line(k: str, v: Any) -> str:
+        return f"# {k}: none (left out)\n" if v is None else f"{k} = {json.dumps(v)}\n"
+
+    top = [line(k, v) for k, v in data.items() if not isinstance(v, dict)]
+    tables = [f"[{t}]\n" + "".join(line(k, v) for k, v in vals.items()) + "\n"
+              for t, vals in data.items() if isinstance(vals, dict)]
+    return "".join(top) + ("\n" if top else "") + "".join(tables)
 
 
 def _positive_int(text: str) -> int:
@@ -290,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = ssub.add_parser("show", help="print the resolved configuration of a preset or TOML file",
                         description="Print the resolved configuration (defaults filled in, validated).")
     q.add_argument("name", help="preset name or path of a scenario .toml file")
-    q.add_argument("--json", action="store_true", help="print JSON instead of TOML-like text")
+    q.add_argument("--json", action="store_true", help="print JSON instead of TOML (the TOML loads back as the same scenario)")
     q.set_defaults(func=cmd_scenario_show)
 
     p = sub.add_parser("demo", help="run the embedded default mission (2 UAVs, 3 targets, lossy radio)",

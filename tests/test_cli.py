@@ -140,3 +140,13 @@ def test_run_without_figures_does_not_claim_them(capsys, tmp_path):
     assert main(["run", "demo", "--duration", "2", "--no-figures", "--out", str(tmp_path / "r")]) == 0
     out = capsys.readouterr().out
     assert f"summary, trace in {tmp_path / 'r'}/" in out and "and figures" not in out
+
+
+def test_scenario_show_prints_toml_that_loads_back_as_the_same_scenario(capsys, tmp_path):
+    from cotrack.config import config_sha256, load_scenario, preset_names
+
+    for name in preset_names():
+        assert main(["scenario", "show", name]) == 0
+        f = tmp_path / f"{name}.toml"
+        f.write_text(capsys.readouterr().out)
+        assert config_sha256(load_scenario(str(f))) == config_sha256(load_scenario(name)), name
