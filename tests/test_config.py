@@ -63,26 +63,27 @@ def test_bad_values_name_the_key(data, key):
     assert "\n" not in msg
 
 
-def test_zero_uavs_is_refused_with_the_key_and_bound(tmp_path):
-    f = tmp_path / "zu.toml"
-    f.write_text('base = "urban-2x3"\n[uavs]\ncount = 0\n')
+def _file_error(tmp_path, text: str, key: str) -> str:
+    """The one-line ConfigError of a scenario file holding ``text``, checked to name the file and ``key``."""
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
     with pytest.raises(ConfigError) as exc:
         load_scenario(f)
     msg = str(exc.value)
-    assert msg.startswith(f"{f}: uavs.count: ") and "must be >= 1" in msg and "(got 0)" in msg
-    assert "\n" not in msg
+    assert msg.startswith(f"{f}: {key}: ") and "\n" not in msg, msg
+    return msg
+
+
+def test_zero_uavs_is_refused_with_the_key_and_bound(tmp_path):
+    msg = _file_error(tmp_path, 'base = "urban-2x3"\n[uavs]\ncount = 0\n', "uavs.count")
+    assert "must be >= 1" in msg and "(got 0)" in msg
 
 
 def test_malformed_start_entry_gives_the_entry_and_its_shape(tmp_path):
     # A list, so the error is about its entry, never "expected 'random' or a list".
-    f = tmp_path / "st.toml"
-    f.write_text("[uavs]\ncount = 1\nstart = [[0.0, 0.0]]\n")
-    with pytest.raises(ConfigError) as exc:
-        load_scenario(f)
-    msg = str(exc.value)
-    assert msg.startswith(f"{f}: uavs.start[0]: ")
+    msg = _file_error(tmp_path, "[uavs]\ncount = 1\nstart = [[0.0, 0.0]]\n", "uavs.start[0]")
     assert "expected 3 numbers [north, east, heading_deg], got 2" in msg and "[0.0, 0.0]" in msg
-    assert "'random'" not in msg and "\n" not in msg
+    assert "'random'" not in msg
     # The second entry is the bad one: its index is named.
     with pytest.raises(ConfigError, match=r"uavs\.start\[1\]: expected 3 numbers \[north, east, heading_deg\], got 2"):
         scenario_from_dict({"uavs": {"count": 2, "start": [[0, 0, 90], [1, 1]]}})
@@ -93,14 +94,9 @@ def test_malformed_start_entry_gives_the_entry_and_its_shape(tmp_path):
 
 
 def test_scalar_where_a_list_is_expected_says_so(tmp_path):
-    f = tmp_path / "hd.toml"
-    f.write_text('[targets]\ncount = 1\nmotion = "straight"\nheading_deg = 400.0\n')
-    with pytest.raises(ConfigError) as exc:
-        load_scenario(f)
-    msg = str(exc.value)
-    assert msg.startswith(f"{f}: targets.heading_deg: ")
+    msg = _file_error(tmp_path, '[targets]\ncount = 1\nmotion = "straight"\nheading_deg = 400.0\n',
+                      "targets.heading_deg")
     assert "expected a list of numbers or none (got 400.0)" in msg and "[400.0]" in msg
-    assert "\n" not in msg
     with pytest.raises(ConfigError, match=r"uavs\.start: expected 'random' or a list of "
                                           r"\[north, east, heading_deg\] \(got 5\)"):
         scenario_from_dict({"uavs": {"start": 5}})
