@@ -99,8 +99,13 @@ def scenario_toml(data: dict[str, Any]) -> str:
     TOML has no null: a value that is none is written as a comment (a key left
     out is none, its default).
     """
+    def value(v: Any) -> str:
+        # JSON is TOML for these values, but for two characters: a character beyond the BMP is
+        # escaped as a surrogate pair (TOML refuses those), and DEL is left raw (TOML refuses it).
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
+
     def line(k: str, v: Any) -> str:
-        return f"# {k}: none (left out)\n" if v is None else f"{k} = {json.dumps(v)}\n"
+        return f"# {k}: none (left out)\n" if v is None else f"{k} = {value(v)}\n"
 
     top = [line(k, v) for k, v in data.items() if not isinstance(v, dict)]
     tables = [f"[{t}]\n" + "".join(line(k, v) for k, v in vals.items()) + "\n"
@@ -143,7 +148,7 @@ def _speedup_list(text: str) -> tuple[float, ...]:
 
 #: ``cotrack bench`` option -> the benchmark's ``run()`` parameter it sets.
 BENCH_OPTIONS = {"--scenario": "scenario", "--figures": "figures", "--runs": "runs", "--duration": "duration",
-                 "--speedups": "speedups"}
+                 "--speedups": "speedups", "--plan-inline": "plan_inline"}
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -163,6 +168,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise UserError(f"{flag} does not apply to `cotrack bench {topic}` "
                             f"(its options: {', '.join(valid) if valid else 'none'})")
         options[name] = value
+    if "figures" in options:  # refused before the benchmark runs, not after it (as `cotrack run`'s --out)
+        from cotrack.files import usable_output_dir
+
+        try:
+            usable_output_dir(options["figures"])
+        except OSError as exc:
+            raise UserError(f"cannot use the figures directory {options['figures']}: {exc.strerror or exc}") from None
     result = mod.run(**options)
     from missions.environment import describe_environment
 
@@ -341,6 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
                    help="speedups to try, ascending (sitl; default "
                         f"{','.join(f'{v:g}' for v in sitl.BENCH_SPEEDUPS)})")
+    p.add_argument("--plan-inline", action="store_const", const=True, default=None,
+                   help="sitl: the agents plan inside their ticks instead of on their planner threads "
+                        "(to compare the two)")
     p.set_defaults(func=cmd_bench)
 
     # Subcommands that live beside the code they drive.

@@ -173,25 +173,35 @@ def _json_value(value: Any, tp: Any, where: str) -> Any:
     return float(value) if tp is float else value
 
 
-def _check_keys(data: Any, names: list[str], where: str) -> dict[str, Any]:
-    """``data`` if it is a JSON object with exactly the keys ``names`` (the writer writes them all)."""
+def _check_keys(data: Any, names: list[str], where: str, optional: Iterable[str] = ()) -> dict[str, Any]:
+    """``data`` if it is a JSON object with the keys ``names`` and no other.
+
+    The writer writes them all; a key in ``optional`` may be missing (a
+    record written before that key existed: the reader takes its default).
+    """
     if not isinstance(data, dict):
         raise ValueError(f"{where}: expected a JSON object, got {json.dumps(data)[:60]}")
     unknown = [k for k in data if k not in names]
     if unknown:
         raise ValueError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(names)})")
-    missing = [n for n in names if n not in data]
+    missing = [n for n in names if n not in data and n not in set(optional)]
     if missing:
         raise ValueError(f"{where}: missing key {missing[0]!r}")
     return data
 
 
 def _dataclass_from_json(cls: type[_T], data: Any, where: str) -> _T:
-    """The dataclass ``cls`` from the object :func:`dataclasses.asdict` wrote, every key checked."""
-    names = [f.name for f in dataclasses.fields(cls)]
+    """The dataclass ``cls`` from the object :func:`dataclasses.asdict` wrote, every key checked.
+
+    A field with a default may be missing (an older record): it takes the default, as the filter
+    of that run had no such setting; the replay's comparison then says whether it still matches.
+    """
+    fields = dataclasses.fields(cls)
+    names = [f.name for f in fields]
     hints = typing.get_type_hints(cls)
-    _check_keys(data, names, where)
-    kwargs = {n: _json_value(data[n], hints[n], f"{where}: {n}") for n in names}
+    _check_keys(data, names, where, optional=[f.name for f in fields if f.default is not dataclasses.MISSING
+                                              or f.default_factory is not dataclasses.MISSING])
+    kwargs = {n: _json_value(data[n], hints[n], f"{where}: {n}") for n in names if n in data}
     try:
         return cls(**kwargs)
     except ValueError as exc:  # a dataclass's own check (RoadGrid: the spacing divides the size)
@@ -204,9 +214,10 @@ def _read_start(path: Path) -> TraceStart:
         meta = json.loads(path.read_bytes())
     except ValueError as exc:  # JSONDecodeError, or UnicodeDecodeError on bytes that are no text
         raise ValueError(f"{path}: bad JSON: {exc}") from None
-    _check_keys(meta, ["t0", "cfg", "roads"], str(path))
+    _check_keys(meta, ["t0", "cfg", "roads"], str(path), optional=["roads"])  # no roads: older records
     cfg = _dataclass_from_json(EstimatorConfig, meta["cfg"], f"{path}: cfg")
-    roads = None if meta["roads"] is None else _dataclass_from_json(RoadGrid, meta["roads"], f"{path}: roads")
+    roads = (None if meta.get("roads") is None
+             else _dataclass_from_json(RoadGrid, meta["roads"], f"{path}: roads"))
     return TraceStart(_json_value(meta["t0"], float, f"{path}: t0"), cfg, roads)
 
 

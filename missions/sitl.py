@@ -145,7 +145,8 @@ def _child_argv(module: str, scenario: str, common: list[str], extra: list[str],
 def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, speedup: float, seed: int | None,
                   duration: float | None, forward: tuple[str, int] | None, log_level: str,
                   signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
-                  sim_timeout: float | None = None, external_agents: Sequence[int] = ()) -> list[Child]:
+                  sim_timeout: float | None = None, external_agents: Sequence[int] = (),
+                  plan_inline: bool = False) -> list[Child]:
     """The command lines of the SITL's processes: sim_bridge, gcs, then the agents (but ``external_agents``)."""
     common = ["--base-port", str(base_port), "--speedup", repr(float(speedup)), "--log-level", log_level]
     if seed is not None:
@@ -168,7 +169,8 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
         if n in external_agents:
             continue
         name = f"uav_agent.{n}"
-        children.append(Child(name, _child_argv("uav_agent", scenario, common, ["--id", str(n), *lost], out, name),
+        agent_extra = ["--id", str(n), *lost] + (["--plan-inline"] if plan_inline else [])
+        children.append(Child(name, _child_argv("uav_agent", scenario, common, agent_extra, out, name),
                               out, extra={"uav_id": n}))
     return children
 
@@ -189,7 +191,9 @@ def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]],
     95th percentile as the in-process runner), ``failsafe_entries`` and the
     simulator's rejections from its statistics, each agent's rejections, the
     component seconds (``sim``: the simulator's ticks; ``planning``: the
-    planner samples; ``estimation``: the rest of the agents' ticks;
+    planner samples, CPU seconds of the planner thread or wall seconds
+    inline; ``estimation``: the rest of the agents' ticks, without the
+    planning done in them and their waits for the planner thread;
     ``routing``: the gcs's ticks), and ``processes``: per-process packets,
     drops, CPU time and peak memory.
     """
@@ -211,12 +215,15 @@ def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]],
     out["rejected"] = rejected
     comp = dict(out.get("component_s", {}))
     planning = float(samples.sum()) if samples.size else 0.0
-    agent_busy = sum(float(st.get("busy_s", 0.0)) for st in agents.values())
+    # an agent's own split of its ticks (a statistics file without it: all its planning was inline)
+    estimation = sum(float(st["estimation_s"]) if "estimation_s" in st
+                     else max(float(st.get("busy_s", 0.0)) - float(np.sum(st.get("planner_s", []))), 0.0)
+                     for st in agents.values())
     if sim:
         comp["sim"] = round(float(sim.get("busy_s", 0.0)), 6)
     if agents:
         comp["planning"] = round(planning, 6)
-        comp["estimation"] = round(max(agent_busy - planning, 0.0), 6)
+        comp["estimation"] = round(estimation, 6)
     out["component_s"] = comp
     if wall_s is not None:
         out["wall_s"] = round(float(wall_s), 3)
@@ -296,7 +303,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
              signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
              progress: bool = False, echo: Any = None, restart: bool = False, max_restarts: int = 3,
              restart_delay: float = 0.0, sim_timeout: float | None = None,
-             external_agents: Sequence[int] = ()) -> dict[str, Any]:
+             external_agents: Sequence[int] = (), plan_inline: bool = False) -> dict[str, Any]:
     """Run one SITL mission and return its merged summary (also in ``DIR/summary.json``).
 
     Parameters
@@ -335,6 +342,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         Restarts allowed per child.
     restart_delay : float
         Wall seconds between a child's death and its restart.
+    plan_inline : bool
+        The agents compute their plans inside their ticks (``uav_agent
+        --plan-inline``) instead of on their planner threads.
     sim_timeout : float, optional
         The agents and the gcs exit (code 3) after this many wall seconds
         without the simulator; the launcher waits for that when the
@@ -402,7 +412,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
                              duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
                              figures=figures, lockstep=lockstep, sim_timeout=sim_timeout,
-                             external_agents=tuple(int(u) for u in external_agents))
+                             external_agents=tuple(int(u) for u in external_agents), plan_inline=plan_inline)
     for c in children:
         for p in (c.status_path, c.stats):
             p.unlink(missing_ok=True)
@@ -640,6 +650,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="wall seconds between a death and the restart (default 0)")
     p.add_argument("--external-agent", type=int, action="append", default=[], metavar="N",
                    help="do not start UAV N's agent: another process plays it (repeatable)")
+    p.add_argument("--plan-inline", action="store_true",
+                   help="the agents compute each plan inside their tick (default: on a planner thread, so the "
+                        "frames until the plan's period keep their commands on time)")
     p.add_argument("--sim-timeout", type=float, metavar="S",
                    help="agents and gcs exit cleanly (code 3) S wall seconds after the simulator fell silent "
                         "(default: they report it and wait)")
@@ -679,7 +692,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
                            lockstep=args.lockstep,
                            progress=not quiet and sys.stderr.isatty(), echo=echo, restart=args.restart,
                            max_restarts=args.max_restarts, restart_delay=args.restart_delay,
-                           sim_timeout=args.sim_timeout, external_agents=args.external_agent)
+                           sim_timeout=args.sim_timeout, external_agents=args.external_agent,
+                           plan_inline=args.plan_inline)
     except SitlError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return exc.code
@@ -803,8 +817,8 @@ BENCH_SPEEDUPS: tuple[float, ...] = (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0, 12.0, 1
 
 
 def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = BENCH_SPEEDUPS,
-              duration: float = 30.0, out: str | Path | None = None, lockstep_speedup: float | None = 1000.0
-              ) -> dict[str, Any]:
+              duration: float = 30.0, out: str | Path | None = None, lockstep_speedup: float | None = 1000.0,
+              plan_inline: bool = False) -> dict[str, Any]:
     """How fast the SITL runs on this machine: one real-time mission per speedup, plus one in lockstep.
 
     A real-time run *keeps up* when the simulator met its wall schedule
@@ -838,6 +852,7 @@ def benchmark(scenario: str | None = None, *, speedups: Sequence[float] = BENCH_
 
     def one(d: Path, sp: float, lockstep: bool) -> dict[str, Any]:
         summary = run_sitl(name, speedup=sp, duration=duration, out=d, base_port=0, forward=None, figures=False,
+                           plan_inline=plan_inline,
                            log_level="WARNING", lockstep=lockstep)
         sitl = summary["sitl"]
         lags = sitl.get("tick_lag_s") or {}

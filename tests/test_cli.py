@@ -150,3 +150,11 @@ def test_scenario_show_prints_toml_that_loads_back_as_the_same_scenario(capsys, 
         f = tmp_path / f"{name}.toml"
         f.write_text(capsys.readouterr().out)
         assert config_sha256(load_scenario(str(f))) == config_sha256(load_scenario(name)), name
+    odd = tmp_path / "odd.toml"  # characters JSON writes in ways TOML refuses
+    odd.write_text('base = "demo"\ndescription = "plane \U0001F6E9 \\u007f tab\\t quote\\" done"\n',
+                   encoding="utf-8")
+    assert main(["scenario", "show", str(odd)]) == 0
+    back = tmp_path / "back.toml"
+    back.write_text(capsys.readouterr().out, encoding="utf-8")
+    assert load_scenario(str(back)).description == load_scenario(str(odd)).description
+    assert "\U0001F6E9" in load_scenario(str(back)).description

@@ -334,53 +334,86 @@ def test_a_late_or_failing_plan_is_neither_stale_nor_retried(monkeypatch):
     assert m.sim.counters()["failsafe_entries"] == 0  # the roll command kept flowing
 
 
-def _threaded(m: Mission) -> list:
-    """Give every agent of ``m`` a planner thread, as the SITL agent has (``uav_agent`` without --plan-inline)."""
+class _DeferredExecutor:
+    """An executor that runs each job only when its result is asked for: the latest a planner thread
+    could finish it, so a plan that read live agent state instead of its snapshot would see every
+    change of the frames in between."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        from concurrent.futures import Future
+
+        class Deferred(Future):
+            def result(self, timeout=None):
+                if not self.done():
+                    try:
+                        self.set_result(fn(*args, **kwargs))
+                    except BaseException as exc:  # noqa: BLE001 - handed to the caller, as a thread would
+                        self.set_exception(exc)
+                return super().result(timeout)
+
+        return Deferred()
+
+    def shutdown(self, wait=True):
+        pass
+
+
+def _with_executors(m: Mission, kind: str) -> list:
+    """Give every agent of ``m`` a plan executor: ``thread`` (as the SITL agent, without --plan-inline),
+    ``deferred`` (:class:`_DeferredExecutor`) or ``inline`` (none)."""
     from concurrent.futures import ThreadPoolExecutor
 
     pools = []
-    for a in m.agents.values():
-        a.plan_executor = ThreadPoolExecutor(max_workers=1)
-        pools.append(a.plan_executor)
+    if kind != "inline":
+        for a in m.agents.values():
+            a.plan_executor = ThreadPoolExecutor(max_workers=1) if kind == "thread" else _DeferredExecutor()
+            pools.append(a.plan_executor)
     return pools
 
 
-def test_plans_on_a_planner_thread_equal_the_inline_plans():
-    """With a planner thread each plan is computed from the snapshot taken a frame ahead while the
-    ticks run on, and taken (waited for) when its period starts: over a whole lossy mission every plan
-    flown, the agents' filters and the station's estimates equal those of the inline planning bit for
-    bit."""
-    s = load_scenario("relay-2x1", {"mission.seed": 3, "mission.duration_s": 30.0})
-    inline, threaded = Mission(s), Mission(s)
-    pools = _threaded(threaded)
+def _fly(m: Mission, pools: list, *others: Mission) -> None:
     try:
-        for k in range(int(round(s.mission.duration_s / inline.dt)) + 1):
-            inline.step(k * inline.dt)
-            threaded.step(k * threaded.dt)
+        for k in range(int(round(m.s.mission.duration_s / m.dt)) + 1):
+            for x in (m, *others):
+                x.step(k * x.dt)
     finally:
-        for a in threaded.agents.values():
+        for a in m.agents.values():
             a.close()
         for pool in pools:
             pool.shutdown(wait=True)
+
+
+@pytest.mark.parametrize("kind, lead", [("thread", 1), ("deferred", 1), ("deferred", 12)])
+def test_plans_off_the_tick_equal_the_inline_plans(kind, lead):
+    """Each plan is computed from the snapshot taken when it is submitted, while the ticks run on, and
+    taken (waited for) when its period starts: over a whole lossy mission every plan flown, the agents'
+    filters and the station's estimates equal those of inline planning bit for bit. With a planner
+    thread, and with the job run only when its period starts after a lead of 12 frames (peers' plans,
+    bearings and the allocation all change in between: a plan reading any of them live would differ)."""
+    s = load_scenario("relay-2x1", {"mission.seed": 3, "mission.duration_s": 30.0, "planner.lead_frames": lead})
+    inline, other = Mission(s), Mission(s)
+    pools = _with_executors(other, kind)
+    _fly(other, pools, inline)
     for u, a in inline.agents.items():
-        b = threaded.agents[u]
+        b = other.agents[u]
         assert len(a.plan_log) >= 14 and b.plan_log == a.plan_log
         at_zero = int(b.plan_log[0][0] == 0.0)  # a plan for t = 0 has no earlier frame: computed inline
         assert len(b.plan_wait_s) == len(b.plan_log) - at_zero and a.plan_wait_s == []
         for ea, eb in zip(a.estimator.estimate_arrays(), b.estimator.estimate_arrays()):
             assert np.array_equal(np.asarray(ea), np.asarray(eb))
-    for ea, eb in zip(inline.gcs.station.estimator.estimate_arrays(), threaded.gcs.station.estimator.estimate_arrays()):
+    for ea, eb in zip(inline.gcs.station.estimator.estimate_arrays(), other.gcs.station.estimator.estimate_arrays()):
         assert np.array_equal(np.asarray(ea), np.asarray(eb))
 
 
-def test_a_plan_failing_on_the_planner_thread_is_counted_and_not_retried(monkeypatch):
-    """The planner's exception reaches the tick that starts the period: counted as a tick error, the
-    period is not flown, the next one is planned and flown as usual, and the vehicle keeps its commands."""
+@pytest.mark.parametrize("kind", ["inline", "thread"])
+def test_a_failing_plan_is_counted_and_its_period_skipped(monkeypatch, kind):
+    """The planner's exception is counted once as a tick error (inline at the tick that computes it, on
+    the thread at the tick that starts its period); that period is not flown nor retried every tick, the
+    next one is planned and flown as usual, and the vehicle keeps its commands."""
     import uav_agent.planner as planner_mod
 
     s = load_scenario("urban-2x3", {"mission.seed": 1, "mission.duration_s": 12.0})
     m = Mission(s)
-    pools = _threaded(m)
+    pools = _with_executors(m, kind)
     a = m.agents[1]
     plan = planner_mod.Planner.plan
     boom = {"left": 1}
@@ -392,13 +425,7 @@ def test_a_plan_failing_on_the_planner_thread_is_counted_and_not_retried(monkeyp
         return plan(self, t_start, *args, **kw)
 
     monkeypatch.setattr(planner_mod.Planner, "plan", failing)
-    try:
-        for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
-            m.step(k * m.dt)
-    finally:
-        a.close()
-        for pool in pools:
-            pool.shutdown(wait=True)
+    _fly(m, pools)
     assert boom["left"] == 0 and a.rejected["tick_error:RuntimeError"] == 1
     assert [r[0] for r in a.plan_log] == pytest.approx([0.0, 2.0, 6.0, 8.0, 10.0, 12.0])  # 4.0 failed
     assert m.sim.counters()["failsafe_entries"] == 0
@@ -471,8 +498,6 @@ _DAMAGE = {
     "empty-json-object": ("estimator.json", lambda p: _write(p, "{}\n"), "missing key"),
     "unknown-cfg-key": ("estimator.json", lambda p: _edit_json(p, lambda m: m["cfg"].update(bogus=1)),
                         "unknown key 'bogus'"),
-    "missing-cfg-key": ("estimator.json", lambda p: _edit_json(p, lambda m: m["cfg"].pop("step_s")),
-                        "missing key 'step_s'"),
     "cfg-value-not-a-number": ("estimator.json", lambda p: _edit_json(p, lambda m: m["cfg"].update(step_s="x")),
                                "step_s"),
     "bad-json": ("estimator.json", lambda p: _write(p, p.read_text()[:40]), "bad JSON"),
@@ -514,6 +539,26 @@ def test_replay_of_an_intact_copy_of_the_record_succeeds(replay_record, tmp_path
     shutil.copytree(replay_record, d)
     r = _cli_replay(d)
     assert r.returncode == 0 and "reproduced" in r.stdout, (r.stdout, r.stderr)
+
+
+def test_replay_of_an_older_record_takes_the_defaults_of_missing_settings(replay_record, tmp_path):
+    """A record written before a filter setting existed lacks its key: the setting takes its default
+    (the filter of that run had none), and the comparison says whether the record still reproduces:
+    here the run used the default, so it does. A record without ``roads`` (before the road-aware
+    filter) replays without roads and reports the difference (exit 1), never a usage error."""
+    import shutil
+
+    from cotrack.config import EstimatorConfig
+
+    d = tmp_path / "run"
+    shutil.copytree(replay_record, d)
+    assert json.loads((d / "estimator.json").read_text())["cfg"]["road_gate_sigma"] == EstimatorConfig().road_gate_sigma
+    _edit_json(d / "estimator.json", lambda m: m["cfg"].pop("road_gate_sigma"))
+    r = _cli_replay(d)
+    assert r.returncode == 0 and "reproduced" in r.stdout, (r.stdout, r.stderr)
+    _edit_json(d / "estimator.json", lambda m: m.pop("roads"))
+    r = _cli_replay(d)
+    assert r.returncode == 1 and "DIFFERS" in r.stdout and "Traceback" not in r.stderr, (r.stdout, r.stderr)
 
 
 def test_a_mission_without_targets_runs_and_writes_every_output(tmp_path):

@@ -644,6 +644,11 @@ def test_merge_summary_fills_the_other_processes_figures():
     assert m["component_s"]["estimation"] == pytest.approx(3.0 - allms.sum() / 1e3, abs=1e-6)
     assert m["component_s"]["sim"] == 1.5 and m["component_s"]["routing"] == 0.5
     assert m["processes"]["sim_bridge"]["exit_code"] == 0 and m["wall_s"] == 12.346
+    # An agent planning on its thread splits its ticks itself (their time less inline planning and
+    # the waits for the thread): its estimation_s is taken as it is, not less the thread's planning.
+    stats["uav_agent.1"]["estimation_s"] = 1.9
+    m = merge_summary(gcs, stats)
+    assert m["component_s"]["estimation"] == pytest.approx(1.9 + 1.0 - samples[1].sum(), abs=1e-6)
 
 
 def test_sustained_speedup_stops_at_the_first_failure():

@@ -95,7 +95,9 @@ class AgentService(svc.Service):
         self.tick_wall = svc.Series()  # wall seconds per core.tick
         self.plan_wall = svc.Series()  # wall seconds per plan computation (allocation and planner)
         self._plans_seen = 0  # plan computations already put into plan_wall
-        #: plans whose tick took longer than a control period of wall time at the speedup
+        #: plan computations (allocation and planner) longer than a control period of wall time at the
+        #: speedup; on the planner thread the nearer deadline is the lead, whose overruns are the waits
+        #: of the ticks that start a period (``control.plan_wait_ms``)
         self.plans_over_budget = 0
         self._peers_active: list[int] | None = None
         self._allocation: tuple[Any, ...] | None = None
@@ -220,6 +222,18 @@ class AgentService(svc.Service):
                           missing=[] if self.heard_vehicle else [f"vehicle {self.n}"])
 
     def run(self) -> int:
+        try:
+            return self._run()
+        finally:  # also when the loop raises: the plan being computed ends before the statistics
+            self._stop_planner()
+
+    def _stop_planner(self) -> None:
+        self.core.close()
+        if self.plan_executor is not None:
+            self.plan_executor.shutdown(wait=True)
+        self._note_plans()
+
+    def _run(self) -> int:
         self.log.info("agent of UAV %d (system %d): vehicle link -> %s:%d, radio -> %s:%d", self.n, self.sysid,
                       self.plan.host, self.plan.vehicle(self.n), self.plan.host, self.plan.radio)
         self.send_heartbeat(force=True)
@@ -249,10 +263,7 @@ class AgentService(svc.Service):
             self.write_status("done", force=True, sim_t=round(self.clock.now, 3))
         else:
             self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
-        self.core.close()
-        if self.plan_executor is not None:
-            self.plan_executor.shutdown(wait=True)
-        self._note_plans()
+        self._stop_planner()
         self.write_stats(self._extra_stats())
         return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
 
@@ -267,7 +278,10 @@ class AgentService(svc.Service):
             "planner_s": [round(float(v), 7) for v in self.core.planner_s],
             "tick_wall_ms": self.tick_wall.summary(1e3, 3),
             "busy_s": round(math.fsum(self.tick_wall.values), 6),
-            # a plan whose tick outlasts a control period of wall time cannot be flown in time
+            # the ticks' time less their planning (inline) and their waits for the planner thread
+            "estimation_s": round(max(math.fsum(self.tick_wall.values) - self.core.plan_inline_s
+                                      - math.fsum(self.core.plan_wait_s), 0.0), 6),
+            # a plan computed for longer than a control period of wall time cannot be flown in time
             "control": {"plans": len(self.core.plan_log), "plan_wall_ms": self.plan_wall.summary(1e3, 3),
                         "budget_ms": round(1e3 * self.s.planner.period_s / self.speedup, 3),
                         "plans_over_budget": self.plans_over_budget,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
 from collections import Counter
 from concurrent.futures import Executor, Future
@@ -159,6 +160,8 @@ class AgentCore:
         self.plan_executor = plan_executor
         #: wall seconds the ticks that start a period waited for their plan's computation (executor only)
         self.plan_wait_s: list[float] = []
+        #: seconds of planning done inside ticks (all of it without an executor)
+        self.plan_inline_s = 0.0
 
         self.own: OwnState | None = None
         self._roll: float = 0.0
@@ -326,7 +329,14 @@ class AgentCore:
         if self._pending is None and now + 1e-9 >= self.next_plan_t - self.lead_s:
             t_start = self._apply_time(now)
             if self.plan_executor is None or t_start <= now:  # inline (or needed now: no time to gain)
-                self._pending = self._compute_plan(now, t_start)
+                try:
+                    self._pending = self._compute_plan(now, t_start)
+                except Exception:
+                    # Like a plan failing on the thread: that period is not flown (nor retried every
+                    # tick), the next one is planned as usual; the tick counts the error.
+                    while self.next_plan_t <= t_start + 1e-9:
+                        self.next_plan_t += self.period
+                    raise
             else:
                 job = self.plan_executor.submit(self._plan_from, self._plan_inputs(now, t_start))
                 self._pending = _PlanJob(t_start, job)
@@ -422,12 +432,19 @@ class AgentCore:
         # Allocation over the UAVs this one hears (a silent peer leaves it, section 4.3).
         ids = [self.uav_id] + [f.uav_id for f in forecasts]
         ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
-        t0 = time.perf_counter()
+        # On the planner thread the wall clock would count the waits for the main thread's GIL
+        # turns: its own CPU time is the computation's cost (inline both are the same).
+        inline = threading.current_thread() is threading.main_thread()
+        clock = time.perf_counter if inline else time.thread_time
+        t0 = clock()
         # `previous` is the allocation being flown (hysteresis); this one is flown from t_start
         assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, self.s.planner, relay=self.relay,
                                  previous=inputs.previous)
         plan = self.planner.plan(inputs.t_start, own, forecasts, belief, assignment)
-        self.planner_s.append(time.perf_counter() - t0)  # list.append is atomic: safe from the thread
+        dt = clock() - t0
+        self.planner_s.append(dt)  # list.append is atomic: safe from the thread
+        if inline:
+            self.plan_inline_s += dt
         return _PendingPlan(inputs.t_start, own, plan, assignment, tuple(ids[1:]))
 
     def _plan_result(self, job: _PendingPlan | _PlanJob) -> _PendingPlan:

@@ -29,8 +29,9 @@ __all__ = ["run"]
 
 
 def run(scenario: str | None = None, duration: float = 30.0,
-        speedups: tuple[float, ...] = BENCH_SPEEDUPS) -> dict[str, Any]:
-    result = benchmark(scenario or "urban-5x9", speedups=speedups, duration=duration)
+        speedups: tuple[float, ...] = BENCH_SPEEDUPS, plan_inline: bool = False) -> dict[str, Any]:
+    result = benchmark(scenario or "urban-5x9", speedups=speedups, duration=duration, plan_inline=plan_inline)
+    result["planning"] = "inline" if plan_inline else "thread"
     best = result["max_speedup_keeping_up"]
     at_best = next((r for r in result["runs"] if r["speedup"] == best), None)
     result["max_speedup"] = best
