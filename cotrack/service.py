@@ -59,8 +59,10 @@ Failures
   file and the error, then a clean stop with exit code 1. Every file keeps
   what was written up to the error, cut at its last whole record
   (:class:`~cotrack.mavlink.transport.TlogWriter`).
-* ``--append``: the tlog (and the gcs's journal) are continued, not
-  replaced: a restarted service resumes its record.
+* ``--append`` (agents and gcs): the tlog (and the gcs's journal) are
+  continued, not replaced: a restarted service resumes its record. The
+  simulator has none: it owns the clock, and started again it starts the
+  mission again (the others log the stamps going back: :func:`warn_rewind`).
 
 Hostile input
 -------------
@@ -287,11 +289,11 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                         "the SITL must use the same one (default: the scenario's mission.signing_key_file)")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop cleanly when the parent process (the launcher) goes away")
-    records = {"sim_bridge": "--tlog and --trace files", "gcs": "--tlog and --journal files"}.get(prog, "--tlog file")
-    p.add_argument("--append", action="store_true",
-                   help=f"continue the {records} instead of replacing them: a restarted service resumes its "
-                        "record (a torn last record is cut first)")
-    if not is_sim:
+    if not is_sim:  # the simulator owns the clock: started again it starts the mission again, at t = 0
+        records = "--tlog and --journal files" if prog == "gcs" else "--tlog file"
+        p.add_argument("--append", action="store_true",
+                       help=f"continue the {records} instead of replacing {'them' if prog == 'gcs' else 'it'}: "
+                            "a restarted service resumes its record (a torn last record is cut first)")
         p.add_argument("--sim-timeout", type=_positive, metavar="S",
                        help="exit cleanly (code 3) when the simulator has been silent for S wall seconds "
                             "(default: report it, MAV_STATE_CRITICAL, and wait for it)")
@@ -418,10 +420,16 @@ class StampClock:
     each message is handled at the time of the frame it belongs to.
     """
 
+    #: A stamp this far behind "now" is not a late message but a simulator whose clock went back [s].
+    REWIND_S = 1.0
+
     def __init__(self) -> None:
         self.now = 0.0
         self.seen = False  # a stamped simulator message has arrived
         self.ticked: float | None = None
+        #: stamps more than REWIND_S behind now (a restarted simulator): kept out of the clock, counted
+        self.rewinds = 0
+        self.rewound_to: float | None = None  # the first such stamp
 
     def observe(self, msg: Any) -> float | None:
         """Returns the time to tick *before* adopting the message's newer stamp, or None."""
@@ -437,6 +445,10 @@ class StampClock:
             if self.ticked is None or self.now > self.ticked:
                 due = self.now
             self.now = t
+        elif t < self.now - self.REWIND_S:
+            if not self.rewinds:
+                self.rewound_to = t
+            self.rewinds += 1
         return due
 
     def due(self) -> float | None:
@@ -444,6 +456,19 @@ class StampClock:
         if self.seen and (self.ticked is None or self.now > self.ticked):
             return self.now
         return None
+
+
+def warn_rewind(clock: StampClock, before: int, log: logging.Logger) -> None:
+    """Log once that the simulator's stamps went back (``clock.rewinds`` was ``before`` until now).
+
+    A simulator started again mid-mission starts again at t = 0; the agents
+    and the gcs keep their own time (the clock never goes back), so the two
+    halves of such a mission do not fit together.
+    """
+    if before == 0 and clock.rewinds:
+        log.warning("the simulator's clock went back from t=%.1f s to t=%.1f s (a restarted sim_bridge?): its "
+                    "messages are handled at this service's time; start the whole mission again",
+                    clock.now, clock.rewound_to)
 
 
 # --------------------------------------------------------------------------

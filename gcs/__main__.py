@@ -97,6 +97,7 @@ class GcsService(svc.Service):
         self.relays: dict[int, MavLink] = {}
         self.agent_addr: dict[int, tuple[str, int]] = {}   # agent UAV n -> its radio socket address
         self.agent_heard: dict[int, float] = {}
+        self._agents_silent: set[int] = set()  # agents reported silent and not heard since
         self.sim_addrs: set[tuple[str, int]] = set()
         # What the core answered to the radio messages of one drain, routed together (_flush): the
         # simulator's telemetry of one frame then goes to the forward as one datagram, not one per message.
@@ -285,7 +286,9 @@ class GcsService(svc.Service):
             if svc.is_mission_complete(msg):
                 self.complete = True
                 return
+            rewinds = self.clock.rewinds
             due = self.clock.observe(msg)
+            svc.warn_rewind(self.clock, rewinds, self.log)
             if due is not None:
                 self._tick(due)
             self._record_truth(msg, mtype, src)
@@ -320,9 +323,13 @@ class GcsService(svc.Service):
             self.stop_reason = "simulator lost"
         for n, heard in self.agent_heard.items():
             if t - heard > self.args.peer_timeout:
-                self.counts[f"agent_silent:{n}"] += 1
-                if self.counts[f"agent_silent:{n}"] == 1:
+                self.counts[f"agent_silent:{n}"] += 1  # housekeeping rounds it was silent in
+                if n not in self._agents_silent:  # said at each loss, and at each return below
+                    self._agents_silent.add(n)
                     self.log.warning("no message from agent %d for %.1f s (wall)", n, self.args.peer_timeout)
+            elif n in self._agents_silent:
+                self._agents_silent.discard(n)
+                self.log.info("agent %d heard again", n)
         self.send_heartbeat(now_wall=t)
         state = "running" if self.clock.seen else ("ready" if ready else "waiting")
         self.write_status(state, sim_t=round(self.clock.now, 3), missing=missing)
@@ -462,6 +469,9 @@ def sitl_summary(core: Any, s: Scenario, *, sim_s: float, wall_s: float, routing
         "radio": core.radio.counters(),
         "sitl": {"complete": bool(complete), "base_port": int(base_port), "speedup": float(speedup)},
     }
+    if not complete and out["success"]:
+        # Stopped early: no failure so far is not a success (a later target could still be lost).
+        out["success"] = None
     return out
 
 

@@ -253,7 +253,7 @@ def _format_plan_error(children: list[Child], timeout: float) -> str:
         st = c.status()
         code = c.poll()
         if code is not None:
-            lines.append(f"  {c.name}: exited with code {code}")
+            lines.append(f"  {c.name}: exited with {_exit_text(code)}")
         elif st is None:
             lines.append(f"  {c.name}: not started yet (no status; see {c.log})")
         elif st.get("state") in ("waiting", "starting"):
@@ -392,7 +392,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         if not port_is_free(p, plan.host):
             raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "
                             f"--base-port 0 picks a free block)", 2)
-    out_dir = Path(out) if out is not None else Path("out") / f"{s.name}-sitl"
+    out_dir = Path(out) if out is not None else default_out_dir(scenario)
     try:
         usable_output_dir(out_dir)
     except OSError as exc:
@@ -417,6 +417,10 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         for p in (c.status_path, c.stats):
             p.unlink(missing_ok=True)
     (out_dir / "station_journal.csv").unlink(missing_ok=True)  # a new mission starts a new record
+    from missions.runner import RUN_OUTPUTS
+
+    for name in RUN_OUTPUTS:  # an earlier run's summary, record and figures must not pass for this one's
+        (out_dir / name).unlink(missing_ok=True)
     policy = _RestartPolicy(restart, max_restarts, restart_delay) if restart else None
 
     env = dict(os.environ)
@@ -510,6 +514,13 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     summary = merge_summary(gcs_summary, stats, exit_codes={c.name: c.returncode for c in children},
                             wall_s=time.monotonic() - wall0)
     summary["restarts"] = {c.name: c.restarts for c in children if c.restarts}
+    gcs_restarts = [r["sim_t"] for r in children[1].restarts]
+    if gcs_restarts:
+        # A restarted gcs starts its station afresh: the station's figures (success, uncertainty, RMSE,
+        # FIM, link series) cover the mission from its last restart only; say so, not "the mission".
+        since = max((t for t in gcs_restarts if t is not None), default=None)
+        summary["sitl"]["station_from_s"] = since
+        say(f"the gcs was restarted (last at t={since} s): the station's figures cover the mission from there on")
     try:
         svc.write_json(out_dir / "summary.json", summary)
     except OSError as exc:
@@ -522,6 +533,7 @@ class _RestartPolicy:
     enabled: bool
     max_restarts: int
     delay_s: float
+    started: float = field(default_factory=time.monotonic)  # the launch, for restarts' wall_s
 
 
 def _write_processes(out_dir: Path, base_port: int, children: list[Child]) -> None:
@@ -563,9 +575,9 @@ def _supervise(children: list[Child], policy: _RestartPolicy | None, env: dict[s
             continue
         if len(c.restarts) >= policy.max_restarts:
             raise SitlError(_death_report(c, f"after {len(c.restarts)} restarts (--max-restarts)"))
-        c.restarts.append({"exit_code": code, "sim_t": sim_t, "wall_s": round(now, 3)})
+        c.restarts.append({"exit_code": code, "sim_t": sim_t, "wall_s": round(now - policy.started, 3)})
         c.restart_at = now + policy.delay_s
-        say(f"{c.name} exited with code {code} at t={sim_t} s (simulated); restarting it in "
+        say(f"{c.name} exited with {_exit_text(code)} at t={sim_t} s (simulated); restarting it in "
             f"{policy.delay_s:g} s ({len(c.restarts)} of {policy.max_restarts})")
     return changed
 
@@ -576,7 +588,7 @@ def _sim_death(children: list[Child], sim_timeout: float | None, grace_s: float,
     msg = _death_report(sim, "before the mission was complete")
     if sim_timeout is None:
         return msg
-    say(f"sim_bridge exited with code {sim.returncode}: waiting up to {sim_timeout + grace_s:g} s for the "
+    say(f"sim_bridge exited with {_exit_text(sim.returncode)}: waiting up to {sim_timeout + grace_s:g} s for the "
         f"services to stop (--sim-timeout {sim_timeout:g})")
     deadline = time.monotonic() + sim_timeout + grace_s + svc.PEER_TIMEOUT_S
     rest = children[1:]
@@ -591,8 +603,19 @@ def _quiet_signals() -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+def _exit_text(code: int | None) -> str:
+    """``code 2``, or ``signal SIGKILL`` for a process a signal ended (Popen's negative code)."""
+    if code is not None and code < 0:
+        try:
+            return f"signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"signal {-code}"
+    return f"code {code}"
+
+
 def _death_report(c: Child, when: str) -> str:
-    msg = f"{c.name} exited with code {c.returncode} {when}; last lines of {c.log}:\n{c.log_tail()}"
+    msg = (f"{c.name} exited with {_exit_text(c.returncode)}{' ' + when if when else ''}; "
+           f"last lines of {c.log}:\n{c.log_tail()}")
     try:
         free = shutil.disk_usage(c.out).free
     except OSError:
@@ -638,7 +661,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default: the scenario's mission.signing_key_file; none: unsigned)")
     p.add_argument("--lockstep", action="store_true",
                    help="hold each simulator frame until every service has ticked the previous one: the same "
-                        "mission as `cotrack run` whatever the machine's speed (--speedup becomes a maximum)")
+                        "mission whatever the machine's speed (--speedup becomes a maximum); it equals "
+                        "`cotrack run` up to the float32 of the wire and the radio's draw order, which the "
+                        "chaotic closed loop can amplify")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="wall seconds for every service to come up (default 60)")
     p.add_argument("--restart", action="store_true",
@@ -699,16 +724,25 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         return exc.code
     except KeyboardInterrupt as exc:
         signum = exc.args[0] if exc.args and isinstance(exc.args[0], int) else signal.SIGINT
-        print(f"{prog}: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+        out = args.out or default_out_dir(args.scenario)
+        print(f"{prog}: stopped by {signal.Signals(signum).name}; the summary so far (\"complete\": false) "
+              f"and the logs are in {out}/", file=sys.stderr)
         return 128 + int(signum)
     if args.json:
         print(json.dumps(summary, indent=2))
     elif not args.quiet:
-        _print_summary(summary, args.out)
+        _print_summary(summary, args.out or default_out_dir(args.scenario), figures=not args.no_figures)
     return 0
 
 
-def _print_summary(summary: dict[str, Any], out: str | None) -> None:
+def default_out_dir(scenario: str) -> Path:
+    """Where ``cotrack sitl`` writes without ``--out``: ``out/<scenario name>-sitl``."""
+    from cotrack.config import load_scenario
+
+    return Path("out") / f"{load_scenario(scenario).name}-sitl"
+
+
+def _print_summary(summary: dict[str, Any], out: str | Path | None, figures: bool = True) -> None:
     ok = "SUCCESS" if summary["success"] else f"FAILURE at {summary['failure_time_s']} s"
     print(f"{summary['scenario']} seed {summary['seed']} (SITL): {ok}")
     if summary.get("rmse_m") is not None:
@@ -724,7 +758,7 @@ def _print_summary(summary: dict[str, Any], out: str | None) -> None:
                  if p.get("cpu_ms_per_sim_s") is not None else "")
               + f", peak {p.get('peak_rss_mb')} MB")
     if out:
-        print(f"  summary, tlogs, logs and figures in {out}/")
+        print(f"  summary, tlogs, logs{' and figures' if figures else ''} in {out}/")
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:

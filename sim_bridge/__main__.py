@@ -53,6 +53,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
@@ -124,6 +126,8 @@ class SimService(svc.Service):
         self.lateness = svc.Series()    # wall seconds a frame started after its schedule
         self.tick_wall = svc.Series()   # wall seconds of core.tick per frame
         self.command_lag = {n: svc.Series() for n in self.uav_ids}  # sim seconds: now - command stamp
+        self._second_agent_warned: set[int] = set()  # UAVs whose second agent was reported
+        self._logged_state: tuple[np.ndarray, np.ndarray] | None = None  # modes and failsafe last logged
         period = scenario.planner.period_s
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
         self.tick_deadline: dict[str, svc.Deadline] = {}
@@ -134,7 +138,7 @@ class SimService(svc.Service):
         self.lockstep = bool(args.lockstep)
         self.lockstep_timeouts = 0
         self.trace = (_TraceWriter(Path(args.trace), self.uav_ids, [int(t) for t in self.initial.target_ids],
-                                   append=args.append) if args.trace else None)
+                                   append=False) if args.trace else None)
         if self.trace is not None:
             self.outputs.append(self.trace)
 
@@ -214,6 +218,10 @@ class SimService(svc.Service):
                 self.log.info("agent %d now at %s:%d", n, *addr)
             self.agent_pins[n] = [addr, t]
             return True
+        if n not in self._second_agent_warned:  # said once per UAV: a second `uav_agent --id N` running?
+            self._second_agent_warned.add(n)
+            self.log.warning("agent %d also speaks from %s:%d while %s:%d flies it: a second uav_agent --id %d? "
+                             "its frames are dropped (dropped:foreign_agent)", n, *addr, *pin[0], n)
         self.counts["dropped:foreign_agent"] += 1
         return False
 
@@ -355,8 +363,29 @@ class SimService(svc.Service):
         self.route(self.core.tick(self.now))
         self.tick_wall.add(time.perf_counter() - t0)
         self.note_tick(self.now)
+        self._log_vehicle_changes()
         if self.trace is not None:
             self.trace.write(self.core.truth_snapshot())
+
+    def _log_vehicle_changes(self) -> None:
+        """One log line per mode change (MAVProxy's `mode loiter`, ...) and per failsafe entry and exit."""
+        from sim_bridge.core import MODE_NAMES
+
+        core = self.core
+        if self._logged_state is not None:
+            modes, failsafe = self._logged_state
+            for i in np.flatnonzero((core.mode != modes) | (core.failsafe != failsafe)):
+                n = self.uav_ids[i]
+                if core.mode[i] != modes[i]:
+                    self.log.info("vehicle %d: mode %s -> %s at t=%.1f s", n, MODE_NAMES.get(int(modes[i]), modes[i]),
+                                  MODE_NAMES.get(int(core.mode[i]), core.mode[i]), self.now)
+                if core.failsafe[i] != failsafe[i]:
+                    if core.failsafe[i]:
+                        self.log.warning("vehicle %d: no command for %.1f s: failsafe orbit at t=%.1f s", n,
+                                         self.s.mission.command_timeout_s, self.now)
+                    else:
+                        self.log.info("vehicle %d: commanded again, failsafe orbit left at t=%.1f s", n, self.now)
+        self._logged_state = (core.mode.copy(), core.failsafe.copy())
 
     def run(self) -> int:
         self.log.info("simulator: %d vehicles, %d frames of %.3f s (%.1f s), speedup %g", len(self.uav_ids),
@@ -472,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="MAVProxy can fly along: mavproxy.py --master udpout:127.0.0.1:<B+N> (vehicle N).")
     p.add_argument("--lockstep", action="store_true",
                    help="hold each frame until every agent and the gcs have reported ticking the previous one "
-                        "(deterministic, as the in-process run; --speedup becomes a maximum)")
+                        "(the same mission whatever the machine's speed; --speedup becomes a maximum)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="wall seconds a lockstep frame waits for a silent service before going on (default 5)")
     p.add_argument("--trace", metavar="FILE", help="write the truth of every frame (UAV states, roll commands, "

@@ -486,6 +486,9 @@ class SimBridgeCore:
     def _sys_status(self, i: int) -> Any:
         present = self._sensor_bits()
         health = present & ~self.d.MAV_SYS_STATUS_SENSOR_RC_RECEIVER if self.failsafe[i] else present
+        # No geofence (neither present nor enabled) and so never breached: its health bit set, as
+        # ArduPilot sets it, because MAVProxy announces "fence breach" on a clear geofence health bit.
+        health |= self.d.MAV_SYS_STATUS_GEOFENCE
         # Battery unknown: voltage UINT16_MAX, current and remaining -1.
         return self.d.MAVLink_sys_status_message(present, present, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
 

@@ -294,7 +294,7 @@ def test_killed_agent_is_reported_and_restarted_and_every_process_stays_up(agent
     r = agent_killed
     assert r["t_rejoin"] is not None, r["stderr"]
     assert r["code"] == 128 + signal.SIGTERM  # stopped by the test once the rejoin was seen
-    assert "uav_agent.2 exited with code -9" in r["stderr"] and "restarting it" in r["stderr"]
+    assert "uav_agent.2 exited with signal SIGKILL" in r["stderr"] and "restarting it" in r["stderr"]
     assert "uav_agent.2 restarted" in r["stderr"]
     assert all(r["alive_at_stop"].values()), r["alive_at_stop"]
     assert json.loads((r["out"] / "processes.json").read_text())["restarts"] == {"uav_agent.2": 1}
@@ -415,7 +415,7 @@ def test_restarted_gcs_appends_to_its_record(gcs_killed):
     r = gcs_killed
     assert r["t_restart"] is not None, r["stderr"]
     assert r["code"] == 128 + signal.SIGTERM  # stopped by the test once the restarted station had run
-    assert "gcs exited with code -9" in r["stderr"] and "gcs restarted" in r["stderr"]
+    assert "gcs exited with signal SIGKILL" in r["stderr"] and "gcs restarted" in r["stderr"]
     assert all(r["alive_at_stop"].values()), r["alive_at_stop"]
     for name in ("gcs.tlog", "station_journal.csv"):
         old, new = (r["snap"] / name).read_bytes(), (r["out"] / name).read_bytes()
@@ -474,7 +474,7 @@ def test_a_dead_simulator_is_reported_then_the_services_leave_after_the_timeout(
         assert f"no message from vehicle {n}" in (out / f"uav_agent.{n}.log").read_text()
     # ... then a clean exit: code 3, statistics written, tlogs whole.
     assert r["code"] == 1
-    assert "sim_bridge exited with code -9" in r["stderr"]
+    assert "sim_bridge exited with signal SIGKILL" in r["stderr"]
     for name in ("gcs", "uav_agent.1", "uav_agent.2"):
         assert f"{name} (code {svc.EXIT_PEER_LOST})" in r["stderr"]
         st = json.loads((out / f"{name}.stats.json").read_text())

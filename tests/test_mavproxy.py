@@ -242,6 +242,7 @@ def test_mavproxy_sees_the_vehicle_and_switches_it_to_loiter(tmp_path):
         wait(lambda: [c for t, c in clients.heartbeats[1] if t > t_cmd and c == GUIDED],
              "vehicle 1's HEARTBEAT with custom_mode 15 again", 10)
         assert "Traceback" not in out_mp.since(0), out_mp.since(0)[-3000:]
+        assert "fence breach" not in out_mp.since(0)  # no geofence, so never "breached" (SYS_STATUS health)
     finally:
         if mavproxy is not None:
             try:

@@ -470,7 +470,7 @@ def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
         if launcher.poll() is None:
             launcher.kill()
     assert launcher.returncode == 1
-    assert "uav_agent.2 exited with code -9" in stderr
+    assert "uav_agent.2 exited with signal SIGKILL" in stderr
     assert "agent of UAV 2" in stderr  # the tail of its log
     assert not any(pid_alive(p) for p in pids.values())
 
@@ -620,6 +620,34 @@ def test_stamp_clock_ticks_every_frame_in_order_even_with_a_backlog():
     assert clock.due() is None
     assert clock.observe(_Msg(time_boot_ms=150)) is None and clock.now == 0.2  # late message: now kept
     assert svc.sim_stamp(_Msg(time_usec=300000)) == svc.sim_stamp(_Msg(time_boot_ms=300)) == 0.3
+
+
+def test_stamp_clock_counts_a_simulator_that_started_again_and_the_service_says_so_once(caplog):
+    """A late message is normal; stamps a second or more behind now are a simulator started again at
+    t = 0: the clock keeps its time, counts them, and the service logs one warning."""
+    import logging
+
+    clock = svc.StampClock()
+    log = logging.getLogger("test.rewind")
+    for t_ms in (0, 100, 6800, 6700):  # 6.7 s after 6.8 s: late, not a rewind
+        clock.observe(_Msg(time_boot_ms=t_ms))
+    assert clock.rewinds == 0 and clock.now == 6.8
+    with caplog.at_level(logging.WARNING, logger="test.rewind"):
+        for t_ms in (0, 100, 200):
+            before = clock.rewinds
+            clock.observe(_Msg(time_boot_ms=t_ms))
+            svc.warn_rewind(clock, before, log)
+    assert clock.rewinds == 3 and clock.rewound_to == 0.0 and clock.now == 6.8
+    warnings = [r.getMessage() for r in caplog.records if r.name == "test.rewind"]
+    assert len(warnings) == 1 and "went back from t=6.8 s to t=0.0 s" in warnings[0]
+
+
+def test_the_simulator_has_no_append_option():
+    """sim_bridge owns the clock: started again it would start the mission again, so it cannot resume."""
+    from sim_bridge.__main__ import build_parser
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["demo", "--append"])
 
 
 def test_merge_summary_fills_the_other_processes_figures():

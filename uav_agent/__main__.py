@@ -153,7 +153,9 @@ class AgentService(svc.Service):
             return
         if link is self.vehicle_link and src == self.n:
             self.heard_vehicle = time.monotonic()
+            rewinds = self.clock.rewinds
             due = self.clock.observe(msg)
+            svc.warn_rewind(self.clock, rewinds, self.log)
             if due is not None:
                 self._tick(due)
         self.route(self.core.handle(msg, self.clock.now))
