@@ -319,6 +319,9 @@ def test_its_vehicle_enters_the_failsafe_orbit_within_the_command_timeout(agent_
     # It leaves the orbit once the restarted agent commands it again.
     exit_t = next(float(x["t"]) for x in rows if float(x["t"]) > entry and x["uav2_failsafe"] == "0")
     assert exit_t <= r["t_rejoin"] + 1.0
+    log = (r["out"] / "sim_bridge.log").read_text()  # both said in the simulator's log, with their times
+    assert f"vehicle 2: no command for {cmd_timeout:.1f} s: failsafe orbit at t={entry:.1f} s" in log
+    assert f"vehicle 2: commanded again, failsafe orbit left at t={exit_t:.1f} s" in log
 
 
 def test_the_other_agent_notices_and_covers_the_dead_agents_cluster(agent_killed):
