@@ -24,7 +24,12 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full", "usable_output_dir"]
+           "is_disk_full", "usable_output_dir", "RUN_OUTPUTS"]
+
+#: What a mission run (``cotrack run``, ``cotrack sitl``) writes into its directory at its end, besides its
+#: trace: removed when a run starts, so that an interrupted run never leaves an earlier one's beside its own.
+RUN_OUTPUTS = ("summary.json", "estimator.json", "priors.csv", "bearings.csv", "estimates.csv",
+               "map.png", "uncertainty.png", "links.png", "w2.png")
 
 #: Errors that say there is no room for output (disk full, quota, file size limit), not that one file is bad.
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})

@@ -31,7 +31,7 @@ import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, config_sha256
-from cotrack.files import naming, write_json
+from cotrack.files import RUN_OUTPUTS, naming, write_json
 from cotrack.mavlink.transport import LineWriter
 from cotrack.worldgen import initial_conditions, rng_streams
 from gcs.core import GcsCore
@@ -47,9 +47,6 @@ SUMMARY_KEYS = ("scenario", "seed", "success", "failure_time_s", "uncertainty_de
                 "delivery_ratio", "fim_trace_cumulative", "planner_ms", "sim_s", "wall_s", "config_sha256")
 #: Fields that depend on the machine's speed, not on the mission.
 WALL_CLOCK_KEYS = ("wall_s", "planner_ms", "component_s")
-#: What a run writes into its directory besides ``trace.csv``, all at the end.
-RUN_OUTPUTS = ("summary.json", "estimator.json", "priors.csv", "bearings.csv", "estimates.csv",
-               "map.png", "uncertainty.png", "links.png", "w2.png")
 
 
 class Mission:

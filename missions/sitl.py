@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from cotrack import service as svc
-from cotrack.files import usable_output_dir
+from cotrack.files import RUN_OUTPUTS, usable_output_dir
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
            "BENCH_SPEEDUPS", "EXIT_CHILD_FAILED", "pid_alive"]
@@ -417,8 +417,8 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         for p in (c.status_path, c.stats):
             p.unlink(missing_ok=True)
     (out_dir / "station_journal.csv").unlink(missing_ok=True)  # a new mission starts a new record
-    from missions.runner import RUN_OUTPUTS
-
+    # (cotrack.files, not missions.runner: an import here would grow every child's reported peak
+    # memory, which Linux carries from the forking launcher into the exec'd child)
     for name in RUN_OUTPUTS:  # an earlier run's summary, record and figures must not pass for this one's
         (out_dir / name).unlink(missing_ok=True)
     policy = _RestartPolicy(restart, max_restarts, restart_delay) if restart else None
