@@ -93,7 +93,7 @@ class AgentService(svc.Service):
         self.lost = False
         self.complete = False
         self.tick_wall = svc.Series()  # wall seconds per core.tick
-        self.plan_wall = svc.Series()  # wall seconds per plan computation (allocation and planner)
+        self.plan_wall = svc.Series()  # seconds per plan computation: wall inline, the thread's CPU on it
         self._plans_seen = 0  # plan computations already put into plan_wall
         #: plan computations (allocation and planner) longer than a control period of wall time at the
         #: speedup; on the planner thread the nearer deadline is the lead, whose overruns are the waits

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import functools
 import math
-import threading
 import time
 from collections import Counter
 from concurrent.futures import Executor, Future
@@ -338,7 +337,7 @@ class AgentCore:
                         self.next_plan_t += self.period
                     raise
             else:
-                job = self.plan_executor.submit(self._plan_from, self._plan_inputs(now, t_start))
+                job = self.plan_executor.submit(self._plan_from, self._plan_inputs(now, t_start), True)
                 self._pending = _PlanJob(t_start, job)
         if self._pending is not None and now + 1e-9 >= self._pending.t_start:
             job, self._pending = self._pending, None
@@ -422,11 +421,12 @@ class AgentCore:
                                                s.uavs.roll_gain, s.uavs.roll_limit_rad),
                            self.assignment)
 
-    def _plan_from(self, inputs: _PlanInputs) -> _PendingPlan:
+    def _plan_from(self, inputs: _PlanInputs, on_executor: bool = False) -> _PendingPlan:
         """Allocation (Algorithms 1-2) and plan (eqs 46-52) from a snapshot; reads no other agent state.
 
-        May run on the plan executor's thread: it uses only ``inputs``, the
-        scenario, the relay context and the planner (which nothing else uses).
+        May run on the plan executor's thread (``on_executor``): it uses only
+        ``inputs``, the scenario, the relay context and the planner (which
+        nothing else uses).
         """
         own, belief, forecasts = inputs.own, inputs.belief, inputs.forecasts
         # Allocation over the UAVs this one hears (a silent peer leaves it, section 4.3).
@@ -434,8 +434,7 @@ class AgentCore:
         ne_now = np.array([[own.n, own.e]] + [f.position_now[:2] for f in forecasts], dtype=float)
         # On the planner thread the wall clock would count the waits for the main thread's GIL
         # turns: its own CPU time is the computation's cost (inline both are the same).
-        inline = threading.current_thread() is threading.main_thread()
-        clock = time.perf_counter if inline else time.thread_time
+        clock = time.thread_time if on_executor else time.perf_counter
         t0 = clock()
         # `previous` is the allocation being flown (hysteresis); this one is flown from t_start
         assignment = assign_team(ids, ne_now, belief.ids, belief.x, belief.P, self.s.planner, relay=self.relay,
@@ -443,7 +442,7 @@ class AgentCore:
         plan = self.planner.plan(inputs.t_start, own, forecasts, belief, assignment)
         dt = clock() - t0
         self.planner_s.append(dt)  # list.append is atomic: safe from the thread
-        if inline:
+        if not on_executor:
             self.plan_inline_s += dt
         return _PendingPlan(inputs.t_start, own, plan, assignment, tuple(ids[1:]))
 
