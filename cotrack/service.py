@@ -92,7 +92,7 @@ from typing import Any
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
-from cotrack.config import ConfigError, Scenario, load_scenario
+from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from cotrack.files import write_json  # re-exported: the services' and the launcher's JSON files
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import (DEFAULT_HOST, EndpointPool, MavLink, Poller, PortInUseError, TlogWriter,
@@ -347,14 +347,37 @@ def is_sim_source(sysid: int, uav_ids: Iterable[int]) -> bool:
     return sysid == codec.SIM_SYSID or sysid in set(uav_ids)
 
 
-def is_mission_complete(msg: Any) -> bool:
-    """The simulator's end-of-mission STATUSTEXT."""
+#: The simulator's STATUSTEXT naming its configuration: this prefix and :func:`config_id`.
+CONFIG_ANNOUNCE = "cotrack config "
+#: ``stop_reason`` of an agent or gcs whose configuration is not the simulator's.
+CONFIG_MISMATCH = "configuration differs from the simulator's"
+
+
+def config_id(s: Scenario) -> str:
+    """The first 16 hex digits of the resolved configuration's hash (scenario, seed, duration, ...)."""
+    return config_sha256(s)[:16]
+
+
+def _statustext(msg: Any) -> str | None:
+    """The text of the simulator's STATUSTEXT, or None for any other message."""
     if msg.get_type() != "STATUSTEXT" or msg.get_srcSystem() != codec.SIM_SYSID:
-        return False
+        return None
     text = msg.text
     if isinstance(text, (bytes, bytearray)):
         text = text.decode("utf-8", "replace")
-    return str(text).rstrip("\x00").startswith(MISSION_COMPLETE)
+    return str(text).rstrip("\x00")
+
+
+def announced_config(msg: Any) -> str | None:
+    """The :func:`config_id` a simulator's configuration STATUSTEXT carries, or None."""
+    text = _statustext(msg)
+    return text[len(CONFIG_ANNOUNCE):].strip() if text is not None and text.startswith(CONFIG_ANNOUNCE) else None
+
+
+def is_mission_complete(msg: Any) -> bool:
+    """The simulator's end-of-mission STATUSTEXT."""
+    text = _statustext(msg)
+    return text is not None and text.startswith(MISSION_COMPLETE)
 
 
 class Series:
@@ -610,6 +633,25 @@ class Service:
     def heartbeat_links(self) -> list[tuple[MavLink, tuple[str, int] | None]]:
         """Where this service's HEARTBEATs go (subclasses choose)."""
         return []
+
+    def check_sim_config(self, msg: Any) -> bool:
+        """Whether ``msg`` is the simulator's configuration announcement (then consumed).
+
+        Services started by hand with another scenario, seed or duration than
+        the simulator's would fly a different mission silently: on the first
+        announcement that differs from this service's own :func:`config_id`
+        the service logs it and stops (:data:`CONFIG_MISMATCH`, exit code 2).
+        """
+        cid = announced_config(msg)
+        if cid is None:
+            return False
+        mine = config_id(self.s)
+        if cid != mine and self.stop_reason is None:
+            self.log.error("the simulator runs another configuration (config %s, this service's %s): every "
+                           "service of one SITL needs the same scenario, seed and duration; stopping", cid, mine)
+            self.set_mav_state(MAV_STATE_CRITICAL)
+            self.stop_reason = CONFIG_MISMATCH
+        return True
 
     def send_heartbeat(self, *, now_wall: float | None = None, force: bool = False) -> None:
         t = time.monotonic() if now_wall is None else now_wall

@@ -283,6 +283,8 @@ class GcsService(svc.Service):
                 return
             self.sim_addrs = {addr}
             self.heard_sim = time.monotonic()
+            if self.check_sim_config(msg):  # the simulator's configuration: the same as ours?
+                return
             if svc.is_mission_complete(msg):
                 self.complete = True
                 return
@@ -359,6 +361,8 @@ class GcsService(svc.Service):
             self._write_outputs(Path(self.args.out), wall0, stats, complete=self.complete)
         if self.complete:
             self.write_status("done", force=True)
+        if self.stop_reason == svc.CONFIG_MISMATCH:
+            return svc.EXIT_USAGE
         return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
 
     def status_extra(self) -> dict[str, Any]:

@@ -65,6 +65,7 @@ from cotrack import service as svc
 __all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S"]
 
 _MAV_SEVERITY_NOTICE = 5
+_MAV_SEVERITY_INFO = 6
 #: Wall seconds an agent's address must be silent before another address may speak for it
 #: (a restarted agent; a live one sends every frame).
 AGENT_MOVE_QUIET_S = 1.0
@@ -127,6 +128,7 @@ class SimService(svc.Service):
         self.tick_wall = svc.Series()   # wall seconds of core.tick per frame
         self.command_lag = {n: svc.Series() for n in self.uav_ids}  # sim seconds: now - command stamp
         self._second_agent_warned: set[int] = set()  # UAVs whose second agent was reported
+        self._next_config_announce = 0.0  # wall time of the next configuration STATUSTEXT
         self._logged_state: tuple[np.ndarray, np.ndarray] | None = None  # modes and failsafe last logged
         period = scenario.planner.period_s
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
@@ -300,6 +302,14 @@ class SimService(svc.Service):
     def _housekeeping(self) -> None:
         t = time.monotonic()
         self.check_parent()
+        if t >= self._next_config_announce:  # 1 Hz wall: a service started (or restarted) late hears it too
+            self._next_config_announce = t + svc.HEARTBEAT_PERIOD_S
+            text = f"{svc.CONFIG_ANNOUNCE}{svc.config_id(self.s)}".encode("ascii")
+            frame = self.pool.frame(stamp(self.d.MAVLink_statustext_message(_MAV_SEVERITY_INFO, text),
+                                          codec.SIM_SYSID, codec.SIM_COMPID))
+            if frame is not None:
+                for link in [*self.vehicle_links.values(), self.gcs_link]:
+                    link.send_frame(frame)
         for n in self.uav_ids:
             heard = self.agent_heard.get(n)
             key = f"agent{n}"

@@ -567,6 +567,26 @@ def test_launcher_refuses_a_port_in_use(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1 and str(base + 2) in r.stderr
 
 
+def test_an_agent_started_with_another_seed_than_the_simulator_stops_saying_so(tmp_path):
+    """Started by hand with another seed, an agent would fly a different mission beside the others: the
+    simulator announces its configuration (STATUSTEXT, 1 Hz), and the agent stops, exit 2, naming both."""
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 103)
+    common = ["--base-port", str(base), "--duration", "5", "--log-level", "INFO"]
+    sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", SCENARIO, *common], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        agent = subprocess.run([sys.executable, "-m", "uav_agent", SCENARIO, *common, "--id", "1", "--seed", "8"],
+                               capture_output=True, text=True, timeout=60)
+    finally:
+        sim.terminate()
+        sim.communicate(timeout=30)
+    assert agent.returncode == 2, agent.stderr
+    line = next(ln for ln in agent.stderr.splitlines() if "another configuration" in ln)
+    sim_cfg = load_scenario(SCENARIO, {"mission.duration_s": 5.0})
+    assert f"config {svc.config_id(sim_cfg)}" in line and "ERROR" in line
+    assert f"this service's {svc.config_id(load_scenario(SCENARIO, {'mission.duration_s': 5.0, 'mission.seed': 8}))}" in line
+
+
 # ------------------------------------------------------------------ pure helpers
 
 

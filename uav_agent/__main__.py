@@ -148,6 +148,8 @@ class AgentService(svc.Service):
         if mtype == "HEARTBEAT" and src == codec.GCS_SYSID:
             self.heard_gcs = time.monotonic()  # keep-alive, not core traffic
             return
+        if self.check_sim_config(msg):  # the simulator's configuration: the same as ours?
+            return
         if svc.is_mission_complete(msg):
             self.complete = True
             return
@@ -259,7 +261,8 @@ class AgentService(svc.Service):
             while self.stop_reason is None and time.monotonic() < t_end:
                 for link in self.poller.wait(max(0.0, min(0.05, t_end - time.monotonic()))):
                     for msg, _addr in link.poll():
-                        if msg.get_type() == "HEARTBEAT" or svc.is_mission_complete(msg):
+                        if (msg.get_type() == "HEARTBEAT" or svc.is_mission_complete(msg)
+                                or svc.announced_config(msg) is not None):
                             continue
                         self.route(self.core.handle(msg, self.clock.now))
             self.write_status("done", force=True, sim_t=round(self.clock.now, 3))
@@ -267,6 +270,8 @@ class AgentService(svc.Service):
             self.log.info("stopping (%s) at t=%.3f s", self.stop_reason, self.clock.now)
         self._stop_planner()
         self.write_stats(self._extra_stats())
+        if self.stop_reason == svc.CONFIG_MISMATCH:
+            return svc.EXIT_USAGE
         return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
 
     def _extra_stats(self) -> dict[str, Any]:
