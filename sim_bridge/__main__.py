@@ -307,9 +307,12 @@ class SimService(svc.Service):
             text = f"{svc.CONFIG_ANNOUNCE}{svc.config_id(self.s)}".encode("ascii")
             frame = self.pool.frame(stamp(self.d.MAVLink_statustext_message(_MAV_SEVERITY_INFO, text),
                                           codec.SIM_SYSID, codec.SIM_COMPID))
-            if frame is not None:
-                for link in [*self.vehicle_links.values(), self.gcs_link]:
-                    link.send_frame(frame)
+            if frame is not None:  # to each vehicle's own agent only: a MAVProxy on the port is not told
+                for n, link in self.vehicle_links.items():
+                    pin = self.agent_pins.get(n)
+                    if pin is not None:
+                        link.send_frame(frame, pin[0])
+                self.gcs_link.send_frame(frame)
         for n in self.uav_ids:
             heard = self.agent_heard.get(n)
             key = f"agent{n}"

@@ -243,6 +243,7 @@ def test_mavproxy_sees_the_vehicle_and_switches_it_to_loiter(tmp_path):
              "vehicle 1's HEARTBEAT with custom_mode 15 again", 10)
         assert "Traceback" not in out_mp.since(0), out_mp.since(0)[-3000:]
         assert "fence breach" not in out_mp.since(0)  # no geofence, so never "breached" (SYS_STATUS health)
+        assert "cotrack config" not in out_mp.since(0)  # the configuration announcement is for the agent only
         assert "vehicle 1: mode GUIDED -> LOITER at t=" in (out / "sim_bridge.log").read_text()
     finally:
         if mavproxy is not None:
