@@ -78,7 +78,6 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
-import math
 import os
 import resource
 import signal
@@ -92,6 +91,7 @@ from typing import Any
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.argtypes import positive_float
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from cotrack.files import write_json  # re-exported: the services' and the launcher's JSON files
 from cotrack.mavlink import codec
@@ -234,13 +234,6 @@ def parse_hostport(text: str) -> tuple[str, int]:
 # --------------------------------------------------------------------------
 
 
-def _positive(text: str) -> float:
-    v = float(text)
-    if not v > 0 or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be a positive number (got {text})")
-    return v
-
-
 def _port(text: str) -> int:
     v = int(text)
     if not 0 <= v <= 65535 - MONITOR_OFFSET:
@@ -260,7 +253,7 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", help="preset name (`cotrack scenarios`) or path of a scenario .toml file; "
                                     "every service of one SITL must get the same scenario and seed")
-    p.add_argument("--speedup", type=_positive, default=1.0,
+    p.add_argument("--speedup", type=positive_float, default=1.0,
                    help="simulated seconds per wall-clock second: the pace of the physics (default 1)" if is_sim
                    else "the SITL's speedup, as given to the sim_bridge: this service takes its time from the "
                         "simulator's stamps and uses the speedup for its wall-clock budgets only (default 1)")
@@ -269,7 +262,7 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                         f"vehicle N at B+N, monitor B+{MONITOR_OFFSET}")
     p.add_argument("--host", default=DEFAULT_HOST, help="address of the SITL's sockets (default loopback)")
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
-    p.add_argument("--duration", type=_positive, help="mission length in simulated seconds (default: the "
+    p.add_argument("--duration", type=positive_float, help="mission length in simulated seconds (default: the "
                                                       "scenario's)")
     p.add_argument("--tlog", metavar="FILE", help="write every MAVLink frame sent and received to FILE "
                                                   "(MAVProxy .tlog format, readable by mavlogdump.py)")
@@ -279,7 +272,7 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                                                     "peers) in FILE, rewritten about 4 times a second")
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default INFO)")
-    p.add_argument("--peer-timeout", type=_positive, default=PEER_TIMEOUT_S, metavar="S",
+    p.add_argument("--peer-timeout", type=positive_float, default=PEER_TIMEOUT_S, metavar="S",
                    help=(f"wall seconds without a HEARTBEAT from an agent or the gcs before that peer is "
                          f"reported lost (default {PEER_TIMEOUT_S:g})" if is_sim else
                          f"wall seconds without the simulator (or, for the gcs, an agent) before it is "
@@ -294,7 +287,7 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
         p.add_argument("--append", action="store_true",
                        help=f"continue the {records} instead of replacing {'them' if prog == 'gcs' else 'it'}: "
                             "a restarted service resumes its record (a torn last record is cut first)")
-        p.add_argument("--sim-timeout", type=_positive, metavar="S",
+        p.add_argument("--sim-timeout", type=positive_float, metavar="S",
                        help="exit cleanly (code 3) when the simulator has been silent for S wall seconds "
                             "(default: report it, MAV_STATE_CRITICAL, and wait for it)")
     return p

@@ -81,6 +81,7 @@ from typing import Any
 
 import numpy as np
 
+from cotrack.argtypes import positive_float
 from cotrack.mavlink.codec import RELAY_CLUSTER
 from cotrack.mavlink.transport import DEFAULT_HOST, UdpListener
 
@@ -699,13 +700,6 @@ def _default_connect() -> str:
     return f"127.0.0.1:{svc.DEFAULT_BASE_PORT + svc.MONITOR_OFFSET}"
 
 
-def _positive(text: str) -> float:
-    v = float(text)
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number (got {text})")
-    return v
-
-
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     from cotrack import service as svc
 
@@ -718,9 +712,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--json", action="store_true",
                    help="print JSON instead of the live view (with --once: one object; else one line per snapshot)")
-    p.add_argument("--interval", type=_positive, default=DEFAULT_INTERVAL_S, metavar="S",
+    p.add_argument("--interval", type=positive_float, default=DEFAULT_INTERVAL_S, metavar="S",
                    help=f"seconds between snapshots (default {DEFAULT_INTERVAL_S:g}: twice a second)")
-    p.add_argument("--timeout", type=_positive, default=DEFAULT_TIMEOUT_S, metavar="S",
+    p.add_argument("--timeout", type=positive_float, default=DEFAULT_TIMEOUT_S, metavar="S",
                    help=f"seconds to wait for the gcs before giving up (exit 2; default {DEFAULT_TIMEOUT_S:g})")
 
 

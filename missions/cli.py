@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from cotrack.argtypes import positive_float, positive_int
 from cotrack.config import ConfigError
 from cotrack.files import is_disk_full, json_default, os_error_text
 
@@ -111,26 +112,6 @@ def scenario_toml(data: dict[str, Any]) -> str:
     tables = [f"[{t}]\n" + "".join(line(k, v) for k, v in vals.items()) + "\n"
               for t, vals in data.items() if isinstance(vals, dict)]
     return "".join(top) + ("\n" if top else "") + "".join(tables)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1: {text!r}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be positive and finite: {text!r}")
-    return v
 
 
 def _speedup_list(text: str) -> tuple[float, ...]:
@@ -347,9 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one)")
     p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator)")
-    p.add_argument("--runs", type=_positive_int, help="Monte Carlo runs (estimator, sweep); "
+    p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator, sweep); "
                                                         "mission: repeat and report the fastest")
-    p.add_argument("--duration", type=_positive_float, help="simulated seconds (mission, sitl: per speedup)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (mission, sitl: per speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
                    help="speedups to try, ascending (sitl; default "
                         f"{','.join(f'{v:g}' for v in sitl.BENCH_SPEEDUPS)})")

@@ -1,0 +1,30 @@
+"""``argparse`` value types shared by the ``cotrack`` commands and the services (no heavy imports)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+__all__ = ["positive_float", "positive_int"]
+
+
+def positive_float(text: str) -> float:
+    """A finite number above 0 (durations, speedups, intervals), or argparse's one-line error."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number (got {text})") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a positive number (got {text})")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """A whole number of at least 1 (counts), or argparse's one-line error."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number (got {text})") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 (got {text})")
+    return v
