@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full", "usable_output_dir", "RUN_OUTPUTS"]
+           "is_disk_full", "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS"]
 
 #: What a mission run (``cotrack run``, ``cotrack sitl``) writes into its directory at its end, besides its
 #: trace: removed when a run starts, so that an interrupted run never leaves an earlier one's beside its own.
@@ -139,3 +139,15 @@ def usable_output_dir(path: str | Path) -> Path:
     except OSError as exc:
         raise naming(exc, out) from None
     return out
+
+
+def output_dir_refusal(path: str | Path, what: str = "output directory") -> str | None:
+    """Why ``path`` cannot be a command's output folder, in one line (:func:`usable_output_dir`), or None.
+
+    The commands refuse such a place before they start, with this line and exit code 2.
+    """
+    try:
+        usable_output_dir(path)
+    except OSError as exc:
+        return f"cannot use the {what} {path}: {exc.strerror or exc}"
+    return None

@@ -150,12 +150,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
                             f"(its options: {', '.join(valid) if valid else 'none'})")
         options[name] = value
     if "figures" in options:  # refused before the benchmark runs, not after it (as `cotrack run`'s --out)
-        from cotrack.files import usable_output_dir
+        from cotrack.files import output_dir_refusal
 
-        try:
-            usable_output_dir(options["figures"])
-        except OSError as exc:
-            raise UserError(f"cannot use the figures directory {options['figures']}: {exc.strerror or exc}") from None
+        why = output_dir_refusal(options["figures"], "figures directory")
+        if why:
+            raise UserError(why)
     result = mod.run(**options)
     from missions.environment import describe_environment
 
@@ -213,16 +212,15 @@ def _print_summary(summary: dict[str, Any], out: str | None, no_figures: bool = 
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from cotrack.files import usable_output_dir
+    from cotrack.files import output_dir_refusal
     from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
     from missions.runner import run_mission
 
     s = _load_for_run(args)
     out = args.out or f"out/{s.name}"
-    try:
-        usable_output_dir(out)
-    except OSError as exc:  # refused before the mission, like a bad option (exit 2)
-        raise UserError(f"cannot use the output directory {out}: {exc.strerror or exc}") from None
+    why = output_dir_refusal(out)
+    if why:  # refused before the mission, like a bad option (exit 2)
+        raise UserError(why)
     try:
         with sigterm_as_interrupt():  # SIGTERM like Ctrl-C: the trace keeps every row up to the stop
             summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(),

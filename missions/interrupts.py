@@ -17,7 +17,7 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["exit_code", "sigterm_as_interrupt", "stopped_by"]
+__all__ = ["exit_code", "signal_number", "sigterm_as_interrupt", "stopped_by"]
 
 
 @contextlib.contextmanager
@@ -37,17 +37,17 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _signum(exc: KeyboardInterrupt) -> int:
+def signal_number(exc: KeyboardInterrupt) -> int:
     """The signal behind ``exc``: the number :func:`sigterm_as_interrupt` gave it, else SIGINT (Ctrl-C)."""
     return exc.args[0] if exc.args and isinstance(exc.args[0], int) else int(signal.SIGINT)
 
 
 def exit_code(exc: KeyboardInterrupt) -> int:
     """``128 + signal number``, as a shell reports a process the signal stopped (130 Ctrl-C, 143 SIGTERM)."""
-    return 128 + _signum(exc)
+    return 128 + signal_number(exc)
 
 
 def stopped_by(exc: KeyboardInterrupt) -> str:
     """``"interrupted"`` for Ctrl-C, ``"stopped by SIGTERM"`` for a SIGTERM."""
-    n = _signum(exc)
+    n = signal_number(exc)
     return "interrupted" if n == signal.SIGINT else f"stopped by {signal.Signals(n).name}"

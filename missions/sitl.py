@@ -55,7 +55,8 @@ from typing import Any
 import numpy as np
 
 from cotrack import service as svc
-from cotrack.files import RUN_OUTPUTS, usable_output_dir
+from cotrack.files import RUN_OUTPUTS, output_dir_refusal
+from missions.interrupts import exit_code, signal_number
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
            "BENCH_SPEEDUPS", "EXIT_CHILD_FAILED", "pid_alive"]
@@ -393,10 +394,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "
                             f"--base-port 0 picks a free block)", 2)
     out_dir = Path(out) if out is not None else default_out_dir(scenario)
-    try:
-        usable_output_dir(out_dir)
-    except OSError as exc:
-        raise SitlError(f"cannot use the output directory {out_dir}: {exc.strerror or exc}", 2) from None
+    why = output_dir_refusal(out_dir)
+    if why:
+        raise SitlError(why, 2)
     key_source = "--signing-key"
     if not signing_key and s.mission.signing_key_file:
         signing_key, key_source = s.mission.signing_key_file, "mission.signing_key_file"
@@ -723,11 +723,10 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return exc.code
     except KeyboardInterrupt as exc:
-        signum = exc.args[0] if exc.args and isinstance(exc.args[0], int) else signal.SIGINT
         out = args.out or default_out_dir(args.scenario)
-        print(f"{prog}: stopped by {signal.Signals(signum).name}; the summary so far (\"complete\": false) "
-              f"and the logs are in {out}/", file=sys.stderr)
-        return 128 + int(signum)
+        print(f"{prog}: stopped by {signal.Signals(signal_number(exc)).name}; the summary so far "
+              f"(\"complete\": false) and the logs are in {out}/", file=sys.stderr)
+        return exit_code(exc)
     if args.json:
         print(json.dumps(summary, indent=2))
     elif not args.quiet:

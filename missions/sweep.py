@@ -69,7 +69,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
-from cotrack.files import is_disk_full, naming, os_error_text, usable_output_dir, write_atomic
+from cotrack.files import is_disk_full, naming, os_error_text, output_dir_refusal, write_atomic
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
 from missions.environment import describe_environment
@@ -755,10 +755,9 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
             raise SweepError(str(exc)) from None
     assert executor is not None
     try:
-        try:  # a place no file can be made in is refused like a bad option, before any mission
-            usable_output_dir(out_dir)
-        except OSError as exc:
-            raise SweepError(f"cannot use the output directory {out_dir}: {exc.strerror or exc}") from None
+        why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
+        if why:
+            raise SweepError(why)
         _init_dir(out_dir, meta)
         done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
         pending = [t for t in tasks if t.key not in done]
