@@ -304,9 +304,7 @@ class SimService(svc.Service):
         self.check_parent()
         if t >= self._next_config_announce:  # 1 Hz wall: a service started (or restarted) late hears it too
             self._next_config_announce = t + svc.HEARTBEAT_PERIOD_S
-            text = f"{svc.CONFIG_ANNOUNCE}{svc.config_id(self.s)}".encode("ascii")
-            frame = self.pool.frame(stamp(self.d.MAVLink_statustext_message(_MAV_SEVERITY_INFO, text),
-                                          codec.SIM_SYSID, codec.SIM_COMPID))
+            frame = self._statustext_frame(_MAV_SEVERITY_INFO, f"{svc.CONFIG_ANNOUNCE}{svc.config_id(self.s)}")
             if frame is not None:  # to each vehicle's own agent only: a MAVProxy on the port is not told
                 for n, link in self.vehicle_links.items():
                     pin = self.agent_pins.get(n)
@@ -382,12 +380,12 @@ class SimService(svc.Service):
 
     def _log_vehicle_changes(self) -> None:
         """One log line per mode change (MAVProxy's `mode loiter`, ...) and per failsafe entry and exit."""
-        from sim_bridge.core import MODE_NAMES
-
         core = self.core
         if self._logged_state is not None:
             modes, failsafe = self._logged_state
             for i in np.flatnonzero((core.mode != modes) | (core.failsafe != failsafe)):
+                from sim_bridge.core import MODE_NAMES  # (only on a change: this runs every frame)
+
                 n = self.uav_ids[i]
                 if core.mode[i] != modes[i]:
                     self.log.info("vehicle %d: mode %s -> %s at t=%.1f s", n, MODE_NAMES.get(int(modes[i]), modes[i]),
@@ -454,13 +452,16 @@ class SimService(svc.Service):
         self.write_stats(self._extra_stats(complete, wall_run))
         return svc.EXIT_OK
 
+    def _statustext_frame(self, severity: int, text: str) -> bytes | None:
+        """The simulator's (system SIM_SYSID) STATUSTEXT ``text``, encoded; None if it cannot be."""
+        msg = stamp(self.d.MAVLink_statustext_message(severity, text.encode("ascii")), codec.SIM_SYSID,
+                    codec.SIM_COMPID)
+        return self.pool.frame(msg)
+
     def _announce_complete(self) -> None:
         """STATUSTEXT "mission complete" to every peer, three times (UDP; duplicates are harmless)."""
-        text = f"{svc.MISSION_COMPLETE} t={self.now:.3f}".encode("ascii")
         for _ in range(3):
-            msg = stamp(self.d.MAVLink_statustext_message(_MAV_SEVERITY_NOTICE, text), codec.SIM_SYSID,
-                        codec.SIM_COMPID)
-            frame = self.pool.frame(msg)
+            frame = self._statustext_frame(_MAV_SEVERITY_NOTICE, f"{svc.MISSION_COMPLETE} t={self.now:.3f}")
             if frame is not None:
                 for link in [*self.vehicle_links.values(), self.gcs_link]:
                     link.send_frame(frame)
