@@ -88,6 +88,8 @@ __all__ = ["TARGETS", "INVALID_KINDS", "SIGNING_KINDS", "VALID_KINDS", "HOSTILE_
            "fuzz", "fuzz_cores", "fuzz_service", "flood", "register", "build_parser", "main"]
 
 TARGETS = ("sim_bridge", "uav_agent", "gcs", "cores")
+#: The most the paced fuzzer may fall behind its rate and make up at once [s] (a burst of 50 ms of datagrams).
+MAX_CATCH_UP_S = 0.05
 
 #: Invalid frame kinds and the decoder reason each must be counted under (None: any reason).
 INVALID_KINDS: dict[str, str | None] = {
@@ -1032,6 +1034,7 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
         tried = 0
         t0 = time.monotonic()
         t_end = t0 + float(seconds)
+        t_pace = t0  # the pacing's origin, moved on past a pause of the fuzzer's own (see below)
         next_hb = 0.0
         case = 0
         while time.monotonic() < t_end and (max_packets is None or tried < max_packets):
@@ -1064,10 +1067,15 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
                 keepalive(4)
                 drain()
                 next_hb = time.monotonic() + 0.2
-            # Pace to rate_hz on average (a flood is a burst).
-            ahead = tried / rate_hz - (time.monotonic() - t0)
+            # Pace to rate_hz (a flood is rate_hz = its factor times the normal rate). A pause of the
+            # fuzzer's own (a garbage collection of the test process, the machine) is not made up
+            # afterwards: catching up would send a second's datagrams at once, a load several times
+            # the one asked for (seen: 400 signed frames in a burst cost the simulator ~1 s of frames).
+            ahead = tried / rate_hz - (time.monotonic() - t_pace)
             if ahead > 0:
                 time.sleep(min(ahead, 0.05))
+            elif ahead < -MAX_CATCH_UP_S:
+                t_pace -= -ahead - MAX_CATCH_UP_S
         fuzz_wall = time.monotonic() - t0
         # A second of normal traffic after the storm: everyone must still be there.
         t_check = time.monotonic() + 1.5
