@@ -155,10 +155,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         why = output_dir_refusal(options["figures"], "figures directory")
         if why:
             raise UserError(why)
-    result = mod.run(**options)
-    from missions.environment import describe_environment
+    from missions.environment import describe_environment, reference_loop_s
 
-    result["environment"] = describe_environment()  # what the figures were measured on (CPU, BLAS kernels)
+    before = reference_loop_s()
+    result = mod.run(**options)
+    # what the figures were measured on: CPU, BLAS kernels, and the host's speed around the run
+    result["environment"] = {**describe_environment(),
+                             "reference_loop_s": {"before": before, "after": reference_loop_s()}}
     if args.json:
         _print_json(result)
     else:

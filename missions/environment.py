@@ -9,17 +9,46 @@ down another path (measured in docs/architecture.md, "Reproducibility across
 machines"). Sweeps and benchmarks therefore record this description beside
 their figures (``results.json``, ``report.md``, ``cotrack bench --json``), so
 a reader knows which rows must agree bit for bit and which only statistically.
+
+Wall-clock figures have a second dependence: the host's single-core speed,
+which on a shared virtual machine varies by 2x from hour to hour (measured
+here).  :func:`reference_loop_s` times a fixed pure-Python loop, so a reader
+can scale a wall figure to another machine or another hour.
 """
 
 from __future__ import annotations
 
 import importlib.metadata
 import platform
+import time
 from typing import Any
 
-__all__ = ["describe_environment", "environment_line"]
+__all__ = ["describe_environment", "environment_line", "reference_loop_s", "REFERENCE_LOOP_N"]
 
 _PACKAGES = ("numpy", "scipy", "scikit-learn", "networkx", "pymavlink")
+
+#: Iterations of the reference loop (an integer sum; 0.27-0.56 s on the 2-core development VM).
+REFERENCE_LOOP_N = 3_000_000
+
+
+def reference_loop_s(repeats: int = 3, n: int = REFERENCE_LOOP_N) -> float:
+    """Seconds of a fixed pure-Python loop (``n`` integer additions), the best of ``repeats``.
+
+    The interpreter's speed on this host now: cotrack's missions are
+    interpreter-bound (small arrays, many calls), so their wall time scales
+    with this figure.  The best of a few runs is the least disturbed by
+    other processes; a benchmark records it before and after its work
+    (``environment.reference_loop_s``), and a large difference between the
+    two says the host's speed changed meanwhile.
+    """
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        total = 0
+        for i in range(n):
+            total += i
+        best = min(best, time.perf_counter() - t0)
+    return round(best, 4)
 
 
 def _cpu_model() -> str:
@@ -63,4 +92,9 @@ def environment_line(env: dict[str, Any]) -> str:
     """One line for a report: ``Python 3.11.7, numpy 2.4.6, ..., OpenBLAS 0.3.30 (Haswell kernels), CPU``."""
     pk = ", ".join(f"{k} {v}" for k, v in env.get("packages", {}).items() if v)
     blas = ", ".join(f"{b['library']} {b['version']} ({b['kernel']} kernels)" for b in env.get("blas", []))
-    return f"Python {env.get('python')}, {pk}; BLAS {blas or 'n/a'}; CPU {env.get('cpu')}"
+    line = f"Python {env.get('python')}, {pk}; BLAS {blas or 'n/a'}; CPU {env.get('cpu')}"
+    ref = env.get("reference_loop_s")
+    if ref:
+        line += (f"; host speed: a {REFERENCE_LOOP_N:,}-step Python loop took {ref['before']:.3f} s before "
+                 f"and {ref['after']:.3f} s after (wall times scale with it)")
+    return line

@@ -72,7 +72,7 @@ from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, l
 from cotrack.files import is_disk_full, naming, os_error_text, output_dir_refusal, write_atomic
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
-from missions.environment import describe_environment
+from missions.environment import describe_environment, reference_loop_s
 from missions.executors import ExecutorError, SweepExecutor, make_executor
 from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
 from missions.text import plural
@@ -87,6 +87,9 @@ META_FILE = "sweep.json"
 FINAL_FILES = ("results.csv", "results.json", "report.md", "fig16_success_rate.png",
                "fig24_link_probability.png", "fig25_fim.png")
 _META_FORMAT = 1
+#: Simulated seconds of pending missions from which a sweep's wall time is a performance figure:
+#: only then is the host's speed timed before and after (``environment.reference_loop_s``, ~1 s each).
+HOST_SPEED_MIN_SIM_S = 3600.0
 _TIME_TOL_S = 1e-6
 
 #: ``runner(scenario, out_dir, figures=False) -> summary``, :func:`missions.runner.run_mission`'s signature.
@@ -761,8 +764,11 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         _init_dir(out_dir, meta)
         done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
         pending = [t for t in tasks if t.key not in done]
+        timed = sum(t.scenario.mission.duration_s for t in pending) >= HOST_SPEED_MIN_SIM_S
+        before = reference_loop_s() if timed else None
         result = _execute(executor, pending, out_dir, runner, progress, len(tasks), len(tasks) - len(pending),
                           name)
+        host = {"before": before, "after": reference_loop_s()} if timed else None
         n_workers, described = executor.workers, executor.describe()
     finally:
         if own_executor:
@@ -779,7 +785,7 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         "mission_wall_s_median": result["mission_wall_s_median"],
         "out_dir": str(out_dir),
         # this process's; a Dask cluster's workers should match it (rows are bit-identical per environment)
-        "environment": describe_environment(),
+        "environment": {**describe_environment(), **({"reference_loop_s": host} if host else {})},
     })
     from missions.report import write_outputs
 

@@ -115,6 +115,22 @@ def test_bench_json_says_what_it_was_measured_on(capsys):
     env = obj["environment"]
     assert obj["cores"] >= 1 and env["cpu"] and env["python"].count(".") == 2
     assert env["blas"] and all(b["library"] and b["kernel"] for b in env["blas"])
+    # and the host's speed around the run, so wall figures from other hours or machines can be scaled
+    ref = env["reference_loop_s"]
+    assert 0.0 < ref["before"] < 30.0 and 0.0 < ref["after"] < 30.0
+
+
+def test_reference_loop_scales_with_its_work_and_is_reported():
+    """The reference loop times real work (10x the steps take several times longer), and a
+    report's environment line states both figures."""
+    from missions.environment import environment_line, reference_loop_s
+
+    short, long = reference_loop_s(3, 100_000), reference_loop_s(3, 1_000_000)
+    assert long > 4.0 * short > 0.0
+    line = environment_line({"python": "3.11.7", "packages": {"numpy": "2.4.6"}, "blas": [], "cpu": "X",
+                             "reference_loop_s": {"before": 0.271, "after": 0.305}})
+    assert "0.271 s before and 0.305 s after" in line
+    assert "host speed" not in environment_line({"python": "3.11.7", "packages": {}, "blas": [], "cpu": "X"})
 
 
 @pytest.mark.parametrize("argv, says", [(["--duration", "-5"], "cotrack: error: --duration (mission.duration_s): must be >= 0.1"),

@@ -353,6 +353,24 @@ def test_error_rows_are_recorded_reported_and_retried(reference: dict[str, Any],
     assert comparable(fixed) == comparable(reference["table"])
 
 
+def test_a_long_sweep_records_the_host_speed_around_it(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """From HOST_SPEED_MIN_SIM_S of pending missions the reference loop is timed before and after
+    the missions (results.json, report.md); a short sweep (every other test here) skips the ~2 s."""
+    times = iter([0.25, 0.5])
+    monkeypatch.setattr(sweep, "reference_loop_s", lambda: next(times))
+    monkeypatch.setattr(sweep, "HOST_SPEED_MIN_SIM_S", 4.0)
+    table = sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=ReversedSerialExecutor(), out=tmp_path,
+                            cases=["range300-j1"], figures=False)
+    assert table["environment"]["reference_loop_s"] == {"before": 0.25, "after": 0.5}
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["environment"]["reference_loop_s"] == {"before": 0.25, "after": 0.5}
+    assert "took 0.250 s before and 0.500 s after" in (tmp_path / "report.md").read_text()
+    monkeypatch.setattr(sweep, "HOST_SPEED_MIN_SIM_S", 4.1)
+    short = sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=ReversedSerialExecutor(),
+                            out=tmp_path / "short", cases=["range300-j1"], figures=False)
+    assert "reference_loop_s" not in short["environment"]
+
+
 def test_keep_runs_writes_each_run_directory(pool: LocalExecutor, tmp_path: Path) -> None:
     table = sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=pool, out=tmp_path,
                             cases=["range300-j1"], keep_runs=True, figures=False)
