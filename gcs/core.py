@@ -15,10 +15,12 @@ LOCAL_POSITION_NED                     UAV ``n`` (thesis eq 30's distances)
 vehicle ``n``, other telemetry         forwarded to ``ground`` unchanged
 COTRACK_TARGET_TRUTH (any source)      the station's truth (metrics only)
 agent ``n`` (system id 100 + n)        :meth:`Radio.send`: to the other agents
-                                       and the station, lossy and delayed; a
-                                       COTRACK_TARGET_ESTIMATE or COTRACK_PLAN
-                                       is also recorded by the station's
-                                       metric tap at its source
+                                       and the station, lossy and delayed (a
+                                       COTRACK_TARGET_ESTIMATE to the station
+                                       only: a report, which no agent fuses);
+                                       a COTRACK_TARGET_ESTIMATE or
+                                       COTRACK_PLAN is also recorded by the
+                                       station's metric tap at its source
 anything else                          ignored, counted in :attr:`rejected`
 =====================================  =======================================
 
@@ -160,7 +162,16 @@ class GcsCore:
         return []
 
     def _recipients(self, msg: Any, n: int) -> list[Any] | None:
-        """One node when the message names a ``target_system``, else ``None`` (broadcast)."""
+        """One node when the message names a ``target_system``, else ``None`` (broadcast).
+
+        An agent's COTRACK_TARGET_ESTIMATE is its report to the ground
+        station (the agents fuse each other's bearings, never each other's
+        estimates), so it goes to the station only, like a unicast on a
+        mesh radio: broadcast, it was 40 % of what each agent received and
+        discarded.
+        """
+        if msg.get_type() == "COTRACK_TARGET_ESTIMATE":
+            return [STATION]
         target = getattr(msg, "target_system", 0)
         try:
             target = int(target)

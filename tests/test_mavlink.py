@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -537,6 +538,65 @@ def test_stream_decoder_never_raises_on_random_chunks(chunks):
     for c in chunks + frames:
         dec.feed(c)
     assert dec.received <= len(chunks) * 8 + len(frames)
+
+
+def _parse_char_reference(dec: Decoder, data: bytes) -> list[Any]:
+    """pymavlink's own robust parse of one datagram (``parse_char``, as the stream path uses it), with
+    the datagram rule that a trailing partial frame is ``truncated``: what :meth:`Decoder.feed` must equal."""
+    out = dec.feed(data)
+    if dec.pending:
+        dec.errors["truncated"] += 1
+        dec._reset()
+    return out
+
+
+def _hostile_datagrams(seed: int, n: int) -> list[bytes]:
+    """Batches of real frames (plain, signed with the right and a wrong key, MAVLink 1), then mutated:
+    flipped bytes, junk before and between frames, cut short, a length or flags byte changed."""
+    rng = np.random.default_rng(seed)
+    _, frames = _frames()
+    signed = MavEndpoint(VEHICLE_SYSID(1), codec.VEHICLE_COMPID, KEY, initial_timestamp=T0)
+    forged = MavEndpoint(VEHICLE_SYSID(1), codec.VEHICLE_COMPID, OTHER_KEY, initial_timestamp=T0)
+    hb = dialect_mod.load_dialect().MAVLink_heartbeat_message(1, 0, 0, 0, 0, 3)
+    pool = frames + [signed.encode(_bearing(signed, t)) for t in range(6)] + [forged.encode(_bearing(forged))]
+    pool.append(hb.pack(MavEndpoint(1, 1).mav, force_mavlink1=True))
+    out = []
+    for _ in range(n):
+        picks = rng.choice(len(pool), int(rng.integers(1, 6)))
+        parts = [bytearray(pool[k]) for k in picks]
+        if rng.random() < 0.5:  # a fresh signed frame: the old ones are replays by now
+            parts.insert(int(rng.integers(0, len(parts) + 1)), bytearray(signed.encode(_bearing(signed))))
+        for part in parts:
+            kind = rng.integers(0, 6)
+            if kind == 1:
+                part[int(rng.integers(0, len(part)))] ^= int(rng.integers(1, 256))
+            elif kind == 2:
+                part[0:0] = rng.integers(0, 256, int(rng.integers(1, 5))).astype(np.uint8).tobytes()
+            elif kind == 3:
+                part[1] = int(rng.integers(0, 256))
+            elif kind == 4:
+                part[2] = int(rng.integers(0, 4))
+        dg = b"".join(parts)
+        if rng.random() < 0.2:
+            dg = dg[: int(rng.integers(0, len(dg) + 1))]
+        out.append(dg)
+    return out
+
+
+@pytest.mark.parametrize("key", [None, KEY])
+def test_datagram_parsing_equals_pymavlinks_parse_char(key):
+    """The datagram path splits frames itself and calls pymavlink's ``decode``: on 3,000 hostile
+    datagrams it returns the same messages (byte for byte) and counts the same drops, by reason,
+    as pymavlink's ``parse_char``, signing and replay state included."""
+    fast = Decoder(key, initial_timestamp=T0)
+    ref = Decoder(key, initial_timestamp=T0, stream=True)
+    for dg in _hostile_datagrams(7, 3000):
+        got = [bytes(m.get_msgbuf()) for m in fast.feed(dg)]
+        want = [bytes(m.get_msgbuf()) for m in _parse_char_reference(ref, dg)]
+        assert got == want, dg.hex()
+        assert fast.errors == ref.errors, dg.hex()
+    assert fast.received == ref.received > 500
+    assert len(set(fast.errors)) >= (6 if key else 5), fast.errors  # the corpus reaches most drop reasons
 
 
 def test_truncated_frames_are_counted():

@@ -396,6 +396,20 @@ def test_core_taps_agent_plans_and_estimates():
     assert any(o.dest == nodes.agent(2) and o.msg.get_type() == "COTRACK_PLAN" for o in out)
 
 
+def test_core_sends_an_agents_estimate_to_the_station_only():
+    """An agent's COTRACK_TARGET_ESTIMATE is a report to the ground station: tapped at its source,
+    carried to the station over the radio, never to the peers (which fuse bearings, not estimates)."""
+    s, initial, core = _core()
+    for u in (1, 2):
+        core.handle(_position_msg(u, 2.0), 2.0)
+    est = codec.estimate_message(D, 2_000_000, codec.AGENT_SYSID(1), 1, [10.0, 1.0, 20.0, 0.0], 25.0 * np.eye(4))
+    assert core.handle(nodes.stamp(est, codec.AGENT_SYSID(1), codec.AGENT_COMPID), 2.0) == []
+    out = core.tick(3.0)
+    assert not any(o.msg is est for o in out)  # no agent receives it
+    assert core.radio.flow_counts[(1, STATION)].delivered == 1 and (1, 2) not in core.radio.flow_counts
+    assert core.station.received["COTRACK_TARGET_ESTIMATE"] == 1
+
+
 def test_agents_figures_scored_in_one_batch_equal_scoring_every_sample():
     """The agents' series (predicted to each truth time, best agent per target, NEES) match a per-sample loop."""
     s = _scenario()

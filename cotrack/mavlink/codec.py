@@ -386,6 +386,8 @@ class Decoder:
 
         Dropped input is counted in :attr:`errors`.
         """
+        if not self.stream:
+            return self._feed_datagram(bytearray(data))
         out: list[Any] = []
         bad_cls = self.dialect.MAVLink_bad_data
         unknown_cls = self.dialect.MAVLink_unknown
@@ -406,9 +408,64 @@ class Decoder:
                 self.errors["unknown_id"] += 1
             else:
                 out.append(m)
-        if not self.stream and self.mav.buf_len() > 0:
-            self.errors["truncated"] += 1
-            self._reset()
+        self.received += len(out)
+        return out
+
+    def _feed_datagram(self, buf: bytearray) -> list[Any]:
+        """:meth:`feed` of one whole datagram: frames split here, each decoded by pymavlink's ``decode``.
+
+        The same frames, messages and drop reasons as pymavlink's
+        ``parse_char`` in robust mode (the stream path above; the fuzz and
+        decoder tests hold both to it), at about half the cost per frame:
+        ``parse_char`` re-slices its growing buffer and re-reads the header
+        for every frame of a batched datagram, and decoding is most of a
+        service's receive cost.  A frame's length comes from its header
+        (payload length, plus the signature when the signed flag is set);
+        bytes before a start marker are one ``bad_prefix`` per run, and a
+        datagram ending inside a frame is ``truncated``.
+        """
+        d = self.dialect
+        v1, v2, signed = d.PROTOCOL_MARKER_V1, d.PROTOCOL_MARKER_V2, d.MAVLINK_IFLAG_SIGNED
+        mav, unknown_cls, errors = self.mav, d.MAVLink_unknown, self.errors
+        out: list[Any] = []
+        n, i = len(buf), 0
+        while i < n:
+            magic = buf[i]
+            if magic != v2 and magic != v1:
+                j = i + 1
+                while j < n and buf[j] != v2 and buf[j] != v1:
+                    j += 1
+                errors["bad_prefix"] += 1
+                i = j
+                continue
+            if n - i < 3:
+                errors["truncated"] += 1
+                break
+            flags = buf[i + 2]
+            if magic == v2:
+                end = i + buf[i + 1] + d.HEADER_LEN_V2 + 2 + (d.MAVLINK_SIGNATURE_BLOCK_LEN if flags & signed else 0)
+            else:
+                end = i + buf[i + 1] + d.HEADER_LEN_V1 + 2
+            if end > n:
+                errors["truncated"] += 1
+                break
+            frame = buf[i:end]
+            i = end
+            if magic == v2 and flags & ~signed:
+                errors["bad_flags"] += 1
+                continue
+            try:
+                m = mav.decode(frame)
+            except d.MAVError as exc:
+                errors[self._classify(d.MAVLink_bad_data(frame, exc.message))] += 1
+                continue
+            except Exception:  # robust decoding should prevent this; never let it escape
+                errors["internal"] += 1
+                break
+            if isinstance(m, unknown_cls):
+                errors["unknown_id"] += 1
+            else:
+                out.append(m)
         self.received += len(out)
         return out
 
