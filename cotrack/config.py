@@ -171,6 +171,10 @@ class GimbalConfig:
         return math.radians(self.rate_limit_dps)
 
 
+#: Floor of the bearing std of :attr:`CameraConfig.bearing_sigma_rad` [rad] (0.0057 deg).
+MIN_BEARING_SIGMA_RAD = 1e-4
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """Gimbaled camera (thesis eqs 10-18)."""
@@ -179,7 +183,8 @@ class CameraConfig:
     fov_deg: float = _f(50.0, lo=1.0, hi=170.0, doc="full field of view of the square image")
     image_px: int = _f(1024, lo=16, hi=20000, doc="M: side of the square image in pixels")
     noise_deg: float = _f(5.0, lo=0.0, hi=45.0,
-                          doc="std of each of two angular errors perpendicular to the line of sight")
+                          doc="std of each of two angular errors perpendicular to the line of sight "
+                              "(0: a noiseless camera, whose bearings the filter takes at 1e-4 rad)")
     range_m: float = _f(200.0, lo=1.0, hi=5000.0, doc="sensing range (slant range)")
 
     @property
@@ -189,6 +194,13 @@ class CameraConfig:
     @property
     def noise_rad(self) -> float:
         return math.radians(self.noise_deg)
+
+    @property
+    def bearing_sigma_rad(self) -> float:
+        """The std the filter and the planner give each bearing: :attr:`noise_rad`, at least
+        :data:`MIN_BEARING_SIGMA_RAD` (a noiseless camera is simulated exactly, but a bearing of zero
+        std would carry infinite information: the filter refuses it)."""
+        return max(self.noise_rad, MIN_BEARING_SIGMA_RAD)
 
     @property
     def focal_px(self) -> float:
@@ -267,7 +279,9 @@ class ChannelConfig:
 class EstimatorConfig:
     """Information-form EKF (thesis eqs 34-44)."""
 
-    step_s: float = _f(0.1, lo=0.001, hi=10.0, doc="filter step")
+    step_s: float = _f(0.1, lo=0.001, hi=10.0,
+                       doc="filter step of `cotrack bench estimator` only (in a mission the filter steps "
+                           "to each camera frame's time)")
     process_noise_q: float = _f(0.5, lo=0.0, hi=1e4,
                                 doc="spectral density q of the white-noise acceleration [m^2/s^3]; "
                                     "0.5: the smallest value not over-confident on average on road "

@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any, Protocol
 
-__all__ = ["Outgoing", "Core", "vehicle", "agent", "GCS", "GROUND", "parse_address", "stamp"]
+__all__ = ["Outgoing", "Core", "vehicle", "agent", "GCS", "GROUND", "parse_address", "stamp", "merge_rejections"]
 
 GCS = "gcs"
 GROUND = "ground"
@@ -69,6 +70,21 @@ class Core(Protocol):
     def handle(self, msg: Any, now: float) -> list[Outgoing]: ...
 
     def tick(self, now: float) -> list[Outgoing]: ...
+
+
+def merge_rejections(own: Mapping[str, int], **parts: Mapping[str, int] | None) -> dict[str, int]:
+    """One node's refusals by reason: its ``own`` counters, and each part's as ``<part>:<reason>``.
+
+    A mission summary's ``rejected`` lists, per node, what its core and the
+    parts inside it (its filter, its peer table, the station) refused, so
+    that input thrown away anywhere shows there (a camera configured with
+    zero noise once had every bearing refused by the filter, unreported).
+    Zero counts are left out.
+    """
+    out = {str(k): int(v) for k, v in own.items() if v}
+    for name, counts in parts.items():
+        out.update({f"{name}:{k}": int(v) for k, v in (counts or {}).items() if v})
+    return out
 
 
 def stamp(msg: Any, src_system: int, src_component: int) -> Any:

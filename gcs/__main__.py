@@ -469,7 +469,7 @@ def sitl_summary(core: Any, s: Scenario, *, sim_s: float, wall_s: float, routing
         "comm_aware": s.planner.comm_aware,
         "failsafe_entries": None,
         "component_s": {"sim": None, "estimation": None, "planning": None, "routing": round(float(routing_s), 6)},
-        "rejected": {"sim": {}, "gcs": dict(core.rejected)},
+        "rejected": {"sim": {}, "gcs": core.rejections()},
         "radio": core.radio.counters(),
         "sitl": {"complete": bool(complete), "base_port": int(base_port), "speedup": float(speedup)},
     }

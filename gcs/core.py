@@ -297,6 +297,12 @@ class GcsCore:
             "w2": w2,
         }
 
+    def rejections(self) -> dict[str, int]:
+        """Everything the gcs refused: this core's counters, the station's (``station:``) and its
+        filter's (``filter:``)."""
+        return nodes.merge_rejections(self.rejected, station=self.station.rejected,
+                                      filter=self.station.estimator.rejected)
+
     def summary(self) -> dict[str, Any]:
         """The station's mission summary plus the radio's counters and this core's rejections."""
         s = self.station.summary()

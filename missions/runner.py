@@ -224,8 +224,8 @@ def _summary(m: Mission, s: Scenario, wall0: float) -> dict[str, Any]:
         "comm_aware": s.planner.comm_aware,
         "failsafe_entries": int(m.sim.counters().get("failsafe_entries", 0)),
         "component_s": _component_seconds(m),
-        "rejected": {"sim": dict(m.sim.rejected), "gcs": dict(m.gcs.rejected),
-                     **{f"agent{u}": dict(a.rejected) for u, a in m.agents.items()}},
+        "rejected": {"sim": dict(m.sim.rejected), "gcs": m.gcs.rejections(),
+                     **{f"agent{u}": a.rejections() for u, a in m.agents.items()}},
     }
     return out
 

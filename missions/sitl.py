@@ -56,6 +56,7 @@ import numpy as np
 
 from cotrack import service as svc
 from cotrack.files import RUN_OUTPUTS, output_dir_refusal
+from cotrack.nodes import merge_rejections
 from missions.interrupts import exit_code, signal_number
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
@@ -212,7 +213,10 @@ def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]],
     if sim:
         rejected["sim"] = dict(sim.get("core", {}).get("rejected", {}))
     for st in agents.values():
-        rejected[f"agent{st.get('uav_id')}"] = dict(st.get("core", {}).get("rejected", {}))
+        core = st.get("core", {})
+        rejected[f"agent{st.get('uav_id')}"] = merge_rejections(core.get("rejected", {}),
+                                                                filter=core.get("estimator_rejected"),
+                                                                peers=core.get("peers_rejected"))
     out["rejected"] = rejected
     comp = dict(out.get("component_s", {}))
     planning = float(samples.sum()) if samples.size else 0.0
@@ -364,7 +368,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         After SIGINT or SIGTERM, once every child is stopped (``args[0]`` is
         the signal number).
     """
-    from cotrack.config import ConfigError, load_scenario
+    from cotrack.config import ConfigError, flag_message, load_scenario
     from cotrack.mavlink.transport import port_is_free
 
     say = echo if echo is not None else (lambda _msg: None)
@@ -375,7 +379,10 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         over["mission.duration_s"] = duration
     try:
         s = load_scenario(scenario, over or None)
-    except (ConfigError, FileNotFoundError) as exc:
+    except ConfigError as exc:  # the overrides come from --seed and --duration: name the flag
+        raise SitlError(flag_message(exc, {"mission.seed": "--seed", "mission.duration_s": "--duration"}),
+                        2) from None
+    except FileNotFoundError as exc:
         raise SitlError(str(exc), 2) from None
     n = s.uavs.count
     bad = [u for u in external_agents if not 1 <= int(u) <= n]

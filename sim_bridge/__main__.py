@@ -254,7 +254,7 @@ class SimService(svc.Service):
                     self.command_deadline[src - 100].add(lag)
                 if lag > 1e-9 and len(self.late_commands) < 50:
                     self.late_commands.append((round(self.now, 3), src - 100, mtype, round(lag, 3)))
-        self.route(self.core.handle(msg, self.now))
+        self.route(self.core.handle(msg, self.now, vehicle=self._link_uav.get(id(link))))
 
     def _on_time_report(self, msg: Any, src: int) -> None:
         """A service has ticked up to ``time_boot_ms`` (see :meth:`cotrack.service.Service.time_report`)."""

@@ -38,8 +38,9 @@ height, taken as MSL; ``relative_alt`` the height above the ground).
 Inputs (``handle``)
 -------------------
 Only messages whose ``target_system`` is a vehicle's own id are acted on
-(``0`` = every vehicle for COMMAND_LONG, PARAM_REQUEST_LIST,
-PARAM_REQUEST_READ and MISSION_REQUEST_LIST, never for setpoints):
+(``0`` = every vehicle reachable on the link, see :meth:`SimBridgeCore.handle`,
+for COMMAND_LONG / _INT, PARAM_REQUEST_LIST / _READ, MISSION_REQUEST_LIST and
+FILE_TRANSFER_PROTOCOL, never for setpoints):
 
 * SET_ATTITUDE_TARGET: the roll of the quaternion becomes the held roll
   command (GUIDED only), clamped to ``phi_max`` (counted).
@@ -50,12 +51,14 @@ PARAM_REQUEST_READ and MISSION_REQUEST_LIST, never for setpoints):
   to body azimuth/elevation commands with the current attitude at every
   physics step (:func:`cotrack.aircraft.gimbal_command`), as a stabilised
   gimbal manager does.
-* SET_MODE, COMMAND_LONG MAV_CMD_DO_SET_MODE: GUIDED (15), LOITER (12),
-  RTL (11), ArduPlane numbering.
+* SET_MODE, COMMAND_LONG or COMMAND_INT MAV_CMD_DO_SET_MODE: GUIDED (15),
+  LOITER (12), RTL (11), ArduPlane numbering.
 * The ground-station handshakes: PARAM_REQUEST_LIST / _READ / PARAM_SET
   (:data:`PARAMS`), FILE_TRANSFER_PROTOCOL (NAK, so MAVProxy falls back to
-  PARAM_REQUEST_LIST), MISSION_REQUEST_LIST (MISSION_COUNT 0), COMMAND_LONG
-  REQUEST_MESSAGE / REQUEST_AUTOPILOT_CAPABILITIES / SET_MESSAGE_INTERVAL;
+  PARAM_REQUEST_LIST), MISSION_REQUEST_LIST (MISSION_COUNT 0), a mission
+  upload, clear, item or current-item request (MISSION_ACK
+  MAV_MISSION_UNSUPPORTED), COMMAND_LONG / COMMAND_INT REQUEST_MESSAGE /
+  REQUEST_AUTOPILOT_CAPABILITIES / GET_HOME_POSITION / SET_MESSAGE_INTERVAL;
   any other command is answered MAV_RESULT_UNSUPPORTED.
 
 Replies go to ``agent:N`` when the sender is agent ``100 + N``, else to
@@ -154,7 +157,12 @@ _IGNORED_TYPES = frozenset({
     "RADIO_STATUS", "MISSION_ACK", "STATUSTEXT", "PING",
 })
 # Requests that MAVLink allows to be broadcast (target_system 0).
-_BROADCAST_OK = frozenset({"COMMAND_LONG", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "MISSION_REQUEST_LIST"})
+_BROADCAST_OK = frozenset({"COMMAND_LONG", "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
+                           "MISSION_REQUEST_LIST", "FILE_TRANSFER_PROTOCOL"})
+# Mission-protocol requests that would change or read a mission item: refused with MISSION_ACK
+# MAV_MISSION_UNSUPPORTED (the vehicle flies no missions), so a ground station does not time out.
+_MISSION_REFUSED = frozenset({"MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_ITEM_INT", "MISSION_ITEM",
+                              "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_SET_CURRENT"})
 
 # MAVLink FTP (FILE_TRANSFER_PROTOCOL payload) opcodes and errors.
 _FTP_NAK = 129
@@ -167,6 +175,7 @@ _FTP_PAYLOAD_LEN = 251
 
 # MAV_CMD numbers used here (common.xml).
 _CMD_DO_SET_MODE = 176
+_CMD_GET_HOME_POSITION = 410
 _CMD_SET_MESSAGE_INTERVAL = 511
 _CMD_REQUEST_MESSAGE = 512
 _CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
@@ -318,12 +327,14 @@ class SimBridgeCore:
             "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
             "GIMBAL_MANAGER_SET_PITCHYAW": self._on_gimbal_pitchyaw,
             "SET_MODE": self._on_set_mode,
-            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
             "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            **{t: self._on_mission_refused for t in _MISSION_REFUSED},
         }
 
     # ------------------------------------------------------------ clock
@@ -589,15 +600,23 @@ class SimBridgeCore:
 
     # ------------------------------------------------------------ inputs
 
-    def handle(self, msg: Any, now: float) -> list[Outgoing]:
-        """Act on one received message (see the module docstring); never raises."""
+    def handle(self, msg: Any, now: float, *, vehicle: int | None = None) -> list[Outgoing]:
+        """Act on one received message (see the module docstring); never raises.
+
+        ``vehicle``: the UAV whose own link (UDP port) the message came on.
+        Such a link reaches that vehicle only, as a vehicle's radio: a
+        broadcast (target 0) acts on it alone (once per vehicle when the gcs
+        relays a broadcast to every port, not once per port and vehicle), and
+        a message for another vehicle is ``other_system``.  None (the
+        in-memory bus): every vehicle is reachable.
+        """
         try:
-            return self._dispatch(msg)
+            return self._dispatch(msg, vehicle)
         except Exception as exc:  # noqa: BLE001 - a service never crashes on a packet
             self.rejected[f"error:{type(exc).__name__}"] += 1
             return []
 
-    def _dispatch(self, msg: Any) -> list[Outgoing]:
+    def _dispatch(self, msg: Any, vehicle: int | None = None) -> list[Outgoing]:
         get_type = getattr(msg, "get_type", None)
         if not callable(get_type):
             self.rejected["not_a_message"] += 1
@@ -614,11 +633,14 @@ class SimBridgeCore:
         if not isinstance(target, numbers.Integral) or isinstance(target, bool):
             self.rejected["no_target"] += 1
             return []
+        if vehicle is not None and target not in (0, vehicle):
+            self.rejected["other_system"] += 1
+            return []
         if target == 0:
             if mtype not in _BROADCAST_OK:
                 self.rejected["broadcast_setpoint"] += 1
                 return []
-            targets = list(range(len(self.uav_ids)))
+            targets = [self._index[vehicle]] if vehicle in self._index else list(range(len(self.uav_ids)))
         elif int(target) in self._index:
             targets = [self._index[int(target)]]
         else:
@@ -747,7 +769,8 @@ class SimBridgeCore:
         result = d.MAV_RESULT_ACCEPTED if ok else d.MAV_RESULT_UNSUPPORTED
         return [self._ack(i, _MSG_ID_SET_MODE, result, src)]
 
-    def _on_command_long(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+    def _on_command(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        """COMMAND_LONG or COMMAND_INT (the same commands and parameters 1-2; each answered by a COMMAND_ACK)."""
         d = self.d
         cmd = int(msg.command)
         if cmd == _CMD_DO_SET_MODE:
@@ -767,6 +790,9 @@ class SimBridgeCore:
             if reply is None:
                 return [self._ack(i, cmd, d.MAV_RESULT_UNSUPPORTED, src)]
             return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
+        if cmd == _CMD_GET_HOME_POSITION:  # MAVProxy asks every few seconds
+            home = self._vehicle(i, self._home_position(i))
+            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], home)]
         if cmd == _CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             reply = self._autopilot_version(i)
             return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
@@ -867,6 +893,13 @@ class SimBridgeCore:
     def _on_mission_request_list(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
         _, sys_id, comp_id = src
         reply = self.d.MAVLink_mission_count_message(sys_id, comp_id, 0, int(getattr(msg, "mission_type", 0)))
+        return [Outgoing(src[0], self._vehicle(i, reply))]
+
+    def _on_mission_refused(self, msg: Any, i: int, src: tuple[str, int, int]) -> list[Outgoing]:
+        _, sys_id, comp_id = src
+        self._count["mission_refused"] += 1
+        reply = self.d.MAVLink_mission_ack_message(sys_id, comp_id, self.d.MAV_MISSION_UNSUPPORTED,
+                                                   int(getattr(msg, "mission_type", 0)))
         return [Outgoing(src[0], self._vehicle(i, reply))]
 
     # ------------------------------------------------------------ accessors

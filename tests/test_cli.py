@@ -139,6 +139,10 @@ def test_run_names_the_flag_of_a_bad_value(argv, says, capsys, tmp_path):
     assert main(["run", "urban-2x3", "--out", str(tmp_path / "r"), *argv]) == 2
     err = capsys.readouterr().err
     assert err.strip().startswith(says) and len(err.strip().splitlines()) == 1
+    # the launcher of the SITL names it the same way (it said "<override>")
+    assert main(["sitl", "urban-2x3", "--out", str(tmp_path / "s"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert says.replace("cotrack:", "cotrack sitl:") in err and "<override>" not in err
     assert not (tmp_path / "r").exists()  # refused before anything was made
 
 

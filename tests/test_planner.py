@@ -464,3 +464,23 @@ def test_building_in_the_way_gives_no_information():
     prior_only = -(Pp[0, 0] + Pp[2, 2]) / (bel.P[0, 0, 0] + bel.P[0, 2, 2])
     assert blocked.j1_steps[0, 0] == pytest.approx(prior_only, rel=1e-12)
     assert seen.j1_steps[0, 0] > 0.5 * prior_only                # in the open it would see it
+
+
+# ------------------------------------------------------------ road search cells
+
+
+def test_road_cells_neighbourhood_equals_the_dense_comparison_and_scales_to_a_large_city():
+    """The search window's cell pairs come from a k-d tree: the same pairs as comparing every
+    distance (500 m city), a column-stochastic one-period motion, and a 5 km city (51,000 cells,
+    19 GiB as a dense distance matrix) built as a sparse neighbourhood of a few entries per cell."""
+    from uav_agent import planner as P
+
+    c = P._road_cells.__wrapped__(500.0, 100.0, P.SEARCH_CELL_M, 5.0, 2.0, P.SEARCH_WINDOW_M)
+    d = np.hypot(c.pos[:, None, 0] - c.pos[None, :, 0], c.pos[:, None, 1] - c.pos[None, :, 1])
+    dense = d <= P.SEARCH_WINDOW_M
+    assert np.array_equal(c.near.toarray() != 0, dense) and c.near.has_sorted_indices
+    assert np.allclose(np.asarray(c.T.sum(axis=0)).ravel(), 1.0)
+    big = P._road_cells.__wrapped__(5000.0, 100.0, P.SEARCH_CELL_M, 5.0, 2.0, P.SEARCH_WINDOW_M)
+    n = big.pos.shape[0]
+    assert n == 51_000 and big.near.nnz < 20 * n
+    assert big.near.diagonal().all() and (big.near != big.near.T).nnz == 0

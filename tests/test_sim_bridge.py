@@ -607,6 +607,40 @@ def test_commands_and_handshakes():
         [("MISSION_COUNT", 0, 255, 190)]
 
 
+def test_command_int_get_home_and_mission_uploads_are_answered():
+    """COMMAND_INT is the same commands as COMMAND_LONG (QGroundControl and MAVSDK send some that way);
+    GET_HOME_POSITION is answered with HOME_POSITION; a mission upload or clear gets MISSION_ACK
+    UNSUPPORTED instead of silence (the ground station would retry, then time out)."""
+    sim = SimBridgeCore(_scenario(uavs={"count": 2, "start": "random", "altitude_m": "auto"}))
+    cmd_int = D.MAVLink_command_int_message(2, 1, 0, 176, 0, 0, float(D.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 12.0,
+                                            0, 0, 0, 0, 0.0)
+    out = sim.handle(_msg(cmd_int, GCS_ID), 0.0)
+    assert [(o.msg.get_type(), o.msg.command, o.msg.result) for o in out] == \
+        [("COMMAND_ACK", 176, D.MAV_RESULT_ACCEPTED)]
+    assert sim.mode.tolist() == [15, 12]  # vehicle 2 in LOITER, vehicle 1 still GUIDED
+    unsupported = D.MAVLink_command_int_message(1, 1, 0, 192, 0, 0, 0, 0, 0, 0, 0, 0, 0.0)  # DO_REPOSITION
+    assert [o.msg.result for o in sim.handle(_msg(unsupported, GCS_ID), 0.0)] == [D.MAV_RESULT_UNSUPPORTED]
+    out = sim.handle(_command(410), 0.0)
+    assert [o.msg.get_type() for o in out] == ["COMMAND_ACK", "HOME_POSITION"]
+    for m in (D.MAVLink_mission_count_message(1, 1, 1, 0), D.MAVLink_mission_clear_all_message(1, 1, 0)):
+        (ack,) = sim.handle(_msg(m, GCS_ID), 0.0)
+        assert (ack.msg.get_type(), ack.msg.type, ack.msg.target_system) == \
+            ("MISSION_ACK", D.MAV_MISSION_UNSUPPORTED, 255)
+
+
+def test_a_vehicle_link_reaches_its_own_vehicle_only():
+    """On vehicle N's own port (``vehicle=N``) a broadcast acts on vehicle N alone and a command for
+    another vehicle is refused: the gcs relays a broadcast to every port, so each vehicle answers once."""
+    sim = SimBridgeCore(_scenario(uavs={"count": 3, "start": "random", "altitude_m": "auto"}))
+    loiter = (float(D.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 12.0)
+    out = sim.handle(_command(176, *loiter, target=0), 0.0, vehicle=2)
+    assert [o.msg.get_srcSystem() for o in out] == [2] and sim.mode.tolist() == [15, 12, 15]
+    assert sim.handle(_command(176, *loiter, target=3), 0.0, vehicle=2) == []
+    assert sim.rejected["other_system"] == 1 and sim.mode.tolist() == [15, 12, 15]
+    answers = [o.msg.get_srcSystem() for n in (1, 2, 3) for o in sim.handle(_command(400, target=0), 0.0, vehicle=n)]
+    assert sorted(answers) == [1, 2, 3]
+
+
 def test_ftp_is_refused_with_a_nak():
     sim = SimBridgeCore(_scenario())
     req = struct.pack("<HBBBBBBI", 41, 0, 4, 13, 0, 0, 0, 0) + b"@PARAM/param.pck"

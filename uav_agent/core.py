@@ -47,7 +47,7 @@ from cotrack.estimation import Bearing, TrackEstimator, road_grid
 from cotrack.geometry import los_az_el
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
-from cotrack.nodes import GCS, Outgoing, stamp, vehicle
+from cotrack.nodes import GCS, Outgoing, merge_rejections, stamp, vehicle
 from cotrack.worldgen import Initial, initial_conditions
 from uav_agent.allocation import Assignment, assign_team
 from uav_agent.peers import PeerPlan, PeerTable
@@ -139,7 +139,7 @@ class AgentCore:
         # Peer bearings delivered since the filter was last used, fused in one
         # ingest call (see the ``estimator`` property).
         self._peer_pending: list[Bearing] = []
-        self.sigma = scenario.camera.noise_rad
+        self.sigma = scenario.camera.bearing_sigma_rad
 
         p = scenario.planner
         self.period = p.period_s
@@ -533,6 +533,11 @@ class AgentCore:
         return Outgoing(dest, stamp(msg, self.sysid, self.compid))
 
     # ------------------------------------------------------------ reporting
+
+    def rejections(self) -> dict[str, int]:
+        """Everything this agent refused: its own counters, its filter's (``filter:``), its peer table's
+        (``peers:``)."""
+        return merge_rejections(self.rejected, filter=self._estimator.rejected, peers=self.peers.rejected)
 
     def stats(self) -> dict[str, Any]:
         ms = np.array(self.planner_s) * 1e3

@@ -105,6 +105,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.sparse as sparse
+from scipy.spatial import cKDTree
 from numpy.typing import ArrayLike, NDArray
 
 from cotrack.aircraft import G, predict_positions
@@ -543,8 +544,15 @@ def _road_cells(size: float, spacing: float, cell: float, speed: float, period: 
                 cols.append(st)
                 vals.append(a / len(outs))
     T = sparse.csr_matrix((vals, (rows, cols)), shape=(2 * len(keys), 2 * len(keys)))
-    d = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
-    near = sparse.csr_matrix((d <= window).astype(float))
+    # Pairs within the window from a k-d tree, not a dense (N, N) distance matrix: a 5 km city has
+    # 51,000 cells (19 GiB dense).  On the cells' 5 m lattice a distance equal to the window is exact
+    # in both, so the pairs are the dense comparison's.
+    pairs = cKDTree(pos).query_pairs(window, output_type="ndarray")
+    n = len(keys)
+    i_all = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
+    j_all = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
+    near = sparse.csr_matrix((np.ones(i_all.size), (i_all, j_all)), shape=(n, n))
+    near.sort_indices()
     ax = np.array([k[0] for k in keys], dtype=np.int64)
     pos.setflags(write=False)
     return _RoadCells(pos, ax, T, near)
@@ -764,8 +772,7 @@ class Planner:
         cam = scenario.camera
         self.range_m = float(cam.range_m)
         self.cos_half_fov = math.cos(0.5 * cam.fov_rad)
-        # a noiseless camera would give infinite information: floor at 1e-4 rad (0.006 deg)
-        self.sigma = max(float(cam.noise_rad), 1e-4)
+        self.sigma = float(cam.bearing_sigma_rad)  # floored: a noiseless camera's information is finite
         # each geometry sample stands for this many camera frames
         self.frames_per_sample = float(cam.rate_hz) * self.period / self.S
         # road targets on the known map: the filter's road model and its process noise
