@@ -484,3 +484,61 @@ def test_road_cells_neighbourhood_equals_the_dense_comparison_and_scales_to_a_la
     n = big.pos.shape[0]
     assert n == 51_000 and big.near.nnz < 20 * n
     assert big.near.diagonal().all() and (big.near != big.near.T).nnz == 0
+
+
+# ------------------------------------------------------------ eq 49 weights, eq 47 field of view, eq 51 floor
+
+
+def test_score_weighs_j1_by_one_minus_w2():
+    """Eq 49 with w1 = 1 - w2: the candidate order is that of (1 - w2) J1 + w2 J2, which differs from
+    J1 + w2 J2 (a mutation the closed-loop tests let through) on this geometry."""
+    sc, pl = _planner(**OPEN_FIELD, **{"planner.objective": "j1+j2", "keep_in.margin_m": 600.0})
+    bel = _belief([[60.0, 20.0], [400.0, -400.0]], sigma=[40.0, 100.0])
+    own = OwnState(0.0, 0.0, 0.0, 0.0, 120.0)
+    team = _team(sc, bel, [[0.0, 0.0]])
+    s = pl.score_candidates(own, [], bel, team)
+    assert 0.0 < s.w2 < 1.0 and np.ptp(s.j1) > 0.0 and np.ptp(s.j2) > 0.0
+    assert np.allclose(s.score, (1.0 - s.w2) * s.j1 + s.w2 * s.j2, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(s.score, s.j1 + s.w2 * s.j2)
+
+
+def test_alpha_needs_the_target_inside_the_field_of_view_cone():
+    """Eq 47's alpha: a target in range and in line of sight but outside the camera's cone gives no
+    information. Gimbal fixed at target 0: target 1, 36 deg off the axis, is outside a 50 deg camera's
+    cone (half-angle 25 deg; a cone of twice the angle would hold it) and inside a 170 deg camera's,
+    which gains from it."""
+    over = {**OPEN_FIELD, "planner.objective": "j1"}
+    own = OwnState(0.0, 0.0, 0.0, 0.0, 100.0)
+    bel = _belief([[150.0, 0.0], [150.0, 130.0]], sigma=[60.0, 60.0])
+    team = Assignment.empty([1])
+    out = []
+    for fov in (50.0, 170.0):
+        _, pl = _planner("j2-single", **over, **{"camera.fov_deg": fov, "camera.range_m": 400.0})
+        one = pl.candidates[:1]
+        alone = pl.score_candidates(own, [], _belief([[150.0, 0.0]], sigma=60.0), team, roll_cmds=one,
+                                    gimbal=np.zeros((1, pl.m), int))
+        both = pl.score_candidates(own, [], bel, team, roll_cmds=one, gimbal=np.zeros((1, pl.m), int))
+        # J1n is relative to the total uncertainty now, so compare the information gathered on target 0
+        out.append((alone, both))
+    (a50, b50), (a170, b170) = out
+    assert b50.option_targets[0] == 0 and b170.option_targets[0] == 0
+    gain_narrow = b50.j1[0] - (-pl.m)  # -m: nothing learnt about either target
+    gain_wide = b170.j1[0] - (-pl.m)
+    assert gain_wide > gain_narrow * 1.05  # the wide cone also sees target 1
+
+
+def test_j2_is_floored_at_the_turn_radius():
+    """Eq 51 normalised: J2n_k = D0 / max(D_k, r_turn) with D0 = max(D_now, r_turn). Starting on top of
+    the goal (D_now = 0), every candidate's J2n_k is at most 1, and equals 1 for a step that ends
+    within a turn radius of it: no reward for trying to close in below the tightest turn."""
+    sc, pl = _planner(**{"planner.objective": "j1+j2", "keep_in.margin_m": 600.0})
+    bel = _belief([[0.0, 0.0]], sigma=100.0)
+    own = OwnState(0.0, 0.0, 0.0, 0.0, 120.0)
+    team = _team(sc, bel, [[0.0, 0.0]])
+    s = pl.score_candidates(own, [], bel, team)
+    d = np.hypot(s.ends_ne[..., 0], s.ends_ne[..., 1])
+    assert s.w2 > 0.0 and pl.r_turn == pytest.approx(39.7, abs=0.1)
+    expected = pl.r_turn / np.maximum(d, pl.r_turn)
+    assert np.allclose(s.j2, expected.sum(axis=1), rtol=1e-12)
+    assert np.all(s.j2 <= pl.m + 1e-12) and np.isclose(s.j2.max(), expected.sum(axis=1).max())
+    assert (d < pl.r_turn).any()  # some steps end inside the floor, where J2n_k is exactly 1
