@@ -55,8 +55,11 @@ Failures
   closed, exit code :data:`EXIT_PEER_LOST`) once it has been silent for
   ``S`` wall seconds; without it the service waits for it.
 * An output that cannot be written (full disk, read-only place): at start
-  one line on stderr and exit code 2; while running a log line naming the
-  file and the error, then a clean stop with exit code 1. Every file keeps
+  one line on stderr and exit code 2, for every output path of the command
+  line (``--tlog``, ``--stats``, ``--status`` and the service's own:
+  :meth:`Service.output_paths`), checked before any socket is bound or file
+  opened; while running a log line naming the file and the error, then a
+  clean stop with exit code 1. Every file keeps
   what was written up to the error, cut at its last whole record
   (:class:`~cotrack.mavlink.transport.TlogWriter`).
 * ``--append`` (agents and gcs): the tlog (and the gcs's journal) are
@@ -76,6 +79,7 @@ the statistics and the status file, see :meth:`Service.link_drops`).
 from __future__ import annotations
 
 import argparse
+import errno
 import gc
 import logging
 import os
@@ -86,6 +90,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -93,10 +98,10 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.argtypes import positive_float
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
-from cotrack.files import write_json  # re-exported: the services' and the launcher's JSON files
+from cotrack.files import usable_output_dir, write_json  # write_json re-exported: the services' JSON files
 from cotrack.mavlink import codec
-from cotrack.mavlink.transport import (DEFAULT_HOST, EndpointPool, MavLink, Poller, PortInUseError, TlogWriter,
-                                       UdpListener, UdpSender, port_is_free)
+from cotrack.mavlink.transport import (DEFAULT_HOST, RX_TAG, EndpointPool, FrameRecorder, MavLink, Poller,
+                                       PortInUseError, TlogWriter, UdpListener, UdpSender, port_is_free, send_to_all)
 from cotrack.nodes import Outgoing
 
 __all__ = [
@@ -105,6 +110,7 @@ __all__ = [
     "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
     "READY_STATES", "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
     "write_json", "SUMMARY_SCHEMA", "EXIT_PEER_LOST", "Deadline", "PROCESS_STAT_KEYS",
+    "OutputRefused", "OutputPath", "output_refusal", "refuse_outputs", "OUTPUT_DIR", "OUTPUT_WHOLE", "OUTPUT_RECORD",
 ]
 
 DEFAULT_BASE_PORT = 14600
@@ -316,6 +322,66 @@ def setup_logging(name: str, level: str) -> logging.Logger:
 
 
 # --------------------------------------------------------------------------
+# Output paths, checked at start
+# --------------------------------------------------------------------------
+
+#: Kinds of output path: a folder files are written into (``--out``); a file written whole at once
+#: (temporary file beside it, renamed over it: ``--stats``, ``--status``); a file of records opened at
+#: start and written in place (``--tlog``, ``--journal``, ``--trace``).
+OUTPUT_DIR, OUTPUT_WHOLE, OUTPUT_RECORD = "directory", "whole file", "record file"
+
+
+class OutputRefused(ValueError):
+    """An output path no file can be written to: one line for the user, exit code 2 (:func:`run_main`)."""
+
+
+@dataclass(frozen=True)
+class OutputPath:
+    """One output path of a service's command line: its option, the path and its kind (``OUTPUT_*``)."""
+
+    flag: str
+    path: str
+    kind: str
+
+
+def output_refusal(out: OutputPath) -> str | None:
+    """Why ``out`` cannot be written, in one line, or None (missing folders are created, as writing would).
+
+    A folder, and the folder of a file written whole, must take a new file
+    (:func:`cotrack.files.usable_output_dir`); a file must not be a folder;
+    a record file that exists must be writable (it is opened in place,
+    ``/dev/full`` included), else its folder must take it.
+    """
+    p = Path(out.path)
+    # the verb says what fails: a folder is used, a record file opened now, a whole file written later
+    verb = {OUTPUT_DIR: "use", OUTPUT_RECORD: "open"}.get(out.kind, "write")
+    what = f"cannot {verb} the {out.flag} {'directory' if out.kind == OUTPUT_DIR else 'file'} {p}"
+    if out.kind == OUTPUT_DIR:
+        place = p
+    else:
+        if p.is_dir():
+            return f"{what}: {os.strerror(errno.EISDIR)}"
+        if out.kind == OUTPUT_RECORD and p.exists():
+            return None if os.access(p, os.W_OK) else f"{what}: {os.strerror(errno.EACCES)}"
+        place = p.parent
+    if place.exists() and not place.is_dir():  # mkdir would say "File exists": say what is wrong
+        return f"{what}: {os.strerror(errno.ENOTDIR)}"
+    try:
+        usable_output_dir(place)
+    except OSError as exc:
+        return f"{what}: {exc.strerror or exc}"
+    return None
+
+
+def refuse_outputs(outputs: Iterable[OutputPath]) -> None:
+    """Raise :class:`OutputRefused` for the first output that cannot be written (before anything is opened)."""
+    for out in outputs:
+        why = output_refusal(out)
+        if why is not None:
+            raise OutputRefused(why)
+
+
+# --------------------------------------------------------------------------
 # Simulated time from the simulator's stamps
 # --------------------------------------------------------------------------
 
@@ -522,6 +588,9 @@ class Service:
                  mav_type: int) -> None:
         self.name = name
         self.args = args
+        # Every output path first, before a socket is bound or a file opened: a place that can never be
+        # written is one line and exit code 2 now, not an error after the whole mission.
+        refuse_outputs(self.output_paths())
         self.s = scenario
         self.log = logging.getLogger(name)
         self.uav_ids = tuple(range(1, scenario.uavs.count + 1))
@@ -557,12 +626,19 @@ class Service:
         self._cpu_at_start: tuple[float, float] | None = None
         self._cpu_last: tuple[float, float] | None = None
 
+    def output_paths(self) -> list[OutputPath]:
+        """The output paths of this service's command line (subclasses add their own), checked at start."""
+        a = self.args
+        given = (("--tlog", a.tlog, OUTPUT_RECORD), ("--stats", a.stats, OUTPUT_WHOLE),
+                 ("--status", a.status, OUTPUT_WHOLE))
+        return [OutputPath(flag, str(path), kind) for flag, path, kind in given if path]
+
     # ------------------------------------------------------------ sockets
 
-    def listen(self, name: str, port: int) -> MavLink:
-        # Only senders of valid (with signing: correctly signed) frames become peers.
-        link = MavLink(UdpListener(port, self.plan.host, peers_on_valid=True), self.pool, name, tlog=self.tlog,
-                       signing_key=self.signing_key, logger=self.log)
+    def listen(self, name: str, port: int, *, never_peers: Iterable[tuple[str, int]] = ()) -> MavLink:
+        # Only senders of valid (with signing: correctly signed) frames become peers (never ``never_peers``).
+        link = MavLink(UdpListener(port, self.plan.host, peers_on_valid=True, never_peers=never_peers), self.pool,
+                       name, tlog=self.tlog, signing_key=self.signing_key, logger=self.log)
         self.links[name] = link
         self.poller.register(link)
         return link
@@ -584,9 +660,15 @@ class Service:
         return self.destinations(out.dest)
 
     def route(self, outgoing: Sequence[Outgoing]) -> None:
-        """Send what a core returned. A message addressed to two nodes that share a link goes once."""
+        """Send what a core returned. A message addressed to two nodes that share a link goes once.
+
+        The tlog gets each frame once: a message sent to several links has
+        one record, and a received one sent on (a relay, the telemetry
+        forward) none beyond its record on arrival, as in MAVProxy's tlogs.
+        """
         if not outgoing:
             return
+        recorder = FrameRecorder(self.tlog)
         frames: dict[int, bytes | None] = {}
         # One datagram per (link, peer) for the whole batch: a receiver never drains half of it.
         batches: dict[tuple[int, Any], tuple[MavLink, Any, list[bytes], set[int]]] = {}
@@ -598,6 +680,8 @@ class Service:
             key = id(out.msg)
             if key not in frames:
                 frames[key] = self.pool.frame(out.msg)
+                if frames[key] is not None and getattr(out.msg, RX_TAG, False):
+                    recorder.mark(frames[key])  # recorded when it arrived
             frame = frames[key]
             if frame is None:
                 self.counts["unsendable"] += 1
@@ -608,7 +692,7 @@ class Service:
                     b[3].add(key)
                     b[2].append(frame)
         for link, addr, fs, _keys in sorted(batches.values(), key=lambda b: self.send_order(b[0])):
-            link.send_frames(fs, addr)
+            link.send_frames(fs, addr, recorder=recorder)
 
     def send_order(self, link: MavLink) -> int:
         """Sort key of a link's datagram within one :meth:`route` call (lower goes first)."""
@@ -655,8 +739,17 @@ class Service:
         frame = self.pool.frame(hb)
         if frame is None:
             return
-        for link, addr in self.heartbeat_links():
-            link.send_frame(frame, addr)
+        self.send_to_all(self.heartbeat_links(), frame)
+
+    def send_to_all(self, targets: Iterable[tuple[MavLink, tuple[str, int] | None]], frame: bytes, *,
+                    received: bool = False) -> int:
+        """Send one frame to every ``(link, address)`` of ``targets``; the tlog records it once.
+
+        ``received``: the frame came in (and was recorded then): relayed
+        as it is, it gets no second record. Returns the datagrams sent.
+        """
+        recorder = FrameRecorder(self.tlog, [frame] if received else ())
+        return send_to_all(targets, [frame], recorder)
 
     def time_report(self, t: float) -> bytes | None:
         """SYSTEM_TIME with ``time_boot_ms`` = the simulated time this service has just ticked.

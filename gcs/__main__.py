@@ -11,7 +11,14 @@ The runner around :class:`gcs.core.GcsCore` (system 200):
   with ``--no-forward``): what the core addresses to ``ground`` (vehicle
   telemetry as received, the station's COTRACK_LINK_STATUS and estimates);
   commands coming back with ``target_system N`` are relayed unchanged to
-  the simulator's vehicle port ``B + N`` (``0``: every vehicle).
+  the simulator's vehicle port ``B + N`` (``0``: every vehicle), from the
+  radio port, which a vehicle port never streams to: the replies come back
+  on the simulator's own link and reach the forward once, like the
+  telemetry.
+
+The tlog records each frame once: received, or sent (to however many
+places); a frame sent on (relays, deliveries, the forward) was recorded when
+it came in. Every output path (``--out`` included) is checked at start.
 
 "now" is the newest stamp of the simulator's messages (vehicles and the
 truth source 210). On the simulator's "mission complete" the gcs keeps
@@ -94,7 +101,6 @@ class GcsService(svc.Service):
         self.links["monitor"] = self.monitor
         self.poller.register(self.monitor)
         self.forward = self.connect("forward", *args.forward_addr) if args.forward_addr else None
-        self.relays: dict[int, MavLink] = {}
         self.agent_addr: dict[int, tuple[str, int]] = {}   # agent UAV n -> its radio socket address
         self.agent_heard: dict[int, float] = {}
         self._agents_silent: set[int] = set()  # agents reported silent and not heard since
@@ -122,6 +128,15 @@ class GcsService(svc.Service):
         self._uav_rows: list[tuple[float, list[tuple[float, float]]]] = []
         self._target_rows: list[tuple[float, dict[int, tuple[float, float]]]] = []
 
+    def output_paths(self) -> list[svc.OutputPath]:
+        """The common outputs, the journal and the ``--out`` folder of the summary, record and figures."""
+        out = super().output_paths()
+        if self.args.journal:
+            out.append(svc.OutputPath("--journal", str(self.args.journal), svc.OUTPUT_RECORD))
+        if self.args.out:
+            out.append(svc.OutputPath("--out", str(self.args.out), svc.OUTPUT_DIR))
+        return out
+
     # ------------------------------------------------------------ routing
 
     def destinations(self, dest: str) -> list[tuple[MavLink, Any]]:
@@ -143,7 +158,15 @@ class GcsService(svc.Service):
         return [(self.radio, None)]  # every agent and the simulator
 
     def _relay(self, msg: Any, origin: str) -> None:
-        """A command from an external station: to the vehicle(s) it names, as received."""
+        """A command from an external station: to the vehicle(s) it names, as received.
+
+        Sent from the radio port, the one address the simulator's vehicle
+        ports never stream to (it gets the vehicles' telemetry and the
+        replies on the simulator's own link, and forwards them to ``ground``
+        once): from a socket of its own the relay would be subscribed to all
+        of the vehicle's traffic, which nobody reads. The frame was recorded
+        in the tlog when it came in.
+        """
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
             self.counts[f"external_heartbeat:{origin}"] += 1
@@ -161,13 +184,9 @@ class GcsService(svc.Service):
             self.counts["external_other_target"] += 1
             return
         frame = bytes(msg.get_msgbuf())
-        for n in vehicles:
-            link = self.relays.get(n)
-            if link is None:
-                link = self.connect(f"relay{n}", self.plan.host, self.plan.vehicle(n))
-                self.relays[n] = link
-            link.send_frame(frame)
-            self.counts["relayed_commands"] += 1
+        self.send_to_all([(self.radio, (self.plan.host, self.plan.vehicle(n))) for n in vehicles], frame,
+                         received=True)
+        self.counts["relayed_commands"] += len(vehicles)
 
     # ------------------------------------------------------------ loop
 
@@ -205,8 +224,7 @@ class GcsService(svc.Service):
         self.clock.ticked = now
         frame = self.time_report(now)
         if frame is not None:
-            for addr in self.sim_addrs:
-                self.radio.send_frame(frame, addr)
+            self.send_to_all([(self.radio, addr) for addr in self.sim_addrs], frame)
         if self.journal is not None:
             self._journal(out)
 
@@ -378,9 +396,6 @@ class GcsService(svc.Service):
             elif link is self.forward or link is self.monitor:
                 for msg, _addr in link.poll():
                     self._relay(msg, link.name)
-            else:  # a relay socket hears the vehicle port's traffic: not ours
-                n = len(link.sock.recv())
-                self.counts["relay_echo"] += n
         due = self.clock.due()
         if due is not None and self._may_tick(due):
             self._tick(due)
@@ -435,10 +450,12 @@ class _NullLinkType:
 
     name = "nowhere"
 
-    def send_frame(self, frame: bytes, addr: Any = None) -> int:
+    tlog = None
+
+    def send_frame(self, frame: bytes, addr: Any = None, *, recorder: Any = None) -> int:
         return 0
 
-    def send_frames(self, frames: Any, addr: Any = None) -> int:
+    def send_frames(self, frames: Any, addr: Any = None, *, recorder: Any = None) -> int:
         return 0
 
 

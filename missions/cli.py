@@ -156,9 +156,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if why:
             raise UserError(why)
     from missions.environment import describe_environment, reference_loop_s
+    from missions.sweep import SweepError
 
     before = reference_loop_s()
-    result = mod.run(**options)
+    try:
+        result = mod.run(**options)
+    except SweepError as exc:  # `bench sweep`: a name that is no sweep, a --figures folder of another sweep
+        raise UserError(str(exc)) from None
     # what the figures were measured on: CPU, BLAS kernels, and the host's speed around the run
     result["environment"] = {**describe_environment(),
                              "reference_loop_s": {"before": before, "after": reference_loop_s()}}
@@ -247,7 +251,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from missions.replay import replay_dir
+    from missions.replay import replay_dir, replay_line
 
     try:
         result = replay_dir(args.dir)
@@ -256,9 +260,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(result)
     else:
-        verdict = "reproduced" if result["match"] else "DIFFERS"
-        print(f"{args.dir}: {result['bearings']} bearings, {result['updates']} updates {verdict} "
-              f"(max |dx| {result['max_abs_diff_x']:.2e}, max |dP| {result['max_abs_diff_P']:.2e})")
+        print(replay_line(args.dir, result))
     return 0 if result["match"] else 1
 
 

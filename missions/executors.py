@@ -10,37 +10,66 @@ number and kind of workers never changes a table).
   elsewhere): no worker inherits the parent's threads, locks or open
   files, which ``fork`` would copy mid-state. Workers ignore SIGINT so a
   Ctrl-C reaches only the parent, which then cancels what is queued and
-  terminates the workers it started.
+  terminates the workers it started. SIGTERM unwinds a worker's running
+  item (its ``finally`` blocks run: a run's temporary directory is removed)
+  before the worker exits, and a worker whose sweep is gone (killed with
+  SIGKILL) stops itself the same way within about a second, instead of
+  waiting for work forever (holding the terminal's or a pipe's stdout). A worker that dies (killed, out of memory) breaks the
+  pool: :meth:`LocalExecutor.run_unordered` raises :class:`ExecutorBroken`.
 * :class:`DaskExecutor`: an existing ``dask.distributed`` cluster
   (``distributed.Client(address)``, ``client.submit`` / ``as_completed``),
-  or an in-process ``LocalCluster`` for tests. Connecting fails fast (a
-  short timeout) with one :class:`ExecutorError`. Each worker needs the
-  ``cotrack`` package installed; one thread per worker process suits the
-  missions (they hold the GIL most of the time).
+  or an in-process ``LocalCluster`` for tests. Connecting fails fast with
+  one :class:`ExecutorError`: before a ``Client`` is made, the address is
+  parsed and asked for its identity under a deadline of its own
+  (``Client`` waits forever for a handshake from a port that accepts and
+  says nothing, and reads a banner as a frame length). Each worker needs
+  the ``cotrack`` package installed; one thread per worker process suits
+  the missions (they hold the GIL most of the time).
 
 :func:`make_executor` picks one from the command-line options.
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
 import signal
+import threading
+import time
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from missions.text import plural
 
-__all__ = ["Outcome", "ExecutorError", "SweepExecutor", "LocalExecutor", "DaskExecutor", "make_executor",
-           "available_cores"]
+__all__ = ["Outcome", "ExecutorError", "ExecutorBroken", "SweepExecutor", "LocalExecutor", "DaskExecutor",
+           "make_executor", "available_cores", "check_timeout"]
 
 
 class ExecutorError(RuntimeError):
     """The executor cannot run anything (bad worker count, unreachable scheduler, no workers)."""
+
+
+class ExecutorBroken(RuntimeError):
+    """The executor lost its workers while running: nothing submitted can finish on it any more.
+
+    A state of this machine (a worker killed, out of memory), not a fault of
+    the items still queued: they never ran and must not be reported as failed.
+    """
+
+
+def check_timeout(value: Any, flag: str = "--connect-timeout") -> float:
+    """``value`` as seconds if it is a positive finite number, else :class:`ExecutorError` naming ``flag``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    if not ok:
+        raise ExecutorError(f"{flag} must be a positive finite number of seconds (got {value!r})")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -98,9 +127,121 @@ class SweepExecutor(ABC):
 # ------------------------------------------------------------------ local
 
 
-def _ignore_sigint() -> None:
-    """Pool worker initialiser: Ctrl-C is the parent's to handle (it cancels and terminates us)."""
+#: Seconds between a pool worker's checks that its parent still runs.
+PARENT_POLL_S = 1.0
+#: Seconds a stopping worker gives its running item to unwind before it exits regardless.
+STOP_GRACE_S = 10.0
+#: Exit status of a worker stopped by SIGTERM (or by the loss of its parent), as a shell reports SIGTERM.
+STOP_EXIT = 128 + int(signal.SIGTERM)
+
+
+class _WorkerStop(BaseException):
+    """Raised in a pool worker's running item by SIGTERM: not an ``Exception``, so no mission catches it."""
+
+
+#: The pool worker's state: is an item running (SIGTERM must unwind it), has a stop begun.
+_WORKER = {"busy": False, "stopping": False}
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    """A pool worker's SIGTERM: unwind the running item (its clean-up runs), or exit at once when idle."""
+    if _WORKER["stopping"]:
+        return  # already unwinding: a second signal must not interrupt the clean-up
+    _WORKER["stopping"] = True
+    if not _WORKER["busy"]:
+        os._exit(STOP_EXIT)
+    raise _WorkerStop()
+
+
+def _proc_stat(pid: int) -> tuple[str, str] | None:
+    """``(state, start time)`` of process ``pid`` from ``/proc`` (Linux), or None when there is no such process."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()  # the name may hold spaces
+    except (OSError, IndexError):
+        return None
+    return fields[0], fields[19]
+
+
+def _alive_check(pid: int) -> Callable[[], bool]:
+    """A test of whether process ``pid``, as it is now, still runs.
+
+    On Linux from ``/proc``: a zombie is dead (a killed sweep stays one until
+    its parent reaps it, while ``kill(pid, 0)`` still succeeds), and a process
+    with another start time is another process that reused the pid. Elsewhere
+    ``kill(pid, 0)``.
+    """
+    if Path("/proc/self/stat").exists():
+        first = _proc_stat(pid)
+        if first is None:
+            return lambda: False  # gone before this worker started
+        return lambda: (now := _proc_stat(pid)) is not None and now[0] not in "ZX" and now[1] == first[1]
+
+    def signal_zero() -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # exists, another user's
+            return True
+        return True
+
+    return signal_zero
+
+
+def _watch_parent(parent_alive: Callable[[], bool], poll_s: float) -> None:
+    """Stop this worker once the process that started the pool is gone.
+
+    Nobody will read a result any more, and the worker's blocking read of the
+    task queue never ends by itself (every worker holds that queue's writing
+    end too). Nor does the forkserver (the worker's parent) go: it waits for
+    every holder of its "alive" pipe, and its children, this worker, hold one.
+    So the sweep's own process is watched.
+    """
+    while parent_alive():
+        time.sleep(poll_s)
+    os.kill(os.getpid(), signal.SIGTERM)  # unwinds the running item in the main thread (_on_sigterm)
+    time.sleep(STOP_GRACE_S)
+    os._exit(STOP_EXIT)  # the item did not unwind (stuck in native code): exit anyway
+
+
+def _init_worker(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Pool worker initialiser: Ctrl-C is the parent's to handle (it cancels and terminates us);
+    SIGTERM unwinds the running item; a watchdog stops the worker when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    threading.Thread(target=_watch_parent, args=(_alive_check(parent_pid), poll_s), daemon=True,
+                     name="cotrack-parent-watch").start()
+
+
+def _call(fn: Callable[[Any], Any], item: Any) -> Any:
+    """Run one item in a pool worker; after a SIGTERM (once the item has unwound) the worker exits."""
+    try:
+        _WORKER["busy"] = True  # inside the try: a SIGTERM before this line finds the worker idle
+        return fn(item)
+    except _WorkerStop:
+        os._exit(STOP_EXIT)  # the item's ``finally`` blocks have run; its result would have no reader
+    finally:
+        _WORKER["busy"] = False
+        if _WORKER["stopping"]:  # the item swallowed the stop: exit all the same
+            os._exit(STOP_EXIT)
+
+
+def _dead_worker_text(procs: Sequence[Any]) -> str:
+    """Which worker died and how, from the exit codes of the pool's processes (``"a worker process"``
+    when none can be told apart from those the pool then stopped itself)."""
+    for p in procs:
+        code = p.exitcode
+        if code is None or code in (0, STOP_EXIT):
+            continue
+        if code < 0:
+            try:
+                how = f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"killed by signal {-code}"
+        else:
+            how = f"exited with status {code}"
+        return f"worker process {p.pid} ({how})"
+    return "a worker process"
 
 
 def _start_method() -> str:
@@ -131,6 +272,7 @@ class LocalExecutor(SweepExecutor):
         self._context = multiprocessing.get_context(method)
         self._pool: ProcessPoolExecutor | None = None
         self._futures: list[Future[Any]] = []
+        self._procs: list[Any] = []
 
     @property
     def workers(self) -> int:
@@ -140,21 +282,34 @@ class LocalExecutor(SweepExecutor):
         return f"local process pool ({self._context.get_start_method()}), {plural(self._workers, 'worker')}"
 
     def run_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Outcome]:
+        """See :meth:`SweepExecutor.run_unordered`.
+
+        Raises
+        ------
+        ExecutorBroken
+            A worker process died: the pool fails every item not yet returned,
+            those that never started included, so they are not yielded.
+        """
         if not items:
             return
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=min(self._workers, len(items)),
-                                             mp_context=self._context, initializer=_ignore_sigint)
+                                             mp_context=self._context, initializer=_init_worker,
+                                             initargs=(os.getpid(),))
         index: dict[Future[Any], int] = {}
         for i, item in enumerate(items):
-            fut = self._pool.submit(fn, item)
+            fut = self._pool.submit(_call, fn, item)
             index[fut] = i
         self._futures = list(index)
+        # kept to say which worker died: the pool forgets its processes once it is broken
+        self._procs = list(getattr(self._pool, "_processes", {}).values())
         for fut in as_completed(index):
             i = index.pop(fut)
             try:
                 yield Outcome(i, value=fut.result())
-            except Exception as exc:  # a worker died (BrokenProcessPool) or the result did not unpickle
+            except BrokenProcessPool as exc:
+                raise ExecutorBroken(f"{_dead_worker_text(self._procs)} of the local pool died") from exc
+            except Exception as exc:  # the item raised, or its result did not unpickle
                 yield Outcome(i, error=exc)
 
     def cancel(self) -> None:
@@ -168,9 +323,12 @@ class LocalExecutor(SweepExecutor):
         pool.shutdown(wait=False, cancel_futures=True)
         for p in procs:
             if p.is_alive():
-                p.terminate()
+                p.terminate()  # SIGTERM: the running mission unwinds (its temporary directory goes), then exits
         for p in procs:
             p.join(timeout=5.0)
+            if p.is_alive():  # stuck in native code: the clean-up is not worth a hung Ctrl-C
+                p.kill()
+                p.join(timeout=5.0)
         self._pool = None
 
     def close(self) -> None:
@@ -180,6 +338,76 @@ class LocalExecutor(SweepExecutor):
 
 
 # ------------------------------------------------------------------ dask
+
+
+def _address_problem(address: str) -> str | None:
+    """Why ``address`` is not a scheduler address ``distributed`` can dial, in a few words, or None."""
+    from distributed.comm import registry
+    from distributed.comm.addressing import get_address_host_port, parse_address
+
+    try:
+        scheme, _ = parse_address(address)
+        registry.get_backend(scheme)
+        if scheme in ("tcp", "tls"):
+            _, port = get_address_host_port(address)
+            if not 0 < port < 65536:
+                return f"port {port} is not between 1 and 65535"
+    except ValueError as exc:  # "unknown address scheme ...", "missing port number ...", a port not a number
+        return str(exc)
+    return None
+
+
+async def _ask_identity(address: str, timeout: float) -> Any:
+    """The ``identity`` reply of whatever listens at ``address`` (a scheduler's names its type)."""
+    from distributed.comm import connect
+
+    comm = await connect(address, timeout=timeout)
+    try:
+        await comm.write({"op": "identity"})
+        return await comm.read()
+    finally:
+        comm.abort()
+
+
+def _identity_problem(reply: Any) -> str | None:
+    """Why ``identity``'s outcome (a reply, or the exception that ended the exchange) is no scheduler's."""
+    if isinstance(reply, TimeoutError):  # asyncio.wait_for's deadline (asyncio.TimeoutError is TimeoutError)
+        return "nothing answered as a Dask scheduler"
+    if isinstance(reply, OSError):  # refused, unreachable, closed mid-handshake (CommClosedError)
+        return str(reply) or type(reply).__name__
+    if isinstance(reply, BaseException):  # bytes that are not Dask's protocol, read as frames (a banner)
+        return f"what answered does not speak the Dask protocol ({type(reply).__name__})"
+    if not (isinstance(reply, dict) and "Scheduler" in str(reply.get("type", ""))):
+        kind = reply.get("type") if isinstance(reply, dict) else None
+        return f"a {kind} answered, not a scheduler" if kind else "what answered is not a Dask scheduler"
+    return None
+
+
+def _probe_scheduler(address: str, timeout: float) -> str | None:
+    """Why no Dask scheduler answers at ``address`` within ``timeout`` seconds, or None when one does.
+
+    ``distributed.Client`` cannot be trusted with this: its handshake read has
+    no deadline (a port that accepts and waits, such as the dashboard's HTTP,
+    hangs it for ever), a port that sends a banner makes it allocate the banner
+    read as a frame length, and a client that fails half-made spends twice its
+    timeout in ``__del__`` printing tracebacks. The exchange runs on a loop of
+    its own in a daemon thread, joined with a deadline, so nothing can hold
+    the command past it.
+    """
+    import asyncio
+
+    outcome: list[Any] = []
+
+    def exchange() -> None:
+        try:
+            outcome.append(asyncio.run(asyncio.wait_for(_ask_identity(address, timeout), timeout)))
+        except BaseException as exc:  # reported as the reason, whatever it is (see _identity_problem)
+            outcome.append(exc)
+
+    th = threading.Thread(target=exchange, name="cotrack-dask-probe", daemon=True)
+    th.start()
+    th.join(timeout + 1.0)  # the loop's own deadline, plus its tear-down
+    return _identity_problem(outcome[0]) if outcome else "nothing answered as a Dask scheduler"
 
 
 class DaskExecutor(SweepExecutor):
@@ -192,18 +420,31 @@ class DaskExecutor(SweepExecutor):
         (not closed by :meth:`close`); or a cluster object such as
         ``LocalCluster`` (a client is opened on it and closed by :meth:`close`).
     connect_timeout : float
-        Seconds to reach the scheduler and to wait for a first worker.
+        Seconds to reach the scheduler and to wait for a first worker
+        (positive and finite).
     """
 
     kind = "dask"
 
     def __init__(self, target: Any, connect_timeout: float = 5.0) -> None:
+        connect_timeout = check_timeout(connect_timeout)
         try:
             from distributed import Client
         except ImportError:
             raise ExecutorError("--scheduler needs dask.distributed (pip install 'cotrack[dist]')") from None
+        self.client: Any = None
         self._owns = not isinstance(target, Client)
         self._address = target if isinstance(target, str) else getattr(target, "scheduler_address", "cluster")
+        if isinstance(target, str):
+            # Checked before any Client exists: a Client that fails half-made prints tracebacks for seconds.
+            why = _address_problem(target)
+            if why:
+                raise ExecutorError(f"--scheduler {target!r} is not a scheduler address ({why}; "
+                                    f"expected e.g. tcp://host:8786)")
+            why = _probe_scheduler(target, connect_timeout)
+            if why:
+                raise ExecutorError(f"cannot connect to the Dask scheduler at {target} within "
+                                    f"{connect_timeout:g} s: {why}")
         try:
             if isinstance(target, Client):
                 self.client = target
@@ -265,7 +506,7 @@ class DaskExecutor(SweepExecutor):
     def close(self) -> None:
         if self._owns and getattr(self, "client", None) is not None:
             self.client.close()
-            self.client = None  # type: ignore[assignment]
+            self.client = None
             self._owns = False
 
 

@@ -30,8 +30,9 @@ from cotrack.config import EstimatorConfig
 from cotrack.estimation import (Bearing, RoadGrid, TraceBearing, TraceInit, TraceStart, TraceUnfuse,
                                 TrackEstimator, latest_updates, replay)
 from cotrack.files import write_atomic
+from missions.text import plural
 
-__all__ = ["write_estimator_trace", "replay_dir"]
+__all__ = ["write_estimator_trace", "replay_dir", "replay_line"]
 
 _BEARING_COLS = ["t", "uav_id", "p_n", "p_e", "p_d", "az", "el", "sigma", "target_id"]
 _STATE_COLS = ["t", "target_id"] + [f"x{i}" for i in range(4)] + [f"P{i}{j}" for i in range(4) for j in range(4)]
@@ -243,11 +244,21 @@ def _read_priors(path: Path, cfg: EstimatorConfig) -> list[TraceInit]:
 def replay_dir(run_dir: str | Path) -> dict[str, Any]:
     """Re-run the ground station's filter from a run directory's record.
 
+    Every update is a posterior at a ``(t, target)``; the record's
+    (``estimates.csv``) and the replay's are paired by that key. An update on
+    one side only is missing on the other: a record cut short (``estimates.csv``
+    or ``bearings.csv`` truncated at a line) reproduces the updates it still
+    holds, so without these counts it would read as reproduced.
+
     Returns
     -------
     dict
-        ``bearings``, ``updates`` (compared), ``max_abs_diff_x``,
-        ``max_abs_diff_P`` and ``match`` (both below 1e-9).
+        ``bearings``; ``updates`` (the pairs compared); ``missing_in_replay``
+        (recorded updates the replay did not make); ``missing_in_record``
+        (updates of the replay that ``estimates.csv`` lacks); ``missing``
+        (their sum); ``max_abs_diff_x`` and ``max_abs_diff_P`` over the
+        pairs; ``match``: nothing missing on either side, both differences
+        below 1e-9.
 
     Raises
     ------
@@ -269,14 +280,39 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
     rebuilt = latest_updates(replay(records, cfg).trace)
     recorded = _read_states(d / "estimates.csv")
     dx = dP = 0.0
-    missing = 0
+    compared: set[tuple[float, int]] = set()
+    in_record = 0
     for _, t, tid, x, P in recorded:
-        got = rebuilt.get((round(t, 6), tid))
+        key = (round(t, 6), tid)  # latest_updates' key
+        got = rebuilt.get(key)
         if got is None:
-            missing += 1
+            in_record += 1
             continue
+        compared.add(key)
         dx = max(dx, float(np.max(np.abs(got[0] - x))))
         dP = max(dP, float(np.max(np.abs(got[1] - P))))
-    return {"bearings": n_b, "updates": len(recorded) - missing, "missing": missing,
+    in_replay = len(rebuilt.keys() - compared)
+    return {"bearings": n_b, "updates": len(recorded) - in_record,
+            "missing_in_replay": in_record, "missing_in_record": in_replay, "missing": in_record + in_replay,
             "max_abs_diff_x": dx, "max_abs_diff_P": dP,
-            "match": missing == 0 and dx < 1e-9 and dP < 1e-9}
+            "match": in_record == 0 and in_replay == 0 and dx < 1e-9 and dP < 1e-9}
+
+
+def replay_line(run_dir: str | Path, result: dict[str, Any]) -> str:
+    """The one-line verdict ``cotrack replay`` prints for :func:`replay_dir`'s ``result``.
+
+    ``reproduced`` only when ``result["match"]``; otherwise ``DIFFERS``, with
+    the updates missing on each side when there are any (the differences
+    alone, over the pairs compared, may be zero).
+    """
+    verdict = "reproduced" if result["match"] else "DIFFERS"
+    text = (f"{run_dir}: {result['bearings']} bearings, {result['updates']} updates {verdict} "
+            f"(max |dx| {result['max_abs_diff_x']:.2e}, max |dP| {result['max_abs_diff_P']:.2e})")
+    gaps = []
+    if result["missing_in_replay"]:
+        gaps.append(f"{plural(result['missing_in_replay'], 'update')} of estimates.csv missing from the replay "
+                    f"(bearings.csv cut short?)")
+    if result["missing_in_record"]:
+        gaps.append(f"{plural(result['missing_in_record'], 'update')} of the replay missing from estimates.csv "
+                    f"(cut short?)")
+    return "; ".join([text, *gaps])

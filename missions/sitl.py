@@ -14,7 +14,8 @@ its log, tlog, statistics and status file in the output directory::
     DIR/station_journal.csv    the station's 1 Hz estimates (survives a crash of the gcs)
     DIR/summary.json           the gcs's mission summary (schema of ``cotrack run``),
                                completed with the agents' and simulator's figures
-                               and ``processes`` (per-process statistics)
+                               and ``processes`` (per-process statistics and exit
+                               codes), also when the run is stopped
     DIR/*.png, bearings.csv... the figures and filter record, as ``cotrack run``
 
 It waits until every service is up and the mission clock has started
@@ -22,7 +23,11 @@ It waits until every service is up and the mission clock has started
 time, and stops everything cleanly on Ctrl-C or SIGTERM (SIGTERM to each
 child's process group, SIGKILL after a grace period, so no orphan remains).
 A child that dies is reported with its exit code and the tail of its log,
-and the launcher exits non-zero; with ``--restart`` a dead agent or gcs is
+and the launcher exits non-zero. A stopped run (signal, death, time-out)
+still gets its summary: the gcs's partial one (``sitl.complete`` false) or,
+without one, what the launcher knows, merged with every child's exit code
+and statistics like a finished run's, ``sitl.stopped`` saying why. With
+``--restart`` a dead agent or gcs is
 started again (``--restart-delay`` wall seconds later, at most
 ``--max-restarts`` times each), appending to its log, tlog and journal, and
 the mission goes on (``summary["restarts"]`` lists them). With
@@ -367,6 +372,9 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     KeyboardInterrupt
         After SIGINT or SIGTERM, once every child is stopped (``args[0]`` is
         the signal number).
+
+    Once children ran, both are raised after ``DIR/summary.json`` holds the
+    summary so far (:func:`_write_stopped_summary`).
     """
     from cotrack.config import ConfigError, flag_message, load_scenario
     from cotrack.mavlink.transport import port_is_free
@@ -497,29 +505,41 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             bar.stop()
         say(f"{stop}: stopping the SITL")
         _terminate(children, grace_s)
+        _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, stop.args[0])
         raise KeyboardInterrupt(stop.signum) from None
-    except BaseException:
+    except BaseException as exc:
         _quiet_signals()  # a second Ctrl-C must not interrupt the clean-up
         if bar is not None:
             bar.stop()
         _terminate(children, grace_s)
+        _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, _stop_text(exc))
         raise
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
 
-    stats = {}
-    for c in children:
-        try:
-            stats[c.name] = json.loads(c.stats.read_text())
-        except (OSError, ValueError):
-            stats[c.name] = {}
     try:
         gcs_summary = json.loads((out_dir / "summary.json").read_text())
     except (OSError, ValueError) as exc:
         raise SitlError(f"the gcs wrote no summary ({exc}); see {children[1].log}") from None
-    summary = merge_summary(gcs_summary, stats, exit_codes={c.name: c.returncode for c in children},
-                            wall_s=time.monotonic() - wall0)
+    summary = _completed_summary(gcs_summary, children, wall0, say)
+    try:
+        svc.write_json(out_dir / "summary.json", summary)
+    except OSError as exc:
+        raise SitlError(f"cannot write {out_dir / 'summary.json'}: {exc.strerror or exc}") from None
+    return summary
+
+
+def _read_stats(children: Sequence[Child]) -> dict[str, dict[str, Any]]:
+    """Each child's statistics file, {} for one that left none (killed before writing it)."""
+    return {c.name: _read_json(c.stats) for c in children}
+
+
+def _completed_summary(gcs_summary: dict[str, Any], children: list[Child], wall0: float,
+                       say: Any) -> dict[str, Any]:
+    """The gcs's summary merged with every child's statistics and exit code, and the restarts."""
+    summary = merge_summary(gcs_summary, _read_stats(children),
+                            exit_codes={c.name: c.returncode for c in children}, wall_s=time.monotonic() - wall0)
     summary["restarts"] = {c.name: c.restarts for c in children if c.restarts}
     gcs_restarts = [r["sim_t"] for r in children[1].restarts]
     if gcs_restarts:
@@ -528,11 +548,49 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         since = max((t for t in gcs_restarts if t is not None), default=None)
         summary["sitl"]["station_from_s"] = since
         say(f"the gcs was restarted (last at t={since} s): the station's figures cover the mission from there on")
-    try:
-        svc.write_json(out_dir / "summary.json", summary)
-    except OSError as exc:
-        raise SitlError(f"cannot write {out_dir / 'summary.json'}: {exc.strerror or exc}") from None
     return summary
+
+
+def launcher_summary_head(s: Any, base_port: int, speedup: float) -> dict[str, Any]:
+    """What the launcher itself knows of a mission whose gcs wrote no summary (it died, or never came up).
+
+    ``success`` is None (nothing was judged) and ``sitl.complete`` False;
+    the station's figures are absent, not made up.
+    """
+    return {"scenario": s.name, "seed": int(s.mission.seed), "success": None,
+            "sitl": {"complete": False, "base_port": int(base_port), "speedup": float(speedup)}}
+
+
+def _stop_text(exc: BaseException) -> str:
+    """Why the launcher stopped the mission, in one line (the first of a SitlError's report)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "SIGINT"
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _write_stopped_summary(out_dir: Path, children: list[Child], s: Any, base_port: int, speedup: float,
+                           wall0: float, say: Any, reason: str) -> None:
+    """After Ctrl-C, SIGTERM or a child's death, once every child is reaped: the summary so far.
+
+    The gcs wrote its partial one on SIGTERM (``sitl.complete`` false); it
+    is merged with the statistics every child wrote and every exit code,
+    exactly as on success, plus ``sitl.stopped`` (why). Never raises: the
+    launcher's exit code stays the stop's, a failed write is one warning.
+    """
+    if not any(c.proc is not None for c in children):
+        return  # nothing ran: nothing to summarise
+    try:
+        gcs_summary = json.loads((out_dir / "summary.json").read_text())
+    except (OSError, ValueError):  # the gcs died (or never got that far): what the launcher knows
+        gcs_summary = launcher_summary_head(s, base_port, speedup)
+    try:
+        summary = _completed_summary(gcs_summary, children, wall0, say)
+        summary["sitl"]["stopped"] = reason
+        svc.write_json(out_dir / "summary.json", summary)
+    except Exception as exc:  # noqa: BLE001 - the stop's own report and exit code come first
+        print(f"cotrack sitl: warning: cannot write {out_dir / 'summary.json'}: "
+              f"{getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
 
 
 @dataclass(frozen=True)

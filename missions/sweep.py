@@ -29,7 +29,9 @@ cluster with ``--scheduler``). The parent appends each finished run to
 ``DIR/runs.jsonl`` as one JSON line, written with a single ``write`` and
 flushed to disk, so an interrupted sweep loses only the runs in flight and
 ``--resume`` runs what is missing (and retries runs recorded as errors).
-A mission that raises becomes an error row with its message. Results are
+A mission that raises becomes an error row with its message; a worker
+process that dies stops the sweep (:class:`SweepBroken`, as a full disk
+does): the missions it never ran are not errors of theirs. Results are
 keyed and sorted by ``(case, seed)``, never by completion order: the same
 seeds give the same table on any number of workers. ``DIR/sweep.json``
 records what the sweep is (preset, cases, mission length, the resolved
@@ -45,17 +47,22 @@ in a run's summary (only its final value is); each Scenario II run is
 therefore written into a temporary directory and :func:`fim_series_from_run`
 reads the series from its ``trace.csv`` (the ground station's own sums,
 :meth:`gcs.station.Station.tick`). The run directory is then deleted
-(kept with ``--keep-runs``); the worker returns a small row.
+(kept with ``--keep-runs``); the worker returns a small row. The temporary
+directories are made in one temporary folder of the sweep, which the sweep
+removes however it ends (a worker killed mid-run cannot clean up).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import functools
 import importlib
 import json
 import math
+import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -73,12 +80,12 @@ from cotrack.files import is_disk_full, naming, os_error_text, output_dir_refusa
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
 from missions.environment import describe_environment, reference_loop_s
-from missions.executors import ExecutorError, SweepExecutor, make_executor
+from missions.executors import ExecutorBroken, ExecutorError, SweepExecutor, check_timeout, make_executor
 from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
 from missions.text import plural
 
-__all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "sweep_names",
-           "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
+__all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterrupted", "SweepBroken",
+           "sweep_names", "plan_sweep", "run_one", "fim_series_from_run", "read_rows", "aggregate", "run_sweep",
            "register", "add_arguments", "cmd_sweep", "main", "RUNS_FILE", "META_FILE"]
 
 RUNS_FILE = "runs.jsonl"
@@ -111,6 +118,20 @@ class SweepInterrupted(Exception):
         super().__init__(f"{how}: {done} of {plural(total, 'run')} recorded in {runs_path}")
         self.done, self.total, self.runs_path = done, total, runs_path
         self.exit_code = exit_code(signal_exc) if signal_exc is not None else 130
+
+
+class SweepBroken(Exception):
+    """The executor lost its workers mid-sweep (a local worker process died): the sweep stopped.
+
+    A state of this machine, like a full disk, not of the environments: the
+    missions that never ran get no error row, the finished runs stay in
+    ``runs.jsonl`` for ``--resume`` and nothing final is written.
+    """
+
+    def __init__(self, reason: str, done: int, total: int, runs_path: Path) -> None:
+        super().__init__(f"{reason}, so the sweep stopped: {done} of {plural(total, 'run')} recorded in "
+                         f"{runs_path}")
+        self.done, self.total, self.runs_path = done, total, runs_path
 
 
 # ------------------------------------------------------------------ sweep definitions
@@ -186,6 +207,10 @@ class RunTask:
     scenario: Scenario
     fim_series: bool
     keep_dir: str | None = None
+    #: Where a temporary run directory goes (the sweep's own, removed by the sweep on any exit, so a
+    #: worker killed mid-run leaves nothing behind); the system's temporary folder where it does not exist
+    #: (a Dask worker on another machine).
+    tmp_root: str | None = None
 
     @property
     def key(self) -> tuple[str, int]:
@@ -230,21 +255,30 @@ def plan_sweep(name: str, runs: int = 70, duration: float | None = None, *,
     cases : sequence of str, optional
         A subset of the case ids (default: all).
     keep_root : path, optional
-        Keep each run's directory at ``keep_root/<case>/seed-<i>``.
+        Keep each run's directory at ``keep_root/<case>/seed-<i>``, made
+        absolute here: a worker (a Dask worker's) working directory is not ours.
+
+    Raises
+    ------
+    SweepError
+        Unknown name or case, an empty case list, a bad count or duration.
     """
     spec = _spec(name)
     _check_count(runs, "--runs")
     scen = _case_scenarios(spec, duration)
     chosen = [c.case_id for c in spec.cases]
+    if cases is not None and not cases:  # `--cases ,`: a sweep of nothing has no table to write
+        raise SweepError(f"--cases lists no case (cases of {name}: {', '.join(chosen)})")
     if cases is not None:
         unknown = [c for c in cases if c not in scen]
         if unknown:
             raise SweepError(f"unknown case(s) {', '.join(unknown)} of {name} (cases: {', '.join(chosen)})")
         chosen = [c for c in chosen if c in set(cases)]
+    root = Path(keep_root).absolute() if keep_root is not None else None
     tasks = []
     for seed in range(runs):
         for cid in chosen:
-            keep = str(Path(keep_root) / cid / f"seed-{seed}") if keep_root is not None else None
+            keep = str(root / cid / f"seed-{seed}") if root is not None else None
             tasks.append(RunTask(name, cid, seed, scen[cid].replace(**{"mission.seed": seed}),
                                  spec.fim_series, keep))
     return tasks
@@ -360,6 +394,11 @@ def _error_row(task: RunTask, exc: BaseException, wall_s: float, tb: str | None 
             "traceback": "\n".join(lines[-6:]), "wall_s": round(wall_s, 3)}
 
 
+def _tmp_parent(root: str | None) -> str | None:
+    """The folder a run's temporary directory is made in: the sweep's ``root`` where this worker sees it."""
+    return root if root is not None and os.path.isdir(root) else None
+
+
 def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
     """Run one mission and return its ``runs.jsonl`` row (never raises for a failing mission).
 
@@ -381,7 +420,9 @@ def run_one(task: RunTask, runner: Runner | None = None) -> dict[str, Any]:
         run = runner if runner is not None else _default_runner()
         if not task.fim_series and task.keep_dir is None:
             return _ok_row(task, run(task.scenario, None, figures=False), None, time.perf_counter() - t0)
-        with tempfile.TemporaryDirectory(prefix="cotrack-sweep-") as tmp:
+        # ignore_cleanup_errors: the sweep may have removed tmp_root already (it stopped: this result is moot)
+        with tempfile.TemporaryDirectory(prefix="cotrack-sweep-", dir=_tmp_parent(task.tmp_root),
+                                         ignore_cleanup_errors=True) as tmp:
             run_dir = Path(task.keep_dir) if task.keep_dir is not None else Path(tmp)
             summary = run(task.scenario, run_dir, figures=False)
             fim = fim_series_from_run(run_dir, task.scenario) if task.fim_series else None
@@ -417,22 +458,114 @@ class _RowWriter:
         self.file.close()
 
 
-def read_rows(path: str | Path) -> list[dict[str, Any]]:
-    """Rows of a ``runs.jsonl``, in file order; lines that do not parse (a half-written tail) are skipped."""
-    p = Path(path)
-    if not p.exists():
-        return []
-    rows = []
-    for line in p.read_bytes().split(b"\n"):
+def _parse_rows(data: bytes) -> tuple[list[tuple[int, Any]], list[int]]:
+    """The lines of a ``runs.jsonl`` as ``(line number, JSON value)``, and the numbers of those that are no JSON.
+
+    The text after the last line break is a line a kill cut short: it is not
+    a row even if it parses (:class:`_RowWriter` cuts it before its next
+    append) and not counted as unreadable (the storage expects it).
+    """
+    values, unreadable = [], []
+    for n, line in enumerate(data.split(b"\n")[:-1], start=1):
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(row, dict) and "case" in row and "seed" in row:
-            rows.append(row)
-    return rows
+            values.append((n, json.loads(line)))
+        except ValueError:  # not JSON, or not UTF-8
+            unreadable.append(n)
+    return values, unreadable
+
+
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a ``runs.jsonl``, in file order; a half-written tail and lines that do not parse are skipped."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    values, _ = _parse_rows(p.read_bytes())
+    return [v for _, v in values if isinstance(v, dict) and "case" in v and "seed" in v]
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _shown(v: Any) -> str:
+    return json.dumps(v)[:40]
+
+
+#: Keys every completed row has (:func:`aggregate` indexes them).
+_OK_ROW_REQUIRED = ("success", "link_probability")
+#: Keys of a completed row that :func:`aggregate` reads, and what each may hold.
+_OK_ROW_KEYS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "success": ("true or false", lambda v: isinstance(v, bool)),
+    "failure_time_s": ("a number or null", lambda v: v is None or _is_number(v)),
+    "fim_trace_cumulative": ("a number or null", lambda v: v is None or _is_number(v)),
+    "agents_success": ("true, false or null", lambda v: v is None or isinstance(v, bool)),
+    "uncertainty_definition": ("a string or null", lambda v: v is None or isinstance(v, str)),
+}
+
+
+def _row_problem(row: Any) -> str | None:
+    """What makes ``row`` (one parsed line of ``runs.jsonl``) unusable by a resume and its table, or None.
+
+    Checks what :func:`run_one` writes and :func:`aggregate` reads, so a damaged
+    row is refused before anything is run or deleted, not met as a
+    ``KeyError`` once the missions are done.
+    """
+    if not isinstance(row, dict):
+        return f"expected a JSON object, got {_shown(row)}"
+    if not isinstance(row.get("case"), str):
+        return f"case: expected a string, got {_shown(row.get('case'))}"
+    seed = row.get("seed")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        return f"seed: expected an integer >= 0, got {_shown(seed)}"
+    if not isinstance(row.get("ok"), bool):
+        return f"ok: expected true or false, got {_shown(row.get('ok'))}"
+    if "config_sha256" in row and not isinstance(row["config_sha256"], str):
+        return f"config_sha256: expected a string, got {_shown(row['config_sha256'])}"
+    if not row["ok"]:
+        return None  # an error row: only its key counts (it is run again)
+    missing = [k for k in _OK_ROW_REQUIRED if k not in row]
+    if missing:
+        return f"missing key {missing[0]!r}"
+    for key, (kind, fits) in _OK_ROW_KEYS.items():
+        if key in row and not fits(row[key]):
+            return f"{key}: expected {kind}, got {_shown(row[key])}"
+    lp = row["link_probability"]
+    if not isinstance(lp, dict):
+        return f"link_probability: expected an object of UAV ids, got {_shown(lp)}"
+    for u, v in lp.items():
+        if not u.isdigit() or not (v is None or _is_number(v)):
+            return f"link_probability: expected UAV ids with a number or null, got {_shown({u: v})}"
+    if "fim_t" in row:
+        t, f = row["fim_t"], row.get("fim")
+        if not (isinstance(t, list) and all(_is_number(v) for v in t)):
+            return f"fim_t: expected a list of numbers, got {_shown(t)}"
+        if not (isinstance(f, list) and len(f) == len(t) and all(v is None or _is_number(v) for v in f)):
+            return f"fim: expected {len(t)} numbers or nulls (as fim_t), got {_shown(f)}"
+    return None
+
+
+def _read_checked(path: Path) -> tuple[list[dict[str, Any]], list[int]]:
+    """The rows of ``path`` (none when it does not exist), each checked, and the line numbers that are no JSON.
+
+    Raises
+    ------
+    SweepError
+        A row that parses but is damaged (:func:`_row_problem`), naming the file and the line.
+    """
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return [], []
+    except OSError as exc:
+        raise SweepError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    values, unreadable = _parse_rows(data)
+    for n, row in values:
+        why = _row_problem(row)
+        if why:
+            raise SweepError(f"{path}: line {n}: {why} (mend the line, or delete it to run that mission again)")
+    return [row for _, row in values], unreadable
 
 
 def _latest_by_key(rows: Iterable[dict[str, Any]]) -> dict[tuple[str, int], dict[str, Any]]:
@@ -625,23 +758,41 @@ def aggregate(name: str, rows: Iterable[dict[str, Any]], runs: int, duration: fl
 
 
 def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
-               expected_sha: dict[tuple[str, int], str]) -> list[dict[str, Any]]:
-    """Read-only check of ``out`` against the sweep asked for; returns the rows already there."""
+               expected_sha: dict[tuple[str, int], str]) -> tuple[list[dict[str, Any]], list[int]]:
+    """Read-only check of ``out`` against the sweep asked for.
+
+    Returns
+    -------
+    rows : list of dict
+        The rows already there, each checked (:func:`_row_problem`).
+    unreadable : list of int
+        Line numbers of ``runs.jsonl`` that are no JSON (skipped: their runs count as missing).
+
+    Raises
+    ------
+    SweepError
+        Another sweep's directory, runs without ``resume``, a damaged row or ``sweep.json``.
+    """
     runs_path, meta_path = out / RUNS_FILE, out / META_FILE
     if out.exists() and not out.is_dir():
         raise SweepError(f"{out}: not a directory")
-    rows = read_rows(runs_path)
+    rows, unreadable = _read_checked(runs_path)
     if rows and not resume:
         raise SweepError(f"{runs_path} already holds {plural(len(rows), 'run')}: pass --resume to complete "
                          f"that sweep, or choose another --out")
     if not rows:
-        return rows
+        return rows, unreadable
     if not meta_path.exists():
         raise SweepError(f"{runs_path} has runs but no {META_FILE}; cannot tell which sweep they belong to")
     try:
-        old = json.loads(meta_path.read_text())
-    except ValueError:
+        old = json.loads(meta_path.read_bytes())
+    except ValueError:  # not JSON, or not UTF-8
         raise SweepError(f"{meta_path}: not valid JSON; cannot resume") from None
+    except OSError as exc:
+        raise SweepError(f"{meta_path}: cannot read: {exc.strerror or exc}") from None
+    if not isinstance(old, dict):
+        raise SweepError(f"{meta_path}: expected a JSON object describing the sweep, got {_shown(old)}; "
+                         f"cannot resume")
     for k in ("format", "sweep", "preset", "duration_s", "cases", "config_sha256_seed0"):
         if old.get(k) != json.loads(json.dumps(meta[k])):
             raise SweepError(f"{out} holds a different sweep ({k}: {old.get(k)!r} there, {meta[k]!r} asked); "
@@ -651,14 +802,26 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
         if want is not None and r.get("config_sha256") != want:
             raise SweepError(f"{runs_path}: the run of case {r['case']} seed {r['seed']} used another "
                              f"configuration (config_sha256 differs); choose another --out")
-    return rows
+    return rows, unreadable
+
+
+def _unreadable_warning(runs_path: Path, lines: list[int]) -> str:
+    """The one-line warning about lines of ``runs.jsonl`` that are no JSON (their runs count as missing)."""
+    shown = ", ".join(str(n) for n in lines[:5]) + (", ..." if len(lines) > 5 else "")
+    return (f"cotrack: warning: {runs_path}: {plural(len(lines), 'unreadable line')} ignored "
+            f"({'line' if len(lines) == 1 else 'lines'} {shown}); a run recorded there is run again")
+
+
+def _remove_final_files(out: Path) -> None:
+    """Remove a sweep's final files (:data:`FINAL_FILES`): no table may look complete before one is."""
+    for name in FINAL_FILES:
+        (out / name).unlink(missing_ok=True)
 
 
 def _init_dir(out: Path, meta: dict[str, Any]) -> None:
     """Create ``out``, remove an earlier sweep's final files, record what this sweep is."""
     out.mkdir(parents=True, exist_ok=True)
-    for name in FINAL_FILES:
-        (out / name).unlink(missing_ok=True)
+    _remove_final_files(out)
     write_atomic(out / META_FILE, json.dumps(meta, indent=2) + "\n")
 
 
@@ -700,7 +863,8 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
     scheduler : str, optional
         Dask scheduler address; the sweep then runs on that cluster.
     out : path, optional
-        Output directory (default ``out/sweep-NAME``).
+        Output directory (default ``out/sweep-NAME``, also for an empty
+        string, as ``cotrack run --out ""`` takes its default).
     resume : bool
         Keep the runs already in ``out/runs.jsonl`` and run only the missing
         ones (and those recorded as errors).
@@ -716,7 +880,7 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         Keep every run's directory under ``out/runs/`` (needs a file system
         the workers share with this process).
     connect_timeout : float
-        Seconds allowed to reach a Dask scheduler.
+        Seconds allowed to reach a Dask scheduler (positive and finite).
     figures : bool
         Write the report's PNG figures.
     cases : sequence of str, optional
@@ -732,9 +896,13 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
     Raises
     ------
     SweepError
-        Bad name, count, duration, directory or scheduler (nothing written).
+        Bad name, count, duration, timeout, case list, directory, damaged
+        ``runs.jsonl`` or ``sweep.json``, or scheduler (nothing written).
     SweepInterrupted
-        Ctrl-C: the finished runs stay in ``runs.jsonl``; no table is written.
+        Ctrl-C or SIGTERM once the sweep has started, up to its table
+        written: the finished runs stay in ``runs.jsonl``; no table is left.
+    SweepBroken
+        A worker process died: the finished runs stay; no table is written.
     """
     spec = _spec(name)
     _check_count(runs, "--runs")
@@ -742,13 +910,20 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         _check_count(workers, "--workers")
     if duration is not None and (not isinstance(duration, (int, float)) or not duration > 0):
         raise SweepError(f"--duration must be a positive number of seconds (got {duration!r})")
-    out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
+    try:
+        connect_timeout = check_timeout(connect_timeout)
+    except ExecutorError as exc:
+        raise SweepError(str(exc)) from None
+    # An empty --out names no folder (Path("") is the working directory): the default, as `cotrack run` does.
+    out_dir = Path(out) if out is not None and out != "" else Path("out") / f"sweep-{name}"
     scen = _case_scenarios(spec, duration)
     tasks = plan_sweep(name, runs, duration, cases=cases,
                        keep_root=(out_dir / "runs") if keep_runs else None)
     expected = {t.key: config_sha256(t.scenario) for t in tasks}
     meta = _meta(spec, scen, duration)
-    rows = _check_dir(out_dir, meta, resume, expected)
+    rows, unreadable = _check_dir(out_dir, meta, resume, expected)
+    if unreadable:
+        print(_unreadable_warning(out_dir / RUNS_FILE, unreadable), file=sys.stderr)
 
     own_executor = executor is None
     if own_executor:
@@ -757,29 +932,63 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         except ExecutorError as exc:
             raise SweepError(str(exc)) from None
     assert executor is not None
+    started = False  # from here on the directory is this sweep's: an interrupt says what it keeps
+    tmp_root: str | None = None
     try:
-        why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
-        if why:
-            raise SweepError(why)
-        _init_dir(out_dir, meta)
-        done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
-        pending = [t for t in tasks if t.key not in done]
-        timed = sum(t.scenario.mission.duration_s for t in pending) >= HOST_SPEED_MIN_SIM_S
-        before = reference_loop_s() if timed else None
-        result = _execute(executor, pending, out_dir, runner, progress, len(tasks), len(tasks) - len(pending),
-                          name)
-        host = {"before": before, "after": reference_loop_s()} if timed else None
-        n_workers, described = executor.workers, executor.describe()
-    finally:
-        if own_executor:
-            executor.close()
+        try:
+            why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
+            if why:
+                raise SweepError(why)
+            _init_dir(out_dir, meta)
+            started = True
+            done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
+            pending = [t for t in tasks if t.key not in done]
+            tmp_root = _make_tmp_root(pending)
+            pending = [dataclasses.replace(t, tmp_root=tmp_root) for t in pending]
+            timed = sum(t.scenario.mission.duration_s for t in pending) >= HOST_SPEED_MIN_SIM_S
+            before = reference_loop_s() if timed else None
+            result = _execute(executor, pending, out_dir, runner, progress, len(tasks),
+                              len(tasks) - len(pending), name)
+            host = {"before": before, "after": reference_loop_s()} if timed else None
+            n_workers, described = executor.workers, executor.describe()
+        finally:
+            if own_executor:
+                executor.close()
+            if tmp_root is not None:  # what a worker killed mid-run left there
+                shutil.rmtree(tmp_root, ignore_errors=True)
+        table = _finish(spec, out_dir, runs, duration, cases, len(tasks), result, n_workers, described, host,
+                        figures)
+    except KeyboardInterrupt as exc:  # _execute's own interrupt is a SweepInterrupted already
+        if not started:
+            raise
+        _remove_final_files(out_dir)  # an interrupt inside write_outputs leaves part of the table
+        raise SweepInterrupted(_recorded(out_dir / RUNS_FILE, expected), len(tasks), out_dir / RUNS_FILE,
+                               exc) from None
+    return table
 
-    table = aggregate(name, read_rows(out_dir / RUNS_FILE), runs, duration, cases=cases)
+
+def _make_tmp_root(pending: Sequence[RunTask]) -> str | None:
+    """A temporary folder for the pending runs' temporary directories, when one needs any (see RunTask)."""
+    if not any(t.fim_series and t.keep_dir is None for t in pending):
+        return None
+    return tempfile.mkdtemp(prefix="cotrack-sweep-")
+
+
+def _recorded(runs_path: Path, keys: Iterable[tuple[str, int]]) -> int:
+    """How many of the sweep's ``keys`` have a row in ``runs_path`` (completed or error)."""
+    return len(set(_latest_by_key(read_rows(runs_path))) & set(keys))
+
+
+def _finish(spec: SweepSpec, out_dir: Path, runs: int, duration: float | None, cases: Sequence[str] | None,
+            n_tasks: int, result: dict[str, Any], n_workers: int, described: str,
+            host: dict[str, float] | None, figures: bool) -> dict[str, Any]:
+    """The table of a sweep whose missions are all recorded, written as its final files."""
+    table = aggregate(spec.name, read_rows(out_dir / RUNS_FILE), runs, duration, cases=cases)
     wall = result["wall_s"]
     n_run = result["missions_run"]
     table.update({
         "wall_s": round(wall, 3), "workers": n_workers, "executor": described,
-        "missions": len(tasks), "missions_run": n_run,
+        "missions": n_tasks, "missions_run": n_run,
         "runs_per_min_per_worker": round(n_run / (wall / 60.0) / n_workers, 4) if wall > 0 and n_run
         else None,
         "mission_wall_s_median": result["mission_wall_s_median"],
@@ -795,7 +1004,10 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
 
 def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, runner: Runner | None,
              progress: bool, total: int, already: int, name: str) -> dict[str, Any]:
-    """Run the pending tasks, appending each row as it arrives; Ctrl-C raises :class:`SweepInterrupted`."""
+    """Run the pending tasks, appending each row as it arrives.
+
+    Ctrl-C raises :class:`SweepInterrupted`, a dead worker :class:`SweepBroken`.
+    """
     runs_path = out_dir / RUNS_FILE
     writer = _RowWriter(runs_path)
     bar = task_id = None
@@ -822,6 +1034,9 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
     except KeyboardInterrupt as exc:
         executor.cancel()
         raise SweepInterrupted(already + n, total, runs_path, exc) from None
+    except ExecutorBroken as exc:  # every mission not yet returned "failed": none of them ran to an end
+        executor.cancel()
+        raise SweepBroken(str(exc), already + n, total, runs_path) from None
     except BaseException:  # runs.jsonl could not be written (a full disk): stop the missions, not wait for them
         executor.cancel()
         raise
@@ -918,6 +1133,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
         return exc.exit_code
+    except SweepBroken as exc:  # as a full disk: this machine's state, the finished runs are kept
+        print(f"cotrack: error: {exc}; run it again with --resume to complete it (no table written)",
+              file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:  # before the missions started
         print(f"cotrack: {stopped_by(exc)}", file=sys.stderr)
         return exit_code(exc)

@@ -12,7 +12,11 @@ The runner around :class:`sim_bridge.core.SimBridgeCore`:
   vehicle's own port (stations connected there); the telemetry copy of
   LOCAL_POSITION_NED is not sent to the gcs, which takes vehicles'
   LOCAL_POSITION_NED as the truth feed (addressed to it, at the camera
-  rate) and never forwards it.
+  rate) and never forwards it. The gcs relays its ground stations'
+  commands to a vehicle port from its radio port, which therefore never
+  becomes a peer of the vehicle port: it gets everything on this socket.
+
+The tlog holds each frame once, however many sockets it went to.
 
 Clock: frame ``k`` is at simulated ``t = k / camera.rate_hz``; the runner
 sleeps until ``wall0 + t / speedup``, ticks the core and sends (the gcs's
@@ -110,8 +114,12 @@ class SimService(svc.Service):
 
         self.initial = initial_conditions(scenario)
         self.core = SimBridgeCore(scenario, self.initial)
-        self.vehicle_links = {n: self.listen(f"vehicle{n}", self.plan.vehicle(n)) for n in self.uav_ids}
         self.gcs_link = self.connect("gcs", self.plan.host, self.plan.radio)
+        # The gcs relays its ground stations' commands from its radio port: it gets the replies and the
+        # telemetry on gcs_link (and forwards them once), so a vehicle port never streams to it.
+        gcs_radio = self.gcs_link.sock.remote_ip
+        self.vehicle_links = {n: self.listen(f"vehicle{n}", self.plan.vehicle(n), never_peers=[gcs_radio])
+                              for n in self.uav_ids}
         self._link_uav = {id(link): n for n, link in self.vehicle_links.items()}
         self.frame_dt = 1.0 / scenario.camera.rate_hz
         self.n_frames = int(round(scenario.mission.duration_s / self.frame_dt))
@@ -143,6 +151,13 @@ class SimService(svc.Service):
                                    append=False) if args.trace else None)
         if self.trace is not None:
             self.outputs.append(self.trace)
+
+    def output_paths(self) -> list[svc.OutputPath]:
+        """The common outputs and the truth trace."""
+        out = super().output_paths()
+        if self.args.trace:
+            out.append(svc.OutputPath("--trace", str(self.args.trace), svc.OUTPUT_RECORD))
+        return out
 
     # ------------------------------------------------------------ routing
 
@@ -191,8 +206,7 @@ class SimService(svc.Service):
                                              int(self.core.mode[i]), svc.MAV_STATE_STANDBY, 3)
             frame = self.pool.frame(stamp(hb, n, codec.VEHICLE_COMPID))
             if frame is not None:
-                self.vehicle_links[n].send_frame(frame)
-                self.gcs_link.send_frame(frame)
+                self.send_to_all([(self.vehicle_links[n], None), (self.gcs_link, None)], frame)
 
     # ------------------------------------------------------------ input
 
@@ -306,11 +320,9 @@ class SimService(svc.Service):
             self._next_config_announce = t + svc.HEARTBEAT_PERIOD_S
             frame = self._statustext_frame(_MAV_SEVERITY_INFO, f"{svc.CONFIG_ANNOUNCE}{svc.config_id(self.s)}")
             if frame is not None:  # to each vehicle's own agent only: a MAVProxy on the port is not told
-                for n, link in self.vehicle_links.items():
-                    pin = self.agent_pins.get(n)
-                    if pin is not None:
-                        link.send_frame(frame, pin[0])
-                self.gcs_link.send_frame(frame)
+                agents = [(link, self.agent_pins[n][0]) for n, link in self.vehicle_links.items()
+                          if n in self.agent_pins]
+                self.send_to_all([*agents, (self.gcs_link, None)], frame)
         for n in self.uav_ids:
             heard = self.agent_heard.get(n)
             key = f"agent{n}"
@@ -463,8 +475,7 @@ class SimService(svc.Service):
         for _ in range(3):
             frame = self._statustext_frame(_MAV_SEVERITY_NOTICE, f"{svc.MISSION_COMPLETE} t={self.now:.3f}")
             if frame is not None:
-                for link in [*self.vehicle_links.values(), self.gcs_link]:
-                    link.send_frame(frame)
+                self.send_to_all([(link, None) for link in [*self.vehicle_links.values(), self.gcs_link]], frame)
             t_end = time.monotonic() + 0.05
             while time.monotonic() < t_end:
                 self._drain(self.poller.wait(max(0.0, t_end - time.monotonic())))

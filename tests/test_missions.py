@@ -561,6 +561,44 @@ def test_replay_of_an_older_record_takes_the_defaults_of_missing_settings(replay
     assert r.returncode == 1 and "DIFFERS" in r.stdout and "Traceback" not in r.stderr, (r.stdout, r.stderr)
 
 
+def _keep_lines(path: Path, n: int) -> int:
+    """Keep the first ``n`` lines of a record's CSV file (a cut at a line boundary); returns the data rows cut."""
+    lines = path.read_bytes().split(b"\r\n")[:-1]  # _write_csv ends each row with \r\n
+    assert len(lines) > n
+    path.write_bytes(b"".join(line + b"\r\n" for line in lines[:n]))
+    return len(lines) - n
+
+
+@pytest.mark.parametrize("name,keep", [("estimates.csv", 1), ("estimates.csv", 41), ("bearings.csv", 40)],
+                         ids=["estimates-header-only", "estimates-40-rows", "bearings-39-rows"])
+def test_replay_of_a_record_cut_at_a_line_counts_the_missing_updates(replay_record, tmp_path, name, keep):
+    """A record cut at a line boundary still parses: the updates it lacks (estimates cut) or that the
+    replay cannot make (bearings cut) are counted on their side, and the record is not "reproduced"."""
+    import shutil
+
+    from missions.replay import replay_dir
+
+    d = tmp_path / "run"
+    shutil.copytree(replay_record, d)
+    whole = replay_dir(d)
+    assert whole["match"] and whole["missing"] == 0 and whole["updates"] > 41
+    cut = _keep_lines(d / name, keep)
+    r = replay_dir(d)
+    assert not r["match"] and r["max_abs_diff_x"] < 1e-9 and r["max_abs_diff_P"] < 1e-9  # what is left agrees
+    if name == "estimates.csv":
+        assert (r["updates"], r["missing_in_record"], r["missing_in_replay"]) == (keep - 1, cut, 0)
+        words = f"{cut} updates of the replay missing from estimates.csv"
+    else:
+        assert r["missing_in_record"] == 0 and r["missing_in_replay"] > 0
+        assert r["updates"] + r["missing_in_replay"] == whole["updates"]
+        words = f"{r['missing_in_replay']} updates of estimates.csv missing from the replay"
+    assert r["missing"] == r["missing_in_record"] + r["missing_in_replay"]
+    p = _cli_replay(d)
+    assert p.returncode == 1 and "Traceback" not in p.stderr, (p.stdout, p.stderr)
+    assert "DIFFERS" in p.stdout and "reproduced" not in p.stdout and words in p.stdout, p.stdout
+    assert p.stdout.count("\n") == 1, p.stdout
+
+
 def test_a_mission_without_targets_runs_and_writes_every_output(tmp_path):
     """targets.count = 0 is a valid scenario (the UAVs fly, the radio works, nothing is scored): the run
     ends normally with all its outputs; the link figure uses the link series' own times (there are no

@@ -35,7 +35,8 @@ from missions.sitl import _control_deadlines, merge_summary, pid_alive, sustaine
 
 SCENARIO = "urban-2x3"
 DURATION = 24.0
-SPEEDUP = 8.0
+#: The lockstep mission's maximum speedup (COTRACK_TEST_SITL_SPEEDUP: lower on a machine busy with other work).
+SPEEDUP = float(os.environ.get("COTRACK_TEST_SITL_SPEEDUP", "8"))
 SEED = 7  # in-process RMSE 11.2 m at 24 s
 REALTIME_SPEEDUP = 5.0
 N_UAV = load_scenario(SCENARIO).uavs.count
@@ -98,7 +99,7 @@ def mission(tmp_path_factory):
     monitor = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + svc.MONITOR_OFFSET}", dialect="common",
                                          source_system=CLIENT_SYSID + 2)
     seen: dict[str, list] = {"hb": [], "pos": [], "att": [], "param": [], "fwd_hb": [], "fwd_param": [],
-                             "monitor": []}
+                             "fwd_ack": [], "fwd_home": [], "fwd_att": [], "monitor": []}
     launcher = _launch(out, base, "--duration", str(DURATION), "--speedup", str(SPEEDUP), "--seed", str(SEED),
                        "--lockstep", "--forward", f"127.0.0.1:{fwd_port}", "--quiet")
     asked = False
@@ -137,8 +138,15 @@ def mission(tmp_path_factory):
                         asked_fwd = True
                         forward.mav.srcSystem = CLIENT_SYSID + 1
                         forward.mav.param_request_read_send(2, 1, b"ROLL_LIMIT_DEG", -1)
+                        forward.mav.command_long_send(2, 1, 410, 0, 0, 0, 0, 0, 0, 0, 0)  # GET_HOME_POSITION
                 elif m.get_type() == "PARAM_VALUE":
                     seen["fwd_param"].append((src, m.param_id, m.param_value))
+                elif m.get_type() == "COMMAND_ACK":
+                    seen["fwd_ack"].append((src, m.command, m.result))
+                elif m.get_type() == "HOME_POSITION":
+                    seen["fwd_home"].append(src)
+                elif m.get_type() == "ATTITUDE":
+                    seen["fwd_att"].append((src, m.time_boot_ms))
             while (m := monitor.recv_match(blocking=False)) is not None:
                 # pymavlink leaves the header of an unknown message empty: read the frame's system id.
                 seen["monitor"].append((m.get_msgbuf()[5], m.get_type()))
@@ -240,6 +248,77 @@ def test_vehicle_answers_on_its_port_and_through_the_forward(mission):
     assert {src for src, kind in mon if kind == "HEARTBEAT"} >= set(range(1, N_UAV + 1))
     kinds = {(src, kind) for src, kind in mon}
     assert (200, "UNKNOWN_58005") in kinds and (200, "UNKNOWN_58003") in kinds
+
+
+def test_forwarded_commands_are_answered_once_and_no_vehicle_port_streams_to_the_gcs(mission):
+    """What a MAVProxy behind the forward expects: each reply once, each telemetry message once.
+
+    The gcs relays the forward's commands from its radio port, which the
+    simulator's vehicle ports never take as a peer: the replies reach the
+    forward once, through the simulator's own link to the gcs, and no vehicle
+    port streams its telemetry to a gcs socket nobody reads.
+    """
+    from collections import Counter
+
+    seen, stats = mission["seen"], mission["stats"]
+    assert set(Counter(seen["fwd_param"]).values()) == {1}, seen["fwd_param"]
+    assert (2, "ROLL_LIMIT_DEG", pytest.approx(30.0)) in seen["fwd_param"]
+    assert seen["fwd_ack"] == [(2, 410, 0)]  # GET_HOME_POSITION: MAV_RESULT_ACCEPTED, once
+    assert seen["fwd_home"] == [2]
+    assert seen["fwd_att"] and len(set(seen["fwd_att"])) == len(seen["fwd_att"])
+    assert stats["gcs"]["events"]["relayed_commands"] == 2
+    # Each vehicle port streams to its agent and the test's client only (not to a relay socket of the gcs).
+    for n in range(1, N_UAV + 1):
+        assert stats["sim_bridge"]["links"][f"vehicle{n}"]["peers"] == 2, n
+    assert set(stats["gcs"]["links"]) == {"radio", "monitor", "forward"}
+    assert not any(k.startswith("dropped:foreign") for k in stats["gcs"]["events"])
+
+
+def _tlog_counts(path: Path) -> dict[tuple[int, int], int]:
+    """Records of a tlog per (system id, message id), from the raw frames (any dialect)."""
+    from collections import Counter
+
+    from cotrack.mavlink.transport import TlogWriter
+
+    raw = path.read_bytes()
+    out: Counter[tuple[int, int]] = Counter()
+    pos = 0
+    while pos < len(raw):
+        end = TlogWriter.record_end(raw, pos)
+        assert end is not None, path
+        f = raw[pos + 8:end]
+        out[(f[5], f[7] | f[8] << 8 | f[9] << 16)] += 1
+        pos = end
+    return out
+
+
+def test_tlogs_hold_each_frame_once(mission):
+    """A frame sent to several places, or received and sent on, is one record (as in MAVProxy's tlogs):
+    mavlogdump counts and plots of a service's tlog are not doubled."""
+    attitude, heartbeat, system_time, bearing, link_status = 30, 0, 2, 58001, 58005
+    stats = {k: v["links"] for k, v in mission["stats"].items()}
+    out = mission["out"]
+    # The simulator: each vehicle's telemetry goes to its port and to the gcs.
+    sim = _tlog_counts(out / "sim_bridge.tlog")
+    for n in range(1, N_UAV + 1):
+        assert sim[(n, attitude)] == stats["sim_bridge"][f"vehicle{n}"]["by_type_out"]["ATTITUDE"] > 100, n
+    assert sum(sim[(n, attitude)] for n in range(1, N_UAV + 1)) == stats["sim_bridge"]["gcs"]["by_type_out"]["ATTITUDE"]
+    # The gcs: telemetry received once and forwarded to the forward and the monitor; the agents' bearings
+    # received once and delivered to the other agent; its own reports sent to the forward and the monitor.
+    gcs = _tlog_counts(out / "gcs.tlog")
+    received = {k: sum(link["by_type_in"].get(k, 0) for link in stats["gcs"].values())
+                for k in ("ATTITUDE", "COTRACK_BEARING")}
+    assert sum(gcs[(n, attitude)] for n in range(1, N_UAV + 1)) == received["ATTITUDE"] > 100
+    assert sum(gcs[(100 + n, bearing)] for n in range(1, N_UAV + 1)) == received["COTRACK_BEARING"] > 10
+    reports = stats["gcs"]["forward"]["by_type_out"]["COTRACK_LINK_STATUS"]
+    assert gcs[(200, link_status)] == reports == stats["gcs"]["monitor"]["by_type_out"]["COTRACK_LINK_STATUS"] > 10
+    # An agent: its keep-alives and tick reports go to its vehicle and to the radio.
+    for n in range(1, N_UAV + 1):
+        agent = _tlog_counts(out / f"uav_agent.{n}.tlog")
+        links = stats[f"uav_agent.{n}"]
+        for mid, name in ((heartbeat, "HEARTBEAT"), (system_time, "SYSTEM_TIME")):
+            assert agent[(100 + n, mid)] == links["vehicle"]["by_type_out"][name] == \
+                links["radio"]["by_type_out"][name] > 5, (n, name)
 
 
 def test_roll_tracks_the_agents_commands_and_no_failsafe(mission):
@@ -401,9 +480,11 @@ def test_radio_counters_conserved(mission):
         sent_by_agent = radio_link["messages_out"] - _runner_messages_sent(agent)
         heard_by_gcs = gcs["events"][f"from_agent:{n}"]
         assert sent_by_agent == heard_by_gcs, n  # no loss on loopback
-        # Every message is broadcast: one copy per other agent and one for the station.
+        # Every message is broadcast (one copy per other agent and one for the station) but the agent's
+        # COTRACK_TARGET_ESTIMATE, its report to the station only.
         copies = sum(c["sent"] for k, c in radio["flows"].items() if k.split("->")[0] == str(n))
-        assert copies == heard_by_gcs * N_UAV
+        estimates = radio_link["by_type_out"].get("COTRACK_TARGET_ESTIMATE", 0)
+        assert estimates > 0 and copies == heard_by_gcs * N_UAV - estimates * (N_UAV - 1)
         delivered_to_n = sum(c["delivered"] for k, c in radio["flows"].items() if k.split("->")[1] == str(n))
         got = radio_link["messages_in"] - radio_link["by_type_in"].get("HEARTBEAT", 0)
         assert got == delivered_to_n, n
@@ -455,6 +536,13 @@ def test_sigterm_stops_everything_without_orphans(tmp_path):
         st = json.loads((tmp_path / f"{name}.stats.json").read_text())
         assert st["exit_reason"] == "SIGTERM", name
         assert (tmp_path / f"{name}.tlog").stat().st_size > 0
+    # The summary so far holds every process's exit code and statistics, as a finished run's does.
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["sitl"]["complete"] is False and s["sitl"]["stopped"] == "SIGTERM"
+    assert s["sitl"]["base_port"] == base and "frame_lateness_ms" in s["sitl"]  # the simulator's figures too
+    assert set(s["processes"]) == set(pids)
+    for name, row in s["processes"].items():
+        assert row["exit_code"] == 0 and row["pid"] == pids[name] and row["packets_in"] > 0, name
 
 
 def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
@@ -473,6 +561,17 @@ def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
     assert "uav_agent.2 exited with signal SIGKILL" in stderr
     assert "agent of UAV 2" in stderr  # the tail of its log
     assert not any(pid_alive(p) for p in pids.values())
+    # The summary names every process with its exit code (the killed one's signal as a negative code,
+    # as on success) and the statistics each of the others wrote.
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["sitl"]["complete"] is False and s["success"] is not True
+    assert s["sitl"]["stopped"].startswith("uav_agent.2 exited with signal SIGKILL")
+    assert set(s["processes"]) == set(pids)
+    assert s["processes"]["uav_agent.2"] == {"exit_code": -signal.SIGKILL}  # killed: no statistics
+    for name in ("sim_bridge", "gcs", "uav_agent.1"):
+        row = s["processes"][name]
+        assert row["exit_code"] == 0 and row["pid"] == pids[name] and row["cpu_s"] > 0, name
+    assert s["rejected"]["agent1"] is not None and "achieved_speedup" in s["sitl"]
 
 
 def test_services_report_a_silent_simulator_and_recover(tmp_path):
@@ -532,6 +631,89 @@ def test_a_service_stops_cleanly_on_sigint(tmp_path):
     assert json.loads((tmp_path / "g.status").read_text())["state"] == "stopped"
     assert (tmp_path / "g.tlog").exists() and "port plan (base" in err
     assert port_is_free(base) and port_is_free(base + svc.MONITOR_OFFSET)
+
+
+def test_a_stopped_run_whose_gcs_left_no_summary_still_has_one(tmp_path):
+    """The gcs killed: the launcher writes what it knows, every process's exit code and statistics."""
+    from missions.sitl import _write_stopped_summary, plan_children
+
+    s = load_scenario(SCENARIO)
+    children = plan_children(SCENARIO, N_UAV, tmp_path, base_port=21000, speedup=2.0, seed=None, duration=None,
+                             forward=None, log_level="INFO")
+    for c, code in zip(children, (0, -signal.SIGKILL, 0, 0)):
+        c.proc, c.returncode = object(), code  # as if started, then reaped  # type: ignore[assignment]
+    (tmp_path / "sim_bridge.stats.json").write_text(json.dumps({"pid": 11, "cpu_s": 1.5, "frame_lateness_ms": {}}))
+    (tmp_path / "uav_agent.1.stats.json").write_text(json.dumps({"pid": 13, "uav_id": 1, "planner_s": [0.01]}))
+    _write_stopped_summary(tmp_path, children, s, 21000, 2.0, time.monotonic(), lambda _m: None,
+                           "gcs exited with signal SIGKILL")
+    m = json.loads((tmp_path / "summary.json").read_text())
+    assert (m["scenario"], m["seed"], m["success"]) == (s.name, s.mission.seed, None)
+    assert m["sitl"]["complete"] is False and m["sitl"]["stopped"] == "gcs exited with signal SIGKILL"
+    assert m["processes"] == {"sim_bridge": {"pid": 11, "exit_code": 0, "cpu_s": 1.5},
+                              "gcs": {"exit_code": -signal.SIGKILL},
+                              "uav_agent.1": {"pid": 13, "exit_code": 0}, "uav_agent.2": {"exit_code": 0}}
+    assert m["planner_ms"]["median"] == pytest.approx(10.0)
+
+
+def _service_classes():
+    from gcs.__main__ import GcsService, build_parser as gcs_parser
+    from sim_bridge.__main__ import SimService, build_parser as sim_parser
+    from uav_agent.__main__ import AgentService, build_parser as agent_parser
+
+    return {"gcs": (GcsService, gcs_parser()), "sim_bridge": (SimService, sim_parser()),
+            "uav_agent": (AgentService, agent_parser())}
+
+
+def test_every_output_path_of_every_service_is_checked_at_start(tmp_path):
+    """Each FILE or DIR option of a service but the signing key (an input) is one of its checked outputs."""
+    for name, (cls, parser) in _service_classes().items():
+        flags = [a.option_strings[-1] for a in parser._actions if a.metavar in ("FILE", "DIR")]
+        outputs = [f for f in flags if f != "--signing-key"]
+        assert {"--tlog", "--stats", "--status"} <= set(outputs), name
+        argv = [SCENARIO, *(["--id", "1"] if name == "uav_agent" else [])]
+        for f in outputs:
+            argv += [f, str(tmp_path / f.strip("-"))]
+        service = object.__new__(cls)  # output_paths reads the arguments only
+        service.args = parser.parse_args(argv)
+        checked = service.output_paths()
+        assert sorted(o.flag for o in checked) == sorted(outputs), name
+        assert all(svc.output_refusal(o) is None for o in checked), name
+
+
+@pytest.mark.parametrize("module, flag", [("gcs", "--out"), ("gcs", "--stats"), ("gcs", "--journal"),
+                                          ("sim_bridge", "--status"), ("sim_bridge", "--trace"),
+                                          ("uav_agent", "--stats")])
+def test_a_service_refuses_an_output_under_a_file_at_start(tmp_path, module, flag):
+    """An output no file can be made in (here: a folder under a regular file) is one line and exit code 2
+    before the mission, not an error after it (the gcs used to fly the whole mission with a bad --out)."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 109)
+    argv = [sys.executable, "-m", module, SCENARIO, "--base-port", str(base), flag, str(blocker / "x" / "y")]
+    if module == "uav_agent":
+        argv += ["--id", "1"]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0] and "Not a directory" in lines[0], lines
+    assert lines[0].startswith(f"{module}: error: ")
+
+
+def test_output_refusal_says_why_in_one_line(tmp_path):
+    (tmp_path / "f").write_text("")
+    (tmp_path / "d").mkdir()
+    o = svc.OutputPath
+    assert svc.output_refusal(o("--out", str(tmp_path / "new" / "dir"), svc.OUTPUT_DIR)) is None
+    assert (tmp_path / "new" / "dir").is_dir()  # created, as the run would
+    assert svc.output_refusal(o("--stats", str(tmp_path / "a" / "s.json"), svc.OUTPUT_WHOLE)) is None
+    assert svc.output_refusal(o("--tlog", "/dev/full", svc.OUTPUT_RECORD)) is None  # opened in place
+    why = svc.output_refusal(o("--out", str(tmp_path / "f"), svc.OUTPUT_DIR))  # a file where the folder goes
+    assert why == f"cannot use the --out directory {tmp_path / 'f'}: Not a directory"
+    assert "Is a directory" in svc.output_refusal(o("--status", str(tmp_path / "d"), svc.OUTPUT_WHOLE))
+    why = svc.output_refusal(o("--journal", str(tmp_path / "f" / "x" / "j.csv"), svc.OUTPUT_RECORD))
+    assert why == f"cannot open the --journal file {tmp_path / 'f' / 'x' / 'j.csv'}: Not a directory"
+    why = svc.output_refusal(o("--stats", str(tmp_path / "f" / "s.json"), svc.OUTPUT_WHOLE))
+    assert why == f"cannot write the --stats file {tmp_path / 'f' / 's.json'}: Not a directory"
 
 
 def test_every_service_explains_itself():

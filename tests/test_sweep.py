@@ -7,8 +7,13 @@ of cases): the machinery is what is under test, not the thesis' numbers.
 from __future__ import annotations
 
 import argparse
+import functools
+import gc
 import json
+import multiprocessing
 import os
+import socket
+import threading
 import shutil
 import signal
 import subprocess
@@ -89,6 +94,83 @@ def failing_on_seed_1(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
     if scenario.mission.seed == 1 and scenario.planner.objective == "j1":
         raise RuntimeError("simulated core failure at seed 1")
     return run_mission(scenario, out_dir, **kw)
+
+
+def quick_summary(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
+    """A stand-in for a Scenario I mission (the sweep's machinery is under test, not the missions):
+    a fixed summary by seed, and a ``summary.json`` where it is given a folder."""
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "summary.json").write_text(json.dumps({"seed": scenario.mission.seed}))
+    return {"success": scenario.mission.seed % 2 == 0, "link_probability": {"1": 1.0, "2": 1.0},
+            "fim_trace_cumulative": 1.0 + scenario.mission.seed, "sim_s": scenario.mission.duration_s}
+
+
+def dies_at_seed_1(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
+    """:func:`quick_summary`, except that environment 1 kills its worker process (SIGKILL, as the OOM killer)."""
+    if scenario.mission.seed == 1:
+        if multiprocessing.parent_process() is None:  # never the test process itself
+            raise RuntimeError("dies_at_seed_1 runs in a pool worker only")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return quick_summary(scenario, out_dir, **kw)
+
+
+class OtherCwdExecutor(ReversedSerialExecutor):
+    """In-process executor whose "worker" runs in another working directory, as a Dask worker does."""
+
+    def __init__(self, cwd: Path) -> None:
+        self.cwd = cwd
+
+    def run_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Outcome]:
+        here = os.getcwd()
+        for i, item in enumerate(items):
+            os.chdir(self.cwd)
+            try:
+                value = fn(item)
+            finally:
+                os.chdir(here)
+            yield Outcome(i, value=value)
+
+
+def quick_sweep(monkeypatch: pytest.MonkeyPatch, **fixed: Any) -> None:
+    """Make ``cotrack sweep`` (:func:`sweep.cmd_sweep`) run :func:`quick_summary` missions in-process."""
+    fixed = {"executor": ReversedSerialExecutor(), "runner": quick_summary, **fixed}
+    monkeypatch.setattr(sweep, "run_sweep", functools.partial(sweep.run_sweep, **fixed))
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every live process under ``pid`` (from /proc: children's children included)."""
+    parents: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:  # gone meanwhile
+                continue
+            if fields[0] != "Z":
+                parents[int(d.name)] = int(fields[1])
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parents.items() if pp == p and c not in out]
+        out.update(kids)
+        todo.extend(kids)
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:  # gone meanwhile
+        return b""
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie no parent reaps does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 # ------------------------------------------------------------------ planning and aggregation
@@ -380,6 +462,71 @@ def test_keep_runs_writes_each_run_directory(pool: LocalExecutor, tmp_path: Path
     assert (run_dir / "trace.csv").is_file() and not list(run_dir.glob("*.png"))
 
 
+def test_keep_runs_with_a_relative_out_lands_there_whatever_the_workers_directory(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """--keep-runs --out rel: the run folders go to ./rel/runs/ of the sweep, not of a worker elsewhere."""
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "worker").mkdir()
+    monkeypatch.chdir(tmp_path / "sweep")
+    sweep.run_sweep("scenario-1", runs=2, duration=4.0, executor=OtherCwdExecutor(tmp_path / "worker"),
+                    runner=quick_summary, out="rel", cases=["range300-j1"], keep_runs=True, figures=False)
+    for seed in (0, 1):
+        kept = tmp_path / "sweep" / "rel" / "runs" / "range300-j1" / f"seed-{seed}" / "summary.json"
+        assert json.loads(kept.read_text()) == {"seed": seed}
+    assert not any((tmp_path / "worker").iterdir())
+    assert all(Path(t.keep_dir).is_absolute() for t in sweep.plan_sweep("scenario-1", 1, keep_root="rel"))
+
+
+def test_a_dead_pool_worker_stops_the_sweep_and_keeps_the_finished_runs(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A worker killed mid-sweep (SIGKILL) is the machine's state, as a full disk: one line, exit 1, the
+    finished run kept, no error row for the missions that never ran, no table; --resume completes it."""
+    monkeypatch.setattr(sweep, "run_sweep", functools.partial(sweep.run_sweep, runner=dies_at_seed_1))
+    (tmp_path / "results.csv").write_text("stale\n")
+    rc, stdout, err = _main(["scenario-1", "--runs", "3", "--duration", "4", "--workers", "1", "--cases",
+                             "range300-j1", "--out", str(tmp_path)], capsys)
+    assert rc == 1 and len(err.strip().splitlines()) == 1 and stdout == "", err
+    assert "killed by SIGKILL" in err and "1 of 3 runs recorded" in err and "--resume" in err, err
+    rows = sweep.read_rows(tmp_path / sweep.RUNS_FILE)
+    assert [(r["seed"], r["ok"]) for r in rows] == [(0, True)]
+    assert not [n for n in sweep.FINAL_FILES if (tmp_path / n).exists()]
+    table = sweep.run_sweep("scenario-1", runs=3, duration=4.0, executor=ReversedSerialExecutor(),
+                            runner=quick_summary, out=tmp_path, cases=["range300-j1"], resume=True, figures=False)
+    assert table["missions_run"] == 2 and table["complete"] and table["errors"] == 0
+
+
+def test_an_empty_out_is_the_default_folder_as_for_run(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """--out "" names no folder: the default out/sweep-NAME (as `cotrack run --out ""`), not the working one."""
+    monkeypatch.chdir(tmp_path)
+    table = sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=ReversedSerialExecutor(),
+                            runner=quick_summary, out="", cases=["range300-j1"], figures=False)
+    assert Path(table["out_dir"]) == Path("out") / "sweep-scenario-1"
+    assert (tmp_path / "out" / "sweep-scenario-1" / "report.md").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_after_every_run_is_recorded_says_what_is_kept(
+        sig: signal.Signals, monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Ctrl-C or SIGTERM while the table is written: the runs kept and --resume, as mid-sweep; no part of
+    the table is left behind."""
+    from missions import report
+
+    def interrupted(out_dir: Path, table: dict[str, Any], figures: Sequence[str]) -> list[Path]:
+        (out_dir / "results.csv").write_text("half a table\n")
+        raise KeyboardInterrupt(int(sig)) if sig == signal.SIGTERM else KeyboardInterrupt()
+
+    quick_sweep(monkeypatch)
+    monkeypatch.setattr(report, "write_outputs", interrupted)
+    rc, _, err = _main(["scenario-1", "--runs", "2", "--duration", "4", "--cases", "range300-j1", "--out",
+                        str(tmp_path)], capsys)
+    assert rc == 128 + int(sig) and len(err.strip().splitlines()) == 1, err
+    how = "interrupted" if sig == signal.SIGINT else "stopped by SIGTERM"
+    assert err.startswith(f"cotrack: {how}: 2 of 2 runs recorded in ") and "--resume" in err, err
+    assert not (tmp_path / "results.csv").exists()
+
+
 def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_path: Path) -> None:
     table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path)
     # relays_max: the relays that can fly (none without communication awareness)
@@ -424,6 +571,11 @@ def _main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str
     (["scenario-1", "--workers", "0"], "--workers must be a positive integer"),
     (["scenario-1", "--duration", "-5"], "--duration"),
     (["scenario-1", "--cases", "range999-j1"], "unknown case"),
+    (["scenario-1", "--cases", ","], "--cases lists no case"),
+    # checked with or without --scheduler (a one-mission sweep, should the check be missing)
+    *[(["scenario-1", "--runs", "1", "--duration", "1", "--cases", "range150-j1", "--connect-timeout", bad],
+       "--connect-timeout must be a positive finite number") for bad in ("0", "-1", "nan", "inf")],
+    (["scenario-1", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout", "nan"], "--connect-timeout"),
 ])
 def test_bad_input_exits_2_with_one_line(argv: list[str], message: str, tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
@@ -441,6 +593,195 @@ def test_unreachable_scheduler_fails_fast(tmp_path: Path, capsys: pytest.Capture
     assert rc == 2 and "cannot connect to the Dask scheduler" in err and len(err.strip().splitlines()) == 1
     assert time.monotonic() - t0 < 20.0  # --connect-timeout 1 (with the imports on a loaded 2-core box)
     assert not out.exists()
+
+
+class _NotAScheduler:
+    """A TCP port that accepts and then sends ``banner`` (or nothing, as an HTTP port waits for a request)."""
+
+    def __init__(self, banner: bytes) -> None:
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.banner, self.conns = banner, []
+        self.address = f"tcp://127.0.0.1:{self.sock.getsockname()[1]}"
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:  # closed
+                return
+            self.conns.append(conn)
+            if self.banner:
+                conn.sendall(self.banner)
+
+    def close(self) -> None:
+        self.sock.close()
+        for c in self.conns:
+            c.close()
+
+
+@pytest.mark.parametrize("banner", [b"", b"SSH-2.0-OpenSSH_9.2p1 Debian-2\r\n" * 4], ids=["silent", "banner"])
+def test_a_port_that_is_no_scheduler_fails_within_the_timeout(banner: bytes, tmp_path: Path) -> None:
+    """A port that answers but is no Dask scheduler (a dashboard's HTTP, a banner): `cannot connect` within
+    --connect-timeout, one line, exit 2; Client alone waits for ever or reads the banner as a frame size."""
+    server = _NotAScheduler(banner)
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    try:
+        r = subprocess.run([sys.executable, "-m", "missions.sweep", "scenario-1", "--scheduler", server.address,
+                            "--connect-timeout", "1", "--out", str(out)], capture_output=True, text=True,
+                           env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60)
+    finally:
+        server.close()
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert r.stderr.startswith(f"cotrack: error: cannot connect to the Dask scheduler at {server.address}")
+    assert time.monotonic() - t0 < 20.0  # 1 s, with the imports on a loaded 2-core box
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("address", ["tcp://127.0.0.1:notaport", "bogus://x", "tcp://127.0.0.1:70000"])
+def test_a_malformed_scheduler_address_is_one_line_without_noise(address: str, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """No Client is made for an address that is none: nothing prints its failed __del__ afterwards."""
+    t0 = time.monotonic()
+    rc, _, err = _main(["scenario-1", "--scheduler", address, "--out", str(tmp_path / "out")], capsys)
+    gc.collect()  # a half-made Client would print "Exception ignored in: <function Client.__del__ ..." here
+    err += capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "not a scheduler address" in err, err
+    assert time.monotonic() - t0 < 5.0 and not (tmp_path / "out").exists()
+
+
+def _finished_quick_sweep(out: Path) -> None:
+    """A finished 2-environment sweep of :func:`quick_summary` missions in ``out``."""
+    sweep.run_sweep("scenario-1", runs=2, duration=4.0, executor=ReversedSerialExecutor(), runner=quick_summary,
+                    out=out, cases=["range300-j1"], figures=False)
+    assert (out / "report.md").is_file()
+
+
+def _edit_line(path: Path, n: int, edit: Callable[[dict[str, Any]], Any]) -> None:
+    lines = path.read_text().splitlines(keepends=True)
+    row = json.loads(lines[n - 1])
+    lines[n - 1] = json.dumps(edit(row) or row) + "\n"
+    path.write_text("".join(lines))
+
+
+_DAMAGED = {  # what is damaged, the file and line the message names, words it holds
+    "seed-not-a-number": (lambda out: _edit_line(out / sweep.RUNS_FILE, 2, lambda r: r.update(seed="x")),
+                          f"{sweep.RUNS_FILE}: line 2: seed", "integer"),
+    "row-without-success": (lambda out: _edit_line(out / sweep.RUNS_FILE, 1, lambda r: r.pop("success")),
+                            f"{sweep.RUNS_FILE}: line 1:", "missing key 'success'"),
+    "meta-a-list": (lambda out: (out / sweep.META_FILE).write_text("[]\n"), f"{sweep.META_FILE}:",
+                    "expected a JSON object"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_DAMAGED))
+def test_resume_refuses_a_damaged_record_before_deleting_anything(
+        damage: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    edit, where, words = _DAMAGED[damage]
+    _finished_quick_sweep(tmp_path)
+    edit(tmp_path)
+    quick_sweep(monkeypatch)
+    rc, stdout, err = _main(["scenario-1", "--runs", "2", "--duration", "4", "--cases", "range300-j1", "--out",
+                             str(tmp_path), "--resume"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and stdout == "", err
+    assert str(tmp_path / where.split(":")[0]) in err and where in err and words in err, err
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "results.csv").is_file()  # the old table stays
+
+
+def test_resume_warns_of_an_unreadable_line_and_runs_its_mission_again(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _finished_quick_sweep(tmp_path)
+    runs = tmp_path / sweep.RUNS_FILE
+    lines = runs.read_bytes().splitlines(keepends=True)
+    runs.write_bytes(lines[0][:20] + b"#garbage\n" + lines[1])  # line 1 damaged in the middle of the file
+    quick_sweep(monkeypatch)
+    rc, stdout, err = _main(["scenario-1", "--runs", "2", "--duration", "4", "--cases", "range300-j1", "--out",
+                             str(tmp_path), "--resume"], capsys)
+    assert rc == 0, err
+    warnings = [ln for ln in err.splitlines() if "warning" in ln]
+    assert len(warnings) == 1 and f"{runs}: 1 unreadable line ignored (line 1)" in warnings[0], err
+    assert "1 run in" in stdout  # the mission of the damaged line ran again
+    assert sorted(r["seed"] for r in sweep.read_rows(runs)) == [0, 1]
+
+
+def test_bench_sweep_refuses_what_it_cannot_time_with_one_line(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """`cotrack bench sweep` with a preset for --scenario, or a --figures folder holding a sweep's runs."""
+    from missions import cli
+
+    rc = cli.main(["bench", "sweep", "--runs", "1", "--duration", "20", "--scenario", "urban-2x3", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "unknown sweep 'urban-2x3'" in err, err
+    _finished_quick_sweep(tmp_path)
+    before = (tmp_path / sweep.RUNS_FILE).read_bytes()
+    rc = cli.main(["bench", "sweep", "--runs", "1", "--duration", "20", "--figures", str(tmp_path), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 2 and len(cap.err.strip().splitlines()) == 1 and cap.out == "", cap.err
+    assert f"--figures {tmp_path} already holds a sweep's runs" in cap.err
+    assert (tmp_path / sweep.RUNS_FILE).read_bytes() == before
+
+
+def test_workers_exit_when_the_sweep_is_killed(tmp_path: Path) -> None:
+    """kill -9 of the sweep: its pool workers notice and exit, so a pipe of its output (`| tee`) ends."""
+    cmd = [sys.executable, "-m", "missions.sweep", "scenario-1", "--runs", "2", "--duration", "900", "--workers",
+           "1", "--cases", "range150-j1", "--out", str(tmp_path / "out")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    kids: set[int] = set()
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            kids = _descendants(proc.pid)  # the forkserver, its worker, the resource tracker
+            workers = [k for k in kids if b"forkserver" in _cmdline(k)]
+            if len(workers) >= 2:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None and len(workers) >= 2, proc.communicate()
+        time.sleep(1.0)  # the worker is inside its mission
+        proc.kill()
+        proc.communicate(timeout=30)  # returns once no process holds the pipes
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and any(_alive(k) for k in kids):
+            time.sleep(0.1)
+        assert not [k for k in kids if _alive(k)]
+    finally:
+        for k in kids | {proc.pid}:  # only the processes this test started
+            if _alive(k):
+                os.kill(k, signal.SIGKILL)
+        proc.wait()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stopped_scenario_2_sweep_leaves_no_temporary_run_directory(sig: signal.Signals, tmp_path: Path) -> None:
+    """Ctrl-C (to the process group, as a terminal sends it) or SIGTERM mid-mission: the in-flight run's
+    temporary directory is removed, by the worker unwinding and by the sweep."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    cmd = [sys.executable, "-m", "missions.sweep", "scenario-2", "--runs", "1", "--duration", "120", "--workers",
+           "1", "--cases", "comm-off", "--out", str(tmp_path / "out")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            env={**os.environ, "PYTHONPATH": str(REPO), "TMPDIR": str(tmp)})
+    try:
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            if any(p.is_file() for p in tmp.glob("cotrack-sweep-*/**/*")):  # the mission writes its run
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.5)
+        if sig == signal.SIGINT:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 128 + int(sig), err.decode()
+    assert not list(tmp.glob("cotrack-sweep-*"))
 
 
 def test_existing_runs_need_resume(reference: dict[str, Any], capsys: pytest.CaptureFixture[str]) -> None:

@@ -121,6 +121,53 @@ def test_listener_sends_to_every_peer_or_one():
             s.close()
 
 
+def test_a_listener_never_subscribes_its_never_peers():
+    """The simulator's vehicle port hears the gcs's relayed commands from the gcs's radio port but never
+    streams to it (the gcs gets the vehicle's traffic on another socket): valid input, no peer."""
+    relay = MavLink(UdpSender("127.0.0.1", 9), EndpointPool(), "relay")  # bound first: its address is excluded
+    lis = MavLink(UdpListener(0, peers_on_valid=True, never_peers=[relay.sock.local_address]), EndpointPool(), "lis")
+    other = MavLink(UdpSender("127.0.0.1", lis.sock.port), EndpointPool(), "other")
+    try:
+        relay.send(_hb(255, 190), ("127.0.0.1", lis.sock.port))
+        other.send(_hb(250, 190))
+        got = _poll_until(lis, 2)
+        assert sorted(m.get_srcSystem() for m, _a in got) == [250, 255]  # both heard
+        assert list(lis.sock.peers) == [other.sock.local_address]  # one subscribed
+        assert lis.counters()["peers"] == 1
+        assert lis.send(_hb(1, 1)) == 1 and _poll_until(relay, 1, timeout=0.3) == []
+    finally:
+        for link in (relay, lis, other):
+            link.close()
+
+
+def test_a_frame_sent_to_several_places_is_recorded_once(tmp_path):
+    """One frame on two links sharing a tlog: one record (MAVProxy's tlogs hold each message once); a
+    received frame sent on: none (it was recorded when it came in)."""
+    from cotrack.mavlink.transport import FrameRecorder, send_to_all
+
+    path = tmp_path / "x.tlog"
+    tlog = TlogWriter(path)
+    rx = [MavLink(UdpListener(0), EndpointPool(), f"rx{i}") for i in range(2)]
+    pool = EndpointPool()
+    tx = [MavLink(UdpSender("127.0.0.1", r.sock.port), pool, f"tx{i}", tlog=tlog) for i, r in enumerate(rx)]
+    try:
+        frames = [pool.frame(_att(1, 100 * k, 0.1)) for k in range(3)]
+        assert send_to_all([(link, None) for link in tx], frames) == 2
+        assert tlog.records == 3  # sent twice each, recorded once
+        assert [len(_poll_until(r, 3)) for r in rx] == [3, 3]
+        relayed = pool.frame(_att(2, 700, 0.2))
+        send_to_all([(link, None) for link in tx], [relayed], FrameRecorder(tlog, [relayed]))
+        assert tlog.records == 3 and [len(_poll_until(r, 1)) for r in rx] == [1, 1]
+        tx[0].send_frame(frames[0])  # a send of its own, later: recorded again
+        assert tlog.records == 4
+    finally:
+        tlog.close()
+        for link in (*rx, *tx):
+            link.close()
+    msgs = _tlog_messages(path)
+    assert [m.time_boot_ms for m in msgs] == [0, 100, 200, 0]
+
+
 def test_relayed_message_keeps_its_original_frame(pair):
     """A decoded message sent on goes out as received: header, sequence and signature unchanged."""
     lis, snd = pair

@@ -128,8 +128,7 @@ class AgentService(svc.Service):
             self._report_team(now)
         frame = self.time_report(now)
         if frame is not None:  # to the simulator and to the radio (both pace --lockstep on it)
-            self.vehicle_link.send_frame(frame)
-            self.radio_link.send_frame(frame)
+            self.send_to_all([(self.vehicle_link, None), (self.radio_link, None)], frame)
 
     def _note_plans(self) -> None:
         """Put the plan computations finished since the last call into ``plan_wall`` and the budget count."""

@@ -19,7 +19,10 @@ by :mod:`selectors`, no threads.
 * :class:`TlogWriter` writes a ``.tlog`` exactly as pymavlink's
   ``mavlogfile`` does (8-byte big-endian microseconds since the Unix epoch,
   then the raw frame), flushed regularly so a killed process leaves a file
-  ``mavlogdump.py`` and ``mavutil.mavlink_connection(path)`` read.
+  ``mavlogdump.py`` and ``mavutil.mavlink_connection(path)`` read. Each
+  frame has one record, as in MAVProxy's tlogs: a frame sent to several
+  links or peers in one send shares a :class:`FrameRecorder`
+  (:func:`send_to_all`), and a received frame sent on is not recorded again.
   :class:`LineWriter` does the same for text records (CSV rows). Both write
   whole records only (one ``os.write`` of complete records per flush; a
   short write, e.g. a full disk, is cut back to the last whole record), can
@@ -84,6 +87,8 @@ __all__ = [
     "MavLink",
     "TlogWriter",
     "LineWriter",
+    "FrameRecorder",
+    "send_to_all",
     "ReplayWindowDecoder",
     "REPLAY_WINDOW_S",
     "RateLimitedLog",
@@ -293,6 +298,11 @@ class UdpListener(_UdpSocket):
         :class:`MavLink` calls for datagrams holding at least one frame that
         decoded (with signing: correctly signed), so junk, unsigned or forged
         input never subscribes its sender to this socket's traffic.
+    never_peers : iterable of (host, port)
+        Addresses that may send here but never join :attr:`peers`: a service
+        that gets this socket's traffic by another way (the gcs relaying a
+        ground station's commands to a vehicle port from its radio port,
+        which hears the vehicle's telemetry from the simulator already).
 
     Raises
     ------
@@ -308,7 +318,7 @@ class UdpListener(_UdpSocket):
     """
 
     def __init__(self, port: int, host: str = DEFAULT_HOST, *, rcvbuf: int = RCVBUF_BYTES,
-                 peers_on_valid: bool = False) -> None:
+                 peers_on_valid: bool = False, never_peers: Iterable[Address] = ()) -> None:
         sock = _make_socket(rcvbuf)
         try:
             sock.bind((host, int(port)))
@@ -322,14 +332,19 @@ class UdpListener(_UdpSocket):
         self.port = self.local_address[1]
         self.peers: dict[Address, float] = {}
         self.peers_on_valid = bool(peers_on_valid)
+        self.never_peers = frozenset((str(h), int(p)) for h, p in never_peers)
 
     def _on_datagram(self, addr: Address) -> None:
         if not self.peers_on_valid:
-            self.peers[addr] = time.monotonic()
+            self.note_peer(addr)
 
     def note_peer(self, addr: Address) -> None:
-        """``addr`` sent valid input: it joins (or refreshes) :attr:`peers`."""
-        self.peers[addr] = time.monotonic()
+        """``addr`` sent valid input: it joins (or refreshes) :attr:`peers`, unless one of :attr:`never_peers`."""
+        if addr not in self.never_peers:
+            self.peers[addr] = time.monotonic()
+
+    def counters(self) -> dict[str, Any]:
+        return {**super().counters(), "peers": len(self.peers)}
 
     def send(self, data: bytes, addr: Address | None = None) -> int:
         """Send ``data`` to ``addr``, or to every peer heard when ``addr`` is None.
@@ -376,6 +391,11 @@ class UdpSender(_UdpSocket):
             self._remote_ip: Address = (socket.gethostbyname(host), int(port))
         except OSError:
             self._remote_ip = self.remote
+
+    @property
+    def remote_ip(self) -> Address:
+        """The remote address as ``recvfrom`` reports the remote's datagrams (numeric host)."""
+        return self._remote_ip
 
     def _accept(self, addr: Address) -> bool:
         return not self.only_remote or addr == self._remote_ip
@@ -846,6 +866,65 @@ class ReplayWindowDecoder(Decoder):
         return True
 
 
+class FrameRecorder:
+    """Writes each frame of one send to several destinations once to a tlog.
+
+    MAVProxy's tlogs hold each message once. A service that sends one frame
+    on several links (the simulator's telemetry to the vehicle port and to
+    the gcs, the gcs's reports to the forward and to every monitor peer, an
+    agent's HEARTBEAT to its vehicle and to the radio) or sends on a frame
+    it received (relays, the telemetry forward: recorded when it came in)
+    passes one recorder to every :meth:`MavLink.send_frames` of that send.
+
+    Parameters
+    ----------
+    tlog : TlogWriter, optional
+        None: record nothing.
+    recorded : iterable of bytes
+        Frames already in the tlog (received ones): never written again.
+
+    Notes
+    -----
+    Frames are told apart by content, so keep a recorder to one send (one
+    :meth:`~cotrack.service.Service.route` call, one keep-alive round): an
+    identical frame later (a constant HEARTBEAT after its sender's 8-bit
+    sequence wrapped) is a new message and needs its own record.
+    """
+
+    __slots__ = ("tlog", "_done")
+
+    def __init__(self, tlog: "TlogWriter | None", recorded: Iterable[bytes] = ()) -> None:
+        self.tlog = tlog
+        self._done: set[bytes] = set(recorded)
+
+    def mark(self, frame: bytes) -> None:
+        """``frame`` is in the tlog already (it was received): never write it."""
+        self._done.add(frame)
+
+    def __call__(self, frame: bytes, t_unix: float) -> None:
+        """Record ``frame`` (sent at ``t_unix``) unless this recorder recorded or was told of it."""
+        if self.tlog is None or frame in self._done:
+            return
+        self._done.add(frame)
+        self.tlog.write(frame, t_unix)
+
+
+def send_to_all(targets: Iterable[tuple["MavLink", Address | None]], frames: Sequence[bytes],
+                recorder: FrameRecorder | None = None) -> int:
+    """Send ``frames`` to every ``(link, address)`` of ``targets``, each frame recorded once.
+
+    ``recorder``: the send's :class:`FrameRecorder` (default: one on the
+    first link's tlog, which a service's links share). Returns the
+    datagrams sent.
+    """
+    sent = 0
+    for link, addr in targets:
+        if recorder is None:
+            recorder = FrameRecorder(link.tlog)
+        sent += link.send_frames(frames, addr, recorder=recorder)
+    return sent
+
+
 class MavLink:
     """A UDP socket carrying MAVLink 2: decode what arrives, encode what leaves, log both.
 
@@ -857,7 +936,9 @@ class MavLink:
     name : str
         For logs and statistics.
     tlog : TlogWriter, optional
-        Every frame sent and received is written to it.
+        Every frame received is written to it, and every frame sent (through
+        the send's :class:`FrameRecorder`: once per send, however many links
+        and peers it went to).
     signing_key : bytes, optional
         When given, incoming frames must be signed with it (see
         :class:`~cotrack.mavlink.codec.Decoder`).
@@ -924,11 +1005,16 @@ class MavLink:
             self.messages_in += len(msgs)
         return out
 
-    def send_frame(self, frame: bytes, addr: Address | None = None) -> int:
-        """Send one encoded frame as one datagram (to ``addr``, or the socket's default); returns datagrams sent."""
-        return self.send_frames([frame], addr)
+    def send_frame(self, frame: bytes, addr: Address | None = None, *,
+                   recorder: FrameRecorder | None = None) -> int:
+        """Send one encoded frame as one datagram (to ``addr``, or the socket's default); returns datagrams sent.
 
-    def send_frames(self, frames: Sequence[bytes], addr: Address | None = None) -> int:
+        ``recorder``: see :meth:`send_frames`.
+        """
+        return self.send_frames([frame], addr, recorder=recorder)
+
+    def send_frames(self, frames: Sequence[bytes], addr: Address | None = None, *,
+                    recorder: FrameRecorder | None = None) -> int:
         """Send encoded frames in order, packed into as few datagrams of at most :attr:`max_datagram` bytes.
 
         MAVLink over UDP may carry several frames per datagram (pymavlink and
@@ -937,32 +1023,37 @@ class MavLink:
         of a frame when it drains its socket. Returns the datagrams sent (a
         listener sends each to every peer); a datagram the socket refuses
         loses all its frames (counted by the socket as one send error).
+
+        Each frame sent is written to the tlog through ``recorder`` (one
+        :class:`FrameRecorder` shared by the sends of one frame to several
+        destinations records it once); by default every frame sent is
+        recorded, once however many peers of a listener it went to.
         """
+        rec = recorder if recorder is not None else FrameRecorder(self.tlog)
         sent = 0
         batch: list[bytes] = []
         size = 0
         for f in frames:
             if batch and size + len(f) > self.max_datagram:
-                sent += self._send_batch(batch, size, addr)
+                sent += self._send_batch(batch, size, addr, rec)
                 batch, size = [], 0
             batch.append(f)
             size += len(f)
         if batch:
-            sent += self._send_batch(batch, size, addr)
+            sent += self._send_batch(batch, size, addr, rec)
         return sent
 
-    def _send_batch(self, batch: list[bytes], size: int, addr: Address | None) -> int:
+    def _send_batch(self, batch: list[bytes], size: int, addr: Address | None, rec: FrameRecorder) -> int:
         data = batch[0] if len(batch) == 1 else b"".join(batch)
         n = self.sock.send(data, addr)
         if not n:
             return 0
         t = time.time()
-        for frame in batch:  # logged once, however many peers it went to
+        for frame in batch:  # recorded once, however many peers it went to
             self.messages_out += 1
             if len(frame) > 9 and frame[0] == 0xFD:  # MAVLink 2: 24-bit message id at bytes 7..9
                 self._ids_out[frame[7] | frame[8] << 8 | frame[9] << 16] += 1
-            if self.tlog is not None:
-                self.tlog.write(frame, t)
+            rec(frame, t)
         return n
 
     def send(self, msg: Any, addr: Address | None = None) -> int:

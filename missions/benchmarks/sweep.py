@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from missions.executors import available_cores
-from missions.sweep import SWEEPS, run_sweep
+from missions.sweep import RUNS_FILE, SWEEPS, SweepError, run_sweep, sweep_names
 
 __all__ = ["run", "TARGET_S"]
 
@@ -44,8 +44,10 @@ def run(scenario: str | None = None, runs: int = 70, workers: int | None = None,
     cases : sequence of str, optional
         A subset of the sweep's case ids.
     figures : str, optional
-        Keep the sweep's outputs (table, figures, report) in this directory;
-        by default they go to a temporary directory that is removed.
+        Keep the sweep's outputs (table, figures, report) in this directory,
+        which must hold no sweep's ``runs.jsonl`` (the benchmark times a whole
+        sweep, never a resumed one); by default (also for an empty string)
+        they go to a temporary directory that is removed.
 
     Returns
     -------
@@ -57,17 +59,29 @@ def run(scenario: str | None = None, runs: int = 70, workers: int | None = None,
         this name at 70 runs and full length at the measured throughput,
         only when ``duration`` is the preset's), ``target_s`` and
         ``meets_target`` (Scenario I), ``errors``.
+
+    Raises
+    ------
+    SweepError
+        ``scenario`` names no sweep, ``figures`` holds a sweep's runs, or a
+        value :func:`~missions.sweep.run_sweep` refuses (``cotrack bench``: one line, exit 2).
     """
     name = scenario or "scenario-1"
+    if name not in SWEEPS:  # a preset (urban-2x3) is a natural guess for --scenario: say what it takes
+        raise SweepError(f"--scenario: unknown sweep {name!r} (the sweep benchmark runs a sweep: "
+                         f"{', '.join(sweep_names())})")
+    if figures is not None and (Path(figures) / RUNS_FILE).exists():
+        raise SweepError(f"--figures {figures} already holds a sweep's runs ({Path(figures) / RUNS_FILE}): "
+                         f"the benchmark times a fresh sweep; choose an empty or new folder")
     tmp = None
-    if figures is None:
+    if not figures:
         tmp = tempfile.mkdtemp(prefix="cotrack-bench-sweep-")
         out = Path(tmp) / "sweep"
     else:
         out = Path(figures)
     try:
         table = run_sweep(name, runs=runs, workers=workers, out=out, duration=duration, cases=cases,
-                          figures=figures is not None)
+                          figures=bool(figures))
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
