@@ -27,7 +27,7 @@ __all__ = ["describe_environment", "environment_line", "reference_loop_s", "REFE
 
 _PACKAGES = ("numpy", "scipy", "scikit-learn", "networkx", "pymavlink")
 
-#: Iterations of the reference loop (an integer sum; 0.27-0.56 s on the 2-core development VM).
+#: Iterations of the reference loop (an integer sum in a function: 0.11-0.16 s on the 2-core development VM).
 REFERENCE_LOOP_N = 3_000_000
 
 

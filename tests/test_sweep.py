@@ -380,6 +380,29 @@ def test_resume_after_a_kill_mid_write(reference: dict[str, Any], pool: LocalExe
                         resume=True)
 
 
+def _signal_when(proc: subprocess.Popen, ready: Callable[[], bool], sig: signal.Signals, *, wait_s: float,
+                 settle_s: float = 0.0, group: bool = False) -> bytes:
+    """Send ``sig`` to a sweep subprocess (its process group with ``group``) once ``ready()``; its stderr.
+
+    The subprocess must still be running when ready; whatever happens, it is gone on return.
+    """
+    try:
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and proc.poll() is None and not ready():
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(settle_s)
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
+        return proc.communicate(timeout=60)[1]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str, Any], pool: LocalExecutor,
@@ -392,19 +415,7 @@ def test_interrupted_subprocess_sweep_keeps_runs_and_resumes(reference: dict[str
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=tmp_path,
                             start_new_session=True)
     runs = tmp_path / sweep.RUNS_FILE
-    deadline = time.monotonic() + 60.0
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if runs.exists() and runs.read_bytes().count(b"\n") >= 1:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    err = _signal_when(proc, lambda: runs.exists() and runs.read_bytes().count(b"\n") >= 1, sig, wait_s=60.0)
     assert proc.returncode == 128 + int(sig), err.decode()
     assert (b"interrupted" if sig == signal.SIGINT else b"stopped by SIGTERM") in err and b"--resume" in err
     done = len(sweep.read_rows(runs))
@@ -763,23 +774,9 @@ def test_a_stopped_scenario_2_sweep_leaves_no_temporary_run_directory(sig: signa
            "1", "--cases", "comm-off", "--out", str(tmp_path / "out")]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
                             env={**os.environ, "PYTHONPATH": str(REPO), "TMPDIR": str(tmp)})
-    try:
-        deadline = time.monotonic() + 90.0
-        while time.monotonic() < deadline and proc.poll() is None:
-            if any(p.is_file() for p in tmp.glob("cotrack-sweep-*/**/*")):  # the mission writes its run
-                break
-            time.sleep(0.1)
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.5)
-        if sig == signal.SIGINT:
-            os.killpg(proc.pid, sig)
-        else:
-            proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    # the mission writes its run; Ctrl-C goes to the process group, as a terminal sends it
+    err = _signal_when(proc, lambda: any(p.is_file() for p in tmp.glob("cotrack-sweep-*/**/*")), sig,
+                       wait_s=90.0, settle_s=0.5, group=sig == signal.SIGINT)
     assert proc.returncode == 128 + int(sig), err.decode()
     assert not list(tmp.glob("cotrack-sweep-*"))
 
