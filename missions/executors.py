@@ -14,8 +14,9 @@ number and kind of workers never changes a table).
   item (its ``finally`` blocks run: a run's temporary directory is removed)
   before the worker exits, and a worker whose sweep is gone (killed with
   SIGKILL) stops itself the same way within about a second, instead of
-  waiting for work forever (holding the terminal's or a pipe's stdout). A worker that dies (killed, out of memory) breaks the
-  pool: :meth:`LocalExecutor.run_unordered` raises :class:`ExecutorBroken`.
+  waiting for work forever (holding the terminal's or a pipe's stdout). A
+  worker that dies (killed, out of memory) breaks the pool:
+  :meth:`LocalExecutor.run_unordered` raises :class:`ExecutorBroken`.
 * :class:`DaskExecutor`: an existing ``dask.distributed`` cluster
   (``distributed.Client(address)``, ``client.submit`` / ``as_completed``),
   or an in-process ``LocalCluster`` for tests. Connecting fails fast with
