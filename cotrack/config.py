@@ -606,6 +606,15 @@ def _check_cross(s: Scenario, source: str) -> None:
 
     if isinstance(s.uavs.start, list) and len(s.uavs.start) != s.uavs.count:
         fail("uavs.start", f"has {len(s.uavs.start)} entries but uavs.count is {s.uavs.count}")
+    if isinstance(s.uavs.start, list):
+        # a start outside the keep-in box is a typo or a unit slip (a UAV kilometres away, its link at 0
+        # for the whole mission); random starts are drawn inside it anyway
+        n0, n1, e0, e1 = s.keep_in_box()
+        for i, entry in enumerate(s.uavs.start):
+            n, e = entry[0], entry[1]
+            if not (n0 <= n <= n1 and e0 <= e <= e1):
+                fail(f"uavs.start[{i}]", f"[{n:g}, {e:g}] is outside the keep-in box (north {n0:g}..{n1:g} m, "
+                                         f"east {e0:g}..{e1:g} m; see [keep_in])")
     if isinstance(s.uavs.altitude_m, list):
         if len(s.uavs.altitude_m) != s.uavs.count:
             fail("uavs.altitude_m", f"has {len(s.uavs.altitude_m)} entries but uavs.count is {s.uavs.count}")

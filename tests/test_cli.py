@@ -178,3 +178,10 @@ def test_scenario_show_prints_toml_that_loads_back_as_the_same_scenario(capsys, 
     back.write_text(capsys.readouterr().out, encoding="utf-8")
     assert load_scenario(str(back)).description == load_scenario(str(odd)).description
     assert "\U0001F6E9" in load_scenario(str(back)).description
+
+
+def test_a_benchmark_module_run_directly_is_the_cli_command():
+    """`python -m missions.benchmarks.planner --help` shows the options (it used to start the benchmark)."""
+    r = subprocess.run([sys.executable, "-m", "missions.benchmarks.planner", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("usage: cotrack bench") and "--runs" in r.stdout

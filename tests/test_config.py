@@ -54,6 +54,8 @@ def test_round_trip_and_hash_is_stable():
     ({"bogus": {}}, "bogus"),
     ({"uavs": {"altitude_m": [20.0, 90.0]}}, "uavs.altitude_m"),
     ({"targets": {"start_min_north_m": 600.0}}, "targets.start_min_north_m"),
+    # a UAV kilometres off the map (a unit slip): its link would be 0 the whole mission
+    ({"uavs": {"count": 2, "start": [[0, 0, 0], [5000, 5000, 0]]}}, "uavs.start[1]"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as exc:

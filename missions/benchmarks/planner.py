@@ -18,7 +18,6 @@ outside the timed region; the peers' forecast time is reported apart
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import resource
@@ -223,7 +222,7 @@ def gimbal_comparison(scenario: str = "urban-5x9", repeats: int = 20, seed: int 
 
 
 def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, scaling: bool = True,
-        compare: bool = True, runs: int | None = None, print_json: bool = False) -> dict:
+        compare: bool = True, runs: int | None = None) -> dict:
     """Time the planner (see the module docstring) and return the JSON-ready figures.
 
     Parameters
@@ -242,9 +241,6 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
         dense case of 5 targets within 150 m of the planning UAV.
     runs : int, optional
         Alias of ``repeats`` (the CLI's ``--runs``).
-    print_json : bool
-        Also print the result as JSON (``python -m missions.benchmarks.planner``
-        does; ``cotrack bench planner --json`` prints it itself).
     """
     name = scenario or "urban-5x9"
     if runs is not None:
@@ -284,10 +280,12 @@ def run(scenario: str | None = "urban-5x9", repeats: int = 50, seed: int = 0, sc
             "5_targets_within_150m": gimbal_comparison(name, repeats=max(10, repeats // 2), seed=seed, targets=5,
                                                        uavs=2, target_spread_m=150.0),
         }
-    if print_json:
-        print(json.dumps(out, indent=2))
     return out
 
 
-if __name__ == "__main__":
-    run(print_json=True)
+if __name__ == "__main__":  # the same as `cotrack bench planner` (its options and --help)
+    import sys
+
+    from missions.cli import main
+
+    raise SystemExit(main(["bench", "planner", *sys.argv[1:]]))
