@@ -387,7 +387,10 @@ def test_the_restarted_agent_rejoins_with_a_fresh_filter_that_reconverges(agent_
         before = [u for t, u in series if t <= r["t_kill"]]
         restart = [(t, u) for t, u in series if t > r["t_kill"]]
         assert before and len(restart) >= 10, tid
-        assert restart[0][1] > 5 * before[-1], tid  # a fresh filter, not the old track
+        # a fresh filter, not the old track: its first 1 Hz report may already hold up to a second of
+        # bearings, which narrow the 100 m prior to ~15-20 m (seen: 17.5 m against a 3.9 m track), while
+        # a kept filter would report the old track's level (ratio ~1)
+        assert restart[0][1] > 3 * before[-1], tid
         if tid in seen and seen[tid] + 10.0 <= restart[-1][0]:
             # within 10 s of being seen again the fresh track is back near the old one's level (it may
             # lose the target again afterwards: which UAV looks where is the planner's choice)
