@@ -132,6 +132,8 @@ def usable_output_dir(path: str | Path) -> Path:
     """
     out = Path(path)
     try:
+        if out.exists() and not out.is_dir():  # mkdir would say "File exists": say what is wrong
+            raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(out))
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test.{os.getpid()}"
         probe.write_bytes(b"")

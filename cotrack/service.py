@@ -98,7 +98,7 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.argtypes import positive_float
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
-from cotrack.files import usable_output_dir, write_json  # write_json re-exported: the services' JSON files
+from cotrack.files import output_dir_refusal, usable_output_dir, write_json  # write_json re-exported: JSON files
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import (DEFAULT_HOST, RX_TAG, EndpointPool, FrameRecorder, MavLink, Poller,
                                        PortInUseError, TlogWriter, UdpListener, UdpSender, port_is_free, send_to_all)
@@ -353,21 +353,16 @@ def output_refusal(out: OutputPath) -> str | None:
     ``/dev/full`` included), else its folder must take it.
     """
     p = Path(out.path)
-    # the verb says what fails: a folder is used, a record file opened now, a whole file written later
-    verb = {OUTPUT_DIR: "use", OUTPUT_RECORD: "open"}.get(out.kind, "write")
-    what = f"cannot {verb} the {out.flag} {'directory' if out.kind == OUTPUT_DIR else 'file'} {p}"
     if out.kind == OUTPUT_DIR:
-        place = p
-    else:
-        if p.is_dir():
-            return f"{what}: {os.strerror(errno.EISDIR)}"
-        if out.kind == OUTPUT_RECORD and p.exists():
-            return None if os.access(p, os.W_OK) else f"{what}: {os.strerror(errno.EACCES)}"
-        place = p.parent
-    if place.exists() and not place.is_dir():  # mkdir would say "File exists": say what is wrong
-        return f"{what}: {os.strerror(errno.ENOTDIR)}"
+        return output_dir_refusal(p, f"{out.flag} directory")
+    # the verb says what fails: a record file is opened now, a whole file written later
+    what = f"cannot {'open' if out.kind == OUTPUT_RECORD else 'write'} the {out.flag} file {p}"
+    if p.is_dir():
+        return f"{what}: {os.strerror(errno.EISDIR)}"
+    if out.kind == OUTPUT_RECORD and p.exists():
+        return None if os.access(p, os.W_OK) else f"{what}: {os.strerror(errno.EACCES)}"
     try:
-        usable_output_dir(place)
+        usable_output_dir(p.parent)
     except OSError as exc:
         return f"{what}: {exc.strerror or exc}"
     return None
