@@ -314,6 +314,13 @@ def path_probability_batch(positions: ArrayLike, cfg: ChannelConfig, gs_index: i
     # Edges with P underflowing to 0 need no special case here: any path using
     # one costs > 745 and comes out as exp(-cost) = 0, as in best_paths.
     _sq_dist_to_cost_(w, cfg, scratch=buf)
+    if not np.isfinite(q).all():
+        # A node at an unknown (non-finite) position has no edge, as in best_paths: its NaN costs would
+        # otherwise poison every node's minimum. Only then: the check is cheap, a NaN-safe min is not.
+        bad = ~np.isfinite(q).all(axis=0)  # (N, B)
+        w[bad[:, None, :] | bad[None, :, :]] = np.inf
+        idx = np.arange(n)
+        w[idx, idx] = 0.0  # staying put costs nothing
     cost = w[gs_index].copy()  # (N, B): the one-hop paths
     new = np.empty_like(cost)
     for _ in range(n - 2):

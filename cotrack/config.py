@@ -171,6 +171,15 @@ class GimbalConfig:
         return math.radians(self.rate_limit_dps)
 
 
+#: How often an agent sends its vehicle the roll command again, at the latest (at its next camera frame) [s]:
+#: ``mission.command_timeout_s`` must leave it room (:func:`_check_cross`).
+COMMAND_RESEND_S = 0.5
+#: Most UAV altitude [m] (GLOBAL_POSITION_INT carries millimetres in 32 bits: 2,147 km).
+MAX_ALTITUDE_M = 10000.0
+#: Most road length of a city [km] (``2 (size / spacing + 1) size``): the planner's search for lost road
+#: targets keeps a 10 m cell of it each, 1.2 s and 420 MB per planner at 2,020 km (10 km, 100 m).
+MAX_ROAD_KM = 2100.0
+
 #: Floor of the bearing std of :attr:`CameraConfig.bearing_sigma_rad` [rad] (0.0057 deg).
 MIN_BEARING_SIGMA_RAD = 1e-4
 
@@ -621,6 +630,24 @@ def _check_cross(s: Scenario, source: str) -> None:
         if min(s.uavs.altitude_m) <= s.map.building_height_m[1]:
             fail("uavs.altitude_m", f"every UAV must fly above the tallest building "
                                     f"({s.map.building_height_m[1]} m)")
+        if max(s.uavs.altitude_m) > MAX_ALTITUDE_M:
+            fail("uavs.altitude_m", f"at most {MAX_ALTITUDE_M:g} m (got {max(s.uavs.altitude_m):g})")
+    elif s.uavs.altitude_clearance_m <= 0.0:  # 'auto': the lowest UAV flies the clearance above the tallest roof
+        fail("uavs.altitude_clearance_m", "must be above 0 with altitude_m = 'auto' (every UAV flies above the "
+                                          "tallest building)")
+    elif s.map.building_height_m[1] + s.uavs.altitude_clearance_m + \
+            s.uavs.altitude_step_m * (s.uavs.count - 1) > MAX_ALTITUDE_M:
+        fail("uavs.altitude_step_m", f"puts the highest UAV above {MAX_ALTITUDE_M:g} m")
+    frame = 1.0 / s.camera.rate_hz
+    need = max(COMMAND_RESEND_S, frame) + frame  # the agent acts on camera frames; a frame for delivery
+    if s.mission.command_timeout_s <= need:
+        fail("mission.command_timeout_s", f"must exceed {need:g} s, the agents' command interval (max("
+                                          f"{COMMAND_RESEND_S:g} s, one camera frame)) plus a frame: a shorter one "
+                                          "puts live vehicles in the failsafe orbit")
+    road_km = 2.0 * (s.map.size_m / s.map.road_spacing_m + 1.0) * s.map.size_m / 1e3
+    if road_km > MAX_ROAD_KM:
+        fail("map.road_spacing_m", f"gives {road_km:,.0f} km of road on a {s.map.size_m:g} m map; at most "
+                                   f"{MAX_ROAD_KM:,.0f} km (a wider spacing or a smaller map)")
     if isinstance(s.targets.start, list) and len(s.targets.start) != s.targets.count:
         fail("targets.start", f"has {len(s.targets.start)} entries but targets.count is {s.targets.count}")
     if s.targets.motion == "straight":
@@ -730,6 +757,8 @@ def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = N
     text: str
     source: str
     p = Path(name_or_path)
+    if not str(name_or_path).strip():
+        raise ConfigError(f"no scenario named (presets: {', '.join(preset_names())}; or a .toml file)")
     if str(name_or_path) in preset_names():
         source = f"preset {name_or_path}"
         text = (_preset_dir() / f"{name_or_path}.toml").read_text()

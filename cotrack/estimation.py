@@ -1611,7 +1611,7 @@ class TrackEstimator:
         Raises
         ------
         ValueError
-            ``t`` older than :attr:`oldest_time`.
+            ``t`` older than :attr:`oldest_time`, or not finite.
         """
         if t is None:
             ep = self._epochs[-1]
@@ -1619,6 +1619,8 @@ class TrackEstimator:
             x, P = ep.x, ep.P
         else:
             t = float(t)
+            if not math.isfinite(t):  # inf predicted every estimate to NaN, silently
+                raise ValueError(f"t={t} is not a time")
             if not t >= self._times[0] - TIME_TOL_S:
                 raise ValueError(f"t={t} is older than the kept history (from {self._times[0]})")
             ep = self._epochs[bisect.bisect_right(self._times, t + TIME_TOL_S) - 1]

@@ -7,7 +7,9 @@ launcher polling a status file, a person opening ``summary.json`` of a run
 killed half-way) sees the old file or the new one, never a mix. When the
 write fails (``ENOSPC``: disk full, a read-only place) the temporary file is
 removed and the error is raised again naming the target, for the one-line
-message of :func:`os_error_text`. Append-only records (tlogs, CSV traces,
+message of :func:`os_error_text`. A device or a FIFO given as the target
+(``/dev/null``, ``/dev/full``, a pipe) is written into, never replaced, and
+a symbolic link is written through. Append-only records (tlogs, CSV traces,
 journals) are :class:`cotrack.mavlink.transport.LineWriter` and
 :class:`~cotrack.mavlink.transport.TlogWriter`, which keep whole records.
 """
@@ -16,15 +18,21 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import json
 import os
+import stat
 import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full", "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS"]
+           "is_disk_full", "is_special_file", "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS",
+           "DirectoryBusy", "DirectoryLock", "claim_output_dir", "LOCK_NAME"]
+
+#: The lock file a run holds in its output folder (:func:`claim_output_dir`).
+LOCK_NAME = ".cotrack.lock"
 
 #: What a mission run (``cotrack run``, ``cotrack sitl``) writes into its directory at its end, besides its
 #: trace: removed when a run starts, so that an interrupted run never leaves an earlier one's beside its own.
@@ -58,8 +66,18 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
         ``filename`` is ``path`` (the temporary name would only confuse).
     """
     p = Path(path)
+    if is_special_file(p):
+        # A device or a pipe (/dev/null, /dev/full, a FIFO) is written into, never replaced: the rename
+        # turned /dev/full into a regular file for everyone (as root; QA, session 12).
+        try:
+            _write_into(p, data)
+        except OSError as exc:
+            raise naming(exc, p) from exc
+        return p
+    # Through a symbolic link to the file it names (the rename would replace the link itself).
+    target = Path(os.path.realpath(p)) if p.is_symlink() else p
     # pid and thread: two processes, or two missions of one Dask worker, never share a temporary file
-    tmp = p.with_name(f"{p.name}.{os.getpid()}.{threading.get_native_id()}.tmp")
+    tmp = target.with_name(f"{target.name}.{os.getpid()}.{threading.get_native_id()}.tmp")
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         if isinstance(data, str):
@@ -68,7 +86,7 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
             tmp.write_bytes(data)
         else:
             data(tmp)
-        tmp.replace(p)
+        tmp.replace(target)
     except OSError as exc:
         _discard(tmp)
         raise naming(exc, p) from exc
@@ -95,6 +113,27 @@ def json_default(o: Any) -> Any:
     if isinstance(o, (set, frozenset)):
         return list(o)
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def is_special_file(path: str | Path) -> bool:
+    """Whether ``path`` exists (through links) and is neither a regular file nor a folder: a device, a FIFO."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _write_into(p: Path, data: str | bytes | Callable[[Path], object]) -> None:
+    """Write ``data`` straight into ``p`` (no temporary file, no rename)."""
+    if isinstance(data, str):
+        with open(p, "w") as f:
+            f.write(data)
+    elif isinstance(data, (bytes, bytearray)):
+        with open(p, "wb") as f:
+            f.write(data)
+    else:
+        data(p)
 
 
 def write_json(path: str | Path, obj: Any) -> Path:
@@ -153,3 +192,65 @@ def output_dir_refusal(path: str | Path, what: str = "output directory") -> str 
     except OSError as exc:
         return f"cannot use the {what} {path}: {exc.strerror or exc}"
     return None
+
+
+class DirectoryBusy(OSError):
+    """Another live process holds the output folder (:func:`claim_output_dir`)."""
+
+
+class DirectoryLock:
+    """An exclusive ``flock`` on ``DIR/.cotrack.lock``, held while a run writes into ``DIR``.
+
+    The kernel drops it when the holder exits, however it exits (a
+    SIGKILLed launcher leaves no stale lock); the file itself stays, with
+    the last holder's pid and command in it.  Use as a context manager or
+    call :meth:`release`.
+    """
+
+    def __init__(self, folder: Path, fd: int) -> None:
+        self.folder = folder
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+    def __enter__(self) -> "DirectoryLock":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def claim_output_dir(path: str | Path, what: str = "cotrack run") -> DirectoryLock:
+    """Lock the output folder ``path`` (created if missing) for this process, or raise :class:`DirectoryBusy`.
+
+    Two runs writing into one folder overwrite each other's logs and
+    records and each reports the other's summary as its own (QA, session
+    12): the second is refused, naming the holder (its ``what`` and pid,
+    which the lock file holds).
+    """
+    folder = Path(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock_path = folder / LOCK_NAME
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            # A file system without locks (some network mounts: ENOLCK): run unguarded rather than not at all.
+            return DirectoryLock(folder, fd)
+        holder = "another process"
+        with contextlib.suppress(OSError, ValueError):
+            pid, _, kind = os.pread(fd, 200, 0).decode().strip().partition(" ")
+            holder = f"{kind or 'another process'} (pid {int(pid)})"
+        os.close(fd)
+        raise DirectoryBusy(errno.EBUSY, f"in use by {holder}; wait for it to end or choose another output "
+                                         "directory", str(folder)) from None
+    with contextlib.suppress(OSError):
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {what}\n".encode(), 0)
+    return DirectoryLock(folder, fd)

@@ -98,10 +98,11 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.argtypes import positive_float
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
-from cotrack.files import output_dir_refusal, usable_output_dir, write_json  # write_json re-exported: JSON files
+from cotrack.files import is_special_file, output_dir_refusal, usable_output_dir, write_json  # write_json re-exported
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import (DEFAULT_HOST, RX_TAG, EndpointPool, FrameRecorder, MavLink, Poller,
-                                       PortInUseError, TlogWriter, UdpListener, UdpSender, port_is_free, send_to_all)
+                                       PortInUseError, TlogWriter, UdpListener, UdpSender, port_is_free, send_to_all,
+                                       udp_socket_drops)
 from cotrack.nodes import Outgoing
 
 __all__ = [
@@ -349,8 +350,9 @@ def output_refusal(out: OutputPath) -> str | None:
 
     A folder, and the folder of a file written whole, must take a new file
     (:func:`cotrack.files.usable_output_dir`); a file must not be a folder;
-    a record file that exists must be writable (it is opened in place,
-    ``/dev/full`` included), else its folder must take it.
+    a record file that exists, and a device or FIFO of any kind, must be
+    writable (it is opened in place, ``/dev/full`` included), else its
+    folder must take it.
     """
     p = Path(out.path)
     if out.kind == OUTPUT_DIR:
@@ -359,7 +361,7 @@ def output_refusal(out: OutputPath) -> str | None:
     what = f"cannot {'open' if out.kind == OUTPUT_RECORD else 'write'} the {out.flag} file {p}"
     if p.is_dir():
         return f"{what}: {os.strerror(errno.EISDIR)}"
-    if out.kind == OUTPUT_RECORD and p.exists():
+    if (out.kind == OUTPUT_RECORD and p.exists()) or is_special_file(p):  # opened in place (a device too)
         return None if os.access(p, os.W_OK) else f"{what}: {os.strerror(errno.EACCES)}"
     try:
         usable_output_dir(p.parent)
@@ -594,7 +596,11 @@ class Service:
         self.speedup = float(args.speedup)
         # --signing-key, else the scenario's mission.signing_key_file (both empty: unsigned links)
         key_file = args.signing_key or scenario.mission.signing_key_file
-        self.signing_key = codec.load_signing_key(key_file) if key_file else None
+        try:
+            self.signing_key = codec.load_signing_key(key_file) if key_file else None
+        except ValueError as exc:  # say which key file, and where it came from
+            source = "--signing-key" if args.signing_key else "mission.signing_key_file"
+            raise ValueError(f"{source} {key_file}: {exc}") from None
         self.pool = EndpointPool(self.signing_key)
         self.d = self.pool.dialect
         self.sysid, self.compid, self.mav_type = int(sysid), int(compid), int(mav_type)
@@ -613,6 +619,7 @@ class Service:
         self._parent = os.getppid() if args.exit_with_parent else None
         self._next_parent_check = 0.0
         self._stats_written = False
+        self._silence_deferred: set[str] = set()  # peers whose silence verdict waited for a backlog (peer_silent)
         #: Why the service stopped with an error (an output it could not write), or None.
         self.fatal: str | None = None
         #: Files checked for write errors by :meth:`check_outputs` (the tlog, journals, traces).
@@ -809,14 +816,38 @@ class Service:
 
     def link_drops(self) -> dict[str, dict[str, int]]:
         """Input dropped per link and reason: the decoder's (``unsigned``, ``bad_signature``, ``replay``,
-        ``bad_crc``, ...) and the socket's (``foreign_source``); links without drops are left out."""
+        ``bad_crc``, ...), the socket's (``foreign_source``) and the kernel's (``receive_buffer_full``:
+        whole datagrams lost before they were read, Linux); links without drops are left out."""
         out: dict[str, dict[str, int]] = {}
+        table = udp_socket_drops()  # one read for every link
         for name, link in self.links.items():
             d = {k: int(v) for k, v in link.errors.items() if v}
             d.update({k: int(v) for k, v in link.sock.recv_errors.items() if v})
+            lost = link.sock.kernel_drops(table)
+            if lost:
+                d["receive_buffer_full"] = int(lost)
             if d:
                 out[name] = dict(sorted(d.items()))
         return out
+
+    def peer_silent(self, key: str, heard: float | None, timeout: float, now: float) -> bool:
+        """Whether the peer ``key``, last heard at wall time ``heard``, has been silent for more than ``timeout``.
+
+        The first time a silence passes the time-out, a datagram waiting on
+        any link defers the verdict by one housekeeping round: a process
+        resumed after a SIGSTOP of its own has its peers' messages queued in
+        its sockets while the wall clock says it heard nothing for the whole
+        stop (it warned, then said "heard again" 0.1 s later; QA). Only once
+        per silence, so traffic from others cannot hide a dead peer.
+        """
+        if heard is None or now - heard <= timeout:
+            self._silence_deferred.discard(key)
+            return False
+        if key not in self._silence_deferred:
+            self._silence_deferred.add(key)
+            if self.poller.wait(0.0):
+                return False
+        return True
 
     def fail(self, reason: str) -> None:
         """Stop with an error (exit code 1): logged once, one line."""
@@ -954,7 +985,9 @@ class Service:
         gc.freeze()
         try:
             code = self.run()
-            self.check_outputs()  # the last records, written at the end, may have hit a full disk
+            for f in self.outputs:  # the last records (a trace's header in a short run) may hit a full disk:
+                f.flush()           # written now, checked below, not first at close() after the verdict
+            self.check_outputs()
             if self.fatal is not None:
                 code = EXIT_ERROR
         except OSError as exc:  # an output that cannot be written: one line, a clean stop

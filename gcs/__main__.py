@@ -325,7 +325,7 @@ class GcsService(svc.Service):
         t = time.monotonic()
         self.check_parent()
         ready, missing = self._ready()
-        if self.heard_sim is not None and t - self.heard_sim > self.args.peer_timeout:
+        if self.peer_silent("sim", self.heard_sim, self.args.peer_timeout, t):
             if not self.lost:
                 self.lost = True
                 self.log.warning("no message from the simulator for %.1f s (wall): MAV_STATE_CRITICAL",
@@ -342,7 +342,7 @@ class GcsService(svc.Service):
             self.log.warning("simulator silent for %.1f s (wall, --sim-timeout): stopping", limit)
             self.stop_reason = "simulator lost"
         for n, heard in self.agent_heard.items():
-            if t - heard > self.args.peer_timeout:
+            if self.peer_silent(f"agent{n}", heard, self.args.peer_timeout, t):
                 self.counts[f"agent_silent:{n}"] += 1  # housekeeping rounds it was silent in
                 if n not in self._agents_silent:  # said at each loss, and at each return below
                     self._agents_silent.add(n)
@@ -488,11 +488,16 @@ def sitl_summary(core: Any, s: Scenario, *, sim_s: float, wall_s: float, routing
         "component_s": {"sim": None, "estimation": None, "planning": None, "routing": round(float(routing_s), 6)},
         "rejected": {"sim": {}, "gcs": core.rejections()},
         "radio": core.radio.counters(),
-        "sitl": {"complete": bool(complete), "base_port": int(base_port), "speedup": float(speedup)},
+        "sitl": {"complete": bool(complete), "base_port": int(base_port), "speedup": float(speedup),
+                 "station_first_sample_s": core.station.first_sample_s},
     }
-    if not complete and out["success"]:
-        # Stopped early: no failure so far is not a success (a later target could still be lost).
-        out["success"] = None
+    if not complete:
+        # Stopped early: no failure so far is not a success (a later target could still be lost), for the
+        # station's figures and the agents' alike (the agents' said true after a Ctrl-C; QA).
+        agents = out.get("agents") or {}
+        for figures in (out, agents, *(agents.get("per_uav") or {}).values()):
+            if isinstance(figures, dict) and figures.get("success"):
+                figures["success"] = None
     return out
 
 

@@ -13,7 +13,9 @@ from                                   action
 vehicle ``n`` (system id 1..N),        the truth feed: the radio's position of
 LOCAL_POSITION_NED                     UAV ``n`` (thesis eq 30's distances)
 vehicle ``n``, other telemetry         forwarded to ``ground`` unchanged
-COTRACK_TARGET_TRUTH (any source)      the station's truth (metrics only)
+COTRACK_TARGET_TRUTH from the          the station's truth (metrics only); from
+simulator (``codec.SIM_SYSID``, 210)   any other system refused
+                                       (``truth_from_unknown_source``)
 agent ``n`` (system id 100 + n)        :meth:`Radio.send`: to the other agents
                                        and the station, lossy and delayed (a
                                        COTRACK_TARGET_ESTIMATE to the station
@@ -128,7 +130,11 @@ class GcsCore:
             self.rejected["bad_data"] += 1
             return []
         if kind == "COTRACK_TARGET_TRUTH":
-            if not self.station.observe(msg, now):
+            # The score of the mission: only the simulator's word counts (one forged frame from
+            # anywhere else made a good mission a failure at t = 9.2e12 s; QA, session 12).
+            if src != codec.SIM_SYSID:
+                self.rejected["truth_from_unknown_source"] += 1
+            elif not self.station.observe(msg, now):
                 self.rejected["malformed"] += 1
             return []
         if 1 <= src <= codec.MAX_UAVS:

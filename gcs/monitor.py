@@ -116,7 +116,7 @@ MAX_REPLY_BYTES = 60000
 #: Refresh of the live view: at least twice a second.
 DEFAULT_INTERVAL_S = 0.5
 DEFAULT_TIMEOUT_S = 3.0
-EXIT_OK, EXIT_NO_GCS = 0, 2
+EXIT_OK, EXIT_NO_GCS, EXIT_INTERRUPTED = 0, 2, 130
 
 #: ArduPlane's custom-mode numbering, which the simulated vehicles report (HEARTBEAT ``custom_mode``).
 ARDUPLANE_MODES: dict[int, str] = {
@@ -646,15 +646,16 @@ def run_live(addr: tuple[str, int], *, interval: float = DEFAULT_INTERVAL_S, tim
             print(f"cotrack monitor: error: {exc}", file=sys.stderr)
             return EXIT_NO_GCS
         except KeyboardInterrupt:
-            return EXIT_OK
+            return EXIT_INTERRUPTED
         frames = 1
         last_answer = time.monotonic()
-        if json_lines:
-            print(json.dumps(snap), flush=True)
-        live = None if json_lines else Live(render(snap, source=source), console=console,
-                                            refresh_per_second=max(4.0, 2.0 / interval), transient=False)
-        try:
-            if live is not None:
+        live = None
+        try:  # from the first snapshot on, Ctrl-C anywhere is the way out (130)
+            if json_lines:
+                print(json.dumps(snap), flush=True)
+            else:
+                live = Live(render(snap, source=source), console=console,
+                            refresh_per_second=max(4.0, 2.0 / interval), transient=False)
                 live.start()
             t_next = time.monotonic() + interval  # the next snapshot an interval after the first, not at once
             while max_frames is None or frames < max_frames:
@@ -681,8 +682,8 @@ def run_live(addr: tuple[str, int], *, interval: float = DEFAULT_INTERVAL_S, tim
                         return EXIT_OK
                 if live is not None:
                     live.update(render(snap, source=source, stale_s=time.monotonic() - last_answer))
-        except KeyboardInterrupt:
-            pass
+        except KeyboardInterrupt:  # the way out of the live view; 130 as every command's Ctrl-C
+            return EXIT_INTERRUPTED
         finally:
             if live is not None:
                 live.stop()

@@ -88,6 +88,10 @@ FIM_DEFINITION = (
 NEES_DEFINITION = "mean over samples and targets of e^T P^-1 e, 4-state error e = x_hat - x_true (4 dof)"
 
 _F64 = NDArray[np.float64]
+#: Truth accepted up to this long after the mission's end [s] (the simulator's last frame).
+_TRUTH_LATE_S = 1.0
+#: Largest truth position or velocity component taken as real [m, m/s]: 10,000 km.
+_TRUTH_MAX = 1e7
 
 
 # ------------------------------------------------------------------ metrics
@@ -427,13 +431,22 @@ class Station:
         """Record truth ``(target_id, n, e, v_n, v_e)`` at ``t`` and score the estimates there.
 
         A sample row is added per distinct truth time; a batch split over
-        several messages of one time fills the same row.
+        several messages of one time fills the same row.  Refused and counted
+        in :attr:`rejected`: a time outside ``[0, duration + 1 s]``
+        (``truth_time``), a row with a non-finite or absurd (above 1e7)
+        value (``nonfinite_truth``), an unknown target.
         """
+        if not (math.isfinite(t) and t >= 0.0 and t <= self.scenario.mission.duration_s + _TRUTH_LATE_S):
+            self.rejected["truth_time"] += 1  # outside the mission: no sample row at a time no one flew
+            return
         cols = []
         for tid, n, e, vn, ve in rows:
             j = self._col.get(int(tid))
             if j is None:
                 self.rejected["unknown_truth_target"] += 1
+                continue
+            if not all(math.isfinite(v) and abs(v) <= _TRUTH_MAX for v in (n, e, vn, ve)):
+                self.rejected["nonfinite_truth"] += 1
                 continue
             self._truth[j] = [n, vn, e, ve]
             self._truth_t[j] = t
@@ -545,6 +558,11 @@ class Station:
     def estimate(self, t: float | None = None) -> dict[int, tuple[_F64, _F64]]:
         """The station's fused estimate ``{target_id: (x, P)}`` at ``t`` (default: newest)."""
         return self.estimator.estimate(t)
+
+    @property
+    def first_sample_s(self) -> float | None:
+        """Truth time of the station's first scored sample (None before any): where its figures begin."""
+        return self._t[0] if self._t else None
 
     @property
     def fim_trace_cumulative(self) -> float:

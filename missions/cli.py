@@ -8,11 +8,13 @@ with code 2; nothing prints a traceback for them.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from cotrack.argtypes import positive_float, positive_int
@@ -182,7 +184,14 @@ def cmd_install_dialect(args: argparse.Namespace) -> int:
     except OSError as exc:  # the OSError names a temporary file of the atomic copy: say the directory
         raise UserError(f"cannot install the dialect into {args.dir or 'pymavlink dialects/v20'}: "
                         f"{exc.strerror or exc}") from None
-    print(f"installed {path}: use `mavlogdump.py --dialect cotrack` and `mavproxy.py --dialect cotrack`")
+    from cotrack.mavlink.dialect import pymavlink_dialects_dir
+
+    if path.parent.resolve() == pymavlink_dialects_dir().resolve():
+        print(f"installed {path}: use `mavlogdump.py --dialect cotrack` and `mavproxy.py --dialect cotrack`")
+    else:  # pymavlink's tools import dialects from their own package only
+        print(f"installed {path}; pymavlink's tools load dialects from {pymavlink_dialects_dir()} only: copy "
+              f"{path.name} there (or run this command without --dir) for `mavlogdump.py --dialect cotrack`, "
+              f"or import it from {path.parent} in your own code (sys.path)")
     return 0
 
 
@@ -219,7 +228,7 @@ def _print_summary(summary: dict[str, Any], out: str | None, no_figures: bool = 
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from cotrack.files import output_dir_refusal
+    from cotrack.files import RUN_OUTPUTS, DirectoryBusy, os_error_text, output_dir_refusal
     from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
     from missions.runner import run_mission
 
@@ -228,10 +237,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     why = output_dir_refusal(out)
     if why:  # refused before the mission, like a bad option (exit 2)
         raise UserError(why)
+    for name in ("trace.csv", *RUN_OUTPUTS):  # a folder where a file goes fails only at the end: say it now
+        if (Path(out) / name).is_dir():
+            raise UserError(f"cannot write {Path(out) / name}: {os.strerror(errno.EISDIR)}")
     try:
         with sigterm_as_interrupt():  # SIGTERM like Ctrl-C: the trace keeps every row up to the stop
             summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(),
                                   figures=not args.no_figures)
+    except DirectoryBusy as exc:  # another run writes there: refused like a bad option (exit 2)
+        raise UserError(os_error_text(exc)) from None
     except KeyboardInterrupt as exc:
         print(f"cotrack: {stopped_by(exc)}; the trace up to there is in {out}/trace.csv", file=sys.stderr)
         return exit_code(exc)
@@ -319,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="re-run the ground station's filter from a run's record",
                        description="Re-run the ground station's filter from the bearings recorded in DIR "
                                    "and check it reproduces the recorded estimates (exit 1 if not).")
-    p.add_argument("dir", help="output directory of `cotrack run`")
+    p.add_argument("dir", help="output directory of `cotrack run` or `cotrack sitl`")
     p.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
     p.set_defaults(func=cmd_replay)
 

@@ -41,7 +41,7 @@ import time
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -227,22 +227,32 @@ def _call(fn: Callable[[Any], Any], item: Any) -> Any:
             os._exit(STOP_EXIT)
 
 
+#: What multiprocessing's forkserver reports for a child whose exit status it could not read.
+_FORKSERVER_UNKNOWN = 255
+
+
 def _dead_worker_text(procs: Sequence[Any]) -> str:
     """Which worker died and how, from the exit codes of the pool's processes (``"a worker process"``
     when none can be told apart from those the pool then stopped itself)."""
-    for p in procs:
-        code = p.exitcode
-        if code is None or code in (0, STOP_EXIT):
-            continue
-        if code < 0:
-            try:
-                how = f"killed by {signal.Signals(-code).name}"
-            except ValueError:
-                how = f"killed by signal {-code}"
-        else:
-            how = f"exited with status {code}"
-        return f"worker process {p.pid} ({how})"
-    return "a worker process"
+    # A signal's death first: the pool may have started a replacement that then exited with a status of
+    # its own as the pool broke (status 255 seen beside the SIGKILLed worker), which is not the cause.
+    dead = [p for p in procs if p.exitcode is not None and p.exitcode not in (0, STOP_EXIT)]
+    if not dead:
+        return "a worker process"
+    p = min(dead, key=lambda q: q.exitcode >= 0)  # the first killed by a signal, else the first that exited
+    code = p.exitcode
+    if code < 0:
+        try:
+            how = f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            how = f"killed by signal {-code}"
+    elif code == _FORKSERVER_UNKNOWN:
+        # multiprocessing's forkserver child: 255 when the forkserver could not pass the status on (seen
+        # for a SIGKILLed worker on a loaded host)
+        how = "died; the forkserver could not tell how, status 255"
+    else:
+        how = f"exited with status {code}"
+    return f"worker process {p.pid} ({how})"
 
 
 def _start_method() -> str:
@@ -461,19 +471,40 @@ class DaskExecutor(SweepExecutor):
             raise ExecutorError(f"the Dask scheduler at {self._address} has no workers "
                                 f"(waited {connect_timeout:g} s): {exc}") from None
         self._futures: list[Any] = []
+        self._timeout = connect_timeout
+        # The cluster's size, kept: asked again after a run whose scheduler died, it raised a traceback (QA).
+        self._nthreads = dict(self.client.nthreads())
+
+    def _cluster_threads(self) -> dict[str, int] | None:
+        """The workers' threads now (the last non-empty kept for :attr:`workers`); None: the scheduler is silent."""
+        try:
+            threads = dict(self.client.nthreads())
+        except Exception:  # noqa: BLE001 - OSError, TimeoutError, CommClosedError: the scheduler is gone
+            return None
+        if threads:  # the size the sweep ran on, not the empty cluster it may end with
+            self._nthreads = threads
+        return threads
 
     @property
     def workers(self) -> int:
-        return max(1, int(sum(self.client.nthreads().values())))
+        return max(1, int(sum(self._nthreads.values())))
 
     def describe(self) -> str:
-        n_proc = len(self.client.nthreads())
+        n_proc = len(self._nthreads)
         return (f"dask cluster {self._address}, {plural(n_proc, 'worker process', 'worker processes')}, "
                 f"{plural(self.workers, 'thread')}")
 
     def run_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Outcome]:
-        from distributed import as_completed as dask_as_completed
+        """See :meth:`SweepExecutor.run_unordered`.
 
+        Raises
+        ------
+        ExecutorBroken
+            The scheduler's connection was lost (its futures are cancelled:
+            they are not yielded as failed missions), or the cluster had no
+            worker, or no answering scheduler, for longer than the connect
+            time-out while missions were queued (it waited for ever; QA).
+        """
         if not items:
             return
         prefix = f"cotrack-sweep-{uuid.uuid4().hex[:12]}"
@@ -485,16 +516,40 @@ class DaskExecutor(SweepExecutor):
             index[fut.key] = i
             futures.append(fut)
         self._futures = futures
-        for fut in dask_as_completed(futures, loop=self.client.loop):
-            i = index[fut.key]
-            try:
-                value = fut.result()
-            except Exception as exc:  # worker lost (KilledWorker), cancelled, deserialisation
-                yield Outcome(i, error=exc)
-            else:
-                yield Outcome(i, value=value)
-            finally:
-                fut.release()  # free the result on the cluster as soon as we hold it
+        pending = list(futures)
+        quiet_since: float | None = None  # since when the cluster has had no worker, or no scheduler
+        while pending:
+            done = [f for f in pending if f.done()]
+            if done:
+                pending = [f for f in pending if not f.done()]
+                quiet_since = None
+            for fut in done:
+                i = index[fut.key]
+                try:
+                    value = fut.result()
+                except Exception as exc:  # worker lost (KilledWorker), cancelled, deserialisation
+                    if isinstance(exc, CancelledError) and self.client.status != "running":
+                        # the scheduler is gone: these missions never ran (not failures of theirs)
+                        raise ExecutorBroken(f"the connection to the Dask scheduler at {self._address} was "
+                                             f"lost ({self.client.status})") from None
+                    yield Outcome(i, error=exc)
+                else:
+                    yield Outcome(i, value=value)
+                finally:
+                    fut.release()  # free the result on the cluster as soon as we hold it
+            if done or not pending:
+                continue
+            time.sleep(_DASK_POLL_S)
+            threads = self._cluster_threads()
+            if threads:
+                quiet_since = None
+                continue
+            now = time.monotonic()
+            quiet_since = now if quiet_since is None else quiet_since
+            if now - quiet_since > max(self._timeout, _DASK_POLL_S):
+                what = "has had no workers" if threads is not None else "has not answered"
+                raise ExecutorBroken(f"the Dask scheduler at {self._address} {what} for {now - quiet_since:.0f} s "
+                                     f"(--connect-timeout {self._timeout:g} s)")
 
     def cancel(self) -> None:
         if self._futures:
@@ -509,6 +564,10 @@ class DaskExecutor(SweepExecutor):
             self.client.close()
             self.client = None
             self._owns = False
+
+
+#: How often a Dask sweep looks at its futures and, while none finishes, at its cluster [s].
+_DASK_POLL_S = 0.2
 
 
 def make_executor(workers: int | None = None, scheduler: str | None = None, *,

@@ -16,6 +16,7 @@ Each function takes plain arrays (the run's trace, see
 
 from __future__ import annotations
 
+import math
 import textwrap
 from pathlib import Path
 from typing import Any
@@ -23,18 +24,24 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.markers import MarkerStyle
 from matplotlib.patches import Ellipse, Rectangle
+from matplotlib.transforms import Affine2D
 
 from cotrack.files import write_atomic
 
 __all__ = ["new_figure", "save_png", "plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all",
            "mission_title"]
 
+# Never tab:blue (the targets' truth) nor tab:cyan (the ground station's estimates) of the map: UAVs 8
+# and 10 were drawn in them (QA, session 12).
 _UAV_COLOURS = ["tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink",
-                "tab:olive", "tab:cyan", "tab:gray", "tab:blue"]
+                "tab:olive", "black", "tab:gray", "goldenrod"]
 #: Per-UAV line styles beside the colours: UAVs with equal values (a lossless radio puts every link at 1.0)
 #: draw one line over another, and a solid line under a dashed one stays visible between the dashes.
 _UAV_STYLES = ["-", "--", "-.", ":"]
+#: Line styles of the uncertainty figure's targets 1-10, 11-20, 21-30 (the colours repeat every ten).
+_TARGET_STYLES = ["-", "--", ":"]
 
 
 def new_figure(w: float = 7.0, h: float = 6.0) -> Figure:
@@ -90,6 +97,13 @@ def _ellipse(ax: Any, centre_ne: np.ndarray, cov_ne: np.ndarray, n_sigma: float 
                          2 * n_sigma * np.sqrt(vals[0]), angle=angle, fill=False, **kw))
 
 
+def _heading_marker(track_ne: np.ndarray) -> MarkerStyle:
+    """A triangle pointing along the track's last step (plot axes: x east, y north); right if it did not move."""
+    d = track_ne[-1] - track_ne[-2] if track_ne.shape[0] >= 2 else np.zeros(2)
+    angle = math.degrees(math.atan2(d[0], d[1])) if np.all(np.isfinite(d)) and np.any(d != 0.0) else 0.0
+    return MarkerStyle(">", transform=Affine2D().rotate_deg(angle))
+
+
 def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m: float,
              uav_ne: np.ndarray, target_ne: np.ndarray, est_ne: np.ndarray | None = None,
              est_cov: np.ndarray | None = None, ground_station_ne: np.ndarray | None = None,
@@ -118,11 +132,17 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
         c = _UAV_COLOURS[u % len(_UAV_COLOURS)]
         ax.plot(uav_ne[:, u, 1], uav_ne[:, u, 0], color=c, lw=1.0, label=f"UAV {u + 1}")
         ax.plot(uav_ne[0, u, 1], uav_ne[0, u, 0], "o", color=c, ms=4)
-        ax.plot(uav_ne[-1, u, 1], uav_ne[-1, u, 0], ">", color=c, ms=6)
+        ax.plot(uav_ne[-1, u, 1], uav_ne[-1, u, 0], marker=_heading_marker(uav_ne[:, u]), color=c, ms=7,
+                ls="none")
     for t in range(target_ne.shape[1]):
         ax.plot(target_ne[:, t, 1], target_ne[:, t, 0], color="tab:blue", lw=1.2,
                 label="targets (truth)" if t == 0 else None)
-        ax.plot(target_ne[-1, t, 1], target_ne[-1, t, 0], "o", color="tab:blue", ms=4)
+        ax.plot(target_ne[-1, t, 1], target_ne[-1, t, 0], "s", color="tab:blue", ms=4)
+    if uav_ne.shape[1]:  # what the markers mean (UAV tracks start at the dot and end at the arrow)
+        ax.plot([], [], "o", color="0.4", ms=4, label="UAV start")
+        ax.plot([], [], ">", color="0.4", ms=6, label="UAV at the end, heading")
+    if target_ne.shape[1]:
+        ax.plot([], [], "s", color="tab:blue", ms=4, label="target at the end")
     if est_ne is not None:
         for t in range(est_ne.shape[0]):
             ax.plot(est_ne[t, 1], est_ne[t, 0], "x", color="tab:cyan", ms=6,
@@ -156,7 +176,9 @@ def plot_uncertainty(path: Path, t: np.ndarray, uncertainty: np.ndarray, thresho
     fig = new_figure(7.0, 4.4)
     ax = fig.add_subplot(1, 1, 1)
     for k, tid in enumerate(target_ids):
-        ax.plot(t, uncertainty[:, k], lw=1.2, label=f"target {tid}")
+        # matplotlib's ten colours repeat: each further ten targets in another line style
+        ax.plot(t, uncertainty[:, k], lw=1.2, ls=_TARGET_STYLES[(k // 10) % len(_TARGET_STYLES)], color=f"C{k % 10}",
+                label=f"target {tid}")
     if agents is not None:
         ax.plot(t, np.nanmin(agents, axis=-1) if agents.ndim == 3 else agents, color="0.5", lw=0.8,
                 ls="--", label="agents (best)")

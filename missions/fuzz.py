@@ -57,6 +57,7 @@ Everything random comes from one ``numpy.random.Generator`` seeded with
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import math
@@ -80,6 +81,7 @@ import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, load_scenario
+from cotrack.files import output_dir_refusal
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from missions.sitl import pid_alive
@@ -131,6 +133,8 @@ _MODES = (11, 12, 15, 0, 10, 99, 2**32 - 1)
 VALID_SHARE = 0.6
 #: A filter's clock further ahead of the mission's than this [s] was pushed by a hostile time stamp.
 _CLOCK_SLACK_S = 1.0
+#: How long ``--connect`` waits for a heartbeat of the running SITL before refusing to fuzz it [s].
+CONNECT_WAIT_S = 5.0
 
 
 # --------------------------------------------------------------------------
@@ -490,9 +494,11 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
         ``by_type``), ``decoder`` (drops by reason, ``missed``: invalid cases
         not counted under their expected reason), ``handled`` (per core:
         messages, ``rejected`` by reason, ``raised``), ``deadline`` (per core
-        the slowest ``handle`` and ``tick`` in ms, and ``misses``: calls
-        longer than one camera frame), ``state`` (frames checked, violations),
-        ``ok``.
+        the slowest ``handle`` and ``tick`` in wall ms and in CPU ms, and
+        ``misses``: calls whose CPU time exceeded one camera frame: the work
+        a hostile input made the core do; on a loaded machine a call's wall
+        time also holds other processes' turns), ``state`` (frames checked,
+        violations), ``ok``.
     """
     from missions.runner import Mission
 
@@ -522,7 +528,8 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
 
     handled: dict[str, Counter] = {k: Counter() for k in cores}
     raised: Counter = Counter()
-    slow: dict[str, list[float]] = {k: [0.0, 0.0, 0] for k in cores}  # max handle s, max tick s, misses
+    # max handle s, max tick s (wall), misses (CPU over budget), max handle s, max tick s (CPU)
+    slow: dict[str, list[float]] = {k: [0.0, 0.0, 0, 0.0, 0.0] for k in cores}
     budget = 1.0 / s.camera.rate_hz
     packets: Counter = Counter()
     by_type: Counter = Counter()
@@ -536,19 +543,24 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
     tried = 0
     order = m.order
 
-    def deliver(name: str, msg: Any, now: float) -> None:
-        core = cores[name]
-        t0 = time.perf_counter()
+    def timed(name: str, call: Callable[[], Any], which: int, what: str) -> Any:
+        """``call()`` (``handle`` for ``which`` 0, ``tick`` for 1), timed in wall and CPU; [] if it raised."""
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
-            replies = core.handle(msg, now)
+            out = call()
         except Exception as exc:  # noqa: BLE001 - the contract says never; count it if it happens
-            raised[f"{name}:{type(exc).__name__}"] += 1
-            replies = []
-        dt = time.perf_counter() - t0
+            raised[f"{name}{what}:{type(exc).__name__}"] += 1
+            out = []
+        dt, dc = time.perf_counter() - t0, time.thread_time() - c0
         sl = slow[name]
-        sl[0] = max(sl[0], dt)
-        if dt > budget:
+        sl[which] = max(sl[which], dt)
+        sl[3 + which] = max(sl[3 + which], dc)
+        if dc > budget:
             sl[2] += 1
+        return out
+
+    def deliver(name: str, msg: Any, now: float) -> None:
+        replies = timed(name, lambda: cores[name].handle(msg, now), 0, "")
         if replies:
             try:
                 m.bus.deliver(list(replies), now)
@@ -573,16 +585,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
                 core = m.bus.routes[key]
                 name = ("sim_bridge" if key == "vehicle"
                         else ("gcs" if key == "gcs" else f"uav_agent.{key.split(':')[1]}"))
-                t0 = time.perf_counter()
-                try:
-                    out = core.tick(now)
-                except Exception as exc:  # noqa: BLE001
-                    raised[f"{name}:tick:{type(exc).__name__}"] += 1
-                    out = []
-                dt = time.perf_counter() - t0
-                slow[name][1] = max(slow[name][1], dt)
-                if dt > budget:
-                    slow[name][2] += 1
+                out = timed(name, functools.partial(core.tick, now), 1, ":tick")
                 m.bus.deliver(out, now)
             frames += 1
             snap = m.sim.truth_snapshot()
@@ -656,6 +659,7 @@ def fuzz_cores(scenario: str | Scenario = "urban-2x3", *, seconds: float = 5.0, 
             r.update({f"station:{k}": int(v) for k, v in getattr(c.station, "rejected", {}).items()})
         rejected[name] = dict(sorted(r.items()))
     deadline = {name: {"max_handle_ms": round(v[0] * 1e3, 3), "max_tick_ms": round(v[1] * 1e3, 3),
+                       "max_handle_cpu_ms": round(v[3] * 1e3, 3), "max_tick_cpu_ms": round(v[4] * 1e3, 3),
                        "budget_ms": round(budget * 1e3, 3), "misses": int(v[2])} for name, v in slow.items()}
     sim_s = (k - 1) * m.dt if k else 0.0
     for u, a in m.agents.items():
@@ -878,6 +882,9 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
             out_dir = Path(tmp.name)
         else:
             out_dir = Path(out)
+            why = output_dir_refusal(out_dir, "--out directory")
+            if why:
+                raise ValueError(why)
         out_dir.mkdir(parents=True, exist_ok=True)
         duration = max(60.0, (seconds + startup_timeout + 30.0) * speedup)
         cmd = [sys.executable, "-m", "missions.sitl", str(scenario), "--out", str(out_dir), "--base-port", str(base),
@@ -895,6 +902,8 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
     else:
         base = int(connect)
         out_dir = Path(sitl_dir) if sitl_dir is not None else None
+        if out_dir is not None and not (out_dir / "sim_bridge.status.json").is_file():
+            raise ValueError(f"--sitl-dir {out_dir}: no SITL output there (no sim_bridge.status.json)")
     d = load_dialect()
     vehicles = {k: _Peer(base + k, key) for k in range(1, n + 1)}
     radio = _Peer(base, key)
@@ -978,6 +987,16 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
             if time.monotonic() > t_up:
                 raise RuntimeError(f"the SITL's clock did not start within {startup_timeout:g} s")
             time.sleep(0.02)
+        # -- a running SITL must answer before it is fuzzed (else every check would fail, blind)
+        t_up = time.monotonic() + min(startup_timeout, CONNECT_WAIT_S)
+        while connect is not None and not heard:
+            keepalive(4)
+            drain()
+            if time.monotonic() > t_up:
+                wait = min(startup_timeout, CONNECT_WAIT_S)
+                raise RuntimeError(f"no SITL answered at base port {base} within {wait:g} s (no vehicle or gcs "
+                                   f"heartbeat on ports {base}..{base + n})")
+            time.sleep(0.05)
         # -- the targets' ports and identities
         agent_ports: list[int] = []
         if out_dir is not None and target == "uav_agent":
@@ -1270,10 +1289,21 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
         try:
             codec.load_signing_key(args.signing_key)
         except (OSError, ValueError) as exc:
-            print(f"{prog}: error: --signing-key: {exc}", file=sys.stderr)
+            print(f"{prog}: error: --signing-key {args.signing_key}: {getattr(exc, 'strerror', None) or exc}",
+                  file=sys.stderr)
             return 2
     if args.flood is not None and args.target != "gcs":
         print(f"{prog}: error: --flood goes with the gcs target (got {args.target})", file=sys.stderr)
+        return 2
+    if args.target == "cores":  # in-process: no SITL to connect to, nothing written
+        given = [f for f, v in (("--connect", args.connect), ("--sitl-dir", args.sitl_dir), ("--out", args.out))
+                 if v is not None]
+        if given:
+            print(f"{prog}: error: {', '.join(given)} go{'es' if len(given) == 1 else ''} with the service targets "
+                  f"(sim_bridge, gcs, uav_agent), not cores", file=sys.stderr)
+            return 2
+    if args.sitl_dir is not None and args.connect is None:
+        print(f"{prog}: error: --sitl-dir goes with --connect (a running SITL's output directory)", file=sys.stderr)
         return 2
     # Counts and rates a run cannot use: refused before anything starts, naming the option.
     for flag, value, whole in (("--flood", args.flood, False), ("--rate", args.rate, False),

@@ -269,7 +269,8 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
     d = Path(run_dir)
     for name in ("estimator.json", "priors.csv", "bearings.csv", "estimates.csv"):
         if not (d / name).is_file():
-            raise FileNotFoundError(f"{d / name}: missing (is {d} the output directory of `cotrack run`?)")
+            raise FileNotFoundError(f"{d / name}: missing (is {d} the output directory of `cotrack run` or "
+                                    f"`cotrack sitl`?)")
     start = _read_start(d / "estimator.json")
     cfg = start.cfg
     records: list[Any] = [start, *_read_priors(d / "priors.csv", cfg)]

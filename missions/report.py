@@ -44,7 +44,10 @@ THESIS: dict[str, Any] = {
     "scenario-1": {"runs": 70, "sensing_range_m": [150, 200, 250, 300],
                    "improvement": "J1 + J2 succeeds 30-40 % more often than J1 alone (Figure 16; conclusion); "
                                   "J1 alone falls steeply as the sensing range shrinks",
-                   "improvement_points": (30.0, 40.0)},
+                   "improvement_points": (30.0, 40.0),
+                   # the issue's two numbers to reach (its statement of the thesis' Figure 16)
+                   "target_gap_range_m": 150.0, "target_gap_points": 30.0,
+                   "target_rate_from_m": 200.0, "target_rate": 0.90},
     "scenario-2": {"runs": 70,
                    "off_mean": 0.55, "off_std": 0.15,
                    "on_gain_points": 30.0,
@@ -255,20 +258,46 @@ def _scenario_1_section(table: dict[str, Any]) -> list[str]:
              "| sensing range [m] | J1 | J1 + J2 | difference [points] | relative | J1 only / J1+J2 only "
              "| McNemar p | thesis |", "|---|---|---|---|---|---|---|---|"]
     lo, hi = th["improvement_points"]
+    gap_at = th["target_gap_range_m"]
     for c in table["comparisons"]:
         rel = "n/a" if c["relative_percent"] is None else f"{c['relative_percent']:+.0f} %"
         diff = "n/a" if c["difference_points"] is None else f"{c['difference_points']:+.1f}"
+        # The thesis gives its 30-40 where J1 alone falls (the short range), not at every range.
+        thesis = f"+{lo:g} to +{hi:g}" if c["sensing_range_m"] == gap_at else ""
         lines.append(f"| {c['sensing_range_m']:g} | {_pct(c['baseline_rate'])} | {_pct(c['treatment_rate'])} | "
                      f"{diff} | {rel} | {c['only_baseline']} / {c['only_treatment']} | "
-                     f"{_num(c['mcnemar_p'], '.3g')} | +{lo:g} to +{hi:g} |")
+                     f"{_num(c['mcnemar_p'], '.3g')} | {thesis} |")
     diffs = [c["difference_points"] for c in table["comparisons"] if c["difference_points"] is not None]
     if diffs:
-        inside = sum(lo <= d <= hi for d in diffs)
         lines += ["", f"Here J1 + J2 changes the success rate by {min(diffs):+.1f} to {max(diffs):+.1f} points "
-                      f"across sensing ranges ({inside} of {plural(len(diffs), 'range')} inside the thesis' "
-                      f"30-40 points, reading its \"30-40 %\" as percentage points; the relative change is "
-                      f"listed too)."]
+                      f"across sensing ranges (the thesis' \"30-40 %\" read as percentage points; the relative "
+                      f"change is listed too)."]
+    lines += ["", "The numbers to reach:", ""] + _scenario_1_targets(table, th)
     return lines
+
+
+def _scenario_1_targets(table: dict[str, Any], th: dict[str, Any]) -> list[str]:
+    """Whether the sweep reaches the two Scenario I numbers (J1 + J2's gap at 150 m, its rate from 200 m)."""
+    gap = next((c for c in table["comparisons"] if c["sensing_range_m"] == th["target_gap_range_m"]), None)
+    out = []
+    if gap is None or gap["difference_points"] is None:
+        out.append(f"* J1 + J2 at least {th['target_gap_points']:g} points above J1 at "
+                   f"{th['target_gap_range_m']:g} m: not measured (no such pair of cases in this sweep).")
+    else:
+        ok = gap["difference_points"] >= th["target_gap_points"]
+        out.append(f"* J1 + J2 at least {th['target_gap_points']:g} points above J1 at {th['target_gap_range_m']:g} "
+                   f"m: {gap['difference_points']:+.1f} points, {'reached' if ok else 'not reached'}.")
+    far = [c for c in table["cases"] if c["objective"] == "j1+j2" and c["sensing_range_m"] >= th["target_rate_from_m"]
+           and c["success_rate"] is not None]
+    if not far:
+        out.append(f"* J1 + J2 success at least {_pct(th['target_rate'])} from {th['target_rate_from_m']:g} m: "
+                   "not measured (no such case in this sweep).")
+    else:
+        ok = all(c["success_rate"] >= th["target_rate"] for c in far)
+        rates = ", ".join(f"{_pct(c['success_rate'])} at {c['sensing_range_m']:g} m" for c in far)
+        out.append(f"* J1 + J2 success at least {_pct(th['target_rate'])} from {th['target_rate_from_m']:g} m: "
+                   f"{rates}, {'reached' if ok else 'not reached'}.")
+    return out
 
 
 def _scenario_2_section(table: dict[str, Any]) -> list[str]:

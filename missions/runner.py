@@ -31,12 +31,13 @@ import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario, config_sha256
-from cotrack.files import RUN_OUTPUTS, naming, write_json
+from cotrack.files import RUN_OUTPUTS, claim_output_dir, naming, write_json
 from cotrack.mavlink.transport import LineWriter
 from cotrack.worldgen import initial_conditions, rng_streams
 from gcs.core import GcsCore
 from gcs.station import mission_summary_head
 from missions.bus import InMemoryBus
+from missions.text import simulated_time_bar
 from sim_bridge.core import SimBridgeCore
 from uav_agent.core import AgentCore
 
@@ -132,9 +133,21 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
         Write the PNG figures (needs ``out_dir``).
     on_step : callable, optional
         Called with the simulated time after every frame (for tests).
+
+    Raises
+    ------
+    cotrack.files.DirectoryBusy
+        Another live run holds ``out_dir`` (:func:`cotrack.files.claim_output_dir`).
     """
+    if out_dir is None:
+        return _run_mission(s, None, progress, figures, on_step)
+    with claim_output_dir(out_dir, "cotrack run"):  # two runs into one folder would mix their files
+        return _run_mission(s, Path(out_dir), progress, figures, on_step)
+
+
+def _run_mission(s: Scenario, out: Path | None, progress: bool, figures: bool,
+                 on_step: Callable[[float], None] | None) -> dict[str, Any]:
     wall0 = time.perf_counter()
-    out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         for name in RUN_OUTPUTS:  # an earlier run's, which an interrupted run would leave beside its trace
@@ -149,13 +162,7 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
 
     bar = None
     if progress:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-        bar = Progress(TextColumn(f"{s.name} seed {s.mission.seed}"), BarColumn(),
-                       TextColumn("{task.completed:.0f}/{task.total:.0f} s"), TimeRemainingColumn(),
-                       transient=True)
-        bar.start()
-        task = bar.add_task("run", total=s.mission.duration_s)
+        bar, task = simulated_time_bar(f"{s.name} seed {s.mission.seed}", s.mission.duration_s)
     try:
         for k in range(n_steps + 1):
             now = k * m.dt

@@ -60,9 +60,10 @@ from typing import Any
 import numpy as np
 
 from cotrack import service as svc
-from cotrack.files import RUN_OUTPUTS, output_dir_refusal
+from cotrack.files import RUN_OUTPUTS, claim_output_dir, os_error_text, output_dir_refusal
 from cotrack.nodes import merge_rejections
 from missions.interrupts import exit_code, signal_number
+from missions.text import plural, simulated_time_bar
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
            "BENCH_SPEEDUPS", "EXIT_CHILD_FAILED", "pid_alive"]
@@ -217,9 +218,11 @@ def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]],
     rejected = dict(out.get("rejected", {}))
     if sim:
         rejected["sim"] = dict(sim.get("core", {}).get("rejected", {}))
-    for st in agents.values():
+    for name, st in agents.items():
+        if not st:  # a killed agent left no statistics: nothing to say (its exit code is in `processes`)
+            continue
         core = st.get("core", {})
-        rejected[f"agent{st.get('uav_id')}"] = merge_rejections(core.get("rejected", {}),
+        rejected[f"agent{name.split('.', 1)[1]}"] = merge_rejections(core.get("rejected", {}),
                                                                 filter=core.get("estimator_rejected"),
                                                                 peers=core.get("peers_rejected"))
     out["rejected"] = rejected
@@ -248,6 +251,8 @@ def merge_summary(gcs_summary: dict[str, Any], stats: dict[str, dict[str, Any]],
     if sim:
         sitl.update({k: sim.get(k) for k in ("achieved_speedup", "lockstep", "lockstep_timeouts",
                                               "frame_lateness_ms", "tick_lag_s", "command_lag_s")})
+        dl = sim.get("deadline") or {}
+        sitl["deadline"] = {k: dl.get(k) for k in ("frames", "frames_missed", "stalls", "stall_wall_s")}
     out["sitl"] = sitl
     return out
 
@@ -412,122 +417,122 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     why = output_dir_refusal(out_dir)
     if why:
         raise SitlError(why, 2)
-    key_source = "--signing-key"
-    if not signing_key and s.mission.signing_key_file:
-        signing_key, key_source = s.mission.signing_key_file, "mission.signing_key_file"
-    if signing_key:
-        from cotrack.mavlink.codec import load_signing_key
+    try:
+        lock = claim_output_dir(out_dir, "cotrack sitl")
+    except OSError as exc:  # another launcher writes there (its logs and tlogs would be overwritten)
+        raise SitlError(os_error_text(exc), 2) from None
+    with lock:
+        key_source = "--signing-key"
+        if not signing_key and s.mission.signing_key_file:
+            signing_key, key_source = s.mission.signing_key_file, "mission.signing_key_file"
+        if signing_key:
+            from cotrack.mavlink.codec import load_signing_key
+
+            try:
+                load_signing_key(signing_key)
+            except (OSError, ValueError) as exc:
+                raise SitlError(f"{key_source} {signing_key}: {getattr(exc, 'strerror', None) or exc}", 2) from None
+            signing_key = str(Path(signing_key).resolve())
+        scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
+        children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
+                                 duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
+                                 figures=figures, lockstep=lockstep, sim_timeout=sim_timeout,
+                                 external_agents=tuple(int(u) for u in external_agents), plan_inline=plan_inline)
+        for c in children:
+            for p in (c.status_path, c.stats):
+                p.unlink(missing_ok=True)
+        (out_dir / "station_journal.csv").unlink(missing_ok=True)  # a new mission starts a new record
+        # (cotrack.files, not missions.runner: an import here would grow every child's reported peak
+        # memory, which Linux carries from the forking launcher into the exec'd child)
+        for name in RUN_OUTPUTS:  # an earlier run's summary, record and figures must not pass for this one's
+            (out_dir / name).unlink(missing_ok=True)
+        policy = _RestartPolicy(restart, max_restarts, restart_delay) if restart else None
+
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        env["PYTHONPATH"] = os.pathsep.join([str(_PROJECT_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+
+        def on_signal(signum: int, frame: Any) -> None:
+            raise _Stop(signum)
+
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        wall0 = time.monotonic()
+        bar = None
+        try:
+            for line in plan.lines():
+                say(line)
+            for c in children:
+                c.start(env)
+            _write_processes(out_dir, base_port, children)
+            sim = children[0]
+            deadline = time.monotonic() + startup_timeout
+            while True:
+                _check_children(children, allow_done=False)
+                st = sim.status()
+                if st is not None and st.get("clock_started"):
+                    break
+                if time.monotonic() > deadline:
+                    raise SitlError(_format_plan_error(children, startup_timeout))
+                time.sleep(0.05)
+            say(f"mission clock started ({time.monotonic() - wall0:.1f} s after launch); "
+                f"{s.mission.duration_s:g} s simulated at {speedup:g}x")
+            if progress:
+                bar, task = simulated_time_bar(f"SITL {s.name}", s.mission.duration_s,
+                                               "{task.completed:.1f}/{task.total:.0f} s simulated")
+            # Running: until the simulator has finished the mission.
+            while sim.poll() is None:
+                if _supervise(children, policy, env, say) and policy is not None:
+                    _write_processes(out_dir, base_port, children)
+                if bar is not None:
+                    st = sim.status() or {}
+                    bar.update(task, completed=float(st.get("sim_t", 0.0)))
+                time.sleep(0.1)
+            st = sim.status() or {}
+            if sim.returncode != 0 or st.get("state") != "done":
+                raise SitlError(_sim_death(children, sim_timeout, grace_s, say))
+            if bar is not None:
+                bar.update(task, completed=s.mission.duration_s)
+                bar.stop()
+                bar = None
+            # Finishing: the agents stop on "mission complete", the gcs writes the summary.
+            deadline = time.monotonic() + finish_timeout
+            while any(c.poll() is None for c in children):
+                _check_children(children, allow_done=True)
+                if time.monotonic() > deadline:
+                    late = [c.name for c in children if c.poll() is None]
+                    raise SitlError(f"services still running {finish_timeout:g} s after the mission ended: "
+                                    f"{', '.join(late)}")
+                time.sleep(0.05)
+            _check_children(children, allow_done=True)
+        except _Stop as stop:
+            _quiet_signals()
+            if bar is not None:
+                bar.stop()
+            say(f"{stop}: stopping the SITL")
+            _terminate(children, grace_s)
+            _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, stop.args[0])
+            raise KeyboardInterrupt(stop.signum) from None
+        except BaseException as exc:
+            _quiet_signals()  # a second Ctrl-C must not interrupt the clean-up
+            if bar is not None:
+                bar.stop()
+            _terminate(children, grace_s)
+            _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, _stop_text(exc))
+            raise
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
         try:
-            load_signing_key(signing_key)
+            gcs_summary = json.loads((out_dir / "summary.json").read_text())
         except (OSError, ValueError) as exc:
-            raise SitlError(f"{key_source} {signing_key}: {getattr(exc, 'strerror', None) or exc}", 2) from None
-        signing_key = str(Path(signing_key).resolve())
-    scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
-    children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
-                             duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
-                             figures=figures, lockstep=lockstep, sim_timeout=sim_timeout,
-                             external_agents=tuple(int(u) for u in external_agents), plan_inline=plan_inline)
-    for c in children:
-        for p in (c.status_path, c.stats):
-            p.unlink(missing_ok=True)
-    (out_dir / "station_journal.csv").unlink(missing_ok=True)  # a new mission starts a new record
-    # (cotrack.files, not missions.runner: an import here would grow every child's reported peak
-    # memory, which Linux carries from the forking launcher into the exec'd child)
-    for name in RUN_OUTPUTS:  # an earlier run's summary, record and figures must not pass for this one's
-        (out_dir / name).unlink(missing_ok=True)
-    policy = _RestartPolicy(restart, max_restarts, restart_delay) if restart else None
-
-    env = dict(os.environ)
-    env["PYTHONUNBUFFERED"] = "1"
-    env["PYTHONPATH"] = os.pathsep.join([str(_PROJECT_ROOT), *filter(None, [env.get("PYTHONPATH")])])
-
-    def on_signal(signum: int, frame: Any) -> None:
-        raise _Stop(signum)
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    wall0 = time.monotonic()
-    bar = None
-    try:
-        for line in plan.lines():
-            say(line)
-        for c in children:
-            c.start(env)
-        _write_processes(out_dir, base_port, children)
-        sim = children[0]
-        deadline = time.monotonic() + startup_timeout
-        while True:
-            _check_children(children, allow_done=False)
-            st = sim.status()
-            if st is not None and st.get("clock_started"):
-                break
-            if time.monotonic() > deadline:
-                raise SitlError(_format_plan_error(children, startup_timeout))
-            time.sleep(0.05)
-        say(f"mission clock started ({time.monotonic() - wall0:.1f} s after launch); "
-            f"{s.mission.duration_s:g} s simulated at {speedup:g}x")
-        if progress:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            bar = Progress(TextColumn(f"SITL {s.name}"), BarColumn(),
-                           TextColumn("{task.completed:.1f}/{task.total:.0f} s simulated"), TimeRemainingColumn(),
-                           transient=True)
-            bar.start()
-            task = bar.add_task("sitl", total=s.mission.duration_s)
-        # Running: until the simulator has finished the mission.
-        while sim.poll() is None:
-            if _supervise(children, policy, env, say) and policy is not None:
-                _write_processes(out_dir, base_port, children)
-            if bar is not None:
-                st = sim.status() or {}
-                bar.update(task, completed=float(st.get("sim_t", 0.0)))
-            time.sleep(0.1)
-        st = sim.status() or {}
-        if sim.returncode != 0 or st.get("state") != "done":
-            raise SitlError(_sim_death(children, sim_timeout, grace_s, say))
-        if bar is not None:
-            bar.update(task, completed=s.mission.duration_s)
-            bar.stop()
-            bar = None
-        # Finishing: the agents stop on "mission complete", the gcs writes the summary.
-        deadline = time.monotonic() + finish_timeout
-        while any(c.poll() is None for c in children):
-            _check_children(children, allow_done=True)
-            if time.monotonic() > deadline:
-                late = [c.name for c in children if c.poll() is None]
-                raise SitlError(f"services still running {finish_timeout:g} s after the mission ended: "
-                                f"{', '.join(late)}")
-            time.sleep(0.05)
-        _check_children(children, allow_done=True)
-    except _Stop as stop:
-        _quiet_signals()
-        if bar is not None:
-            bar.stop()
-        say(f"{stop}: stopping the SITL")
-        _terminate(children, grace_s)
-        _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, stop.args[0])
-        raise KeyboardInterrupt(stop.signum) from None
-    except BaseException as exc:
-        _quiet_signals()  # a second Ctrl-C must not interrupt the clean-up
-        if bar is not None:
-            bar.stop()
-        _terminate(children, grace_s)
-        _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, _stop_text(exc))
-        raise
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-
-    try:
-        gcs_summary = json.loads((out_dir / "summary.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise SitlError(f"the gcs wrote no summary ({exc}); see {children[1].log}") from None
-    summary = _completed_summary(gcs_summary, children, wall0, say)
-    try:
-        svc.write_json(out_dir / "summary.json", summary)
-    except OSError as exc:
-        raise SitlError(f"cannot write {out_dir / 'summary.json'}: {exc.strerror or exc}") from None
-    return summary
+            raise SitlError(f"the gcs wrote no summary ({exc}); see {children[1].log}") from None
+        summary = _completed_summary(gcs_summary, children, wall0, say)
+        try:
+            svc.write_json(out_dir / "summary.json", summary)
+        except OSError as exc:
+            raise SitlError(f"cannot write {out_dir / 'summary.json'}: {exc.strerror or exc}") from None
+        return summary
 
 
 def _read_stats(children: Sequence[Child]) -> dict[str, dict[str, Any]]:
@@ -545,7 +550,11 @@ def _completed_summary(gcs_summary: dict[str, Any], children: list[Child], wall0
     if gcs_restarts:
         # A restarted gcs starts its station afresh: the station's figures (success, uncertainty, RMSE,
         # FIM, link series) cover the mission from its last restart only; say so, not "the mission".
-        since = max((t for t in gcs_restarts if t is not None), default=None)
+        # From the restarted station's own first sample (the launcher's restart time is when it saw the
+        # old gcs die: the new one was up, and scoring, seconds later; QA).
+        since = summary["sitl"].get("station_first_sample_s")
+        if since is None:
+            since = max((t for t in gcs_restarts if t is not None), default=None)
         summary["sitl"]["station_from_s"] = since
         say(f"the gcs was restarted (last at t={since} s): the station's figures cover the mission from there on")
     return summary
@@ -561,12 +570,17 @@ def launcher_summary_head(s: Any, base_port: int, speedup: float) -> dict[str, A
             "sitl": {"complete": False, "base_port": int(base_port), "speedup": float(speedup)}}
 
 
+#: Between a dead child's exit and the tail of its log in the launcher's report.
+_LOG_TAIL_SEP = "; last lines of "
+
+
 def _stop_text(exc: BaseException) -> str:
     """Why the launcher stopped the mission, in one line (the first of a SitlError's report)."""
     if isinstance(exc, KeyboardInterrupt):
         return "SIGINT"
     text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+    # the first line, without the pointer to the log tail that follows it in the report
+    return text.splitlines()[0].split(_LOG_TAIL_SEP)[0] if text else type(exc).__name__
 
 
 def _write_stopped_summary(out_dir: Path, children: list[Child], s: Any, base_port: int, speedup: float,
@@ -679,8 +693,8 @@ def _exit_text(code: int | None) -> str:
 
 
 def _death_report(c: Child, when: str) -> str:
-    msg = (f"{c.name} exited with {_exit_text(c.returncode)}{' ' + when if when else ''}; "
-           f"last lines of {c.log}:\n{c.log_tail()}")
+    msg = (f"{c.name} exited with {_exit_text(c.returncode)}{' ' + when if when else ''}{_LOG_TAIL_SEP}"
+           f"{c.log}:\n{c.log_tail()}")
     try:
         free = shutil.disk_usage(c.out).free
     except OSError:
@@ -771,7 +785,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         print(f"{prog}: error: --max-restarts and --restart-delay must not be negative", file=sys.stderr)
         return svc.EXIT_USAGE
     if not 0 <= args.base_port <= 65535 - svc.MONITOR_OFFSET:
-        print(f"{prog}: error: --base-port must be in 0..{65535 - svc.MONITOR_OFFSET}", file=sys.stderr)
+        print(f"{prog}: error: --base-port must be in 0..{65535 - svc.MONITOR_OFFSET} (got {args.base_port})",
+              file=sys.stderr)
         return svc.EXIT_USAGE
     quiet = args.quiet or args.json
     echo = None if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
@@ -815,6 +830,11 @@ def _print_summary(summary: dict[str, Any], out: str | Path | None, figures: boo
     sitl = summary.get("sitl", {})
     print(f"  {summary['sim_s']:g} s simulated in {summary['wall_s']:.1f} s wall "
           f"(achieved {sitl.get('achieved_speedup')}x), failsafe entries {summary.get('failsafe_entries')}")
+    late = sitl.get("deadline") or {}
+    if late.get("frames_missed") or late.get("stalls"):  # the mission did not run on its schedule
+        print(f"  frames started late: {late.get('frames_missed')} of {late.get('frames')}"
+              + (f"; the simulator stalled {plural(late['stalls'], 'time')} ({late.get('stall_wall_s')} s wall) "
+                 "and resumed its schedule" if late.get("stalls") else ""))
     for name, p in summary.get("processes", {}).items():
         print(f"  {name:12s} pid {p.get('pid')}: {p.get('packets_in')} in / {p.get('packets_out')} out, "
               f"{p.get('dropped_total')} dropped, CPU {p.get('cpu_s')} s"

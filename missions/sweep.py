@@ -57,6 +57,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import errno
 import functools
 import importlib
 import json
@@ -76,7 +77,8 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
-from cotrack.files import is_disk_full, naming, os_error_text, output_dir_refusal, write_atomic
+from cotrack.files import (DirectoryLock, claim_output_dir, is_disk_full, naming, os_error_text, output_dir_refusal,
+                           write_atomic)
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
 from missions.environment import describe_environment, reference_loop_s
@@ -691,7 +693,7 @@ def _comparisons(spec: SweepSpec, by_case: dict[str, list[dict[str, Any]]],
                         "difference_points": _round(100.0 * (sb - sa) / n, 3) if n else None,
                         "relative_percent": _round(100.0 * (sb - sa) / sa, 3) if sa else None,
                         "only_baseline": only_a, "only_treatment": only_b,
-                        "mcnemar_p": _round(stats.mcnemar_exact(only_a, only_b), 6)})
+                        "mcnemar_p": _sig(stats.mcnemar_exact(only_a, only_b), 4)})
     elif spec.name == "scenario-2":
         # the thesis' comparison (off against beta alone), ours (off against relays), and what the relays add
         for a, b in (("comm-off", "comm-on"), ("comm-off", "comm-on-relays"), ("comm-on", "comm-on-relays")):
@@ -774,8 +776,9 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
         Another sweep's directory, runs without ``resume``, a damaged row or ``sweep.json``.
     """
     runs_path, meta_path = out / RUNS_FILE, out / META_FILE
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"{out}: not a directory")
+    blocker = next((p for p in (out, *out.parents) if p.exists()), None)  # the nearest folder that is there
+    if blocker is not None and not blocker.is_dir():  # a file where the folder (or one above it) goes
+        raise SweepError(f"cannot use the output directory {out}: {os.strerror(errno.ENOTDIR)}")
     rows, unreadable = _read_checked(runs_path)
     if rows and not resume:
         raise SweepError(f"{runs_path} already holds {plural(len(rows), 'run')}: pass --resume to complete "
@@ -934,11 +937,16 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
     assert executor is not None
     started = False  # from here on the directory is this sweep's: an interrupt says what it keeps
     tmp_root: str | None = None
+    lock: DirectoryLock | None = None
     try:
         try:
             why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
             if why:
                 raise SweepError(why)
+            try:  # a second sweep into the folder would interleave its rows with this one's
+                lock = claim_output_dir(out_dir, "cotrack sweep")
+            except OSError as exc:
+                raise SweepError(os_error_text(exc)) from None
             _init_dir(out_dir, meta)
             started = True
             done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
@@ -964,6 +972,9 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         _remove_final_files(out_dir)  # an interrupt inside write_outputs leaves part of the table
         raise SweepInterrupted(_recorded(out_dir / RUNS_FILE, expected), len(tasks), out_dir / RUNS_FILE,
                                exc) from None
+    finally:
+        if lock is not None:
+            lock.release()
     return table
 
 

@@ -1,8 +1,10 @@
-"""Wording shared by the commands' messages, reports and figure titles."""
+"""Wording shared by the commands' messages, reports and figure titles, and their progress bars."""
 
 from __future__ import annotations
 
-__all__ = ["plural"]
+from typing import Any
+
+__all__ = ["plural", "simulated_time_bar"]
 
 
 def plural(n: int, noun: str, plural_noun: str | None = None) -> str:
@@ -18,3 +20,15 @@ def plural(n: int, noun: str, plural_noun: str | None = None) -> str:
         The plural where it is not ``noun + "s"``.
     """
     return f"{n} {noun if n == 1 else (plural_noun if plural_noun is not None else noun + 's')}"
+
+
+def simulated_time_bar(label: str, total_s: float, done_format: str = "{task.completed:.0f}/{task.total:.0f} s") -> Any:
+    """A started rich progress bar over ``total_s`` simulated seconds (on stderr, gone when stopped).
+
+    Returns ``(bar, task)``: ``bar.update(task, completed=t)`` as the mission goes, ``bar.stop()`` at its end.
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn(label), BarColumn(), TextColumn(done_format), TimeRemainingColumn(), transient=True)
+    bar.start()
+    return bar, bar.add_task("mission", total=total_s)

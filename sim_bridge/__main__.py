@@ -40,7 +40,12 @@ any ground station) may command the vehicles, as on a real autopilot; with
 
 Deadlines (statistics and status file, key ``deadline``): ``frames_missed``
 counts frames that started more than one frame period (wall, at the
-speedup) after their schedule; per agent, the lag of its attitude commands
+speedup) after their schedule; ``stalls`` the times the simulator fell
+more than :data:`STALL_WALL_S` behind (a suspended or starved process),
+after which its schedule restarts from the frame it is at instead of
+running the missed frames back to back (which its agents could not follow:
+22 missed periods after an 8 s SIGSTOP; QA), with ``stall_wall_s`` their
+total; per agent, the lag of its attitude commands
 (simulated time between the frame a command was computed for and the frame
 it reached the vehicle) and, per service, the lag of its tick reports,
 each as :class:`cotrack.service.Deadline` (``late_frames``,
@@ -66,13 +71,16 @@ from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address, stamp
 from cotrack import service as svc
 
-__all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S"]
+__all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S", "STALL_WALL_S"]
 
 _MAV_SEVERITY_NOTICE = 5
 _MAV_SEVERITY_INFO = 6
 #: Wall seconds an agent's address must be silent before another address may speak for it
 #: (a restarted agent; a live one sends every frame).
 AGENT_MOVE_QUIET_S = 1.0
+#: Wall seconds behind its schedule after which the simulator restarts the schedule from the frame it is at
+#: (see the module's Deadlines): far beyond a loaded machine's backlog, which it still catches up.
+STALL_WALL_S = 1.0
 
 
 class _TraceWriter(LineWriter):
@@ -142,6 +150,8 @@ class SimService(svc.Service):
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
         self.tick_deadline: dict[str, svc.Deadline] = {}
         self.frames_missed = 0  # frames started more than a frame period (wall, at the speedup) late
+        self.stalls = 0         # times the schedule fell more than STALL_WALL_S behind and was restarted
+        self.stall_wall_s = 0.0
         self.late_commands: list[tuple[float, int, str, float]] = []  # the first few, for diagnosis
         self.synced: dict[str, float] = {}          # service -> latest simulated time it reported ticking
         self.sync_lag: dict[str, svc.Series] = {}   # sim seconds the services' ticks trail the simulator
@@ -444,6 +454,15 @@ class SimService(svc.Service):
             self.lateness.add(late)
             if late > self.frame_dt / self.speedup:
                 self.frames_missed += 1
+            if late > STALL_WALL_S and not self.lockstep:
+                # Suspended or starved: resume the schedule from this frame (the mission runs late by
+                # the stall) rather than sprint through the missed frames faster than anyone can follow.
+                wall0 += late
+                self.stalls += 1
+                self.stall_wall_s += late
+                self.log.warning("the simulator fell %.1f s (wall) behind its schedule at t=%.1f s (a suspended or "
+                                 "starved process): its clock resumes from here instead of running %d frames "
+                                 "back to back", late, self.now, int(late * self.speedup / self.frame_dt))
             self._frame(k)
             self._housekeeping()
             self.write_status("running", sim_t=round(self.now, 3))
@@ -505,6 +524,7 @@ class SimService(svc.Service):
         """Frames started late, the agents' command and the services' tick deadlines (module docstring)."""
         return {"frame_s": self.frame_dt, "period_s": self.s.planner.period_s,
                 "frames": len(self.lateness.values), "frames_missed": self.frames_missed,
+                "stalls": self.stalls, "stall_wall_s": round(self.stall_wall_s, 3),
                 "commands": {str(n): d.summary() for n, d in self.command_deadline.items()},
                 "ticks": {k: d.summary() for k, d in sorted(self.tick_deadline.items())}}
 

@@ -58,8 +58,12 @@ FILE_TRANSFER_PROTOCOL, never for setpoints):
   PARAM_REQUEST_LIST), MISSION_REQUEST_LIST (MISSION_COUNT 0), a mission
   upload, clear, item or current-item request (MISSION_ACK
   MAV_MISSION_UNSUPPORTED), COMMAND_LONG / COMMAND_INT REQUEST_MESSAGE /
-  REQUEST_AUTOPILOT_CAPABILITIES / GET_HOME_POSITION / SET_MESSAGE_INTERVAL;
-  any other command is answered MAV_RESULT_UNSUPPORTED.
+  REQUEST_AUTOPILOT_CAPABILITIES / GET_HOME_POSITION; any other command is
+  answered MAV_RESULT_UNSUPPORTED.
+* SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL: the rate of a streamed
+  message on the requester's link only (the agent's, or the ground
+  stations'), as ArduPilot keeps rates per channel; see
+  :meth:`SimBridgeCore._set_message_interval`.
 
 Replies go to ``agent:N`` when the sender is agent ``100 + N``, else to
 ``ground``.  Anything else is ignored and counted in :attr:`rejected`
@@ -176,6 +180,7 @@ _FTP_PAYLOAD_LEN = 251
 # MAV_CMD numbers used here (common.xml).
 _CMD_DO_SET_MODE = 176
 _CMD_GET_HOME_POSITION = 410
+_CMD_GET_MESSAGE_INTERVAL = 510
 _CMD_SET_MESSAGE_INTERVAL = 511
 _CMD_REQUEST_MESSAGE = 512
 _CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
@@ -298,6 +303,10 @@ class SimBridgeCore:
         self._events_done = -1
         self._next_telemetry = 0.0
         self._next_slow = 0.0
+        # SET_MESSAGE_INTERVAL, per link as ArduPilot keeps it per channel: (destination, vehicle
+        # index, message id) -> interval [s] (> 0) or -1.0 (off), and the next time each is due.
+        self._intervals: dict[tuple[str, int, int], float] = {}
+        self._next_due: dict[tuple[str, int, int], float] = {}
 
         # Random streams of the scenario seed (cotrack.worldgen.STREAMS).
         self._motion_rng = rng_stream(s.mission.seed, "motion")
@@ -463,9 +472,33 @@ class SimBridgeCore:
         return stamp(msg, int(self.uav_ids[i]), codec.VEHICLE_COMPID)
 
     def _both(self, i: int, msg: Any) -> list[Outgoing]:
-        """To the vehicle's agent and to the external ground station (one object)."""
+        """To the vehicle's agent and to the external ground station (one object), each at its link's rate."""
         m = self._vehicle(i, msg)
-        return [Outgoing(agent(int(self.uav_ids[i])), m), Outgoing(GROUND, m)]
+        own = agent(int(self.uav_ids[i]))
+        if not self._intervals:  # the scenario's rates on every link (the usual case)
+            return [Outgoing(own, m), Outgoing(GROUND, m)]
+        mid = m.get_msgId()
+        return [Outgoing(dest, m) for dest in (own, GROUND) if self._due(dest, i, mid)]
+
+    def _due(self, dest: str, i: int, msg_id: int) -> bool:
+        """Whether a streamed message goes to ``dest`` now (its SET_MESSAGE_INTERVAL; at most the stream's rate).
+
+        A set interval keeps its phase (due times ``t0 + k interval``), so an
+        interval that is not a multiple of the stream's period averages to its
+        rate; after a gap longer than one interval it restarts from now.
+        """
+        key = (dest, i, msg_id)
+        interval = self._intervals.get(key)
+        if interval is None:
+            return True
+        if interval < 0.0:
+            return False
+        t = self.time
+        due = self._next_due.get(key, -math.inf)
+        if t < due - _EPS_T:
+            return False
+        self._next_due[key] = due + interval if t - due < interval else t + interval
+        return True
 
     def _slow_telemetry(self, t: float) -> list[Outgoing]:
         """HEARTBEAT, SYS_STATUS and SYSTEM_TIME of every vehicle (1 Hz)."""
@@ -504,7 +537,15 @@ class SimBridgeCore:
         return self.d.MAVLink_sys_status_message(present, present, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
 
     def _telemetry(self, t: float) -> list[Outgoing]:
-        """ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GIMBAL_DEVICE_ATTITUDE_STATUS."""
+        """ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GIMBAL_DEVICE_ATTITUDE_STATUS of every vehicle."""
+        out: list[Outgoing] = []
+        for i, msgs in enumerate(self._telemetry_rows(t)):
+            for m in msgs:
+                out.extend(self._both(i, m))
+        return out
+
+    def _telemetry_rows(self, t: float) -> list[tuple[Any, ...]]:
+        """Per vehicle, its telemetry messages at ``t`` (not yet stamped with its ids)."""
         d, s, st = self.d, self.s, self.uav
         v = s.uavs.speed_mps
         ms = _ms(t)
@@ -518,11 +559,11 @@ class SimBridgeCore:
         flags = d.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME
         lock = d.GIMBAL_DEVICE_FLAGS_YAW_LOCK
         frames = self._gimbal_frame.tolist()
-        out: list[Outgoing] = []
+        rows: list[tuple[Any, ...]] = []
         for i in range(len(self.uav_ids)):
             lat, lon, h = self._geodetic(north[i], east[i], -alt[i])
             g_flags = flags | (lock if frames[i] == _GIMBAL_EARTH else 0)
-            msgs = (
+            rows.append((
                 d.MAVLink_attitude_message(ms, roll[i], 0.0, chi[i], roll_rate[i], 0.0, yaw_rate[i]),
                 d.MAVLink_global_position_int_message(
                     ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(h * 1e3)),
@@ -530,10 +571,8 @@ class SimBridgeCore:
                 d.MAVLink_local_position_ned_message(ms, north[i], east[i], -alt[i], vn[i], ve[i], 0.0),
                 d.MAVLink_gimbal_device_attitude_status_message(
                     0, 0, ms, g_flags, q[i], math.nan, math.nan, math.nan, 0, chi[i], yaw_rate[i], 1),
-            )
-            for m in msgs:
-                out.extend(self._both(i, m))
-        return out
+            ))
+        return rows
 
     def _gimbal_quaternions(self) -> list[list[float]]:
         """Earth-frame attitude of each camera (gimbal frame, x = optical axis) as ``[w, x, y, z]``.
@@ -797,22 +836,85 @@ class SimBridgeCore:
             reply = self._autopilot_version(i)
             return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
         if cmd == _CMD_SET_MESSAGE_INTERVAL:
-            # Accepted so ground stations proceed; the rates are the scenario's.
-            self._count["message_interval_requests"] += 1
-            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src)]
+            return [self._ack(i, cmd, self._set_message_interval(i, msg.param1, msg.param2, src[0]), src)]
+        if cmd == _CMD_GET_MESSAGE_INTERVAL:
+            if not _finite(msg.param1):
+                self.rejected["nan"] += 1
+                return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
+            mid = int(msg.param1)
+            reply = d.MAVLink_message_interval_message(mid, self._interval_us(src[0], i, mid))
+            return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
         self._count["unsupported_commands"] += 1
         return [self._ack(i, cmd, d.MAV_RESULT_UNSUPPORTED, src)]
 
+    def _stream_period_s(self, msg_id: int) -> float | None:
+        """The scenario's period of a streamed message (``mission.telemetry_hz`` or 1 Hz), None if not streamed."""
+        d = self.d
+        if msg_id in (d.MAVLINK_MSG_ID_ATTITUDE, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                      d.MAVLINK_MSG_ID_LOCAL_POSITION_NED, d.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS):
+            return 1.0 / self.s.mission.telemetry_hz
+        if msg_id in (d.MAVLINK_MSG_ID_HEARTBEAT, d.MAVLINK_MSG_ID_SYS_STATUS, d.MAVLINK_MSG_ID_SYSTEM_TIME):
+            return 1.0
+        return None
+
+    def _set_message_interval(self, i: int, msg_id: Any, interval_us: Any, dest: str) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for the requester's link; the MAV_RESULT.
+
+        ``interval_us`` -1 stops the message, 0 restores the scenario's rate,
+        a positive value sets the interval (no faster than the stream: the
+        telemetry is computed at ``mission.telemetry_hz``, the slow messages
+        at 1 Hz).  Only the requester's link changes (``agent:N`` or the
+        ground stations), as ArduPilot keeps rates per channel: a ground
+        station cannot starve the agent of its vehicle's position.  HEARTBEAT
+        stays at 1 Hz (the link's liveness: DENIED); a message the vehicle
+        does not stream is UNSUPPORTED.
+        """
+        d = self.d
+        if not _finite(msg_id, interval_us) or not float(msg_id).is_integer():
+            self.rejected["nan" if not _finite(msg_id, interval_us) else "bad_message_interval"] += 1
+            return d.MAV_RESULT_DENIED
+        mid, us = int(msg_id), float(interval_us)
+        if self._stream_period_s(mid) is None:
+            self._count["message_interval_unsupported"] += 1
+            return d.MAV_RESULT_UNSUPPORTED
+        if mid == d.MAVLINK_MSG_ID_HEARTBEAT or (us < 0.0 and us != -1.0):
+            self.rejected["bad_message_interval"] += 1
+            return d.MAV_RESULT_DENIED
+        key = (dest, i, mid)
+        self._next_due.pop(key, None)
+        if us == 0.0:
+            self._intervals.pop(key, None)
+        else:
+            self._intervals[key] = -1.0 if us < 0.0 else us * 1e-6
+        self._count["message_interval_set"] += 1
+        return d.MAV_RESULT_ACCEPTED
+
+    def _interval_us(self, dest: str, i: int, msg_id: int) -> int:
+        """MESSAGE_INTERVAL.interval_us on ``dest``'s link: the rate in force, -1 if off or not streamed."""
+        period = self._stream_period_s(msg_id)
+        if period is None:
+            return -1
+        interval = self._intervals.get((dest, i, msg_id))
+        if interval is None:
+            return int(round(period * 1e6))
+        return -1 if interval < 0.0 else int(round(max(interval, period) * 1e6))
+
     def _requested_message(self, i: int, msg_id: int) -> Any | None:
-        """A message MAV_CMD_REQUEST_MESSAGE may ask for, or None."""
-        if msg_id == self.d.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+        """A message MAV_CMD_REQUEST_MESSAGE may ask for (as it is now), or None."""
+        d = self.d
+        if msg_id == d.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self._autopilot_version(i)
-        if msg_id == self.d.MAVLINK_MSG_ID_HOME_POSITION:
+        if msg_id == d.MAVLINK_MSG_ID_HOME_POSITION:
             return self._home_position(i)
-        if msg_id == self.d.MAVLINK_MSG_ID_HEARTBEAT:
+        if msg_id == d.MAVLINK_MSG_ID_HEARTBEAT:
             return self._heartbeat(i)
-        if msg_id == self.d.MAVLINK_MSG_ID_SYS_STATUS:
+        if msg_id == d.MAVLINK_MSG_ID_SYS_STATUS:
             return self._sys_status(i)
+        if msg_id == d.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return d.MAVLink_system_time_message(0, _ms(self.time))
+        for m in self._telemetry_rows(self.time)[i]:
+            if m.get_msgId() == msg_id:
+                return m
         return None
 
     def _autopilot_version(self, i: int) -> Any:

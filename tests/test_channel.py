@@ -187,6 +187,21 @@ def test_batch_equals_best_paths(alpha: float, span: float, rtol: float):
         assert np.any(link_matrix(p, cfg) == 0.0)  # the underflow case is exercised
 
 
+def test_a_node_at_a_non_finite_position_carries_no_path_in_both_routers():
+    """One node at NaN or inf (a UAV whose position is unknown) has probability 0 and relays nothing; the
+    others keep theirs (the batch router returned NaN for every node, the ground station included)."""
+    rng = np.random.default_rng(11)
+    for bad in (np.nan, np.inf):
+        for k in range(4):
+            p = _random_nodes(rng, 4, 400.0)
+            p[k, 0] = bad
+            with np.errstate(invalid="ignore"):
+                ref = best_paths(p, CFG)[0]
+                batch = path_probability_batch(p, CFG)
+            assert np.all(np.isfinite(batch)) and batch[k] == (1.0 if k == 0 else 0.0)
+            np.testing.assert_allclose(batch, ref, rtol=1e-12, atol=0)
+
+
 def test_batch_needs_every_round():
     """A chain in which the far end is reached only through N - 1 hops."""
     n = 7

@@ -1,6 +1,7 @@
 """The command line: every subcommand explains itself, errors are one line with exit code 2."""
 
 import json
+import os
 import stat
 import subprocess
 import sys
@@ -185,3 +186,24 @@ def test_a_benchmark_module_run_directly_is_the_cli_command():
     r = subprocess.run([sys.executable, "-m", "missions.benchmarks.planner", "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("usage: cotrack bench") and "--runs" in r.stdout
+
+
+@pytest.mark.parametrize("argv", [["run", "urban-2x3", "--duration", "5"],
+                                  ["sitl", "urban-2x3", "--duration", "5", "--base-port", "0", "--no-forward"],
+                                  ["sweep", "scenario-1", "--runs", "1", "--duration", "5", "--workers", "1"]])
+def test_an_output_folder_held_by_another_run_is_refused_with_exit_2(argv, tmp_path):
+    """Two runs into one folder overwrote each other's logs and tlogs and each reported the other's summary
+    (QA): a folder another live process holds is refused in one line, before anything in it is touched."""
+    from cotrack.files import claim_output_dir
+
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "summary.json").write_text('{"mine": true}\n')
+    with claim_output_dir(out, "test"):
+        r = subprocess.run([sys.executable, "-m", "missions.cli", *argv, "--out", str(out)], capture_output=True,
+                           text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert f"{out}: in use by test (pid {os.getpid()})" in r.stderr and "Traceback" not in r.stderr
+    assert (out / "summary.json").read_text() == '{"mine": true}\n'
+    with claim_output_dir(out, "test"):  # the refused command held nothing
+        pass

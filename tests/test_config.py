@@ -56,6 +56,17 @@ def test_round_trip_and_hash_is_stable():
     ({"targets": {"start_min_north_m": 600.0}}, "targets.start_min_north_m"),
     # a UAV kilometres off the map (a unit slip): its link would be 0 the whole mission
     ({"uavs": {"count": 2, "start": [[0, 0, 0], [5000, 5000, 0]]}}, "uavs.start[1]"),
+    # legal one by one, not together (QA, session 12):
+    # a command time-out below the agents' resend interval kept live vehicles in the failsafe orbit
+    ({"mission": {"command_timeout_s": 0.1}}, "mission.command_timeout_s"),
+    ({"camera": {"rate_hz": 0.1}, "planner": {"lead_frames": 0}}, "mission.command_timeout_s"),
+    # 'auto' altitudes on flat roofs with no clearance put the UAVs on the ground
+    ({"map": {"building_height_m": [0.0, 0.0]}, "uavs": {"altitude_clearance_m": 0.0, "altitude_step_m": 0.0}},
+     "uavs.altitude_clearance_m"),
+    # 10,000 km up: its GLOBAL_POSITION_INT no longer encodes (int32 mm) and was dropped without a word
+    ({"uavs": {"altitude_m": [1e7, 100.0]}}, "uavs.altitude_m"),
+    # 10 km city every 20 m: minutes and GBs of road-search cells before the mission starts
+    ({"map": {"size_m": 10000.0, "road_spacing_m": 20.0, "road_half_width_m": 5.0}}, "map.road_spacing_m"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as exc:

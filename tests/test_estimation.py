@@ -912,3 +912,14 @@ def test_road_filter_is_more_consistent_and_accurate_on_road_targets():
     assert tail[1] < 0.03 and tail[1] < 0.6 * tail[0], tail
     assert 1.5 < road[1].mean() < 3.0     # along-track error: about chi-square with 2 dof
     assert road[2] < 0.8 * cv[2]          # and more accurate
+
+
+@pytest.mark.parametrize("t", [math.nan, math.inf, -math.inf, 1e200 * 1e200])
+def test_an_estimate_at_a_time_that_is_not_one_is_refused(t):
+    """inf predicted every estimate to NaN without a word; NaN said 'older than the history'."""
+    est = TrackEstimator(load_scenario("urban-2x3").estimator, 0.0)
+    est.init_from_prior(1, [100.0, 200.0])
+    with pytest.raises(ValueError, match="is not a time"):
+        est.estimate_arrays(t)
+    ids, x, _P = est.estimate_arrays(0.5)
+    assert ids == [1] and np.all(np.isfinite(x))

@@ -436,6 +436,19 @@ def test_restarted_gcs_appends_to_its_record(gcs_killed):
     assert s["sitl"]["complete"] is False and s["sim_s"] >= r["t_restart"] + AFTER_RESTART_S - 1.0
 
 
+def test_the_summary_says_where_the_restarted_stations_figures_begin(gcs_killed):
+    """``sitl.station_from_s`` is the restarted station's first sample (its journal's first row), not the
+    time the launcher saw the old gcs die (2.5 s earlier in a QA run)."""
+    r = gcs_killed
+    rows = list(csv.DictReader((r["out"] / "station_journal.csv").read_text().splitlines()))
+    sessions = list(dict.fromkeys(x["session"] for x in rows))
+    t0 = min(float(x["t"]) for x in rows if x["session"] == sessions[-1])
+    summary = json.loads((r["out"] / "summary.json").read_text())
+    restart_t = json.loads((r["out"] / "processes.json").read_text())
+    since = summary["sitl"]["station_from_s"]
+    assert since is not None and since > r["t_kill"] and abs(since - t0) <= 1.0, (since, t0, restart_t)
+
+
 def test_restarted_station_reconverges(gcs_killed):
     """From the prior predicted to the restart, each target the agents see again comes back to the first
     station's level within seconds of its first bearing (a target nobody sees meanwhile cannot)."""
@@ -534,6 +547,30 @@ def test_disk_full_emulated_with_dev_full_stops_cleanly(tmp_path):
     assert "cannot write /dev/full: No space left on device: stopping" in r.stderr and "Traceback" not in r.stderr
     st = json.loads((tmp_path / "sim.stats.json").read_text())
     assert st["error"].startswith("cannot write /dev/full")
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_the_last_write_failing_is_reported_and_a_device_output_is_never_replaced(tmp_path):
+    """A trace whose only write is the final flush (the run stopped before the mission) on /dev/full: one
+    error line and exit 1, not a silent 0; statistics given /dev/full stay a write into the device, which
+    is still a character device afterwards (the rename of a whole-file write replaced it, as root)."""
+    import signal
+    import stat
+
+    base = svc.free_base_port(2, start=os.getpid() * 7919 + 47)
+    p = subprocess.Popen([sys.executable, "-m", "sim_bridge", "urban-2x3", "--base-port", str(base), "--trace",
+                          "/dev/full", "--stats", "/dev/full"], stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    lines = []
+    for line in p.stderr:  # up and waiting for its peers: the signal handlers are installed
+        lines.append(line)
+        if "waiting for" in line:
+            break
+    p.send_signal(signal.SIGINT)
+    rest = p.communicate(timeout=60)[1]
+    err = "".join(lines) + rest
+    assert p.returncode == 1, err
+    assert "cannot write /dev/full: No space left on device" in err and "Traceback" not in err
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
 
 
 def _mount_tmpfs(path: Path, size: str) -> bool:

@@ -50,6 +50,36 @@ def test_a_failed_write_keeps_the_old_file_leaves_no_temporary_and_names_the_tar
     assert [x.name for x in tmp_path.iterdir()] == ["summary.json"]
 
 
+def test_a_fifo_target_is_written_into_and_stays_a_fifo(tmp_path: Path) -> None:
+    """A device or pipe given as an output (``--stats /dev/null``, a FIFO) is written into, never replaced by a
+    regular file (the rename turned /dev/full into one for everyone, as root)."""
+    import stat
+    import threading
+
+    from cotrack.service import OUTPUT_WHOLE, OutputPath, output_refusal
+
+    fifo = tmp_path / "stats.pipe"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader.start()
+    assert output_refusal(OutputPath("--stats", str(fifo), OUTPUT_WHOLE)) is None
+    write_json(fifo, {"a": 1})
+    reader.join(10)
+    assert json.loads(got[0]) == {"a": 1}
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode) and sorted(p.name for p in tmp_path.iterdir()) == ["stats.pipe"]
+
+
+def test_a_symbolic_link_is_written_through(tmp_path: Path) -> None:
+    real = tmp_path / "real.json"
+    real.write_text("{}")
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    write_json(link, {"b": 2})
+    assert link.is_symlink() and json.loads(real.read_text()) == {"b": 2}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "real.json"]
+
+
 def test_json_default_converts_numpy_and_sets_and_refuses_the_rest() -> None:
     text = json.dumps({"a": np.float64(1.5), "b": np.arange(3), "c": {2}, "d": np.int32(4)}, default=json_default)
     assert json.loads(text) == {"a": 1.5, "b": [0, 1, 2], "c": [2], "d": 4}

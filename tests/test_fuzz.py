@@ -18,6 +18,9 @@ and the 10-UAV / 20-target load scenario in the SITL, plain and flooded.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import math
 
 import numpy as np
@@ -74,7 +77,7 @@ def test_cores_keep_the_vehicles_within_limits_and_handle_within_a_frame(cores_r
     assert vehicle == {}
     assert r["state"]["frames"] > 20
     for name, d in r["deadline"].items():
-        assert d["misses"] == 0, (name, d)  # no handle() or tick() longer than one camera frame
+        assert d["misses"] == 0, (name, d)  # no handle() or tick() costing more CPU than one camera frame
     c = r["sim_counters"]
     # Valid hostile commands were acted on, clamped where they asked for too much.
     assert c["attitude_commands"] > 0 and c["gimbal_commands"] > 0 and c["roll_clamped"] > 0
@@ -300,3 +303,21 @@ def test_fuzz_refuses_values_it_cannot_use_before_starting(argv, says, capsys):
     assert args.func(args) == 2
     err = capsys.readouterr().err
     assert says in err and len(err.strip().splitlines()) == 1
+
+
+def test_connect_without_a_sitl_and_options_the_target_cannot_use_are_refused(tmp_path):
+    """--connect to a port block where nothing answers: one line and exit 2 (it fuzzed blind and reported every
+    service dead); --connect, --sitl-dir or --out with the in-process cores, and --sitl-dir without
+    --connect, are refused before anything starts."""
+    from cotrack import service as svc
+
+    base = svc.free_base_port(2, start=os.getpid() * 7919 + 53)
+    cases = [(["gcs", "--connect", str(base)], f"no SITL answered at base port {base}"),
+             (["gcs", "--connect", str(base), "--sitl-dir", str(tmp_path)], "no SITL output there"),
+             (["cores", "--connect", str(base)], "--connect goes with the service targets"),
+             (["cores", "--out", str(tmp_path)], "--out goes with the service targets"),
+             (["gcs", "--sitl-dir", str(tmp_path)], "--sitl-dir goes with --connect")]
+    for argv, why in cases:
+        r = subprocess.run([sys.executable, "-m", "missions.cli", "fuzz", *argv, "--seconds", "1"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and why in r.stderr and r.stderr.count("\n") == 1, (argv, r.stderr)

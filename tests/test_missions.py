@@ -40,7 +40,7 @@ def urban_runs(tmp_path_factory):
 
 @pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): RMSE 12.1-19.6 m on seeds 1-4 but 23.2 m on "
                                        "seed 0 (a target unseen from about 65 s to the end); on seeds 10-29 the "
-                                       "median is 24.7 m and 4 of 20 are under 20 m")
+                                       "median is 22.6 m and 5 of 20 are under 20 m (session 12)")
 def test_urban_2x3_tracks_all_targets_on_five_seeds(urban_runs):
     for seed, (summary, _) in urban_runs.items():
         assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
@@ -609,3 +609,17 @@ def test_a_mission_without_targets_runs_and_writes_every_output(tmp_path):
     summary = run_mission(s, tmp_path, figures=True)
     assert summary["success"] and summary["rmse_m"] is None and summary["per_target"] == {}
     assert all((tmp_path / name).stat().st_size > 0 for name in RUN_OUTPUTS if name != "w2.png")
+
+
+@pytest.mark.parametrize("step_ne, angle", [((0.0, 1.0), 0.0), ((1.0, 0.0), 90.0), ((0.0, -2.0), 180.0),
+                                            ((-1.0, 0.0), -90.0), ((0.0, 0.0), 0.0)])
+def test_the_maps_end_marker_points_along_the_last_step(step_ne, angle):
+    """The map's end-of-track triangle (``>`` points east, plot x) turns to the heading: north is +90 deg."""
+    from missions.figures import _heading_marker
+
+    def rotation(track):
+        m = _heading_marker(np.array(track, dtype=float)).get_transform().get_matrix()
+        return np.degrees(np.arctan2(m[1, 0], m[0, 0]))
+
+    turned = rotation([[100.0, 200.0], [100.0 + step_ne[0], 200.0 + step_ne[1]]]) - rotation([[0, 0], [0, 0]])
+    assert (turned - angle + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-9)

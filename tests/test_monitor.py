@@ -356,6 +356,20 @@ def test_once_json_prints_one_valid_snapshot(flown):
     assert json.loads(r.stdout) == snap
 
 
+def test_ctrl_c_leaves_the_live_view_with_exit_130(flown):
+    """Ctrl-C is how one leaves the live view; it exits 130 like every cotrack command (it said 0)."""
+    import signal
+
+    snap = flown[4]
+    with _ServerThread(lambda: snap) as st:
+        p = subprocess.Popen([sys.executable, "-m", "gcs.monitor", "--connect", st.address, "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        assert json.loads(p.stdout.readline()) == snap  # running: the first snapshot is out
+        p.send_signal(signal.SIGINT)
+        _out, err = p.communicate(timeout=30)
+    assert p.returncode == 130 and "Traceback" not in err, err
+
+
 def test_no_gcs_is_one_line_and_exit_2(capsys):
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))

@@ -215,3 +215,18 @@ def test_relay_closes_on_its_point_and_then_orbits_near_it():
     arrive = int(np.argmax(np.array(dist) <= 3.0 * r_turn))
     assert dist[arrive] <= 3.0 * r_turn and 2.0 * arrive <= d0 / SC.uavs.speed_mps + 30.0
     assert max(dist[arrive:]) <= 4.0 * r_turn, (arrive, r_turn, dist)
+
+
+def test_a_distant_ground_station_coarsens_the_relay_grid_instead_of_growing_it():
+    """The grid covers the keep-in box, which holds the ground station: 1e5 m away it had 366,000 points per
+    plan at 30 km (3.4 s per plan, 2.6 GB). Beyond GRID_MAX_POINTS it is coarsened; the presets keep theirs."""
+    from uav_agent.relays import GRID_MAX_POINTS, relay_context
+
+    assert relay_context(load_scenario("urban-5x9", {"planner.comm_aware": True})).grid_ne.shape == (300, 2)
+    far = load_scenario("urban-2x3", {"channel.lossless": False, "planner.comm_aware": True,
+                                      "ground_station.position_m": [1e5, 1e5]})
+    grid = relay_context(far).grid_ne
+    n0, n1, e0, e1 = far.keep_in_box()
+    assert GRID_MAX_POINTS <= len(grid) <= 1.1 * GRID_MAX_POINTS
+    assert grid[:, 0].max() - grid[:, 0].min() > 0.9 * (n1 - n0)
+    assert grid[:, 1].max() - grid[:, 1].min() > 0.9 * (e1 - e0)

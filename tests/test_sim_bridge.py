@@ -628,6 +628,70 @@ def test_command_int_get_home_and_mission_uploads_are_answered():
             ("MISSION_ACK", D.MAV_MISSION_UNSUPPORTED, 255)
 
 
+def test_message_intervals_are_per_link_and_honoured():
+    """SET_MESSAGE_INTERVAL changes the requester's stream only (as ArduPilot's per-channel rates): a ground
+    station slows or stops a message to itself while the agent keeps the scenario's 10 Hz; 0 restores it;
+    GET_MESSAGE_INTERVAL says the rate in force; HEARTBEAT cannot be changed, an unknown message is
+    UNSUPPORTED, NaN DENIED."""
+    sim = SimBridgeCore(_scenario())
+    att, gpos = D.MAVLINK_MSG_ID_ATTITUDE, D.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+
+    def result(cmd, *params, src=GCS_ID):
+        out = sim.handle(_command(cmd, *params, src=src), sim.time)
+        return out[0].msg.result, out[1:]
+
+    assert result(511, att, 250_000)[0] == D.MAV_RESULT_ACCEPTED        # 4 Hz to the ground stations
+    assert result(511, gpos, -1)[0] == D.MAV_RESULT_ACCEPTED            # off to the ground stations
+    assert result(511, 1, 3_000_000)[0] == D.MAV_RESULT_ACCEPTED        # SYS_STATUS every 3 s
+    out = _run(sim, 5.9)
+    assert len(_of(out, "ATTITUDE", "agent:1")) == 60 and len(_of(out, "ATTITUDE", "ground")) == 24
+    times = [m.time_boot_ms for m in _of(out, "ATTITUDE", "ground")]
+    # 4 Hz on a 10 Hz stream: every 200 or 300 ms, 250 on average (the due times keep their phase)
+    assert set(np.diff(times).tolist()) == {200, 300} and np.diff(times).mean() == pytest.approx(250, abs=10)
+    assert len(_of(out, "GLOBAL_POSITION_INT", "agent:1")) == 60 and not _of(out, "GLOBAL_POSITION_INT", "ground")
+    assert len(_of(out, "SYS_STATUS", "agent:1")) == 6 and len(_of(out, "SYS_STATUS", "ground")) == 2
+    assert len(_of(out, "LOCAL_POSITION_NED", "ground")) == 60  # untouched messages keep their rate
+
+    def interval(mid, src=GCS_ID):
+        res, (reply,) = result(510, mid, src=src)
+        assert res == D.MAV_RESULT_ACCEPTED and reply.msg.get_type() == "MESSAGE_INTERVAL"
+        assert reply.msg.message_id == mid
+        return reply.msg.interval_us
+
+    assert (interval(att), interval(gpos), interval(1), interval(0)) == (250_000, -1, 3_000_000, 1_000_000)
+    assert (interval(att, AGENT1), interval(gpos, AGENT1)) == (100_000, 100_000)   # the agent's link
+    assert interval(74) == -1                                           # VFR_HUD: not streamed
+    assert result(511, att, 1_000)[0] == D.MAV_RESULT_ACCEPTED and interval(att) == 100_000  # capped at 10 Hz
+    assert result(511, att, 0)[0] == D.MAV_RESULT_ACCEPTED and interval(att) == 100_000
+    assert result(511, 0, 500_000)[0] == D.MAV_RESULT_DENIED            # HEARTBEAT
+    assert result(511, 74, 500_000)[0] == D.MAV_RESULT_UNSUPPORTED
+    assert result(511, att, math.nan)[0] == D.MAV_RESULT_DENIED
+    assert result(511, att, -5)[0] == D.MAV_RESULT_DENIED
+    assert result(510, math.nan)[0] == D.MAV_RESULT_DENIED
+    assert interval(att) == 100_000  # refused requests changed nothing
+    t0 = sim.time
+    out = _run(sim, t0 + 1.0)
+    assert len(_of(out, "ATTITUDE", "ground")) == 10 and not _of(out, "GLOBAL_POSITION_INT", "ground")
+
+
+def test_request_message_sends_a_streamed_message_now():
+    """REQUEST_MESSAGE for a streamed message answers ACCEPTED and sends it at once, with the state of now."""
+    sim = SimBridgeCore(_scenario())
+    sim.handle(_roll_msg(math.radians(20.0)), 0.0)
+    _run(sim, 3.05, step=0.05)
+    st = sim.truth_snapshot()
+    for mid, mtype in ((30, "ATTITUDE"), (32, "LOCAL_POSITION_NED"), (33, "GLOBAL_POSITION_INT"),
+                       (285, "GIMBAL_DEVICE_ATTITUDE_STATUS"), (2, "SYSTEM_TIME")):
+        ack, reply = sim.handle(_command(512, mid), sim.time)
+        assert (ack.msg.result, reply.msg.get_type(), reply.dest) == (D.MAV_RESULT_ACCEPTED, mtype, "ground")
+        assert reply.msg.get_srcSystem() == 1
+    ack, reply = sim.handle(_command(512, 30), sim.time)
+    assert reply.msg.time_boot_ms == round(sim.time * 1e3)
+    assert reply.msg.roll == pytest.approx(st["uav_roll"][0]) and reply.msg.yaw == pytest.approx(st["uav_chi"][0])
+    ack, reply = sim.handle(_command(512, 32), sim.time)
+    assert (reply.msg.x, reply.msg.y) == pytest.approx((st["uav_n"][0], st["uav_e"][0]))
+
+
 def test_a_vehicle_link_reaches_its_own_vehicle_only():
     """On vehicle N's own port (``vehicle=N``) a broadcast acts on vehicle N alone and a command for
     another vehicle is refused: the gcs relays a broadcast to every port, so each vehicle answers once."""

@@ -23,6 +23,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -48,6 +49,28 @@ def _launch(out: Path, base: int, *extra: str) -> subprocess.Popen[str]:
            "--log-level", "INFO", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=Path(__file__).resolve().parent.parent)
+
+
+def _mission_with(out: Path, base: int, during: Any, *extra: str, timeout: float = 60.0) -> tuple[Any, str, dict]:
+    """A SITL launched into ``out``; once its clock runs, ``during(pids)`` (a fault); then its end.
+
+    Returns the launcher, its stderr and the children's pids. A failing ``during`` leaves no stopped or
+    running process behind.
+    """
+    launcher = _launch(out, base, *extra)
+    pids: dict[str, int] = {}
+    try:
+        _wait_clock(out, launcher)
+        pids = json.loads((out / "processes.json").read_text())["children"]
+        during(pids)
+        _out, err = launcher.communicate(timeout=timeout)
+    finally:
+        if launcher.poll() is None:
+            for pid in pids.values():
+                if pid_alive(pid):
+                    os.kill(pid, signal.SIGCONT)
+            launcher.kill()
+    return launcher, err, pids
 
 
 def _wait_clock(out: Path, launcher: subprocess.Popen[str], timeout: float = 45.0) -> None:
@@ -547,16 +570,9 @@ def test_sigterm_stops_everything_without_orphans(tmp_path):
 
 def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
     base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 61)
-    launcher = _launch(tmp_path, base, "--duration", "600", "--speedup", "2", "--no-forward", "--no-figures",
-                       "--quiet")
-    try:
-        _wait_clock(tmp_path, launcher)
-        pids = json.loads((tmp_path / "processes.json").read_text())["children"]
-        os.kill(pids["uav_agent.2"], signal.SIGKILL)
-        _stdout, stderr = launcher.communicate(timeout=30)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
+    launcher, stderr, pids = _mission_with(tmp_path, base, lambda pids: os.kill(pids["uav_agent.2"], signal.SIGKILL),
+                                           "--duration", "600", "--speedup", "2", "--no-forward", "--no-figures",
+                                           "--quiet", timeout=30)
     assert launcher.returncode == 1
     assert "uav_agent.2 exited with signal SIGKILL" in stderr
     assert "agent of UAV 2" in stderr  # the tail of its log
@@ -565,13 +581,17 @@ def test_dead_child_is_reported_and_the_rest_stopped(tmp_path):
     # as on success) and the statistics each of the others wrote.
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["sitl"]["complete"] is False and s["success"] is not True
-    assert s["sitl"]["stopped"].startswith("uav_agent.2 exited with signal SIGKILL")
+    # nor the agents' figures: no failure so far is not a success (they said true; QA)
+    assert s["agents"]["success"] is not True
+    assert all(v["success"] is not True for v in s["agents"]["per_uav"].values())
+    assert s["sitl"]["stopped"] == "uav_agent.2 exited with signal SIGKILL"  # (was cut after "last lines of")
     assert set(s["processes"]) == set(pids)
     assert s["processes"]["uav_agent.2"] == {"exit_code": -signal.SIGKILL}  # killed: no statistics
     for name in ("sim_bridge", "gcs", "uav_agent.1"):
         row = s["processes"][name]
         assert row["exit_code"] == 0 and row["pid"] == pids[name] and row["cpu_s"] > 0, name
     assert s["rejected"]["agent1"] is not None and "achieved_speedup" in s["sitl"]
+    assert set(s["rejected"]) == {"sim", "gcs", "agent1"}  # the killed agent left none (was "agentNone")
 
 
 def test_services_report_a_silent_simulator_and_recover(tmp_path):
@@ -606,7 +626,31 @@ def test_services_report_a_silent_simulator_and_recover(tmp_path):
         assert svc.MAV_STATE_CRITICAL in states[name], name
         log = (tmp_path / f"{name}.log").read_text()
         assert "MAV_STATE_CRITICAL" in log and "heard again" in log, name
-    assert json.loads((tmp_path / "summary.json").read_text())["sitl"]["complete"] is True
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["sitl"]["complete"] is True
+    # Resumed, the simulator restarts its schedule instead of running the missed frames back to back
+    # (which the agents could not follow: 22 missed periods after an 8 s stop, before; QA).
+    assert summary["sitl"]["deadline"]["stalls"] == 1 and summary["sitl"]["deadline"]["stall_wall_s"] > 3.0
+    assert "behind its schedule" in (tmp_path / "sim_bridge.log").read_text()
+    sim = json.loads((tmp_path / "sim_bridge.stats.json").read_text())
+    assert all(c["missed_periods"] == 0 for c in sim["deadline"]["commands"].values()), sim["deadline"]
+
+
+def test_a_resumed_agent_reads_its_backlog_before_calling_its_vehicle_silent(tmp_path):
+    """SIGSTOP an agent, SIGCONT it: its vehicle's frames wait in its socket, so it reads them before it judges
+    the silence (it warned "no message from vehicle" and "heard again" 0.1 s later; QA)."""
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 31)
+
+    def stop_and_resume(pids):
+        os.kill(pids["uav_agent.1"], signal.SIGSTOP)
+        time.sleep(4.0)  # longer than --peer-timeout (3 s)
+        os.kill(pids["uav_agent.1"], signal.SIGCONT)
+
+    launcher, err, _pids = _mission_with(tmp_path, base, stop_and_resume, "--duration", "12", "--speedup", "2",
+                                         "--no-forward", "--no-figures", "--quiet")
+    assert launcher.returncode == 0, err
+    log = (tmp_path / "uav_agent.1.log").read_text()
+    assert "no message from vehicle" not in log and "heard again" not in log, log[-2000:]
 
 
 def test_a_service_stops_cleanly_on_sigint(tmp_path):

@@ -376,6 +376,33 @@ def test_core_counts_malformed_input_and_never_raises():
     assert core.tick("not a time") == [] and core.rejected["internal"] == 1
 
 
+def test_core_takes_truth_from_the_simulator_only_and_refuses_absurd_truth():
+    """The mission's score rests on the truth: one forged COTRACK_TARGET_TRUTH (another system id, a time
+    of 2**63 us, NaN or 1e30 positions) changes no sample and is counted by reason."""
+    s, initial, core = _core()
+    good = _truth_msg(initial, 1.0)
+    for m in good:
+        core.handle(m, 1.0)
+    before = core.station.summary()
+
+    def forged(t_us, value, src=codec.SIM_SYSID):
+        m = D.MAVLink_cotrack_target_truth_message(t_us, 1, [1] + [0] * 12, [value] + [0.0] * 12, [0.0] * 13,
+                                                   [0.0] * 13, [0.0] * 13)
+        return nodes.stamp(m, src, codec.SIM_COMPID)
+
+    for src in (250, 0, 99, codec.VEHICLE_SYSID(1), codec.AGENT_SYSID(1)):
+        core.handle(forged(1_100_000, 1e30, src), 1.1)
+    core.handle(forged(2**63, 1.0), 1.1)          # far beyond the mission
+    core.handle(forged(-5, 1.0), 1.1)             # before it
+    core.handle(forged(1_200_000, math.nan), 1.2)
+    core.handle(forged(1_200_000, 1e30), 1.2)
+    assert core.rejected["truth_from_unknown_source"] == 5
+    assert core.station.rejected["truth_time"] == 2 and core.station.rejected["nonfinite_truth"] == 2
+    after = core.station.summary()
+    assert after["max_uncertainty_m"] == before["max_uncertainty_m"] and after["rmse_m"] == before["rmse_m"]
+    assert after["success"] and after["samples"] == before["samples"] == 1
+
+
 def test_core_forwards_vehicle_telemetry_to_ground_but_not_the_truth_feed():
     s, initial, core = _core()
     att = nodes.stamp(D.MAVLink_attitude_message(0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0), 1, 1)

@@ -29,7 +29,7 @@ import pytest
 from cotrack import worldgen
 from cotrack.config import load_scenario, scenario_to_dict
 from missions import sweep
-from missions.executors import DaskExecutor, LocalExecutor, Outcome, SweepExecutor
+from missions.executors import DaskExecutor, ExecutorBroken, LocalExecutor, Outcome, SweepExecutor
 from missions.runner import run_mission
 
 DURATION = 10.0
@@ -356,6 +356,38 @@ def test_dask_local_cluster_gives_the_local_results(reference: dict[str, Any], t
     assert comparable(table) == comparable(reference["table"])
 
 
+def _slow_item(x: int) -> int:
+    time.sleep(0.3)
+    return x
+
+
+@pytest.mark.parametrize("lose", ["workers", "scheduler"])
+def test_a_dask_cluster_that_loses_its_workers_or_scheduler_breaks_the_sweep(lose: str) -> None:
+    """Its last worker gone, the sweep waited for ever; its scheduler gone, the missions that never ran came
+    back as error rows and the sweep ended in a traceback (QA). Now: ExecutorBroken (one line, the finished
+    runs kept, nothing queued reported as failed), within the connect time-out."""
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                                       silence_logs=50)
+    try:
+        with DaskExecutor(cluster, connect_timeout=1.0) as ex:
+            got = []
+            t0 = time.monotonic()
+            with pytest.raises(ExecutorBroken, match="Dask scheduler") as broken:
+                for out in ex.run_unordered(_slow_item, list(range(20))):
+                    assert out.error is None, out.error
+                    got.append(out.value)
+                    if len(got) == 2:
+                        if lose == "workers":
+                            cluster.scale(0)
+                        else:
+                            cluster.close()
+            assert 2 <= len(got) < 20 and time.monotonic() - t0 < 30.0, (got, str(broken.value))
+            assert ex.workers == 1 and "1 worker process" in ex.describe()  # kept, not asked of a dead scheduler
+    finally:
+        cluster.close()
+
+
 def test_resume_after_a_kill_mid_write(reference: dict[str, Any], pool: LocalExecutor, tmp_path: Path) -> None:
     """A runs.jsonl cut inside its second line (a kill mid-write): --resume runs only the missing runs."""
     src = reference["out"]
@@ -497,7 +529,9 @@ def test_a_dead_pool_worker_stops_the_sweep_and_keeps_the_finished_runs(
     rc, stdout, err = _main(["scenario-1", "--runs", "3", "--duration", "4", "--workers", "1", "--cases",
                              "range300-j1", "--out", str(tmp_path)], capsys)
     assert rc == 1 and len(err.strip().splitlines()) == 1 and stdout == "", err
-    assert "killed by SIGKILL" in err and "1 of 3 runs recorded" in err and "--resume" in err, err
+    # (a loaded host's forkserver may fail to pass the status on: it then says so rather than a wrong cause)
+    assert ("killed by SIGKILL" in err or "the forkserver could not tell how" in err), err
+    assert "1 of 3 runs recorded" in err and "--resume" in err, err
     rows = sweep.read_rows(tmp_path / sweep.RUNS_FILE)
     assert [(r["seed"], r["ok"]) for r in rows] == [(0, True)]
     assert not [n for n in sweep.FINAL_FILES if (tmp_path / n).exists()]
@@ -829,3 +863,40 @@ def test_local_executor_rejects_bad_worker_counts() -> None:
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ExecutorError):
             LocalExecutor(bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("sub", ["", "sub"])
+def test_a_file_where_the_output_folder_goes_is_refused_as_run_refuses_it(sub: str, tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """A file at --out, or above it: the one line of `cotrack run` ("cannot use the output directory X: Not a
+    directory"), exit 2 (it said "X/runs.jsonl: cannot read" for a folder under a file)."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("keep\n")
+    out = blocker / sub if sub else blocker
+    rc, stdout, err = _main(["scenario-1", "--runs", "1", "--duration", "3", "--cases", "range300-j1", "--out",
+                             str(out)], capsys)
+    assert rc == 2 and stdout == "" and err.strip() == f"cotrack: error: cannot use the output directory {out}: " \
+                                                     "Not a directory", err
+    assert blocker.read_text() == "keep\n"
+
+
+def test_the_scenario_1_report_says_whether_the_issues_numbers_are_reached() -> None:
+    """The thesis' 30-40 points belong to the short range (where J1 alone falls), and the two numbers to
+    reach are judged, not left to the reader (the table put +30 to +40 beside every range; QA)."""
+    from missions.report import THESIS, _scenario_1_section
+
+    def table(gap_150: float, rate_200: float) -> dict[str, Any]:
+        cmp = [{"sensing_range_m": r, "baseline_rate": 0.6, "treatment_rate": 0.6 + d / 100, "difference_points": d,
+                "relative_percent": None, "only_baseline": 0, "only_treatment": 1, "mcnemar_p": 0.5}
+               for r, d in ((150.0, gap_150), (200.0, 12.0))]
+        cases = [{"objective": "j1+j2", "sensing_range_m": 200.0, "success_rate": rate_200},
+                 {"objective": "j1", "sensing_range_m": 200.0, "success_rate": 0.5}]
+        return {"comparisons": cmp, "cases": cases}
+
+    good = "\n".join(_scenario_1_section(table(32.9, 0.957)))
+    assert "+32.9 points, reached" in good and "95.7 % at 200 m, reached" in good
+    bad = "\n".join(_scenario_1_section(table(28.6, 0.886)))
+    assert "+28.6 points, not reached" in bad and "88.6 % at 200 m, not reached" in bad
+    rows = [ln for ln in good.splitlines() if ln.startswith("| 1") or ln.startswith("| 2")]
+    lo, hi = THESIS["scenario-1"]["improvement_points"]
+    assert rows[0].endswith(f"+{lo:g} to +{hi:g} |") and rows[1].endswith("|  |")

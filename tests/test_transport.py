@@ -311,3 +311,30 @@ def test_tlog_of_a_killed_process_is_readable(tmp_path):
     msgs = _tlog_messages(path)
     t = [m.time_boot_ms for m in msgs]
     assert len(t) >= 50 and t == list(range(len(t)))  # contiguous, nothing garbled
+
+
+def test_datagrams_the_kernel_drops_are_counted():
+    """A flood beyond the receive buffer loses whole datagrams before any decoder sees them: the socket
+    reports them (Linux, /proc/net/udp), so received + dropped = sent, and a service lists them under
+    ``receive_buffer_full``."""
+    from cotrack.mavlink.transport import UdpListener
+
+    listener = UdpListener(0, "127.0.0.1")
+    if listener.kernel_drops() is None:
+        pytest.skip("the kernel does not report per-socket drops here")
+    port = listener.local_address[1]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 0
+    for _ in range(20000):
+        try:
+            tx.sendto(b"x" * 1000, ("127.0.0.1", port))
+            sent += 1
+        except BlockingIOError:
+            pass
+    time.sleep(0.2)
+    received = len(listener.recv(100000))
+    dropped = listener.kernel_drops()
+    assert dropped > 0 and received + dropped == sent
+    tx.close()
+    listener.close()
+    assert listener.kernel_drops() is None

@@ -204,7 +204,7 @@ class AgentService(svc.Service):
     def _housekeeping(self) -> None:
         t = time.monotonic()
         self.check_parent()
-        if self.heard_vehicle is not None and t - self.heard_vehicle > self.args.peer_timeout:
+        if self.peer_silent("vehicle", self.heard_vehicle, self.args.peer_timeout, t):
             if not self.lost:
                 self.lost = True
                 self.log.warning("no message from vehicle %d for %.1f s (wall): MAV_STATE_CRITICAL",

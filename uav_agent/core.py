@@ -42,7 +42,7 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack import camera
 from cotrack.aircraft import AircraftState, step_aircraft
-from cotrack.config import Scenario
+from cotrack.config import COMMAND_RESEND_S, Scenario
 from cotrack.estimation import Bearing, TrackEstimator, road_grid
 from cotrack.geometry import los_az_el
 from cotrack.mavlink import codec
@@ -56,9 +56,9 @@ from uav_agent.relays import relay_context
 
 __all__ = ["AgentCore"]
 
-#: The roll command is sent again this often, so the vehicle's command
-#: time-out (failsafe) never fires while the agent is alive [s].
-ROLL_RESEND_S = 0.5
+#: The roll command is sent again this often (at its next camera frame), so the vehicle's command time-out
+#: (failsafe) never fires while the agent is alive [s]; the configuration checks the time-out against it.
+ROLL_RESEND_S = COMMAND_RESEND_S
 #: Estimates are shared with the ground station this often [s].
 ESTIMATE_PERIOD_S = 1.0
 #: A peer bearing stamped more than this after the agent's clock is refused [s].

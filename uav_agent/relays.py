@@ -47,6 +47,7 @@ those runs are the thesis' method unchanged.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,6 +70,9 @@ REFINE_PASSES = 2
 MOVE_TOL = 0.02
 #: A UAV already relaying counts its distance to a relay point at this fraction (it keeps the role).
 HOLD_FACTOR = 0.5
+#: Most candidate relay points: the grid is coarsened beyond it (a distant ground station makes the keep-in
+#: box, and a grid at ``relay_grid_m``, large: 366,000 points and 3.4 s per plan at 30 km; QA, session 12).
+GRID_MAX_POINTS = 1000
 
 
 @dataclass(frozen=True)
@@ -81,7 +85,8 @@ class RelayContext:
         Ground station, NED metres.
     grid_ne : ndarray, shape (G, 2)
         Candidate relay points ``[north, east]``: the keep-in box shrunk by
-        one turn radius (a relay orbits its point), every ``relay_grid_m``.
+        one turn radius (a relay orbits its point), every ``relay_grid_m`` (coarser if that makes more
+        than :data:`GRID_MAX_POINTS`).
     alt_m : float
         Altitude (positive up) of every UAV in the link model: the mean of
         the team's altitudes, so every UAV places the same relay points.
@@ -144,6 +149,9 @@ def relay_context(scenario: Scenario) -> RelayContext | None:
     r_turn = float(turn_radius(uc.speed_mps, uc.roll_limit_rad))
     n0, n1, e0, e1 = scenario.keep_in_box()
     step = float(pc.relay_grid_m)
+    area = max(n1 - n0 - 2 * r_turn, 0.0) * max(e1 - e0 - 2 * r_turn, 0.0)
+    if area / (step * step) > GRID_MAX_POINTS:  # coarser, so the search stays a fraction of a period
+        step = math.sqrt(area / GRID_MAX_POINTS)
     ns = np.arange(n0 + r_turn, n1 - r_turn + 1e-9, step)
     es = np.arange(e0 + r_turn, e1 - r_turn + 1e-9, step)
     if ns.size == 0 or es.size == 0:

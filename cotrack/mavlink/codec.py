@@ -179,9 +179,12 @@ def load_signing_key(path: str | Path) -> bytes:
 
     Surrounding whitespace is ignored, so ``echo secret > key`` works.
     """
-    text = Path(path).read_text(encoding="utf-8").strip()
+    try:
+        text = Path(path).read_text(encoding="utf-8").strip()
+    except UnicodeDecodeError:
+        raise ValueError("not a signing key file (64 hex digits, or a passphrase of text)") from None
     if not text:
-        raise ValueError(f"{path}: empty signing key file")
+        raise ValueError("empty signing key file (64 hex digits, or a passphrase)")
     try:
         key = bytes.fromhex(text)
     except ValueError:

@@ -94,6 +94,7 @@ __all__ = [
     "RateLimitedLog",
     "Poller",
     "port_is_free",
+    "udp_socket_drops",
 ]
 
 DEFAULT_HOST = "127.0.0.1"
@@ -179,6 +180,22 @@ def _make_socket(rcvbuf: int) -> socket.socket:
     return sock
 
 
+def udp_socket_drops() -> dict[str, int]:
+    """``{socket inode: datagrams dropped}`` of every UDP socket (Linux ``/proc/net/udp``, ``udp6``); else empty."""
+    out: dict[str, int] = {}
+    for path in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(path) as f:
+                next(f, None)  # the header
+                for line in f:
+                    cols = line.split()
+                    if len(cols) >= 13:
+                        out[cols[9]] = int(cols[-1])
+        except (OSError, ValueError):
+            continue
+    return out
+
+
 class _UdpSocket:
     """Common part of the two sides: non-blocking receive and counted sends.
 
@@ -246,6 +263,24 @@ class _UdpSocket:
             self._on_datagram(addr)
             out.append((data, addr))
         return out
+
+    def kernel_drops(self, table: dict[str, int] | None = None) -> int | None:
+        """Datagrams the kernel dropped for this socket (its receive buffer was full), or None where unknown.
+
+        Linux counts them per socket in ``/proc/net/udp`` (column ``drops``,
+        matched by the socket's inode); nothing on the receive path pays for
+        it.  A flood or a stalled reader loses whole datagrams there, before
+        any decoder could count them (QA, session 12).  ``table``: one
+        :func:`udp_socket_drops` for many sockets (one read of the file).
+        """
+        if self.closed:
+            return None
+        try:
+            inode = str(os.fstat(self.sock.fileno()).st_ino)
+        except OSError:
+            return None
+        table = udp_socket_drops() if table is None else table
+        return table.get(inode)
 
     def _sendto(self, data: bytes, addr: Address) -> bool:
         try:
