@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full", "is_special_file", "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS",
+           "is_disk_full", "is_special_file", "file_in_the_way", "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS",
            "DirectoryBusy", "DirectoryLock", "claim_output_dir", "LOCK_NAME"]
 
 #: The lock file a run holds in its output folder (:func:`claim_output_dir`).
@@ -171,7 +171,7 @@ def usable_output_dir(path: str | Path) -> Path:
     """
     out = Path(path)
     try:
-        if out.exists() and not out.is_dir():  # mkdir would say "File exists": say what is wrong
+        if file_in_the_way(out) is not None:  # mkdir would say "File exists": say what is wrong
             raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(out))
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test.{os.getpid()}"
@@ -182,15 +182,31 @@ def usable_output_dir(path: str | Path) -> Path:
     return out
 
 
-def output_dir_refusal(path: str | Path, what: str = "output directory") -> str | None:
+def file_in_the_way(path: str | Path) -> Path | None:
+    """The nearest of ``path`` and its parents that exists, if it is not a folder (a file where a folder goes).
+
+    Read-only: nothing is created (a sweep checks its folder this way before it owns it).
+    """
+    p = Path(path)
+    there = next((q for q in (p, *p.parents) if q.exists()), None)
+    return there if there is not None and not there.is_dir() else None
+
+
+def output_dir_refusal(path: str | Path, what: str = "output directory",
+                       files: tuple[str, ...] = ()) -> str | None:
     """Why ``path`` cannot be a command's output folder, in one line (:func:`usable_output_dir`), or None.
 
-    The commands refuse such a place before they start, with this line and exit code 2.
+    The commands refuse such a place before they start, with this line and exit code 2.  ``files``: names
+    of the files the command writes into it at its end (:data:`RUN_OUTPUTS`); a folder standing at one of
+    them would fail only after the work, so it is refused now too.
     """
     try:
         usable_output_dir(path)
     except OSError as exc:
         return f"cannot use the {what} {path}: {exc.strerror or exc}"
+    for name in files:
+        if (Path(path) / name).is_dir():
+            return f"cannot write {Path(path) / name}: {os.strerror(errno.EISDIR)}"
     return None
 
 

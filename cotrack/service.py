@@ -620,6 +620,7 @@ class Service:
         self._next_parent_check = 0.0
         self._stats_written = False
         self._silence_deferred: set[str] = set()  # peers whose silence verdict waited for a backlog (peer_silent)
+        self._kernel_drops: tuple[float, dict[str, int]] | None = None  # (monotonic time read, table): link_drops
         #: Why the service stopped with an error (an output it could not write), or None.
         self.fatal: str | None = None
         #: Files checked for write errors by :meth:`check_outputs` (the tlog, journals, traces).
@@ -787,7 +788,7 @@ class Service:
             return
         self._next_status = t + 0.25
         obj = {"service": self.name, "pid": os.getpid(), "state": self.state, "mav_state": self.mav_state,
-               "wall_s": round(t - self.t_start, 3), "dropped": self.link_drops(),
+               "wall_s": round(t - self.t_start, 3), "dropped": self.link_drops(max_age_s=1.0),
                "sockets": {name: link.sock.local_address[1] for name, link in self.links.items()
                            if not link.sock.closed},
                "packets_in": {name: link.sock.datagrams_in for name, link in self.links.items()},
@@ -814,12 +815,19 @@ class Service:
         """More fields for the status file, computed only when it is written (subclasses)."""
         return {}
 
-    def link_drops(self) -> dict[str, dict[str, int]]:
+    def link_drops(self, max_age_s: float = 0.0) -> dict[str, dict[str, int]]:
         """Input dropped per link and reason: the decoder's (``unsigned``, ``bad_signature``, ``replay``,
         ``bad_crc``, ...), the socket's (``foreign_source``) and the kernel's (``receive_buffer_full``:
-        whole datagrams lost before they were read, Linux); links without drops are left out."""
+        whole datagrams lost before they were read, Linux); links without drops are left out.
+
+        ``max_age_s``: the kernel's counts may be this old (the status file, written 4 times a second,
+        reads the system's socket table once a second; the final statistics read it fresh).
+        """
         out: dict[str, dict[str, int]] = {}
-        table = udp_socket_drops()  # one read for every link
+        t = time.monotonic()
+        if self._kernel_drops is None or t - self._kernel_drops[0] > max_age_s:
+            self._kernel_drops = (t, udp_socket_drops())  # one read for every link
+        table = self._kernel_drops[1]
         for name, link in self.links.items():
             d = {k: int(v) for k, v in link.errors.items() if v}
             d.update({k: int(v) for k, v in link.sock.recv_errors.items() if v})

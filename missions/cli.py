@@ -8,13 +8,11 @@ with code 2; nothing prints a traceback for them.
 from __future__ import annotations
 
 import argparse
-import errno
 import json
 import math
 import os
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 from cotrack.argtypes import positive_float, positive_int
@@ -234,12 +232,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     s = _load_for_run(args)
     out = args.out or f"out/{s.name}"
-    why = output_dir_refusal(out)
+    why = output_dir_refusal(out, files=("trace.csv", *RUN_OUTPUTS))
     if why:  # refused before the mission, like a bad option (exit 2)
         raise UserError(why)
-    for name in ("trace.csv", *RUN_OUTPUTS):  # a folder where a file goes fails only at the end: say it now
-        if (Path(out) / name).is_dir():
-            raise UserError(f"cannot write {Path(out) / name}: {os.strerror(errno.EISDIR)}")
     try:
         with sigterm_as_interrupt():  # SIGTERM like Ctrl-C: the trace keeps every row up to the stop
             summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(),

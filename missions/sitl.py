@@ -414,7 +414,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "
                             f"--base-port 0 picks a free block)", 2)
     out_dir = Path(out) if out is not None else default_out_dir(scenario)
-    why = output_dir_refusal(out_dir)
+    why = output_dir_refusal(out_dir, files=RUN_OUTPUTS)  # a folder where summary.json goes: now, not at the end
     if why:
         raise SitlError(why, 2)
     try:

@@ -77,8 +77,8 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
-from cotrack.files import (DirectoryLock, claim_output_dir, is_disk_full, naming, os_error_text, output_dir_refusal,
-                           write_atomic)
+from cotrack.files import (DirectoryLock, claim_output_dir, file_in_the_way, is_disk_full, naming, os_error_text,
+                           output_dir_refusal, write_atomic)
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
 from missions.environment import describe_environment, reference_loop_s
@@ -776,8 +776,7 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
         Another sweep's directory, runs without ``resume``, a damaged row or ``sweep.json``.
     """
     runs_path, meta_path = out / RUNS_FILE, out / META_FILE
-    blocker = next((p for p in (out, *out.parents) if p.exists()), None)  # the nearest folder that is there
-    if blocker is not None and not blocker.is_dir():  # a file where the folder (or one above it) goes
+    if file_in_the_way(out) is not None:  # a file where the folder (or one above it) goes
         raise SweepError(f"cannot use the output directory {out}: {os.strerror(errno.ENOTDIR)}")
     rows, unreadable = _read_checked(runs_path)
     if rows and not resume:

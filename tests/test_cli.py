@@ -207,3 +207,16 @@ def test_an_output_folder_held_by_another_run_is_refused_with_exit_2(argv, tmp_p
     assert (out / "summary.json").read_text() == '{"mine": true}\n'
     with claim_output_dir(out, "test"):  # the refused command held nothing
         pass
+
+
+@pytest.mark.parametrize("argv", [["run", "urban-2x3", "--duration", "5"],
+                                  ["sitl", "urban-2x3", "--duration", "5", "--base-port", "0", "--no-forward"]])
+def test_a_folder_where_the_summary_goes_is_refused_before_the_mission(argv, tmp_path):
+    """The summary is written last: a folder standing where it goes would fail only after the whole mission."""
+    out = tmp_path / "out"
+    (out / "summary.json").mkdir(parents=True)
+    r = subprocess.run([sys.executable, "-m", "missions.cli", *argv, "--out", str(out)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert f"cannot write {out / 'summary.json'}: Is a directory" in r.stderr and "Traceback" not in r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]  # nothing started, nothing written

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cotrack.files import is_disk_full, json_default, os_error_text, write_atomic, write_json
+from cotrack.files import (file_in_the_way, is_disk_full, json_default, os_error_text, output_dir_refusal,
+                           write_atomic, write_json)
 from missions.executors import Outcome, SweepExecutor
 from missions.text import plural
 
@@ -78,6 +79,20 @@ def test_a_symbolic_link_is_written_through(tmp_path: Path) -> None:
     write_json(link, {"b": 2})
     assert link.is_symlink() and json.loads(real.read_text()) == {"b": 2}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "real.json"]
+
+
+def test_a_file_in_the_way_of_an_output_folder_is_found_without_creating_anything(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("x")
+    assert file_in_the_way(tmp_path / "f") == tmp_path / "f"
+    assert file_in_the_way(tmp_path / "f" / "a" / "b") == tmp_path / "f"  # a file above the folder
+    assert file_in_the_way(tmp_path / "new" / "deeper") is None and not (tmp_path / "new").exists()
+    assert file_in_the_way(tmp_path) is None
+    assert output_dir_refusal(tmp_path / "f" / "a") == f"cannot use the output directory {tmp_path / 'f' / 'a'}: " \
+                                                      "Not a directory"
+    (tmp_path / "out" / "summary.json").mkdir(parents=True)
+    assert output_dir_refusal(tmp_path / "out", files=("trace.csv", "summary.json")) == \
+        f"cannot write {tmp_path / 'out' / 'summary.json'}: Is a directory"
+    assert output_dir_refusal(tmp_path / "out", files=("trace.csv",)) is None
 
 
 def test_json_default_converts_numpy_and_sets_and_refuses_the_rest() -> None:
