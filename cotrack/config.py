@@ -116,8 +116,9 @@ class MapConfig:
 
     size_m: float = _f(500.0, lo=100.0, hi=10000.0, doc="side of the square city")
     road_spacing_m: float = _f(100.0, lo=20.0, hi=1000.0, doc="distance between parallel roads")
-    road_half_width_m: float = _f(10.0, lo=0.0, hi=50.0,
-                                  doc="buildings stand this far back from a road's centre line")
+    road_half_width_m: float = _f(10.0, lo=0.5, hi=50.0,
+                                  doc="buildings stand this far back from a road's centre line (targets drive "
+                                      "on it: 0 put them on the walls, hidden from most views)")
     building_height_m: tuple[float, float] = _f((10.0, 70.0), lo=0.0, hi=1000.0, length=2,
                                                 names=("min", "max"),
                                                 doc="[min, max] of the uniformly drawn heights")
@@ -638,6 +639,15 @@ def _check_cross(s: Scenario, source: str) -> None:
     elif s.map.building_height_m[1] + s.uavs.altitude_clearance_m + \
             s.uavs.altitude_step_m * (s.uavs.count - 1) > MAX_ALTITUDE_M:
         fail("uavs.altitude_step_m", f"puts the highest UAV above {MAX_ALTITUDE_M:g} m")
+    lowest = (min(s.uavs.altitude_m) if isinstance(s.uavs.altitude_m, list)
+              else s.map.building_height_m[1] + s.uavs.altitude_clearance_m)  # cotrack.worldgen.uav_altitudes
+    if s.camera.range_m <= lowest:
+        fail("camera.range_m", f"{s.camera.range_m:g} m (slant) cannot reach the ground from the lowest UAV "
+                               f"({lowest:g} m up): no target could ever be seen")
+    if s.estimator.init_sigma_pos_m > s.mission.failure_uncertainty_m:
+        fail("estimator.init_sigma_pos_m", f"{s.estimator.init_sigma_pos_m:g} m is above "
+                                           f"mission.failure_uncertainty_m ({s.mission.failure_uncertainty_m:g} m):"
+                                           " every mission would fail at its start")
     frame = 1.0 / s.camera.rate_hz
     need = max(COMMAND_RESEND_S, frame) + frame  # the agent acts on camera frames; a frame for delivery
     if s.mission.command_timeout_s <= need:

@@ -67,6 +67,13 @@ def test_round_trip_and_hash_is_stable():
     ({"uavs": {"altitude_m": [1e7, 100.0]}}, "uavs.altitude_m"),
     # 10 km city every 20 m: minutes and GBs of road-search cells before the mission starts
     ({"map": {"size_m": 10000.0, "road_spacing_m": 20.0, "road_half_width_m": 5.0}}, "map.road_spacing_m"),
+    # a camera whose slant range ends above the street sees nothing, a silent failure (session 13)
+    ({"camera": {"range_m": 80.0}}, "camera.range_m"),
+    ({"uavs": {"count": 2, "altitude_m": [300.0, 200.0]}, "camera": {"range_m": 150.0}}, "camera.range_m"),
+    # a prior wider than the failure threshold: every mission failed at t = 0
+    ({"estimator": {"init_sigma_pos_m": 600.0}}, "estimator.init_sigma_pos_m"),
+    # zero-width roads put the targets on the walls (RMSE 81 m against 19 m at 10 m)
+    ({"map": {"road_half_width_m": 0.0}}, "map.road_half_width_m"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as exc:
