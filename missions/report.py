@@ -200,10 +200,12 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
     """Cumulative FIM trace at the ground station: mean and 10-90 % band per case (Figure 25)."""
     fig = new_figure(*_SIZE)
     ax = fig.add_subplot(1, 1, 1)
+    drawn = 0
     for c in table["cases"]:
         series = c.get("fim_trace_series")
-        if not series:
+        if not series or not series.get("t"):
             continue
+        drawn += 1
         colour = _COLOUR.get(c["case"])
         t = np.array(series["t"], dtype=float)
         mean = np.array([_nan(v) for v in series["mean"]])
@@ -216,7 +218,12 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
     ax.grid(True, alpha=0.3)
     ax.set_title(f"{table['sweep']}: ground station, {plural(table['runs_per_case'], 'environment')}",
                  fontsize=9)
-    ax.legend(loc="upper left", fontsize=8)
+    if drawn:
+        ax.legend(loc="upper left", fontsize=8)
+    else:  # say why the axes are empty rather than leave a blank figure
+        ax.text(0.5, 0.5, "no series: no run reached the end of a control period\n"
+                          "(the missions are shorter than planner.period_s, or none completed)",
+                ha="center", va="center", transform=ax.transAxes, fontsize=9)
     return save_png(fig, path)
 
 

@@ -572,6 +572,23 @@ def test_an_interrupt_after_every_run_is_recorded_says_what_is_kept(
     assert not (tmp_path / "results.csv").exists()
 
 
+def test_fim_figure_of_missions_shorter_than_a_period_says_why_it_is_empty(tmp_path: Path, monkeypatch) -> None:
+    """A sweep at --duration 1 (planner period 2 s) has no control period to sum: the figure says so in
+    words instead of showing blank axes under a legend of empty lines."""
+    from missions import report
+
+    figures: list[Any] = []
+    monkeypatch.setattr(report, "save_png", lambda fig, path: figures.append(fig) or path)
+    empty = {"t": [], "mean": [], "p10": [], "p90": []}
+    table = {"sweep": "scenario-2", "runs_per_case": 1,
+             "cases": [{"case": c, "comm_aware": c != "comm-off", "relays_max": 0, "fim_trace_series": empty}
+                       for c in ("comm-off", "comm-on")]}
+    report.plot_fim(tmp_path / "fig25_fim.png", table)
+    (ax,) = figures[0].axes
+    assert ax.get_legend() is None and not ax.lines
+    assert any("planner.period_s" in t.get_text() for t in ax.texts)
+
+
 def test_scenario_2_link_probability_and_fim_series(pool: LocalExecutor, tmp_path: Path) -> None:
     table = sweep.run_sweep("scenario-2", runs=RUNS, duration=DURATION, executor=pool, out=tmp_path)
     # relays_max: the relays that can fly (none without communication awareness)
