@@ -378,14 +378,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _prog(args: argparse.Namespace) -> str:
+    """The command as argparse names it in its own errors (``cotrack run``, ``cotrack scenario show``)."""
+    words = [getattr(args, k, None) for k in ("command", "scenario_command", "mavlink_command")]
+    return " ".join(["cotrack", *filter(None, words)])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
+    prog = _prog(args)  # every error line starts as argparse's do: "cotrack run: error: ..."
     try:
         return func(args)
     except (ConfigError, UserError) as exc:
-        print(f"cotrack: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("cotrack: interrupted", file=sys.stderr)
@@ -399,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # should be): one line naming it. Any other OSError is a bug to see with its traceback.
         if exc.filename is None and not is_disk_full(exc):
             raise
-        print(f"cotrack: error: {os_error_text(exc)}", file=sys.stderr)
+        print(f"{prog}: error: {os_error_text(exc)}", file=sys.stderr)
         return 1
 
 

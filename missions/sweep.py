@@ -1137,14 +1137,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                               connect_timeout=args.connect_timeout, figures=not args.no_figures,
                               cases=args.cases)
     except (SweepError, ConfigError) as exc:
-        print(f"cotrack: error: {exc}", file=sys.stderr)
+        print(f"cotrack sweep: error: {exc}", file=sys.stderr)
         return 2
     except SweepInterrupted as exc:
         print(f"cotrack: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
         return exc.exit_code
     except SweepBroken as exc:  # as a full disk: this machine's state, the finished runs are kept
-        print(f"cotrack: error: {exc}; run it again with --resume to complete it (no table written)",
+        print(f"cotrack sweep: error: {exc}; run it again with --resume to complete it (no table written)",
               file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:  # before the missions started
@@ -1154,7 +1154,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if not is_disk_full(exc):
             raise
         # One line; what runs.jsonl holds is kept for --resume.
-        print(f"cotrack: error: {os_error_text(exc)}; the runs finished so far are kept: run it again with "
+        print(f"cotrack sweep: error: {os_error_text(exc)}; the runs finished so far are kept: run it again with "
               f"--resume once there is room", file=sys.stderr)
         return 1
     if args.json:

@@ -134,8 +134,8 @@ def test_reference_loop_scales_with_its_work_and_is_reported():
     assert "host speed" not in environment_line({"python": "3.11.7", "packages": {}, "blas": [], "cpu": "X"})
 
 
-@pytest.mark.parametrize("argv, says", [(["--duration", "-5"], "cotrack: error: --duration (mission.duration_s): must be >= 0.1"),
-                                        (["--seed", "-1"], "cotrack: error: --seed (mission.seed): must be >= 0")])
+@pytest.mark.parametrize("argv, says", [(["--duration", "-5"], "cotrack run: error: --duration (mission.duration_s): must be >= 0.1"),
+                                        (["--seed", "-1"], "cotrack run: error: --seed (mission.seed): must be >= 0")])
 def test_run_names_the_flag_of_a_bad_value(argv, says, capsys, tmp_path):
     assert main(["run", "urban-2x3", "--out", str(tmp_path / "r"), *argv]) == 2
     err = capsys.readouterr().err
@@ -143,7 +143,7 @@ def test_run_names_the_flag_of_a_bad_value(argv, says, capsys, tmp_path):
     # the launcher of the SITL names it the same way (it said "<override>")
     assert main(["sitl", "urban-2x3", "--out", str(tmp_path / "s"), *argv]) == 2
     err = capsys.readouterr().err
-    assert says.replace("cotrack:", "cotrack sitl:") in err and "<override>" not in err
+    assert says.replace("cotrack run:", "cotrack sitl:") in err and "<override>" not in err
     assert not (tmp_path / "r").exists()  # refused before anything was made
 
 
@@ -153,7 +153,7 @@ def test_run_refuses_an_unusable_output_place_before_the_mission(capsys, tmp_pat
     for out in (blocker, blocker / "run"):
         assert main(["run", "demo", "--out", str(out), "--duration", "1", "--quiet"]) == 2
         err = capsys.readouterr().err.strip()
-        assert err.startswith(f"cotrack: error: cannot use the output directory {out}:") and "\n" not in err
+        assert err.startswith(f"cotrack run: error: cannot use the output directory {out}:") and "\n" not in err
     assert blocker.read_text() == "x"
 
 

@@ -123,7 +123,7 @@ def test_cotrack_run_on_a_full_disk_says_so_in_one_line_and_keeps_whole_trace_ro
                                       f"sys.exit(main(['run', 'demo', '--out', {str(out)!r}, '--quiet']))\n",
                               tmp_path)
     assert r.returncode == 1, r.stderr
-    assert r.stderr.strip() == f"cotrack: error: {out / 'trace.csv'}: File too large"
+    assert r.stderr.strip() == f"cotrack run: error: {out / 'trace.csv'}: File too large"
     text = (out / "trace.csv").read_text()
     lines = text.splitlines()
     assert text.endswith("\n") and len(lines) > 10  # the rows that fitted, every one whole
@@ -140,7 +140,7 @@ def test_sweep_on_a_full_disk_stops_at_once_keeps_whole_rows_and_resumes(tmp_pat
     assert (out / "sweep.json").stat().st_size < limit, "sweep.json grew past the limit: raise it"
     assert r.returncode == 1, r.stderr
     err = r.stderr.strip()
-    assert err.startswith(f"cotrack: error: {out / 'runs.jsonl'}: File too large;") and "--resume" in err
+    assert err.startswith(f"cotrack sweep: error: {out / 'runs.jsonl'}: File too large;") and "--resume" in err
     assert len(err.splitlines()) == 1
     text = (out / "runs.jsonl").read_text()
     kept = [json.loads(line) for line in text.splitlines()]

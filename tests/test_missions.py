@@ -525,7 +525,7 @@ def test_replay_of_a_damaged_record_names_the_file_and_line(replay_record, tmp_p
     r = _cli_replay(d)
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
     assert "Traceback" not in r.stderr, r.stderr
-    assert r.stderr.startswith("cotrack: error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert r.stderr.startswith("cotrack replay: error: ") and r.stderr.count("\n") == 1, r.stderr
     assert str(d / name) in r.stderr and words in r.stderr, r.stderr
     if line is not None:
         assert f"line {line}:" in r.stderr, r.stderr

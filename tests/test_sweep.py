@@ -696,7 +696,7 @@ def test_a_port_that_is_no_scheduler_fails_within_the_timeout(banner: bytes, tmp
     finally:
         server.close()
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
-    assert r.stderr.startswith(f"cotrack: error: cannot connect to the Dask scheduler at {server.address}")
+    assert r.stderr.startswith(f"cotrack sweep: error: cannot connect to the Dask scheduler at {server.address}")
     assert time.monotonic() - t0 < 20.0  # 1 s, with the imports on a loaded 2-core box
     assert not out.exists()
 
@@ -892,7 +892,7 @@ def test_a_file_where_the_output_folder_goes_is_refused_as_run_refuses_it(sub: s
     out = blocker / sub if sub else blocker
     rc, stdout, err = _main(["scenario-1", "--runs", "1", "--duration", "3", "--cases", "range300-j1", "--out",
                              str(out)], capsys)
-    assert rc == 2 and stdout == "" and err.strip() == f"cotrack: error: cannot use the output directory {out}: " \
+    assert rc == 2 and stdout == "" and err.strip() == f"cotrack sweep: error: cannot use the output directory {out}: " \
                                                      "Not a directory", err
     assert blocker.read_text() == "keep\n"
 
