@@ -8,8 +8,9 @@ killed half-way) sees the old file or the new one, never a mix. When the
 write fails (``ENOSPC``: disk full, a read-only place) the temporary file is
 removed and the error is raised again naming the target, for the one-line
 message of :func:`os_error_text`. A device or a FIFO given as the target
-(``/dev/null``, ``/dev/full``, a pipe) is written into, never replaced, and
-a symbolic link is written through. Append-only records (tlogs, CSV traces,
+(``/dev/null``, ``/dev/full``, a pipe), and ``/dev/stdout`` of a redirected
+process, are written into (appended to), never replaced, and a symbolic
+link is written through. Append-only records (tlogs, CSV traces,
 journals) are :class:`cotrack.mavlink.transport.LineWriter` and
 :class:`~cotrack.mavlink.transport.TlogWriter`, which keep whole records.
 """
@@ -28,8 +29,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full", "is_special_file", "file_in_the_way", "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS",
-           "DirectoryBusy", "DirectoryLock", "claim_output_dir", "LOCK_NAME"]
+           "is_disk_full", "is_special_file", "written_in_place", "file_in_the_way", "usable_output_dir",
+           "output_dir_refusal", "RUN_OUTPUTS", "DirectoryBusy", "DirectoryLock", "claim_output_dir", "LOCK_NAME"]
 
 #: The lock file a run holds in its output folder (:func:`claim_output_dir`).
 LOCK_NAME = ".cotrack.lock"
@@ -66,7 +67,7 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
         ``filename`` is ``path`` (the temporary name would only confuse).
     """
     p = Path(path)
-    if is_special_file(p):
+    if written_in_place(p):
         # A device or a pipe (/dev/null, /dev/full, a FIFO) is written into, never replaced: the rename
         # turned /dev/full into a regular file for everyone (as root; QA, session 12).
         try:
@@ -124,13 +125,40 @@ def is_special_file(path: str | Path) -> bool:
     return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
 
 
+def written_in_place(p: str | Path) -> bool:
+    """Whether :func:`write_atomic` writes into ``p`` rather than replacing it.
+
+    A device or a FIFO, and the file this process's stdout or stderr goes
+    to: ``/dev/stdout`` of a shell redirected to a log is a link to that log,
+    and the rename put the JSON in its place, losing what it held, while the
+    later prints went to the unlinked old file (review, session 13).  A
+    regular file elsewhere, ``/dev/shm`` included, is replaced whole.
+    """
+    if is_special_file(p):
+        return True
+    try:
+        st = os.stat(p)
+    except (OSError, ValueError):
+        return False
+    for fd in (1, 2):
+        with contextlib.suppress(OSError):
+            o = os.fstat(fd)
+            if (o.st_dev, o.st_ino) == (st.st_dev, st.st_ino):
+                return True
+    return False
+
+
 def _write_into(p: Path, data: str | bytes | Callable[[Path], object]) -> None:
-    """Write ``data`` straight into ``p`` (no temporary file, no rename)."""
+    """Write ``data`` straight into ``p`` (no temporary file, no rename).
+
+    Opened to append: the same as writing for a device or a pipe, and it
+    keeps what a log behind ``/dev/stdout`` holds (``w`` truncated it).
+    """
     if isinstance(data, str):
-        with open(p, "w") as f:
+        with open(p, "a") as f:
             f.write(data)
     elif isinstance(data, (bytes, bytearray)):
-        with open(p, "wb") as f:
+        with open(p, "ab") as f:
             f.write(data)
     else:
         data(p)

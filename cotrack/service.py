@@ -98,7 +98,7 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.argtypes import positive_float
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
-from cotrack.files import is_special_file, output_dir_refusal, usable_output_dir, write_json  # write_json re-exported
+from cotrack.files import output_dir_refusal, usable_output_dir, write_json, written_in_place  # write_json re-exported
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import (DEFAULT_HOST, RX_TAG, EndpointPool, FrameRecorder, MavLink, Poller,
                                        PortInUseError, TlogWriter, UdpListener, UdpSender, port_is_free, send_to_all,
@@ -350,9 +350,9 @@ def output_refusal(out: OutputPath) -> str | None:
 
     A folder, and the folder of a file written whole, must take a new file
     (:func:`cotrack.files.usable_output_dir`); a file must not be a folder;
-    a record file that exists, and a device or FIFO of any kind, must be
-    writable (it is opened in place, ``/dev/full`` included), else its
-    folder must take it.
+    a record file that exists, a device or FIFO of any kind and the file
+    stdout goes to (``/dev/stdout``) must be writable (each is opened in
+    place, ``/dev/full`` included), else its folder must take it.
     """
     p = Path(out.path)
     if out.kind == OUTPUT_DIR:
@@ -361,7 +361,7 @@ def output_refusal(out: OutputPath) -> str | None:
     what = f"cannot {'open' if out.kind == OUTPUT_RECORD else 'write'} the {out.flag} file {p}"
     if p.is_dir():
         return f"{what}: {os.strerror(errno.EISDIR)}"
-    if (out.kind == OUTPUT_RECORD and p.exists()) or is_special_file(p):  # opened in place (a device too)
+    if (out.kind == OUTPUT_RECORD and p.exists()) or written_in_place(p):  # opened in place (a device too)
         return None if os.access(p, os.W_OK) else f"{what}: {os.strerror(errno.EACCES)}"
     try:
         usable_output_dir(p.parent)

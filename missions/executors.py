@@ -519,9 +519,12 @@ class DaskExecutor(SweepExecutor):
         pending = list(futures)
         quiet_since: float | None = None  # since when the cluster has had no worker, or no scheduler
         while pending:
-            done = [f for f in pending if f.done()]
+            # One look at each future: Dask's client thread settles them meanwhile, and one finishing
+            # between two looks was in neither list, its mission lost without a word (review, session 13).
+            finished = [f.done() for f in pending]
+            done = [f for f, d in zip(pending, finished) if d]
             if done:
-                pending = [f for f in pending if not f.done()]
+                pending = [f for f, d in zip(pending, finished) if not d]
                 quiet_since = None
             for fut in done:
                 i = index[fut.key]

@@ -356,6 +356,42 @@ def test_dask_local_cluster_gives_the_local_results(reference: dict[str, Any], t
     assert comparable(table) == comparable(reference["table"])
 
 
+class _FlippingFuture:
+    """A Dask future as the client's loop thread settles it: ``done()`` turns true on its ``flip_at``-th call."""
+
+    def __init__(self, key: str, flip_at: int) -> None:
+        self.key, self.calls, self.flip_at = key, 0, flip_at
+
+    def done(self) -> bool:
+        self.calls += 1
+        return self.calls >= self.flip_at
+
+    def result(self) -> str:
+        return self.key
+
+    def release(self) -> None:
+        pass
+
+
+def test_a_dask_mission_finishing_while_the_futures_are_scanned_is_not_lost() -> None:
+    """The executor looked at each future twice per round; one finishing between the two looks was in
+    neither list and its mission vanished, the sweep ending one short without a word (review, session 13)."""
+
+    class Client:
+        status = "running"
+        flips = iter([1, 2, 3])  # the first done at once, the others on a later look
+
+        def submit(self, fn: Any, item: Any, key: str, pure: bool, priority: int) -> _FlippingFuture:
+            return _FlippingFuture(key, next(self.flips))
+
+        def nthreads(self) -> dict[str, int]:
+            return {"w": 1}
+
+    ex = DaskExecutor.__new__(DaskExecutor)  # no cluster: the polling loop alone
+    ex.client, ex._timeout, ex._address, ex._nthreads, ex._futures = Client(), 5.0, "fake", {"w": 1}, []
+    assert sorted(o.index for o in ex.run_unordered(lambda x: x, ["a", "b", "c"])) == [0, 1, 2]
+
+
 def _slow_item(x: int) -> int:
     time.sleep(0.3)
     return x
