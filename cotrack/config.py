@@ -639,8 +639,9 @@ def _check_cross(s: Scenario, source: str) -> None:
     elif s.map.building_height_m[1] + s.uavs.altitude_clearance_m + \
             s.uavs.altitude_step_m * (s.uavs.count - 1) > MAX_ALTITUDE_M:
         fail("uavs.altitude_step_m", f"puts the highest UAV above {MAX_ALTITUDE_M:g} m")
-    lowest = (min(s.uavs.altitude_m) if isinstance(s.uavs.altitude_m, list)
-              else s.map.building_height_m[1] + s.uavs.altitude_clearance_m)  # cotrack.worldgen.uav_altitudes
+    from cotrack.worldgen import uav_altitudes  # here: worldgen builds on this module
+
+    lowest = float(uav_altitudes(s).min())
     if s.camera.range_m <= lowest:
         fail("camera.range_m", f"{s.camera.range_m:g} m (slant) cannot reach the ground from the lowest UAV "
                                f"({lowest:g} m up): no target could ever be seen")

@@ -177,6 +177,15 @@ _FTP_ERR_FILE_NOT_FOUND = 10
 _FTP_HEADER = struct.Struct("<HBBBBBBI")
 _FTP_PAYLOAD_LEN = 251
 
+#: The messages each vehicle streams, by MAVLink name: at ``mission.telemetry_hz``
+#: (:meth:`SimBridgeCore._telemetry_rows`) and at 1 Hz (:meth:`SimBridgeCore._slow_rows`); their rates are
+#: what SET/GET_MESSAGE_INTERVAL and REQUEST_MESSAGE reach (a test holds the rows to these lists).
+FAST_STREAM = ("ATTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "GIMBAL_DEVICE_ATTITUDE_STATUS")
+SLOW_STREAM = ("HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME")
+# MESSAGE_INTERVAL's fields: message_id uint16, interval_us int32 (a reply outside them cannot be encoded).
+_MAX_INTERVAL_MSG_ID = 65535
+_MAX_INTERVAL_US = 2**31 - 1
+
 # MAV_CMD numbers used here (common.xml).
 _CMD_DO_SET_MODE = 176
 _CMD_GET_HOME_POSITION = 410
@@ -307,6 +316,10 @@ class SimBridgeCore:
         # index, message id) -> interval [s] (> 0) or -1.0 (off), and the next time each is due.
         self._intervals: dict[tuple[str, int, int], float] = {}
         self._next_due: dict[tuple[str, int, int], float] = {}
+        fast_s = 1.0 / s.mission.telemetry_hz
+        self._stream_periods: dict[int, float] = {
+            **{getattr(self.d, f"MAVLINK_MSG_ID_{name}"): fast_s for name in FAST_STREAM},
+            **{getattr(self.d, f"MAVLINK_MSG_ID_{name}"): 1.0 for name in SLOW_STREAM}}
 
         # Random streams of the scenario seed (cotrack.worldgen.STREAMS).
         self._motion_rng = rng_stream(s.mission.seed, "motion")
@@ -504,10 +517,13 @@ class SimBridgeCore:
         """HEARTBEAT, SYS_STATUS and SYSTEM_TIME of every vehicle (1 Hz)."""
         out: list[Outgoing] = []
         for i in range(len(self.uav_ids)):
-            for msg in (self._heartbeat(i), self._sys_status(i),
-                        self.d.MAVLink_system_time_message(0, _ms(t))):
+            for msg in self._slow_rows(i, t):
                 out.extend(self._both(i, msg))
         return out
+
+    def _slow_rows(self, i: int, t: float) -> tuple[Any, ...]:
+        """Vehicle ``i``'s 1 Hz messages at ``t`` (:data:`SLOW_STREAM`), not yet stamped with its ids."""
+        return self._heartbeat(i), self._sys_status(i), self.d.MAVLink_system_time_message(0, _ms(t))
 
     def _heartbeat(self, i: int) -> Any:
         d = self.d
@@ -841,6 +857,10 @@ class SimBridgeCore:
             if not _finite(msg.param1):
                 self.rejected["nan"] += 1
                 return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
+            if not (float(msg.param1).is_integer() and 0 <= msg.param1 <= _MAX_INTERVAL_MSG_ID):
+                # ACCEPTED with a reply that cannot be encoded left the ground station waiting (review)
+                self.rejected["bad_message_interval"] += 1
+                return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
             mid = int(msg.param1)
             reply = d.MAVLink_message_interval_message(mid, self._interval_us(src[0], i, mid))
             return [self._ack(i, cmd, d.MAV_RESULT_ACCEPTED, src), Outgoing(src[0], self._vehicle(i, reply))]
@@ -849,13 +869,7 @@ class SimBridgeCore:
 
     def _stream_period_s(self, msg_id: int) -> float | None:
         """The scenario's period of a streamed message (``mission.telemetry_hz`` or 1 Hz), None if not streamed."""
-        d = self.d
-        if msg_id in (d.MAVLINK_MSG_ID_ATTITUDE, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-                      d.MAVLINK_MSG_ID_LOCAL_POSITION_NED, d.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS):
-            return 1.0 / self.s.mission.telemetry_hz
-        if msg_id in (d.MAVLINK_MSG_ID_HEARTBEAT, d.MAVLINK_MSG_ID_SYS_STATUS, d.MAVLINK_MSG_ID_SYSTEM_TIME):
-            return 1.0
-        return None
+        return self._stream_periods.get(msg_id)
 
     def _set_message_interval(self, i: int, msg_id: Any, interval_us: Any, dest: str) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL for the requester's link; the MAV_RESULT.
@@ -870,8 +884,12 @@ class SimBridgeCore:
         does not stream is UNSUPPORTED.
         """
         d = self.d
-        if not _finite(msg_id, interval_us) or not float(msg_id).is_integer():
-            self.rejected["nan" if not _finite(msg_id, interval_us) else "bad_message_interval"] += 1
+        if not _finite(msg_id, interval_us):
+            self.rejected["nan"] += 1
+            return d.MAV_RESULT_DENIED
+        if not (float(msg_id).is_integer() and 0 <= msg_id <= _MAX_INTERVAL_MSG_ID
+                and interval_us <= _MAX_INTERVAL_US):  # beyond what MESSAGE_INTERVAL can say back
+            self.rejected["bad_message_interval"] += 1
             return d.MAV_RESULT_DENIED
         mid, us = int(msg_id), float(interval_us)
         if self._stream_period_s(mid) is None:
@@ -906,16 +924,11 @@ class SimBridgeCore:
             return self._autopilot_version(i)
         if msg_id == d.MAVLINK_MSG_ID_HOME_POSITION:
             return self._home_position(i)
-        if msg_id == d.MAVLINK_MSG_ID_HEARTBEAT:
-            return self._heartbeat(i)
-        if msg_id == d.MAVLINK_MSG_ID_SYS_STATUS:
-            return self._sys_status(i)
-        if msg_id == d.MAVLINK_MSG_ID_SYSTEM_TIME:
-            return d.MAVLink_system_time_message(0, _ms(self.time))
-        for m in self._telemetry_rows(self.time)[i]:
-            if m.get_msgId() == msg_id:
-                return m
-        return None
+        if self._stream_period_s(msg_id) is None:
+            return None
+        # a streamed message as it is now (rare: every row is built, the one asked for sent)
+        rows = (*self._slow_rows(i, self.time), *self._telemetry_rows(self.time)[i])
+        return next((m for m in rows if m.get_msgId() == msg_id), None)
 
     def _autopilot_version(self, i: int) -> Any:
         d = self.d

@@ -668,10 +668,26 @@ def test_message_intervals_are_per_link_and_honoured():
     assert result(511, att, math.nan)[0] == D.MAV_RESULT_DENIED
     assert result(511, att, -5)[0] == D.MAV_RESULT_DENIED
     assert result(510, math.nan)[0] == D.MAV_RESULT_DENIED
+    # beyond MESSAGE_INTERVAL's uint16 id and int32 interval: DENIED, not ACCEPTED with a reply that cannot
+    # be encoded (the ground station waited for it)
+    for cmd, params in ((510, (70_000,)), (510, (-3,)), (511, (att, 3e9)), (511, (70_000, 500_000))):
+        assert result(cmd, *params) == (D.MAV_RESULT_DENIED, []), (cmd, params)
     assert interval(att) == 100_000  # refused requests changed nothing
     t0 = sim.time
     out = _run(sim, t0 + 1.0)
     assert len(_of(out, "ATTITUDE", "ground")) == 10 and not _of(out, "GLOBAL_POSITION_INT", "ground")
+
+
+def test_the_streamed_message_lists_are_what_the_vehicles_send():
+    """SET/GET_MESSAGE_INTERVAL and REQUEST_MESSAGE reach the messages named in FAST_STREAM and SLOW_STREAM:
+    a message added to the telemetry but not to them would be UNSUPPORTED for its rate."""
+    from sim_bridge.core import FAST_STREAM, SLOW_STREAM
+
+    sim = SimBridgeCore(_scenario())
+    assert tuple(m.get_type() for m in sim._telemetry_rows(0.0)[0]) == FAST_STREAM
+    assert tuple(m.get_type() for m in sim._slow_rows(0, 0.0)) == SLOW_STREAM
+    out = _run(sim, 1.05)
+    assert {o.msg.get_type() for o in out if o.dest == "ground"} >= set(FAST_STREAM) | set(SLOW_STREAM)
 
 
 def test_request_message_sends_a_streamed_message_now():
