@@ -438,6 +438,12 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
                                  duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
                                  figures=figures, lockstep=lockstep, sim_timeout=sim_timeout,
                                  external_agents=tuple(int(u) for u in external_agents), plan_inline=plan_inline)
+        # A folder where one of the launcher's or the children's files goes failed with a traceback
+        # (unlinking it) or in a child's start: refused now, naming it (review, session 13).
+        own = tuple(p.name for c in children for p in (c.log, c.tlog, c.status_path, c.stats))
+        why = output_dir_refusal(out_dir, files=(*own, "station_journal.csv", "processes.json"))
+        if why:
+            raise SitlError(why, 2)
         for c in children:
             for p in (c.status_path, c.stats):
                 p.unlink(missing_ok=True)

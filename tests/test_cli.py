@@ -220,3 +220,16 @@ def test_a_folder_where_the_summary_goes_is_refused_before_the_mission(argv, tmp
     assert r.returncode == 2, r.stderr
     assert f"cannot write {out / 'summary.json'}: Is a directory" in r.stderr and "Traceback" not in r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]  # nothing started, nothing written
+
+
+@pytest.mark.parametrize("name", ["station_journal.csv", "uav_agent.2.stats.json", "gcs.log", "sim_bridge.tlog"])
+def test_sitl_refuses_a_folder_where_one_of_its_files_goes(name, tmp_path):
+    """A folder at the journal's or a child's status/stats name raised IsADirectoryError (exit 1, a traceback);
+    at a log's or tlog's it failed inside the child's start."""
+    out = tmp_path / "out"
+    (out / name).mkdir(parents=True)
+    r = subprocess.run([sys.executable, "-m", "missions.cli", "sitl", "urban-2x3", "--duration", "5",
+                        "--base-port", "0", "--no-forward", "--out", str(out)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip() == f"cotrack sitl: error: cannot write {out / name}: Is a directory", r.stderr
