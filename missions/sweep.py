@@ -55,6 +55,7 @@ removes however it ends (a worker killed mid-run cannot clean up).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import errno
@@ -77,7 +78,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
-from cotrack.files import (DirectoryLock, claim_output_dir, file_in_the_way, is_disk_full, naming, os_error_text,
+from cotrack.files import (LOCK_NAME, claim_output_dir, file_in_the_way, is_disk_full, naming, os_error_text,
                            output_dir_refusal, write_atomic)
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
@@ -923,6 +924,43 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
                        keep_root=(out_dir / "runs") if keep_runs else None)
     expected = {t.key: config_sha256(t.scenario) for t in tasks}
     meta = _meta(spec, scen, duration)
+    missing = [p for p in (out_dir, *out_dir.parents) if not p.exists()]  # what the claim below creates
+    why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
+    if why:
+        raise SweepError(why)
+    try:  # before its rows are read: a second sweep into the folder would interleave its rows with this
+        # one's, and one finishing meanwhile made a --resume run again what it had done (review, session 13)
+        lock = claim_output_dir(out_dir, "cotrack sweep")
+    except OSError as exc:
+        raise SweepError(os_error_text(exc)) from None
+    try:
+        with lock:
+            return _run_claimed(spec, out_dir, meta, tasks, expected, runs=runs, duration=duration, cases=cases,
+                                resume=resume, workers=workers, scheduler=scheduler,
+                                connect_timeout=connect_timeout, executor=executor, runner=runner,
+                                progress=progress, figures=figures)
+    except BaseException:
+        _remove_unused(out_dir, missing)  # refused before its first row (no scheduler): leaves no folder
+        raise
+
+
+def _remove_unused(out_dir: Path, created: Sequence[Path]) -> None:
+    """Remove ``out_dir`` and the folders of ``created`` above it if nothing but the lock file is in them."""
+    if not created or {p.name for p in out_dir.iterdir()} - {LOCK_NAME}:
+        return
+    with contextlib.suppress(OSError):
+        (out_dir / LOCK_NAME).unlink()
+        for folder in created:  # deepest first; rmdir refuses a folder that is not empty
+            folder.rmdir()
+
+
+def _run_claimed(spec: SweepSpec, out_dir: Path, meta: dict[str, Any], tasks: list[RunTask],
+                 expected: dict[tuple[str, int], str], *, runs: int, duration: float | None,
+                 cases: Sequence[str] | None, resume: bool, workers: int | None, scheduler: str | None,
+                 connect_timeout: float, executor: SweepExecutor | None, runner: Runner | None,
+                 progress: bool, figures: bool) -> dict[str, Any]:
+    """:func:`run_sweep` in its output folder, which this process holds (:func:`claim_output_dir`)."""
+    name = spec.name
     rows, unreadable = _check_dir(out_dir, meta, resume, expected)
     if unreadable:
         print(_unreadable_warning(out_dir / RUNS_FILE, unreadable), file=sys.stderr)
@@ -936,16 +974,8 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
     assert executor is not None
     started = False  # from here on the directory is this sweep's: an interrupt says what it keeps
     tmp_root: str | None = None
-    lock: DirectoryLock | None = None
     try:
         try:
-            why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
-            if why:
-                raise SweepError(why)
-            try:  # a second sweep into the folder would interleave its rows with this one's
-                lock = claim_output_dir(out_dir, "cotrack sweep")
-            except OSError as exc:
-                raise SweepError(os_error_text(exc)) from None
             _init_dir(out_dir, meta)
             started = True
             done = {k for k, r in _latest_by_key(rows).items() if r.get("ok")}
@@ -971,9 +1001,6 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         _remove_final_files(out_dir)  # an interrupt inside write_outputs leaves part of the table
         raise SweepInterrupted(_recorded(out_dir / RUNS_FILE, expected), len(tasks), out_dir / RUNS_FILE,
                                exc) from None
-    finally:
-        if lock is not None:
-            lock.release()
     return table
 
 

@@ -953,3 +953,35 @@ def test_the_scenario_1_report_says_whether_the_issues_numbers_are_reached() -> 
     rows = [ln for ln in good.splitlines() if ln.startswith("| 1") or ln.startswith("| 2")]
     lo, hi = THESIS["scenario-1"]["improvement_points"]
     assert rows[0].endswith(f"+{lo:g} to +{hi:g} |") and rows[1].endswith("|  |")
+
+
+def test_a_sweep_folder_in_use_is_refused_as_busy_before_its_rows_are_read(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """The rows were read before the folder was claimed: a second sweep was told to pass --resume (which a
+    running sweep's folder refuses anyway), or with --resume read rows about to change. It is told the
+    folder is busy, and by whom, whatever the folder holds."""
+    from cotrack.files import claim_output_dir
+
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / sweep.RUNS_FILE).write_text('{"case": "range300-j1", "seed": 0, "ok": true}\n')
+    with claim_output_dir(out, "cotrack sweep"):
+        for extra in ([], ["--resume"]):
+            rc, stdout, err = _main(["scenario-1", "--runs", "1", "--duration", "3", "--cases", "range300-j1",
+                                     "--out", str(out), *extra], capsys)
+            assert rc == 2 and f"{out}: in use by cotrack sweep (pid {os.getpid()})" in err, err
+            assert "--resume" not in err
+
+
+def test_a_sweep_refused_before_its_first_row_leaves_no_folder(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """The folder is claimed (made, locked) first; a sweep that then stops before any row (a scheduler that
+    does not answer) takes the folders it made away again."""
+    out = tmp_path / "a" / "b"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens there once closed
+    rc, _, err = _main(["scenario-1", "--runs", "1", "--duration", "3", "--cases", "range300-j1", "--out", str(out),
+                        "--scheduler", f"tcp://127.0.0.1:{port}", "--connect-timeout", "1"], capsys)
+    assert rc == 2 and "Dask scheduler" in err, err
+    assert not (tmp_path / "a").exists()
