@@ -315,26 +315,80 @@ def test_tlog_of_a_killed_process_is_readable(tmp_path):
 
 def test_datagrams_the_kernel_drops_are_counted():
     """A flood beyond the receive buffer loses whole datagrams before any decoder sees them: the socket
-    reports them (Linux, /proc/net/udp), so received + dropped = sent, and a service lists them under
-    ``receive_buffer_full``."""
+    reports them (Linux, /proc/net/udp), so received + dropped = sent (a service lists them: below)."""
     from cotrack.mavlink.transport import UdpListener
 
     listener = UdpListener(0, "127.0.0.1")
     if listener.kernel_drops() is None:
         pytest.skip("the kernel does not report per-socket drops here")
-    port = listener.local_address[1]
+    sent = _flood(listener.local_address[1], 20000)
+    time.sleep(0.2)
+    received = len(listener.recv(100000))
+    dropped = listener.kernel_drops()
+    assert dropped > 0 and received + dropped == sent
+    listener.close()
+    assert listener.kernel_drops() is None
+
+
+def _flood(port: int, count: int) -> int:
+    """Send ``count`` 1 kB datagrams to ``port`` as fast as possible; how many left this socket."""
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sent = 0
-    for _ in range(20000):
+    for _ in range(count):
         try:
             tx.sendto(b"x" * 1000, ("127.0.0.1", port))
             sent += 1
         except BlockingIOError:
             pass
-    time.sleep(0.2)
-    received = len(listener.recv(100000))
-    dropped = listener.kernel_drops()
-    assert dropped > 0 and received + dropped == sent
     tx.close()
-    listener.close()
-    assert listener.kernel_drops() is None
+    return sent
+
+
+def test_a_service_lists_kernel_drops_per_link_reading_the_table_at_most_as_often_as_asked():
+    """Service.link_drops puts the kernel's count under ``receive_buffer_full``; the status file's call
+    (max_age_s=1) reuses a table read less than a second ago, the final statistics' (0) read it anew."""
+    from types import SimpleNamespace
+
+    from cotrack.service import Service
+
+    listener = UdpListener(0, "127.0.0.1")
+    if listener.kernel_drops() is None:
+        pytest.skip("the kernel does not report per-socket drops here")
+    fake = SimpleNamespace(links={"radio": SimpleNamespace(errors={}, sock=listener)}, _kernel_drops=None)
+    try:
+        assert Service.link_drops(fake) == {}
+        _flood(listener.local_address[1], 20000)
+        time.sleep(0.2)
+        first = Service.link_drops(fake)["radio"]["receive_buffer_full"]
+        assert first == listener.kernel_drops() > 0
+        listener.recv(100000)  # room again, then more drops
+        _flood(listener.local_address[1], 20000)
+        time.sleep(0.2)
+        assert Service.link_drops(fake, max_age_s=60.0)["radio"]["receive_buffer_full"] == first  # cached
+        assert Service.link_drops(fake)["radio"]["receive_buffer_full"] == listener.kernel_drops() > first
+    finally:
+        listener.close()
+
+
+def test_peer_silence_waits_one_round_for_a_backlog_once_per_silence():
+    """peer_silent: a silence past the time-out with input waiting (a process resumed after a SIGSTOP has its
+    peers' messages queued) is deferred one round; the next round says silent, whatever waits; a peer heard
+    again starts afresh."""
+    from types import SimpleNamespace
+
+    from cotrack.service import Service
+
+    waiting = [True]
+    fake = SimpleNamespace(_silence_deferred=set(), poller=SimpleNamespace(wait=lambda timeout: waiting[0]))
+
+    def silent(heard: float, now: float) -> bool:
+        return Service.peer_silent(fake, "vehicle", heard, 5.0, now)
+
+    assert not silent(0.0, 4.0)                     # inside the time-out
+    assert not silent(0.0, 6.0)                     # past it, input waiting: deferred
+    assert silent(0.0, 6.1)                         # the next round: silent, though input still waits
+    assert not silent(6.05, 6.2)                    # heard again
+    assert not silent(6.05, 12.0) and silent(6.05, 12.1)  # a new silence is deferred once more
+    waiting[0] = False
+    assert not silent(13.0, 13.5) and silent(13.0, 20.0)  # nothing waiting: silent at once
+    assert Service.peer_silent(fake, "vehicle", None, 5.0, 100.0) is False  # never heard: not silent
