@@ -85,6 +85,7 @@ import logging
 import os
 import resource
 import signal
+import socket
 import sys
 import time
 from collections import Counter
@@ -106,6 +107,7 @@ from cotrack.mavlink.transport import (DEFAULT_HOST, RX_TAG, EndpointPool, Frame
 from cotrack.nodes import Outgoing
 
 __all__ = [
+    "mark_incomplete",
     "DEFAULT_BASE_PORT", "DEFAULT_FORWARD", "MONITOR_OFFSET", "MAX_SITL_UAVS", "PEER_TIMEOUT_S",
     "HEARTBEAT_PERIOD_S", "MISSION_COMPLETE", "EXIT_OK", "EXIT_ERROR", "EXIT_USAGE",
     "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
@@ -223,7 +225,11 @@ def free_base_port(n_uavs: int, host: str = DEFAULT_HOST, *, lo: int = 20000, hi
 
 
 def parse_hostport(text: str) -> tuple[str, int]:
-    """``"127.0.0.1:14550"`` or ``"14550"`` -> ``("127.0.0.1", 14550)``; ValueError otherwise."""
+    """``"127.0.0.1:14550"`` or ``"14550"`` -> ``("127.0.0.1", 14550)``; ValueError otherwise.
+
+    The host must resolve (IPv4, as every socket here): a name that does not, or ``999.1.1.1``, made every
+    send of a whole mission fail with nothing said but a count (QA, session 13).
+    """
     host, sep, port = text.rpartition(":")
     if not sep:
         host, port = DEFAULT_HOST, text
@@ -233,7 +239,12 @@ def parse_hostport(text: str) -> tuple[str, int]:
         raise ValueError(f"expected HOST:PORT (got {text!r})") from None
     if not 1 <= p <= 65535:
         raise ValueError(f"port must be in 1..65535 (got {p})")
-    return host or DEFAULT_HOST, p
+    host = host or DEFAULT_HOST
+    try:
+        socket.getaddrinfo(host, p, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as exc:
+        raise ValueError(f"cannot resolve the host {host!r} ({getattr(exc, 'strerror', None) or exc})") from None
+    return host, p
 
 
 # --------------------------------------------------------------------------
@@ -535,6 +546,20 @@ class StampClock:
         if self.seen and (self.ticked is None or self.now > self.ticked):
             return self.now
         return None
+
+
+def mark_incomplete(summary: dict[str, Any]) -> dict[str, Any]:
+    """Mark a SITL ``summary`` as of a mission that did not run its course (in place; returned).
+
+    ``sitl.complete`` false, and no ``success`` true for the station's figures nor the agents' (team
+    and per UAV): no failure so far is not a success, a later target could still have been lost.
+    """
+    summary.setdefault("sitl", {})["complete"] = False
+    agents = summary.get("agents") or {}
+    for figures in (summary, agents, *(agents.get("per_uav") or {}).values()):
+        if isinstance(figures, dict) and figures.get("success"):
+            figures["success"] = None
+    return summary
 
 
 def warn_rewind(clock: StampClock, before: int, log: logging.Logger) -> None:

@@ -95,7 +95,7 @@ class GcsService(svc.Service):
         self.vehicle_tap = VehicleTap()
         self.monitor_server = MonitorServer(self.plan.monitor, lambda: monitor_snapshot(
             self.core, self.clock.now, speedup=self.speedup, scenario=self.s, vehicles=self.vehicle_tap),
-            host=self.plan.host)
+            host=self.plan.host, peers_on_valid=True)
         self.monitor = MavLink(self.monitor_server, self.pool, "monitor", tlog=self.tlog,
                                signing_key=self.signing_key, logger=self.log)
         self.links["monitor"] = self.monitor
@@ -491,13 +491,8 @@ def sitl_summary(core: Any, s: Scenario, *, sim_s: float, wall_s: float, routing
         "sitl": {"complete": bool(complete), "base_port": int(base_port), "speedup": float(speedup),
                  "station_first_sample_s": core.station.first_sample_s},
     }
-    if not complete:
-        # Stopped early: no failure so far is not a success (a later target could still be lost), for the
-        # station's figures and the agents' alike (the agents' said true after a Ctrl-C; QA).
-        agents = out.get("agents") or {}
-        for figures in (out, agents, *(agents.get("per_uav") or {}).values()):
-            if isinstance(figures, dict) and figures.get("success"):
-                figures["success"] = None
+    if not complete:  # stopped early: the station's figures and the agents' alike (the agents' said true
+        svc.mark_incomplete(out)  # after a Ctrl-C; QA)
     return out
 
 

@@ -424,14 +424,16 @@ class MonitorServer(UdpListener):
     Notes
     -----
     Never raises after construction. Only the senders of non-request
-    datagrams join :attr:`peers`, so in the gcs a snapshot client gets its
-    replies and nothing of the MAVLink traffic sent to the monitor port's
-    peers.
+    datagrams join :attr:`peers` (with ``peers_on_valid``, as in the gcs,
+    only those of frames that decode, signed where signing is on: junk
+    subscribed its sender to the ground telemetry; QA), so a snapshot
+    client gets its replies and nothing of the MAVLink traffic sent to the
+    monitor port's peers.
     """
 
     def __init__(self, port: int, snapshot_fn: Callable[[], Mapping[str, Any]], *,
-                 host: str = DEFAULT_HOST) -> None:
-        super().__init__(port, host)
+                 host: str = DEFAULT_HOST, peers_on_valid: bool = False) -> None:
+        super().__init__(port, host, peers_on_valid=peers_on_valid)
         self.snapshot_fn = snapshot_fn
         self.requests = 0
         self.answered = 0
@@ -469,7 +471,8 @@ class MonitorServer(UdpListener):
                 else:
                     self.errors["send_failed"] += 1
             else:
-                self.peers[addr] = time.monotonic()
+                if not self.peers_on_valid:  # else the MavLink over it adds the senders of frames that decode
+                    self.note_peer(addr)
                 rest.append((data, addr))
         return rest
 

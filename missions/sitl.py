@@ -606,7 +606,9 @@ def _write_stopped_summary(out_dir: Path, children: list[Child], s: Any, base_po
         gcs_summary = launcher_summary_head(s, base_port, speedup)
     try:
         summary = _completed_summary(gcs_summary, children, wall0, say)
-        summary["sitl"]["stopped"] = reason
+        # The gcs may have finished its summary of a whole mission while a child lay dead (a restart
+        # not yet due at the end): the launcher's stop makes it incomplete all the same (QA, session 13).
+        svc.mark_incomplete(summary)["sitl"]["stopped"] = reason
         svc.write_json(out_dir / "summary.json", summary)
     except Exception as exc:  # noqa: BLE001 - the stop's own report and exit code come first
         print(f"cotrack sitl: warning: cannot write {out_dir / 'summary.json'}: "
@@ -787,8 +789,12 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and value > 0):
             print(f"{prog}: error: {flag} must be positive and finite (got {value})", file=sys.stderr)
             return svc.EXIT_USAGE
-    if args.max_restarts < 0 or args.restart_delay < 0:
-        print(f"{prog}: error: --max-restarts and --restart-delay must not be negative", file=sys.stderr)
+    if args.max_restarts < 0:
+        print(f"{prog}: error: --max-restarts must not be negative (got {args.max_restarts})", file=sys.stderr)
+        return svc.EXIT_USAGE
+    if not (math.isfinite(args.restart_delay) and args.restart_delay >= 0):  # nan: a restart never came
+        print(f"{prog}: error: --restart-delay must be finite and not negative (got {args.restart_delay})",
+              file=sys.stderr)
         return svc.EXIT_USAGE
     if not 0 <= args.base_port <= 65535 - svc.MONITOR_OFFSET:
         print(f"{prog}: error: --base-port must be in 0..{65535 - svc.MONITOR_OFFSET} (got {args.base_port})",

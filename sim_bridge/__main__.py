@@ -55,6 +55,7 @@ each as :class:`cotrack.service.Deadline` (``late_frames``,
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import sys
 import time
@@ -67,7 +68,7 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
-from cotrack.mavlink.transport import LineWriter, MavLink
+from cotrack.mavlink.transport import LineWriter, MavLink, RateLimitedLog
 from cotrack.nodes import parse_address, stamp
 from cotrack import service as svc
 
@@ -146,6 +147,7 @@ class SimService(svc.Service):
         self._second_agent_warned: set[int] = set()  # UAVs whose second agent was reported
         self._next_config_announce = 0.0  # wall time of the next configuration STATUSTEXT
         self._logged_state: tuple[np.ndarray, np.ndarray] | None = None  # modes and failsafe last logged
+        self._flips = RateLimitedLog(self.log)  # failsafe entries and exits, each at most every 5 s (wall)
         period = scenario.planner.period_s
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
         self.tick_deadline: dict[str, svc.Deadline] = {}
@@ -413,11 +415,15 @@ class SimService(svc.Service):
                     self.log.info("vehicle %d: mode %s -> %s at t=%.1f s", n, MODE_NAMES.get(int(modes[i]), modes[i]),
                                   MODE_NAMES.get(int(core.mode[i]), core.mode[i]), self.now)
                 if core.failsafe[i] != failsafe[i]:
+                    # Once per vehicle and 5 s of wall time at most: an FS_CMD_TMO set (PARAM_SET) below
+                    # the agent's command interval flips it twice a second for the whole mission (QA).
                     if core.failsafe[i]:
-                        self.log.warning("vehicle %d: no command for %.1f s: failsafe orbit at t=%.1f s", n,
-                                         self.s.mission.command_timeout_s, self.now)
+                        self._flips.log(logging.WARNING, f"failsafe{n}",
+                                        "vehicle %d: no command for %.1f s: failsafe orbit at t=%.1f s", n,
+                                        float(core.params[i]["FS_CMD_TMO"]), self.now)
                     else:
-                        self.log.info("vehicle %d: commanded again, failsafe orbit left at t=%.1f s", n, self.now)
+                        self._flips.log(logging.INFO, f"commanded{n}",
+                                        "vehicle %d: commanded again, failsafe orbit left at t=%.1f s", n, self.now)
         self._logged_state = (core.mode.copy(), core.failsafe.copy())
 
     def run(self) -> int:

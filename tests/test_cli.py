@@ -233,3 +233,15 @@ def test_sitl_refuses_a_folder_where_one_of_its_files_goes(name, tmp_path):
                        timeout=120)
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip() == f"cotrack sitl: error: cannot write {out / name}: Is a directory", r.stderr
+
+
+@pytest.mark.parametrize("flag, value, says", [("--restart-delay", "nan", "--restart-delay must be finite"),
+                                               ("--restart-delay", "-1", "--restart-delay must be finite"),
+                                               ("--max-restarts", "-1", "--max-restarts must not be negative")])
+def test_sitl_refuses_restart_settings_it_cannot_keep(flag, value, says, capsys, tmp_path):
+    """--restart-delay nan passed the 'not negative' check, and a dead child then never came back."""
+    assert main(["sitl", "urban-2x3", "--restart", flag, value, "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"cotrack sitl: error: {says}") and f"(got {float(value) if 'delay' in flag else value})" \
+        in err, err
+    assert not (tmp_path / "s").exists()

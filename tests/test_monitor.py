@@ -307,6 +307,37 @@ def test_server_under_a_mavlink_link_shares_the_port_with_mavlink_peers(flown):
         link.close()
 
 
+def test_junk_on_the_gcs_monitor_port_subscribes_no_one_and_silent_peers_expire(monkeypatch):
+    """As in the gcs (peers_on_valid): a junk datagram made its sender a peer for the rest of the run (500
+    throw-away ports got 10 MB of telemetry in 3 s); only a frame that decodes subscribes, and a peer
+    silent for PEER_EXPIRY_S is sent nothing more."""
+    from cotrack.mavlink import transport
+    from cotrack.mavlink.transport import EndpointPool, MavLink
+    from cotrack.nodes import stamp
+
+    server = mon.MonitorServer(0, lambda: {}, peers_on_valid=True)
+    pool = EndpointPool()
+    link = MavLink(server, pool, "monitor")
+    junk, peer = _client(), _client()
+    try:
+        addr = ("127.0.0.1", server.port)
+        junk.sendto(b"\x00junk", addr)
+        peer.sendto(pool.frame(stamp(pool.dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190)), addr)
+        time.sleep(0.05)
+        assert [m.get_type() for m, _a in link.poll()] == ["HEARTBEAT"]
+        assert list(server.peers) == [peer.getsockname()] and link.errors["bad_prefix"] == 1
+        own = pool.frame(stamp(pool.dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 200, 190))
+        assert link.send_frame(own) == 1 and _recv(peer, 2.0)[:1] == b"\xfd" and _recv(junk, 0.2) is None
+        monkeypatch.setattr(transport, "PEER_EXPIRY_S", 0.05)
+        time.sleep(0.1)
+        server._next_expiry = 0.0  # (pruned once a second at most)
+        assert link.send_frame(own) == 0 and not server.peers and server.counters()["expired_peers"] == 1
+    finally:
+        junk.close()
+        peer.close()
+        link.close()
+
+
 # ------------------------------------------------------------------ client
 
 

@@ -699,6 +699,28 @@ def test_a_stopped_run_whose_gcs_left_no_summary_still_has_one(tmp_path):
     assert m["planner_ms"]["median"] == pytest.approx(10.0)
 
 
+def test_a_run_stopped_after_the_gcs_summed_up_a_whole_mission_is_incomplete(tmp_path):
+    """With --restart, a child dead at the end (its restart not yet due) stops the launcher (exit 1) after
+    the gcs wrote the summary of a whole mission: it said success, complete, for the agents too (QA)."""
+    from missions.sitl import _write_stopped_summary, plan_children
+
+    s = load_scenario(SCENARIO)
+    children = plan_children(SCENARIO, N_UAV, tmp_path, base_port=21000, speedup=2.0, seed=None, duration=None,
+                             forward=None, log_level="INFO")
+    for c, code in zip(children, (0, 0, 0, -signal.SIGKILL)):
+        c.proc, c.returncode = object(), code  # type: ignore[assignment]
+    whole = {"scenario": s.name, "seed": s.mission.seed, "success": True, "sitl": {"complete": True},
+             "agents": {"success": True, "per_uav": {"1": {"success": True}, "2": {"success": False}}}}
+    (tmp_path / "summary.json").write_text(json.dumps(whole))
+    _write_stopped_summary(tmp_path, children, s, 21000, 2.0, time.monotonic(), lambda _m: None,
+                           "uav_agent.2 exited with signal SIGKILL")
+    m = json.loads((tmp_path / "summary.json").read_text())
+    assert m["success"] is None and m["sitl"]["complete"] is False
+    assert m["agents"]["success"] is None and m["agents"]["per_uav"] == {"1": {"success": None},
+                                                                          "2": {"success": False}}
+    assert m["sitl"]["stopped"] == "uav_agent.2 exited with signal SIGKILL"
+
+
 def _service_classes():
     from gcs.__main__ import GcsService, build_parser as gcs_parser
     from sim_bridge.__main__ import SimService, build_parser as sim_parser
@@ -830,6 +852,9 @@ def test_port_plan():
     assert svc.parse_hostport("14551") == ("127.0.0.1", 14551)
     with pytest.raises(ValueError):
         svc.parse_hostport("host:port")
+    for bad in ("nosuchhost.invalid:14550", "999.1.1.1:5"):  # every forward would fail, unsaid
+        with pytest.raises(ValueError, match="cannot resolve the host"):
+            svc.parse_hostport(bad)
 
 
 def test_free_base_port_block_is_free():

@@ -98,6 +98,8 @@ __all__ = [
 ]
 
 DEFAULT_HOST = "127.0.0.1"
+#: A listener stops sending to a peer silent this long [s, wall] (every MAVLink node heartbeats at 1 Hz).
+PEER_EXPIRY_S = 30.0
 #: Receive buffer asked for every socket. A 10 Hz camera at 10x speed with a
 #: few UAVs is ~1000 datagrams/s; the Linux default (~208 KiB, ~800 frames)
 #: overflows during a planner pause of the receiving process.
@@ -368,6 +370,8 @@ class UdpListener(_UdpSocket):
         self.peers: dict[Address, float] = {}
         self.peers_on_valid = bool(peers_on_valid)
         self.never_peers = frozenset((str(h), int(p)) for h, p in never_peers)
+        self.expired_peers = 0  # peers dropped after PEER_EXPIRY_S of silence
+        self._next_expiry = 0.0
 
     def _on_datagram(self, addr: Address) -> None:
         if not self.peers_on_valid:
@@ -378,8 +382,23 @@ class UdpListener(_UdpSocket):
         if addr not in self.never_peers:
             self.peers[addr] = time.monotonic()
 
+    def _live_peers(self) -> list[Address]:
+        """The peers heard within :data:`PEER_EXPIRY_S`; the others leave :attr:`peers` (once a second at most).
+
+        A ground station sends a HEARTBEAT every second; a client that closed its socket (or junk from
+        throw-away ports) was sent this socket's traffic for the rest of the run (QA, session 13).
+        """
+        now = time.monotonic()
+        if now >= self._next_expiry:
+            self._next_expiry = now + 1.0
+            stale = [a for a, heard in self.peers.items() if now - heard > PEER_EXPIRY_S]
+            for a in stale:
+                del self.peers[a]
+            self.expired_peers += len(stale)
+        return list(self.peers)
+
     def counters(self) -> dict[str, Any]:
-        return {**super().counters(), "peers": len(self.peers)}
+        return {**super().counters(), "peers": len(self.peers), "expired_peers": self.expired_peers}
 
     def send(self, data: bytes, addr: Address | None = None) -> int:
         """Send ``data`` to ``addr``, or to every peer heard when ``addr`` is None.
@@ -391,10 +410,11 @@ class UdpListener(_UdpSocket):
         """
         if addr is not None:
             return int(self._sendto(data, addr))
-        if not self.peers:
+        peers = self._live_peers()
+        if not peers:
             self.send_errors["no_peer"] += 1
             return 0
-        return sum(self._sendto(data, a) for a in list(self.peers))
+        return sum(self._sendto(data, a) for a in peers)
 
     def __repr__(self) -> str:
         return f"UdpListener({self.host}:{self.port}, {len(self.peers)} peers)"
