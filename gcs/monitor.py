@@ -82,7 +82,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.argtypes import positive_float
-from cotrack.mavlink.codec import RELAY_CLUSTER
+from cotrack.mavlink.codec import ARDUPLANE_MODES, RELAY_CLUSTER  # ARDUPLANE_MODES re-exported
 from cotrack.mavlink.transport import DEFAULT_HOST, UdpListener
 
 from .station import UNCERTAINTY_DEFINITION, uncertainty_m
@@ -118,13 +118,6 @@ DEFAULT_INTERVAL_S = 0.5
 DEFAULT_TIMEOUT_S = 3.0
 EXIT_OK, EXIT_NO_GCS, EXIT_INTERRUPTED = 0, 2, 130
 
-#: ArduPlane's custom-mode numbering, which the simulated vehicles report (HEARTBEAT ``custom_mode``).
-ARDUPLANE_MODES: dict[int, str] = {
-    0: "MANUAL", 1: "CIRCLE", 2: "STABILIZE", 3: "TRAINING", 4: "ACRO", 5: "FBWA", 6: "FBWB", 7: "CRUISE",
-    8: "AUTOTUNE", 10: "AUTO", 11: "RTL", 12: "LOITER", 13: "TAKEOFF", 14: "AVOID_ADSB", 15: "GUIDED",
-    16: "INITIALISING", 17: "QSTABILIZE", 18: "QHOVER", 19: "QLOITER", 20: "QLAND", 21: "QRTL",
-    22: "QAUTOTUNE", 23: "QACRO", 24: "THERMAL", 25: "LOITERALTQLAND", 26: "AUTOLAND",
-}
 #: MAV_STATE names (common.xml) for the HEARTBEAT ``system_status``.
 _MAV_STATES = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL",
                6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}

@@ -72,7 +72,7 @@ from cotrack.mavlink.transport import LineWriter, MavLink, RateLimitedLog
 from cotrack.nodes import parse_address, stamp
 from cotrack import service as svc
 
-__all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S", "STALL_WALL_S"]
+__all__ = ["SimService", "build_parser", "main", "AGENT_MOVE_QUIET_S", "STALL_WALL_S", "PARAM_LIST_REPEAT_S"]
 
 _MAV_SEVERITY_NOTICE = 5
 _MAV_SEVERITY_INFO = 6
@@ -82,6 +82,8 @@ AGENT_MOVE_QUIET_S = 1.0
 #: Wall seconds behind its schedule after which the simulator restarts the schedule from the frame it is at
 #: (see the module's Deadlines): far beyond a loaded machine's backlog, which it still catches up.
 STALL_WALL_S = 1.0
+#: A sender's repeated PARAM_REQUEST_LIST for one vehicle is answered once per this much wall time [s].
+PARAM_LIST_REPEAT_S = 0.5
 
 
 class _TraceWriter(LineWriter):
@@ -148,6 +150,7 @@ class SimService(svc.Service):
         self._next_config_announce = 0.0  # wall time of the next configuration STATUSTEXT
         self._logged_state: tuple[np.ndarray, np.ndarray] | None = None  # modes and failsafe last logged
         self._flips = RateLimitedLog(self.log)  # failsafe entries and exits, each at most every 5 s (wall)
+        self._param_lists: dict[tuple[Any, int], float] = {}  # (sender, target) -> wall time last answered
         period = scenario.planner.period_s
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
         self.tick_deadline: dict[str, svc.Deadline] = {}
@@ -280,7 +283,25 @@ class SimService(svc.Service):
                     self.command_deadline[src - 100].add(lag)
                 if lag > 1e-9 and len(self.late_commands) < 50:
                     self.late_commands.append((round(self.now, 3), src - 100, mtype, round(lag, 3)))
+        if mtype == "PARAM_REQUEST_LIST" and not self._param_list_due(addr, msg.target_system):
+            self.counts["dropped:param_list_repeat"] += 1
+            return
         self.route(self.core.handle(msg, self.now, vehicle=self._link_uav.get(id(link))))
+
+    def _param_list_due(self, addr: Any, target: int) -> bool:
+        """Whether a PARAM_REQUEST_LIST from ``addr`` for ``target`` is answered: once per sender, target and
+        :data:`PARAM_LIST_REPEAT_S` of wall time.
+
+        Each costs a whole parameter table; three 65 kB datagrams of them (14,000 requests, 125,000 replies)
+        stalled the mission clock by 4 s (QA, session 13). A ground station asks once, and again only
+        after a time-out of seconds.
+        """
+        key = (addr, int(target))
+        t = time.monotonic()
+        if t - self._param_lists.get(key, -math.inf) < PARAM_LIST_REPEAT_S:
+            return False
+        self._param_lists[key] = t
+        return True
 
     def _on_time_report(self, msg: Any, src: int) -> None:
         """A service has ticked up to ``time_boot_ms`` (see :meth:`cotrack.service.Service.time_report`)."""

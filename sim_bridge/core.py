@@ -127,7 +127,7 @@ __all__ = [
 # and QGroundControl show the mode names.
 MODE_RTL = 11
 MODE_LOITER = 12
-MODE_GUIDED = 15
+MODE_GUIDED = codec.MODE_GUIDED
 MODE_NAMES = {MODE_GUIDED: "GUIDED", MODE_LOITER: "LOITER", MODE_RTL: "RTL"}
 
 #: Physics step aimed at [s]; the step used divides the camera period exactly.

@@ -245,6 +245,10 @@ def test_mavproxy_sees_the_vehicle_and_switches_it_to_loiter(tmp_path):
         assert "fence breach" not in out_mp.since(0)  # no geofence, so never "breached" (SYS_STATUS health)
         assert "cotrack config" not in out_mp.since(0)  # the configuration announcement is for the agent only
         assert "vehicle 1: mode GUIDED -> LOITER at t=" in (out / "sim_bridge.log").read_text()
+        wait(lambda: "vehicle 1 is back in GUIDED" in (out / "uav_agent.1.log").read_text(),
+             "agent 1 to say its vehicle is back in GUIDED", 10)
+        agent_log = (out / "uav_agent.1.log").read_text()  # the agent says what its vehicle flies
+        assert "vehicle 1 is in LOITER at t=" in agent_log and "refuses this agent's commands" in agent_log
     finally:
         if mavproxy is not None:
             try:

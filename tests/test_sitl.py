@@ -14,6 +14,7 @@ a dying child, the start-up timeout and a port in use.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -959,3 +960,21 @@ def test_sustained_speedup_stops_at_the_first_failure():
     assert sustained_speedup(runs((2, False), (4, True))) == (None, [4])
     assert sustained_speedup(runs((2, True), (4, True))) == (4, [])
     assert sustained_speedup([]) == (None, [])
+
+
+def test_repeated_parameter_list_requests_are_answered_once_per_half_second(monkeypatch):
+    """Each PARAM_REQUEST_LIST costs a parameter table: a flood of them (14,000 in three datagrams) stalled the
+    mission clock by 4 s. One per sender and vehicle per PARAM_LIST_REPEAT_S of wall time is answered."""
+    from types import SimpleNamespace
+
+    import sim_bridge.__main__ as sim_main
+
+    clock = [100.0]
+    monkeypatch.setattr(sim_main.time, "monotonic", lambda: clock[0])
+    fake = SimpleNamespace(_param_lists={})
+    due = functools.partial(sim_main.SimService._param_list_due, fake)
+    gs, other = ("127.0.0.1", 5000), ("127.0.0.1", 5001)
+    assert due(gs, 1) and not due(gs, 1) and not due(gs, 1)  # the flood: the first only
+    assert due(gs, 2) and due(other, 1)                       # another vehicle, another sender
+    clock[0] += sim_main.PARAM_LIST_REPEAT_S
+    assert due(gs, 1)                                         # a ground station's retry, later

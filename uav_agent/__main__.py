@@ -89,6 +89,7 @@ class AgentService(svc.Service):
         self.radio_link = self.connect("radio", self.plan.host, self.plan.radio)
         self.clock = svc.StampClock()
         self.heard_vehicle: float | None = None  # monotonic wall time of the last vehicle message
+        self._mode_said: int | None = None  # the vehicle's mode last reported (_report_mode)
         self.heard_gcs: float | None = None
         self.lost = False
         self.complete = False
@@ -160,6 +161,25 @@ class AgentService(svc.Service):
             if due is not None:
                 self._tick(due)
         self.route(self.core.handle(msg, self.clock.now))
+        if link is self.vehicle_link and self.core.vehicle_mode != self._mode_said:
+            self._report_mode(self.core.vehicle_mode)
+
+    def _report_mode(self, mode: int | None) -> None:
+        """Say when the vehicle leaves GUIDED (a ground station's ``mode loiter``) and when it is back.
+
+        Out of GUIDED the vehicle refuses the agent's roll and gimbal commands (``rejected.not_guided``
+        at the simulator); the agent said nothing of it while it planned on (QA, session 13).
+        """
+        if mode is None:
+            return
+        name = codec.ARDUPLANE_MODES.get(mode, f"mode {mode}")
+        if mode != codec.MODE_GUIDED:
+            self.log.warning("vehicle %d is in %s at t=%.1f s: it flies that mode and refuses this agent's "
+                             "commands until it is back in GUIDED", self.n, name, self.clock.now)
+        elif self._mode_said is not None:
+            self.log.info("vehicle %d is back in GUIDED at t=%.1f s: flying the plans again", self.n,
+                          self.clock.now)
+        self._mode_said = mode
 
     def _report_team(self, now: float) -> None:
         """Log the peers whose plans stopped or resumed, and a new team allocation (when a plan is flown).

@@ -46,6 +46,8 @@ from numpy.typing import ArrayLike, NDArray
 from .dialect import load_dialect
 
 __all__ = [
+    "ARDUPLANE_MODES",
+    "MODE_GUIDED",
     "MAX_UAVS",
     "GCS_SYSID",
     "SIM_SYSID",
@@ -101,6 +103,16 @@ MAX_UAVS = 99
 GCS_SYSID = 200
 #: Source of the simulator's COTRACK_TARGET_TRUTH feed (not a vehicle).
 SIM_SYSID = 210
+
+#: ArduPlane's custom-mode numbering (ardupilotmega.xml PLANE_MODE), which the simulated vehicles report in
+#: HEARTBEAT ``custom_mode``; the agents fly GUIDED only.
+ARDUPLANE_MODES: dict[int, str] = {
+    0: "MANUAL", 1: "CIRCLE", 2: "STABILIZE", 3: "TRAINING", 4: "ACRO", 5: "FBWA", 6: "FBWB", 7: "CRUISE",
+    8: "AUTOTUNE", 10: "AUTO", 11: "RTL", 12: "LOITER", 13: "TAKEOFF", 14: "AVOID_ADSB", 15: "GUIDED",
+    16: "INITIALISING", 17: "QSTABILIZE", 18: "QHOVER", 19: "QLOITER", 20: "QLAND", 21: "QRTL",
+    22: "QAUTOTUNE", 23: "QACRO", 24: "THERMAL", 25: "LOITERALTQLAND", 26: "AUTOLAND",
+}
+MODE_GUIDED = 15
 
 # Literal values of common.xml's MAV_COMPONENT entries (checked against the
 # generated dialect by the tests), so importing the codec does not generate.
