@@ -181,6 +181,10 @@ MAX_ALTITUDE_M = 10000.0
 #: targets keeps a 10 m cell of it each, 1.2 s and 420 MB per planner at 2,020 km (10 km, 100 m).
 MAX_ROAD_KM = 2100.0
 
+#: Most roll sequences the planner searches (``planner.roll_levels ** planner.horizon``): it scores every one
+#: each control period; 9^6 = 531,441 took 14 s per 2 s of mission and 21^8 exhausted 24 GB (QA, session 13).
+MAX_ROLL_SEQUENCES = 20000
+
 #: Floor of the bearing std of :attr:`CameraConfig.bearing_sigma_rad` [rad] (0.0057 deg).
 MIN_BEARING_SIGMA_RAD = 1e-4
 
@@ -639,8 +643,27 @@ def _check_cross(s: Scenario, source: str) -> None:
     elif s.map.building_height_m[1] + s.uavs.altitude_clearance_m + \
             s.uavs.altitude_step_m * (s.uavs.count - 1) > MAX_ALTITUDE_M:
         fail("uavs.altitude_step_m", f"puts the highest UAV above {MAX_ALTITUDE_M:g} m")
-    from cotrack.worldgen import uav_altitudes  # here: worldgen builds on this module
+    from cotrack.aircraft import turn_radius  # here: both build on this module
+    from cotrack.worldgen import uav_altitudes
 
+    if not s.name.strip() or s.name in (".", "..") or any(c in s.name for c in "/\\") or \
+            any(not c.isprintable() for c in s.name):
+        # it names the default output folder out/<name>: "../x" wrote outside out/, "" into out/ itself
+        fail("name", f"must name a folder: not empty, no '/', '\\', '..' or control characters "
+                     f"(got {s.name!r})")
+    seqs = s.planner.roll_levels ** s.planner.horizon
+    if seqs > MAX_ROLL_SEQUENCES:
+        fail("planner.roll_levels", f"{s.planner.roll_levels}^{s.planner.horizon} (planner.horizon) = {seqs:,} "
+                                    f"roll sequences to score every period; at most {MAX_ROLL_SEQUENCES:,}")
+    n0, n1, e0, e1 = s.keep_in_box()
+    turn_m = 2.0 * float(turn_radius(s.uavs.speed_mps, s.uavs.roll_limit_rad))
+    if turn_m > min(n1 - n0, e1 - e0):
+        fail("uavs.speed_mps", f"{s.uavs.speed_mps:g} m/s at uavs.roll_limit_deg {s.uavs.roll_limit_deg:g} turns on "
+                               f"a {turn_m:,.0f} m circle, wider than the keep-in box ({n1 - n0:g} x {e1 - e0:g} m): "
+                               "the UAVs would leave it")
+    if s.gimbal.el_limits_deg[1] + s.camera.fov_deg / 2.0 <= 0.0:
+        fail("gimbal.el_limits_deg", f"the camera's view ends at {s.gimbal.el_limits_deg[1] + s.camera.fov_deg / 2:g} "
+                                     "deg of elevation (0: the horizon, 90: straight down): it never sees the ground")
     lowest = float(uav_altitudes(s).min())
     if s.camera.range_m <= lowest:
         fail("camera.range_m", f"{s.camera.range_m:g} m (slant) cannot reach the ground from the lowest UAV "
@@ -650,6 +673,11 @@ def _check_cross(s: Scenario, source: str) -> None:
                                            f"mission.failure_uncertainty_m ({s.mission.failure_uncertainty_m:g} m):"
                                            " every mission would fail at its start")
     frame = 1.0 / s.camera.rate_hz
+    frames = s.mission.duration_s * s.camera.rate_hz
+    if abs(frames - round(frames)) > 1e-6 * max(1.0, frames):
+        # the simulation steps whole camera frames: 10.6 s at 1 Hz ran 11 s and reported 10.6 (QA, session 13)
+        fail("mission.duration_s", f"{s.mission.duration_s:g} s is not a whole number of camera frames "
+                                   f"({frame:g} s at camera.rate_hz {s.camera.rate_hz:g})")
     need = max(COMMAND_RESEND_S, frame) + frame  # the agent acts on camera frames; a frame for delivery
     if s.mission.command_timeout_s <= need:
         fail("mission.command_timeout_s", f"must exceed {need:g} s, the agents' command interval (max("

@@ -231,7 +231,7 @@ def _score(t: _F64, unc: _F64, err2: _F64, nees_v: _F64, threshold: float,
     all_n = nees_v[np.isfinite(nees_v)]
     return {
         "success": k_fail is None,
-        "failure_time_s": None if k_fail is None else float(t[k_fail]),
+        "failure_time_s": None if k_fail is None else round(float(t[k_fail]), 9),  # 6.4, not 6.3999999999999995
         "max_uncertainty_m": _finite(all_u.max()) if all_u.size else None,
         "per_target": per_target,
         "rmse_m": _finite(math.sqrt(all_e2.mean())) if all_e2.size else None,

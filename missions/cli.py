@@ -8,6 +8,7 @@ with code 2; nothing prints a traceback for them.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import os
@@ -175,8 +176,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_install_dialect(args: argparse.Namespace) -> int:
+    from cotrack.files import file_in_the_way
     from cotrack.mavlink.dialect import install_dialect
 
+    if args.dir is not None and not args.dir.strip():  # "" installed into the working directory
+        raise UserError("--dir names no folder (leave it out for pymavlink's dialects folder)")
+    if args.dir and file_in_the_way(args.dir) is not None:  # it said "File exists"
+        raise UserError(f"cannot install the dialect into {args.dir}: {os.strerror(errno.ENOTDIR)}")
     try:
         path = install_dialect(args.dir)
     except OSError as exc:  # the OSError names a temporary file of the atomic copy: say the directory
@@ -196,6 +202,8 @@ def cmd_install_dialect(args: argparse.Namespace) -> int:
 def cmd_keygen(args: argparse.Namespace) -> int:
     from cotrack.mavlink.codec import write_signing_key
 
+    if not args.file.strip():
+        raise UserError("no key file named (cotrack keygen FILE)")
     try:
         path = write_signing_key(args.file, overwrite=args.force)
     except FileExistsError:
@@ -385,8 +393,12 @@ def _prog(args: argparse.Namespace) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:  # the subcommands' imports take a moment: Ctrl-C there is an interrupt too, not a traceback
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("cotrack: interrupted", file=sys.stderr)
+        return 130
     func: Callable[[argparse.Namespace], int] = args.func
     prog = _prog(args)  # every error line starts as argparse's do: "cotrack run: error: ..."
     try:

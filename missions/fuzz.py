@@ -1283,7 +1283,7 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
     """Run ``cotrack fuzz``; exit 0 when every check passed, 1 otherwise, 2 on a usage error."""
     prog = "cotrack fuzz"
     if not args.seconds > 0 or not math.isfinite(args.seconds):
-        print(f"{prog}: error: --seconds must be positive (got {args.seconds})", file=sys.stderr)
+        print(f"{prog}: error: --seconds must be positive and finite (got {args.seconds})", file=sys.stderr)
         return 2
     if args.signing_key:
         try:

@@ -561,8 +561,10 @@ def _completed_summary(gcs_summary: dict[str, Any], children: list[Child], wall0
         since = summary["sitl"].get("station_first_sample_s")
         if since is None:
             since = max((t for t in gcs_restarts if t is not None), default=None)
+        since = None if since is None else round(float(since), 3)  # a sum of frames: 12.399999999999999
         summary["sitl"]["station_from_s"] = since
-        say(f"the gcs was restarted (last at t={since} s): the station's figures cover the mission from there on")
+        at = "" if since is None else f" (last at t={since:g} s)"
+        say(f"the gcs was restarted{at}: the station's figures cover the mission from there on")
     return summary
 
 

@@ -245,3 +245,33 @@ def test_sitl_refuses_restart_settings_it_cannot_keep(flag, value, says, capsys,
     assert err.startswith(f"cotrack sitl: error: {says}") and f"(got {float(value) if 'delay' in flag else value})" \
         in err, err
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["keygen", ""], "cotrack keygen: error: no key file named"),
+    (["mavlink", "install-dialect", "--dir", ""], "cotrack mavlink install-dialect: error: --dir names no folder"),
+])
+def test_an_empty_file_or_folder_name_is_refused(argv, says, capsys, tmp_path, monkeypatch):
+    """keygen "" said ': exists'; install-dialect --dir "" installed into the working directory."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert capsys.readouterr().err.startswith(says) and not list(tmp_path.iterdir())
+
+
+def test_install_dialect_into_a_file_says_not_a_directory(capsys, tmp_path):
+    (tmp_path / "f").write_text("x")
+    for d in (tmp_path / "f", tmp_path / "f" / "sub"):
+        assert main(["mavlink", "install-dialect", "--dir", str(d)]) == 2
+        assert capsys.readouterr().err.strip() == \
+            f"cotrack mavlink install-dialect: error: cannot install the dialect into {d}: Not a directory"
+
+
+def test_ctrl_c_while_the_commands_load_is_an_interrupt_not_a_traceback(capsys, monkeypatch):
+    from missions import cli
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["run", "demo"]) == 130
+    assert capsys.readouterr().err == "cotrack: interrupted\n"

@@ -74,6 +74,18 @@ def test_round_trip_and_hash_is_stable():
     ({"estimator": {"init_sigma_pos_m": 600.0}}, "estimator.init_sigma_pos_m"),
     # zero-width roads put the targets on the walls (RMSE 81 m against 19 m at 10 m)
     ({"map": {"road_half_width_m": 0.0}}, "map.road_half_width_m"),
+    # 21^8 roll sequences: the planner took all 24 GB (QA, session 13)
+    ({"planner": {"horizon": 8, "roll_levels": 21}}, "planner.roll_levels"),
+    # a 610 m turn circle in a 775 m wide keep-in box: the UAVs flew a kilometre out of it
+    ({"uavs": {"speed_mps": 40.0, "roll_limit_deg": 15.0}}, "uavs.speed_mps"),
+    # a camera looking above the horizon: not one bearing in a mission
+    ({"gimbal": {"el_limits_deg": [-90.0, -30.0]}}, "gimbal.el_limits_deg"),
+    # the name is the default output folder out/<name>
+    ({"name": "../../escaped"}, "name"), ({"name": ""}, "name"), ({"name": "a\u0000b"}, "name"),
+    ({"name": ".."}, "name"),
+    # the simulation steps whole frames: it ran 11 s and reported 10.6
+    ({"camera": {"rate_hz": 1.0}, "mission": {"duration_s": 10.6}}, "mission.duration_s"),
+    ({"mission": {"duration_s": 0.14}}, "mission.duration_s"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as exc:

@@ -174,6 +174,8 @@ def test_j2_single_j1_circles_j1_j2_reaches_the_target(tmp_path):
             m.step(k * m.dt)
         res[obj] = (m.gcs.station.summary(), m.agents[1].plan_log)
     assert res["j1"][0]["success"] is False
+    ft = res["j1"][0]["failure_time_s"]  # a frame's time as the trace writes it (it said 6.3999999999999995)
+    assert ft == round(ft, 9) and abs(ft * 10 - round(ft * 10)) < 1e-9 and len(repr(ft)) <= 8, ft
     assert res["j1+j2"][0]["success"] is True
     log = res["j1+j2"][1]
     w2 = np.array([r[2] for r in log])
