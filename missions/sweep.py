@@ -946,9 +946,9 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
 
 def _remove_unused(out_dir: Path, created: Sequence[Path]) -> None:
     """Remove ``out_dir`` and the folders of ``created`` above it if nothing but the lock file is in them."""
-    if not created or {p.name for p in out_dir.iterdir()} - {LOCK_NAME}:
-        return
-    with contextlib.suppress(OSError):
+    with contextlib.suppress(OSError):  # never hides the error the sweep stopped with
+        if not created or {p.name for p in out_dir.iterdir()} - {LOCK_NAME}:
+            return
         (out_dir / LOCK_NAME).unlink()
         for folder in created:  # deepest first; rmdir refuses a folder that is not empty
             folder.rmdir()
