@@ -84,6 +84,10 @@ class SitlError(Exception):
         self.code = code
 
 
+class _LateExit(SitlError):
+    """Services still running after the mission ended: the mission itself ran its course."""
+
+
 @dataclass
 class Child:
     """One service process of the SITL."""
@@ -506,7 +510,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
                 _check_children(children, allow_done=True)
                 if time.monotonic() > deadline:
                     late = [c.name for c in children if c.poll() is None]
-                    raise SitlError(f"services still running {finish_timeout:g} s after the mission ended: "
+                    raise _LateExit(f"services still running {finish_timeout:g} s after the mission ended: "
                                     f"{', '.join(late)}")
                 time.sleep(0.05)
             _check_children(children, allow_done=True)
@@ -523,7 +527,8 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             if bar is not None:
                 bar.stop()
             _terminate(children, grace_s)
-            _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, _stop_text(exc))
+            _write_stopped_summary(out_dir, children, s, base_port, speedup, wall0, say, _stop_text(exc),
+                                   ran_its_course=isinstance(exc, _LateExit))
             raise
         finally:
             for sig, h in old.items():
@@ -592,7 +597,7 @@ def _stop_text(exc: BaseException) -> str:
 
 
 def _write_stopped_summary(out_dir: Path, children: list[Child], s: Any, base_port: int, speedup: float,
-                           wall0: float, say: Any, reason: str) -> None:
+                           wall0: float, say: Any, reason: str, ran_its_course: bool = False) -> None:
     """After Ctrl-C, SIGTERM or a child's death, once every child is reaped: the summary so far.
 
     The gcs wrote its partial one on SIGTERM (``sitl.complete`` false); it
@@ -609,8 +614,11 @@ def _write_stopped_summary(out_dir: Path, children: list[Child], s: Any, base_po
     try:
         summary = _completed_summary(gcs_summary, children, wall0, say)
         # The gcs may have finished its summary of a whole mission while a child lay dead (a restart
-        # not yet due at the end): the launcher's stop makes it incomplete all the same (QA, session 13).
-        svc.mark_incomplete(summary)["sitl"]["stopped"] = reason
+        # not yet due at the end): the stop makes it incomplete all the same (QA, session 13), unless
+        # the mission ran its course and only a service's exit came late (``ran_its_course``).
+        if not ran_its_course:
+            svc.mark_incomplete(summary)
+        summary["sitl"]["stopped"] = reason
         svc.write_json(out_dir / "summary.json", summary)
     except Exception as exc:  # noqa: BLE001 - the stop's own report and exit code come first
         print(f"cotrack sitl: warning: cannot write {out_dir / 'summary.json'}: "

@@ -720,6 +720,12 @@ def test_a_run_stopped_after_the_gcs_summed_up_a_whole_mission_is_incomplete(tmp
     assert m["agents"]["success"] is None and m["agents"]["per_uav"] == {"1": {"success": None},
                                                                           "2": {"success": False}}
     assert m["sitl"]["stopped"] == "uav_agent.2 exited with signal SIGKILL"
+    # a mission that ran its course, a service only late to leave: the gcs's word stands
+    (tmp_path / "summary.json").write_text(json.dumps(whole))
+    _write_stopped_summary(tmp_path, children, s, 21000, 2.0, time.monotonic(), lambda _m: None,
+                           "services still running", ran_its_course=True)
+    m = json.loads((tmp_path / "summary.json").read_text())
+    assert m["success"] is True and m["sitl"]["complete"] is True and m["agents"]["success"] is True
 
 
 def _service_classes():
