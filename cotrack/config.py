@@ -25,6 +25,7 @@ import math
 import tomllib
 import types
 import typing
+import unicodedata
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -647,7 +648,7 @@ def _check_cross(s: Scenario, source: str) -> None:
     from cotrack.worldgen import uav_altitudes
 
     if not s.name.strip() or s.name in (".", "..") or any(c in s.name for c in "/\\") or \
-            any(not c.isprintable() for c in s.name):
+            any(unicodedata.category(c) == "Cc" for c in s.name):  # control characters (NUL, tab, ...) only
         # it names the default output folder out/<name>: "../x" wrote outside out/, "" into out/ itself
         fail("name", f"must name a folder: not empty, no '/', '\\', '..' or control characters "
                      f"(got {s.name!r})")
@@ -674,7 +675,7 @@ def _check_cross(s: Scenario, source: str) -> None:
                                            " every mission would fail at its start")
     frame = 1.0 / s.camera.rate_hz
     frames = s.mission.duration_s * s.camera.rate_hz
-    if abs(frames - round(frames)) > 1e-6 * max(1.0, frames):
+    if abs(frames - round(frames)) > 1e-6:
         # the simulation steps whole camera frames: 10.6 s at 1 Hz ran 11 s and reported 10.6 (QA, session 13)
         fail("mission.duration_s", f"{s.mission.duration_s:g} s is not a whole number of camera frames "
                                    f"({frame:g} s at camera.rate_hz {s.camera.rate_hz:g})")

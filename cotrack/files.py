@@ -23,6 +23,7 @@ import fcntl
 import json
 import os
 import stat
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -134,26 +135,42 @@ def written_in_place(p: str | Path) -> bool:
     later prints went to the unlinked old file (review, session 13).  A
     regular file elsewhere, ``/dev/shm`` included, is replaced whole.
     """
-    if is_special_file(p):
-        return True
+    return is_special_file(p) or _std_stream_fd(p) is not None
+
+
+def _std_stream_fd(p: str | Path) -> int | None:
+    """1 or 2 if ``p`` is the file this process's stdout or stderr writes to, else None."""
     try:
         st = os.stat(p)
     except (OSError, ValueError):
-        return False
+        return None
     for fd in (1, 2):
         with contextlib.suppress(OSError):
             o = os.fstat(fd)
-            if (o.st_dev, o.st_ino) == (st.st_dev, st.st_ino):
-                return True
-    return False
+            if stat.S_ISREG(o.st_mode) and (o.st_dev, o.st_ino) == (st.st_dev, st.st_ino):
+                return fd
+    return None
 
 
 def _write_into(p: Path, data: str | bytes | Callable[[Path], object]) -> None:
     """Write ``data`` straight into ``p`` (no temporary file, no rename).
 
-    Opened to append: the same as writing for a device or a pipe, and it
-    keeps what a log behind ``/dev/stdout`` holds (``w`` truncated it).
+    The file stdout or stderr goes to is written through that descriptor,
+    after what Python holds for it: its offset is the shell's (``>``: not the
+    end of the file), and a second opening appended where the next print
+    then wrote over the JSON (review, session 13).  Anything else is opened
+    to append: the same as writing for a device or a pipe.
     """
+    fd = _std_stream_fd(p) if isinstance(data, (str, bytes, bytearray)) else None
+    if fd is not None:
+        stream = sys.stdout if fd == 1 else sys.stderr
+        with contextlib.suppress(Exception):  # a closed or replaced stream: nothing of ours to flush
+            stream.flush()
+        raw = data.encode() if isinstance(data, str) else bytes(data)
+        view = memoryview(raw)
+        while view:
+            view = view[os.write(fd, view):]
+        return
     if isinstance(data, str):
         with open(p, "a") as f:
             f.write(data)

@@ -148,7 +148,7 @@ class GcsService(svc.Service):
             out: list[tuple[MavLink, Any]] = []
             if self.forward is not None:
                 out.append((self.forward, None))
-            out.extend((self.monitor, a) for a in list(self.monitor.sock.peers))
+            out.extend((self.monitor, a) for a in self.monitor.sock.live_peers())  # silent ones expire
             if not out:
                 self.counts["ground_no_listener"] += 1
             return out if out else [(_NullLink, None)]

@@ -886,7 +886,8 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
             if why:
                 raise ValueError(why)
         out_dir.mkdir(parents=True, exist_ok=True)
-        duration = max(60.0, (seconds + startup_timeout + 30.0) * speedup)
+        # whole seconds: a mission lasts a whole number of camera frames (195.54 s was refused)
+        duration = float(max(60, math.ceil((seconds + startup_timeout + 30.0) * speedup)))
         cmd = [sys.executable, "-m", "missions.sitl", str(scenario), "--out", str(out_dir), "--base-port", str(base),
                "--speedup", repr(float(speedup)), "--duration", repr(duration), "--no-forward", "--no-figures",
                "--quiet", "--log-level", "WARNING", "--startup-timeout", repr(float(startup_timeout))]

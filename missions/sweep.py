@@ -811,7 +811,7 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
 def _unreadable_warning(runs_path: Path, lines: list[int]) -> str:
     """The one-line warning about lines of ``runs.jsonl`` that are no JSON (their runs count as missing)."""
     shown = ", ".join(str(n) for n in lines[:5]) + (", ..." if len(lines) > 5 else "")
-    return (f"cotrack: warning: {runs_path}: {plural(len(lines), 'unreadable line')} ignored "
+    return (f"cotrack sweep: warning: {runs_path}: {plural(len(lines), 'unreadable line')} ignored "
             f"({'line' if len(lines) == 1 else 'lines'} {shown}); a run recorded there is run again")
 
 
@@ -933,15 +933,17 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         lock = claim_output_dir(out_dir, "cotrack sweep")
     except OSError as exc:
         raise SweepError(os_error_text(exc)) from None
-    try:
-        with lock:
+    with lock:
+        try:
             return _run_claimed(spec, out_dir, meta, tasks, expected, runs=runs, duration=duration, cases=cases,
                                 resume=resume, workers=workers, scheduler=scheduler,
                                 connect_timeout=connect_timeout, executor=executor, runner=runner,
                                 progress=progress, figures=figures)
-    except BaseException:
-        _remove_unused(out_dir, missing)  # refused before its first row (no scheduler): leaves no folder
-        raise
+        except BaseException:
+            # refused before its first row (no scheduler): leaves no folder; while still holding it, so
+            # no other sweep's claim can come in between and lose its folder (review, session 13)
+            _remove_unused(out_dir, missing)
+            raise
 
 
 def _remove_unused(out_dir: Path, created: Sequence[Path]) -> None:

@@ -55,7 +55,6 @@ each as :class:`cotrack.service.Deadline` (``late_frames``,
 from __future__ import annotations
 
 import argparse
-import logging
 import math
 import sys
 import time
@@ -68,7 +67,7 @@ import numpy as np
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
-from cotrack.mavlink.transport import LineWriter, MavLink, RateLimitedLog
+from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address, stamp
 from cotrack import service as svc
 
@@ -82,6 +81,8 @@ AGENT_MOVE_QUIET_S = 1.0
 #: Wall seconds behind its schedule after which the simulator restarts the schedule from the frame it is at
 #: (see the module's Deadlines): far beyond a loaded machine's backlog, which it still catches up.
 STALL_WALL_S = 1.0
+#: Wall seconds between two failsafe log lines of one vehicle (the changes in between are counted).
+FAILSAFE_LOG_S = 5.0
 #: A sender's repeated PARAM_REQUEST_LIST for one vehicle is answered once per this much wall time [s].
 PARAM_LIST_REPEAT_S = 0.5
 
@@ -149,8 +150,8 @@ class SimService(svc.Service):
         self._second_agent_warned: set[int] = set()  # UAVs whose second agent was reported
         self._next_config_announce = 0.0  # wall time of the next configuration STATUSTEXT
         self._logged_state: tuple[np.ndarray, np.ndarray] | None = None  # modes and failsafe last logged
-        self._flips = RateLimitedLog(self.log)  # failsafe entries and exits, each at most every 5 s (wall)
-        self._param_lists: dict[tuple[Any, int], float] = {}  # (sender, target) -> wall time last answered
+        self._failsafe_said: dict[int, tuple[bool, float, int]] = {}  # n -> (state said, wall time, unsaid)
+        self._param_lists: dict[tuple[Any, int, int | None], float] = {}  # (sender, target, port) -> last answered
         period = scenario.planner.period_s
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
         self.tick_deadline: dict[str, svc.Deadline] = {}
@@ -283,20 +284,22 @@ class SimService(svc.Service):
                     self.command_deadline[src - 100].add(lag)
                 if lag > 1e-9 and len(self.late_commands) < 50:
                     self.late_commands.append((round(self.now, 3), src - 100, mtype, round(lag, 3)))
-        if mtype == "PARAM_REQUEST_LIST" and not self._param_list_due(addr, msg.target_system):
+        if mtype == "PARAM_REQUEST_LIST" and not self._param_list_due(addr, msg.target_system,
+                                                                      self._link_uav.get(id(link))):
             self.counts["dropped:param_list_repeat"] += 1
             return
         self.route(self.core.handle(msg, self.now, vehicle=self._link_uav.get(id(link))))
 
-    def _param_list_due(self, addr: Any, target: int) -> bool:
-        """Whether a PARAM_REQUEST_LIST from ``addr`` for ``target`` is answered: once per sender, target and
-        :data:`PARAM_LIST_REPEAT_S` of wall time.
+    def _param_list_due(self, addr: Any, target: int, port: int | None = None) -> bool:
+        """Whether a PARAM_REQUEST_LIST from ``addr`` for ``target`` on vehicle ``port``'s link is answered: once
+        per sender, target, port and :data:`PARAM_LIST_REPEAT_S` of wall time (the gcs relays a broadcast
+        request to every vehicle port from its one address: each vehicle answers it).
 
         Each costs a whole parameter table; three 65 kB datagrams of them (14,000 requests, 125,000 replies)
         stalled the mission clock by 4 s (QA, session 13). A ground station asks once, and again only
         after a time-out of seconds.
         """
-        key = (addr, int(target))
+        key = (addr, int(target), port)
         t = time.monotonic()
         if t - self._param_lists.get(key, -math.inf) < PARAM_LIST_REPEAT_S:
             return False
@@ -436,16 +439,32 @@ class SimService(svc.Service):
                     self.log.info("vehicle %d: mode %s -> %s at t=%.1f s", n, MODE_NAMES.get(int(modes[i]), modes[i]),
                                   MODE_NAMES.get(int(core.mode[i]), core.mode[i]), self.now)
                 if core.failsafe[i] != failsafe[i]:
-                    # Once per vehicle and 5 s of wall time at most: an FS_CMD_TMO set (PARAM_SET) below
-                    # the agent's command interval flips it twice a second for the whole mission (QA).
-                    if core.failsafe[i]:
-                        self._flips.log(logging.WARNING, f"failsafe{n}",
-                                        "vehicle %d: no command for %.1f s: failsafe orbit at t=%.1f s", n,
-                                        float(core.params[i]["FS_CMD_TMO"]), self.now)
-                    else:
-                        self._flips.log(logging.INFO, f"commanded{n}",
-                                        "vehicle %d: commanded again, failsafe orbit left at t=%.1f s", n, self.now)
+                    self._failsafe_change(i)
         self._logged_state = (core.mode.copy(), core.failsafe.copy())
+
+    def _failsafe_change(self, i: int, *, final: bool = False) -> None:
+        """Log vehicle ``i``'s failsafe entry or exit: at most one line per vehicle and :data:`FAILSAFE_LOG_S`
+        of wall time, the changes in between counted; ``final``: at the mission's end, the state in force
+        if the last line said otherwise.
+
+        An FS_CMD_TMO set (PARAM_SET) below the agent's command interval flips the failsafe twice a second
+        for the whole mission: 83 lines in 40 s (QA, session 13).
+        """
+        n, on = self.uav_ids[i], bool(self.core.failsafe[i])
+        said, last, quiet = self._failsafe_said.get(n, (False, -math.inf, 0))
+        t = time.monotonic()
+        if not final and t - last < FAILSAFE_LOG_S:
+            self._failsafe_said[n] = (said, last, quiet + 1)
+            return
+        if final and on == said:
+            return
+        more = f" ({quiet} change{'' if quiet == 1 else 's'} not logged before)" if quiet else ""
+        if on:
+            self.log.warning("vehicle %d: no command for %.1f s: failsafe orbit at t=%.1f s%s", n,
+                             float(self.core.params[i]["FS_CMD_TMO"]), self.now, more)
+        else:
+            self.log.info("vehicle %d: commanded again, failsafe orbit left at t=%.1f s%s", n, self.now, more)
+        self._failsafe_said[n] = (on, t, 0)
 
     def run(self) -> int:
         self.log.info("simulator: %d vehicles, %d frames of %.3f s (%.1f s), speedup %g", len(self.uav_ids),
@@ -499,6 +518,8 @@ class SimService(svc.Service):
                 next_progress += 10.0
             k += 1
         wall_run = time.monotonic() - wall_start
+        for i in range(len(self.uav_ids)):  # a failsafe state the rate limit left unsaid
+            self._failsafe_change(i, final=True)
         complete = k > self.n_frames
         if complete:
             self.log.info("mission complete at t=%.3f s after %.2f s wall (%.2fx)", self.now, wall_run,

@@ -86,6 +86,7 @@ def test_round_trip_and_hash_is_stable():
     # the simulation steps whole frames: it ran 11 s and reported 10.6
     ({"camera": {"rate_hz": 1.0}, "mission": {"duration_s": 10.6}}, "mission.duration_s"),
     ({"mission": {"duration_s": 0.14}}, "mission.duration_s"),
+    ({"mission": {"duration_s": 86400.05}}, "mission.duration_s"),  # half a frame off, however long
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError) as exc:
@@ -195,3 +196,11 @@ def test_plan_lead_must_be_shorter_than_a_period():
     assert load_scenario("urban-2x3", {"planner.lead_frames": 19}).planner.lead_frames == 19
     with pytest.raises(ConfigError, match=r"planner.lead_frames: must plan less than a control period ahead"):
         load_scenario("urban-2x3", {"planner.lead_frames": 20})
+
+
+@pytest.mark.parametrize("name", ["städte", "東京 テスト", "A\u00a0B", "東京\u3000区", "\u0645\u06cc\u200c\u0634\u0648\u062f",
+                                  "so\u00adft", "urban-2x3 (copy)"])
+def test_real_file_names_are_scenario_names(name):
+    """The name defaults to the file's stem: only control characters, separators and '..' are refused
+    (a non-breaking space, an ideographic space or a zero-width non-joiner of Persian spelling were)."""
+    assert scenario_from_dict({"name": name}).name == name

@@ -74,17 +74,22 @@ def test_a_fifo_target_is_written_into_and_stays_a_fifo(tmp_path: Path) -> None:
 def test_dev_stdout_redirected_to_a_log_is_appended_to_not_replaced(tmp_path: Path) -> None:
     """``--stats /dev/stdout >> log``: /dev/stdout is then a link to the log; the rename through it replaced the
     log by the JSON (its earlier lines lost) and the later prints went to the unlinked old file."""
-    log = tmp_path / "log.txt"
-    log.write_text("earlier\n")
-    code = ("import sys\nfrom cotrack.files import write_json\nprint('before', flush=True)\n"
+    code = ("import sys\nfrom cotrack.files import write_json\nprint('before')\n"
             "write_json('/dev/stdout', {'a': 1})\nprint('after', flush=True)\n")
-    with log.open("a") as f:
-        r = subprocess.run([sys.executable, "-c", code], stdout=f, stderr=subprocess.PIPE, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    text = log.read_text()
-    assert text.startswith("earlier\nbefore\n{") and text.endswith("}\nafter\n"), text
-    assert json.loads(text[len("earlier\nbefore\n"):-len("after\n")]) == {"a": 1}
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.txt"]
+    for mode in ("a", "w"):  # `>> log` and `> log`: the shell's offset is the process's, not the file's end
+        log = tmp_path / "log.txt"
+        log.write_text("earlier\n")
+        with log.open(mode) as f:
+            if mode == "w":
+                f.write("earlier\n")
+                f.flush()
+            r = subprocess.run([sys.executable, "-c", code], stdout=f, stderr=subprocess.PIPE, text=True,
+                               timeout=60)
+        assert r.returncode == 0, r.stderr
+        text = log.read_text()
+        assert text.startswith("earlier\nbefore\n{") and text.endswith("}\nafter\n"), (mode, text)
+        assert json.loads(text[len("earlier\nbefore\n"):-len("after\n")]) == {"a": 1}
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["log.txt"]
 
 
 def test_a_symbolic_link_is_written_through(tmp_path: Path) -> None:

@@ -331,6 +331,7 @@ def test_junk_on_the_gcs_monitor_port_subscribes_no_one_and_silent_peers_expire(
         monkeypatch.setattr(transport, "PEER_EXPIRY_S", 0.05)
         time.sleep(0.1)
         server._next_expiry = 0.0  # (pruned once a second at most)
+        assert server.live_peers() == []  # what the gcs sends `ground` to, peer by peer
         assert link.send_frame(own) == 0 and not server.peers and server.counters()["expired_peers"] == 1
     finally:
         junk.close()

@@ -982,5 +982,34 @@ def test_repeated_parameter_list_requests_are_answered_once_per_half_second(monk
     gs, other = ("127.0.0.1", 5000), ("127.0.0.1", 5001)
     assert due(gs, 1) and not due(gs, 1) and not due(gs, 1)  # the flood: the first only
     assert due(gs, 2) and due(other, 1)                       # another vehicle, another sender
+    assert due(gs, 0, 1) and due(gs, 0, 2) and not due(gs, 0, 2)  # a broadcast the gcs relays to each port
     clock[0] += sim_main.PARAM_LIST_REPEAT_S
     assert due(gs, 1)                                         # a ground station's retry, later
+
+
+def test_failsafe_lines_are_rate_limited_and_the_final_state_is_always_said(monkeypatch, caplog):
+    """FS_CMD_TMO below the agents' command interval flips the failsafe twice a second (83 lines in 40 s): one
+    line per vehicle and FAILSAFE_LOG_S, the changes between counted, and at the end the state in force
+    whenever the last line said otherwise (it could end on "commanded again" while the vehicle orbited)."""
+    import logging
+    from types import SimpleNamespace
+
+    import sim_bridge.__main__ as sim_main
+
+    clock = [0.0]
+    monkeypatch.setattr(sim_main.time, "monotonic", lambda: clock[0])
+    core = SimpleNamespace(failsafe=np.array([False]), params=[{"FS_CMD_TMO": 0.1}])
+    fake = SimpleNamespace(uav_ids=[1], core=core, now=0.0, log=logging.getLogger("test.sim"), _failsafe_said={})
+    change = functools.partial(sim_main.SimService._failsafe_change, fake)
+    caplog.set_level(logging.INFO, logger="test.sim")
+    for t, on in ((0.0, True), (0.5, False), (1.0, True), (1.5, False), (2.0, True)):
+        clock[0], fake.now, core.failsafe[0] = t, t, on
+        change(0)
+    change(0, final=True)  # on, as the first line said: nothing more
+    assert [r.getMessage() for r in caplog.records] == ["vehicle 1: no command for 0.1 s: failsafe orbit at t=0.0 s"]
+    clock[0] = fake.now = 3.0
+    core.failsafe[0] = False
+    change(0)  # within 5 s of the last line: counted only
+    change(0, final=True)
+    assert caplog.records[-1].getMessage() == \
+        "vehicle 1: commanded again, failsafe orbit left at t=3.0 s (5 changes not logged before)"

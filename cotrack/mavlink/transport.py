@@ -382,11 +382,12 @@ class UdpListener(_UdpSocket):
         if addr not in self.never_peers:
             self.peers[addr] = time.monotonic()
 
-    def _live_peers(self) -> list[Address]:
+    def live_peers(self) -> list[Address]:
         """The peers heard within :data:`PEER_EXPIRY_S`; the others leave :attr:`peers` (once a second at most).
 
         A ground station sends a HEARTBEAT every second; a client that closed its socket (or junk from
         throw-away ports) was sent this socket's traffic for the rest of the run (QA, session 13).
+        :meth:`send` to every peer uses it; a service sending to each peer by address must too.
         """
         now = time.monotonic()
         if now >= self._next_expiry:
@@ -410,7 +411,7 @@ class UdpListener(_UdpSocket):
         """
         if addr is not None:
             return int(self._sendto(data, addr))
-        peers = self._live_peers()
+        peers = self.live_peers()
         if not peers:
             self.send_errors["no_peer"] += 1
             return 0
