@@ -617,7 +617,7 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
     foot = Text(f"radio: {radio.get('delivered', 0)} delivered / {radio.get('sent', 0)} sent, "
                 f"{radio.get('dropped', 0)} dropped, {radio.get('in_flight', 0)} in flight   "
                 f"bearings: {pk.get('bearings_fused', 0)} fused / {pk.get('bearings_received', 0)} received   "
-                f"forwarded to ground: {pk.get('forwarded', 0)}", style="dim")
+                f"routed to ground stations: {pk.get('forwarded', 0)}", style="dim")
     return Group(head, targets, uavs, links, foot)
 
 

@@ -60,8 +60,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
     p.add_argument("--objective", choices=("j1", "j1+j2"), help="planner objective (default: the scenario's)")
     p.add_argument("--comm-aware", dest="comm_aware", action=argparse.BooleanOptionalAction, default=None,
-                   help="communication awareness (beta, thesis eq 47) on or off")
-    p.add_argument("--duration", type=float, help="mission length in simulated seconds")
+                   help="communication awareness (beta, thesis eq 47) on or off (default: the scenario's)")
+    p.add_argument("--duration", type=float, help="mission length in simulated seconds, a whole number of "
+                                                  "camera frames (default: the scenario's)")
 
 
 # ------------------------------------------------------------------ commands
@@ -246,7 +247,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         with sigterm_as_interrupt():  # SIGTERM like Ctrl-C: the trace keeps every row up to the stop
             summary = run_mission(s, out, progress=not args.quiet and sys.stderr.isatty(),
-                                  figures=not args.no_figures)
+                                  figures=not args.no_figures, holder=_prog(args))
     except DirectoryBusy as exc:  # another run writes there: refused like a bad option (exit 2)
         raise UserError(os_error_text(exc)) from None
     except KeyboardInterrupt as exc:
@@ -346,11 +347,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a benchmark and print its figures (always with the core count).")
     p.add_argument("topic", choices=BENCH_TOPICS, help="what to measure")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one)")
-    p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator)")
-    p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator, sweep); "
+    p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one); sweep: the "
+                                      "sweep's name (scenario-1, scenario-2)")
+    p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator, sweep)")
+    p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator, planner, sweep); "
                                                         "mission: repeat and report the fastest")
-    p.add_argument("--duration", type=positive_float, help="simulated seconds (mission, sitl: per speedup)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (mission, sweep; sitl: per "
+                                                           "speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
                    help="speedups to try, ascending (sitl; default "
                         f"{','.join(f'{v:g}' for v in sitl.BENCH_SPEEDUPS)})")

@@ -119,7 +119,8 @@ def _finite(v: float) -> float | None:
 
 
 def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: bool = False,
-                figures: bool = True, on_step: Callable[[float], None] | None = None) -> dict[str, Any]:
+                figures: bool = True, on_step: Callable[[float], None] | None = None,
+                holder: str = "cotrack run") -> dict[str, Any]:
     """Run one in-process mission and return its summary (also written to ``out_dir``).
 
     Parameters
@@ -133,6 +134,8 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
         Write the PNG figures (needs ``out_dir``).
     on_step : callable, optional
         Called with the simulated time after every frame (for tests).
+    holder : str
+        The command named in ``out_dir``'s lock file (what a second run into it is told holds it).
 
     Raises
     ------
@@ -141,7 +144,7 @@ def run_mission(s: Scenario, out_dir: str | Path | None = None, *, progress: boo
     """
     if out_dir is None:
         return _run_mission(s, None, progress, figures, on_step)
-    with claim_output_dir(out_dir, "cotrack run"):  # two runs into one folder would mix their files
+    with claim_output_dir(out_dir, holder):  # two runs into one folder would mix their files
         return _run_mission(s, Path(out_dir), progress, figures, on_step)
 
 

@@ -428,7 +428,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
     with lock:
         key_source = "--signing-key"
         if not signing_key and s.mission.signing_key_file:
-            signing_key, key_source = s.mission.signing_key_file, "mission.signing_key_file"
+            signing_key, key_source = s.mission.signing_key_file, f"{scenario}: mission.signing_key_file"
         if signing_key:
             from cotrack.mavlink.codec import load_signing_key
 
