@@ -55,6 +55,7 @@ each as :class:`cotrack.service.Deadline` (``late_frames``,
 from __future__ import annotations
 
 import argparse
+import collections
 import math
 import sys
 import time
@@ -151,6 +152,7 @@ class SimService(svc.Service):
         self._next_config_announce = 0.0  # wall time of the next configuration STATUSTEXT
         self._logged_state: tuple[np.ndarray, np.ndarray] | None = None  # modes and failsafe last logged
         self._failsafe_said: dict[int, tuple[bool, float, int]] = {}  # n -> (state said, wall time, unsaid)
+        self._failsafe_times: dict[int, collections.deque[float]] = {}  # n -> wall times of its last changes
         self._param_lists: dict[tuple[Any, int, int | None], float] = {}  # (sender, target, port) -> last answered
         period = scenario.planner.period_s
         self.command_deadline = {n: svc.Deadline(self.frame_dt, period) for n in self.uav_ids}
@@ -443,21 +445,27 @@ class SimService(svc.Service):
         self._logged_state = (core.mode.copy(), core.failsafe.copy())
 
     def _failsafe_change(self, i: int, *, final: bool = False) -> None:
-        """Log vehicle ``i``'s failsafe entry or exit: at most one line per vehicle and :data:`FAILSAFE_LOG_S`
-        of wall time, the changes in between counted; ``final``: at the mission's end, the state in force
-        if the last line said otherwise.
+        """Log vehicle ``i``'s failsafe entry or exit; a vehicle flapping between them, one line per
+        :data:`FAILSAFE_LOG_S` of wall time with the changes in between counted; ``final``: at the
+        mission's end, the state in force if the last line said otherwise.
 
-        An FS_CMD_TMO set (PARAM_SET) below the agent's command interval flips the failsafe twice a second
-        for the whole mission: 83 lines in 40 s (QA, session 13).
+        Every entry and exit is said, unless two changes of this vehicle came within the
+        :data:`FAILSAFE_LOG_S` before it: an FS_CMD_TMO set (PARAM_SET) below the agent's command
+        interval flipped the failsafe twice a second, 83 lines in 40 s (QA, session 13).
         """
         n, on = self.uav_ids[i], bool(self.core.failsafe[i])
         said, last, quiet = self._failsafe_said.get(n, (False, -math.inf, 0))
         t = time.monotonic()
-        if not final and t - last < FAILSAFE_LOG_S:
-            self._failsafe_said[n] = (said, last, quiet + 1)
-            return
-        if final and on == said:
-            return
+        if final:
+            if on == said:
+                return
+        else:
+            recent = self._failsafe_times.setdefault(n, collections.deque(maxlen=2))
+            flapping = len(recent) == 2 and t - recent[0] < FAILSAFE_LOG_S
+            recent.append(t)
+            if flapping and t - last < FAILSAFE_LOG_S:
+                self._failsafe_said[n] = (said, last, quiet + 1)
+                return
         more = f" ({quiet} change{'' if quiet == 1 else 's'} not logged before)" if quiet else ""
         if on:
             self.log.warning("vehicle %d: no command for %.1f s: failsafe orbit at t=%.1f s%s", n,

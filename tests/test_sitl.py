@@ -999,17 +999,32 @@ def test_failsafe_lines_are_rate_limited_and_the_final_state_is_always_said(monk
     clock = [0.0]
     monkeypatch.setattr(sim_main.time, "monotonic", lambda: clock[0])
     core = SimpleNamespace(failsafe=np.array([False]), params=[{"FS_CMD_TMO": 0.1}])
-    fake = SimpleNamespace(uav_ids=[1], core=core, now=0.0, log=logging.getLogger("test.sim"), _failsafe_said={})
+    fake = SimpleNamespace(uav_ids=[1], core=core, now=0.0, log=logging.getLogger("test.sim"), _failsafe_said={},
+                           _failsafe_times={})
     change = functools.partial(sim_main.SimService._failsafe_change, fake)
     caplog.set_level(logging.INFO, logger="test.sim")
     for t, on in ((0.0, True), (0.5, False), (1.0, True), (1.5, False), (2.0, True)):
         clock[0], fake.now, core.failsafe[0] = t, t, on
         change(0)
-    change(0, final=True)  # on, as the first line said: nothing more
-    assert [r.getMessage() for r in caplog.records] == ["vehicle 1: no command for 0.1 s: failsafe orbit at t=0.0 s"]
+    # an entry and its exit are both said, however close; flapping after them is counted
+    assert [r.getMessage() for r in caplog.records] == [
+        "vehicle 1: no command for 0.1 s: failsafe orbit at t=0.0 s",
+        "vehicle 1: commanded again, failsafe orbit left at t=0.5 s"]
+    change(0, final=True)  # the end: in the orbit, though the last line said it left it
+    assert caplog.records[-1].getMessage() == \
+        "vehicle 1: no command for 0.1 s: failsafe orbit at t=2.0 s (3 changes not logged before)"
+    change(0, final=True)  # said already: nothing more
     clock[0] = fake.now = 3.0
     core.failsafe[0] = False
-    change(0)  # within 5 s of the last line: counted only
+    change(0)  # flapping, within 5 s of the last line: counted only
+    assert len(caplog.records) == 3
     change(0, final=True)
     assert caplog.records[-1].getMessage() == \
-        "vehicle 1: commanded again, failsafe orbit left at t=3.0 s (5 changes not logged before)"
+        "vehicle 1: commanded again, failsafe orbit left at t=3.0 s (1 change not logged before)"
+    clock[0] = fake.now = 30.0  # quiet for long: the next entry and exit are said again
+    for t, on in ((30.0, True), (31.0, False)):
+        clock[0], fake.now, core.failsafe[0] = t, t, on
+        change(0)
+    assert [r.getMessage() for r in caplog.records[-2:]] == [
+        "vehicle 1: no command for 0.1 s: failsafe orbit at t=30.0 s",
+        "vehicle 1: commanded again, failsafe orbit left at t=31.0 s"]
