@@ -82,7 +82,8 @@ AGENT_MOVE_QUIET_S = 1.0
 #: Wall seconds behind its schedule after which the simulator restarts the schedule from the frame it is at
 #: (see the module's Deadlines): far beyond a loaded machine's backlog, which it still catches up.
 STALL_WALL_S = 1.0
-#: Wall seconds between two failsafe log lines of one vehicle (the changes in between are counted).
+#: Wall seconds between two failsafe log lines of a vehicle flapping in and out of it (the changes in between
+#: are counted; see SimService._failsafe_change).
 FAILSAFE_LOG_S = 5.0
 #: A sender's repeated PARAM_REQUEST_LIST for one vehicle is answered once per this much wall time [s].
 PARAM_LIST_REPEAT_S = 0.5
