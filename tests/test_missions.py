@@ -161,6 +161,35 @@ def test_vehicle_without_agent_enters_failsafe_orbit():
     assert m.sim.counters()["failsafe_entries"] == 1
 
 
+def test_an_agent_whose_vehicle_leaves_guided_withholds_its_plans_and_the_team_drops_it():
+    """A ground station's LOITER takes UAV 1 from its agent: the agent stops sharing plans its vehicle does not
+    fly (its team planned around a UAV that was not coming), the peer drops it after plan_timeout_periods,
+    and takes it back once the vehicle is in GUIDED again."""
+    from sim_bridge.core import MODE_GUIDED, MODE_LOITER
+
+    s = load_scenario("urban-2x3", {"mission.duration_s": 60.0})
+    m = Mission(s)
+    period, timeout = s.planner.period_s, s.planner.plan_timeout_periods
+    k, t_loiter = 0, 10.0
+    t_back = t_loiter + (timeout + 3) * period
+
+    def run_to(t_end: float) -> None:
+        nonlocal k
+        while k * m.dt <= t_end + 1e-9:
+            m.step(k * m.dt)
+            k += 1
+
+    run_to(t_loiter)
+    assert 1 in m.agents[2].plan_peers and m.agents[1].counts["plans_withheld_not_guided"] == 0
+    m.sim.mode[0] = MODE_LOITER  # as `mode loiter` from MAVProxy
+    run_to(t_back)
+    assert m.agents[1].counts["plans_withheld_not_guided"] >= timeout
+    assert 1 not in m.agents[2].plan_peers
+    m.sim.mode[0] = MODE_GUIDED
+    run_to(t_back + 3 * period)
+    assert 1 in m.agents[2].plan_peers
+
+
 def test_j2_single_j1_circles_j1_j2_reaches_the_target(tmp_path):
     """Thesis Scenario I cases 1-2 (Figures 13-15), with the thesis' timing (each plan computed at its
     period's start, ``planner.lead_frames = 0``): on this seed the default one-frame lead loses the

@@ -175,7 +175,8 @@ class AgentService(svc.Service):
         name = codec.ARDUPLANE_MODES.get(mode, f"mode {mode}")
         if mode != codec.MODE_GUIDED:
             self.log.warning("vehicle %d is in %s at t=%.1f s: it flies that mode and refuses this agent's "
-                             "commands until it is back in GUIDED", self.n, name, self.clock.now)
+                             "commands until it is back in GUIDED; its plans are withheld from the team",
+                             self.n, name, self.clock.now)
         elif self._mode_said is not None:
             self.log.info("vehicle %d is back in GUIDED at t=%.1f s: flying the plans again", self.n,
                           self.clock.now)

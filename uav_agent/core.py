@@ -475,9 +475,16 @@ class AgentCore:
         self._counts["plans"] += 1
         own = p.own
         state = [own.n, own.e, own.chi, own.roll, own.alt]
-        msg = codec.plan_message(self.d, int(round(p.t_start * 1e6)), self.uav_id, self.period, state,
-                                 plan.roll_cmds, plan.gimbal_targets, int(plan.cluster), float(plan.w2))
-        out = [self._to(GCS, msg), self._roll_command(now)]
+        out = [self._roll_command(now)]
+        if self.vehicle_mode in (None, codec.MODE_GUIDED):
+            msg = codec.plan_message(self.d, int(round(p.t_start * 1e6)), self.uav_id, self.period, state,
+                                     plan.roll_cmds, plan.gimbal_targets, int(plan.cluster), float(plan.w2))
+            out.insert(0, self._to(GCS, msg))
+        else:
+            # Its vehicle flies a ground station's mode (LOITER, RTL), not this plan: the team would plan
+            # around a UAV that is not coming. Without its plans the peers drop it after
+            # planner.plan_timeout_periods and share its targets out (QA, session 13); its bearings still go.
+            self._counts["plans_withheld_not_guided"] += 1
         g = self._gimbal_command(now)
         if g is not None:
             out.append(g)
