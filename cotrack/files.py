@@ -25,12 +25,12 @@ import os
 import stat
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
-           "is_disk_full", "is_special_file", "written_in_place", "file_in_the_way", "usable_output_dir",
+           "is_disk_full", "is_special_file", "written_in_place", "file_in_the_way", "folder_in_the_way", "usable_output_dir",
            "output_dir_refusal", "RUN_OUTPUTS", "DirectoryBusy", "DirectoryLock", "claim_output_dir", "LOCK_NAME"]
 
 #: The lock file a run holds in its output folder (:func:`claim_output_dir`).
@@ -68,11 +68,12 @@ def write_atomic(path: str | Path, data: str | bytes | Callable[[Path], object])
         ``filename`` is ``path`` (the temporary name would only confuse).
     """
     p = Path(path)
-    if written_in_place(p):
+    in_place, std_fd = _placement(p)
+    if in_place:
         # A device or a pipe (/dev/null, /dev/full, a FIFO) is written into, never replaced: the rename
         # turned /dev/full into a regular file for everyone (as root; QA, session 12).
         try:
-            _write_into(p, data)
+            _write_into(p, data, std_fd)
         except OSError as exc:
             raise naming(exc, p) from exc
         return p
@@ -120,10 +121,13 @@ def json_default(o: Any) -> Any:
 def is_special_file(path: str | Path) -> bool:
     """Whether ``path`` exists (through links) and is neither a regular file nor a folder: a device, a FIFO."""
     try:
-        mode = os.stat(path).st_mode
+        return _is_special(os.stat(path))
     except (OSError, ValueError):
         return False
-    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _is_special(st: os.stat_result) -> bool:
+    return not (stat.S_ISREG(st.st_mode) or stat.S_ISDIR(st.st_mode))
 
 
 def written_in_place(p: str | Path) -> bool:
@@ -135,34 +139,36 @@ def written_in_place(p: str | Path) -> bool:
     later prints went to the unlinked old file (review, session 13).  A
     regular file elsewhere, ``/dev/shm`` included, is replaced whole.
     """
-    return is_special_file(p) or _std_stream_fd(p) is not None
+    return _placement(p)[0]
 
 
-def _std_stream_fd(p: str | Path) -> int | None:
-    """1 or 2 if ``p`` is the file this process's stdout or stderr writes to, else None."""
+def _placement(p: str | Path) -> tuple[bool, int | None]:
+    """``(written in place, the std stream's descriptor 1 or 2 if p is where it goes)``, from one ``stat``."""
     try:
         st = os.stat(p)
     except (OSError, ValueError):
-        return None
+        return False, None
+    if _is_special(st):
+        return True, None
     for fd in (1, 2):
         with contextlib.suppress(OSError):
             o = os.fstat(fd)
             if stat.S_ISREG(o.st_mode) and (o.st_dev, o.st_ino) == (st.st_dev, st.st_ino):
-                return fd
-    return None
+                return True, fd
+    return False, None
 
 
-def _write_into(p: Path, data: str | bytes | Callable[[Path], object]) -> None:
+def _write_into(p: Path, data: str | bytes | Callable[[Path], object], fd: int | None = None) -> None:
     """Write ``data`` straight into ``p`` (no temporary file, no rename).
 
-    The file stdout or stderr goes to is written through that descriptor,
-    after what Python holds for it: its offset is the shell's (``>``: not the
+    The file stdout or stderr goes to (``fd`` 1 or 2, from
+    :func:`_placement`) is written through that descriptor, after what
+    Python holds for it: its offset is the shell's (``>``: not the
     end of the file), and a second opening appended where the next print
     then wrote over the JSON (review, session 13).  Anything else is opened
     to append: the same as writing for a device or a pipe.
     """
-    fd = _std_stream_fd(p) if isinstance(data, (str, bytes, bytearray)) else None
-    if fd is not None:
+    if fd is not None and isinstance(data, (str, bytes, bytearray)):
         stream = sys.stdout if fd == 1 else sys.stderr
         with contextlib.suppress(Exception):  # a closed or replaced stream: nothing of ours to flush
             stream.flush()
@@ -249,9 +255,14 @@ def output_dir_refusal(path: str | Path, what: str = "output directory",
         usable_output_dir(path)
     except OSError as exc:
         return f"cannot use the {what} {path}: {exc.strerror or exc}"
+    return folder_in_the_way(path, files)
+
+
+def folder_in_the_way(folder: str | Path, files: Iterable[str]) -> str | None:
+    """Why a file of ``files`` cannot be written into ``folder`` (a folder stands at its name), or None."""
     for name in files:
-        if (Path(path) / name).is_dir():
-            return f"cannot write {Path(path) / name}: {os.strerror(errno.EISDIR)}"
+        if (Path(folder) / name).is_dir():
+            return f"cannot write {Path(folder) / name}: {os.strerror(errno.EISDIR)}"
     return None
 
 

@@ -884,8 +884,7 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
             out_dir = Path(out)
             why = output_dir_refusal(out_dir, "--out directory")
             if why:
-                raise ValueError(why)
-        out_dir.mkdir(parents=True, exist_ok=True)
+                raise ValueError(why)  # (the check made the folder, as TemporaryDirectory does)
         # whole seconds: a mission lasts a whole number of camera frames (195.54 s was refused)
         duration = float(max(60, math.ceil((seconds + startup_timeout + 30.0) * speedup)))
         cmd = [sys.executable, "-m", "missions.sitl", str(scenario), "--out", str(out_dir), "--base-port", str(base),
@@ -989,12 +988,12 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
                 raise RuntimeError(f"the SITL's clock did not start within {startup_timeout:g} s")
             time.sleep(0.02)
         # -- a running SITL must answer before it is fuzzed (else every check would fail, blind)
-        t_up = time.monotonic() + min(startup_timeout, CONNECT_WAIT_S)
+        wait = min(startup_timeout, CONNECT_WAIT_S)
+        t_up = time.monotonic() + wait
         while connect is not None and not heard:
             keepalive(4)
             drain()
             if time.monotonic() > t_up:
-                wait = min(startup_timeout, CONNECT_WAIT_S)
                 raise RuntimeError(f"no SITL answered at base port {base} within {wait:g} s (no vehicle or gcs "
                                    f"heartbeat on ports {base}..{base + n})")
             time.sleep(0.05)

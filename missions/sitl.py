@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from cotrack import service as svc
-from cotrack.files import RUN_OUTPUTS, claim_output_dir, os_error_text, output_dir_refusal
+from cotrack.files import RUN_OUTPUTS, claim_output_dir, folder_in_the_way, os_error_text, output_dir_refusal
 from cotrack.nodes import merge_rejections
 from missions.interrupts import exit_code, signal_number
 from missions.text import plural, simulated_time_bar
@@ -418,7 +418,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
             raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "
                             f"--base-port 0 picks a free block)", 2)
     out_dir = Path(out) if out is not None else default_out_dir(scenario)
-    why = output_dir_refusal(out_dir, files=RUN_OUTPUTS)  # a folder where summary.json goes: now, not at the end
+    why = output_dir_refusal(out_dir, files=RUN_OUTPUTS)  # a folder where summary.json goes: now, before the claim
     if why:
         raise SitlError(why, 2)
     try:
@@ -445,7 +445,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         # A folder where one of the launcher's or the children's files goes failed with a traceback
         # (unlinking it) or in a child's start: refused now, naming it (review, session 13).
         own = tuple(p.name for c in children for p in (c.log, c.tlog, c.status_path, c.stats))
-        why = output_dir_refusal(out_dir, files=(*own, "station_journal.csv", "processes.json"))
+        why = folder_in_the_way(out_dir, (*own, "station_journal.csv", "processes.json"))
         if why:
             raise SitlError(why, 2)
         for c in children:
