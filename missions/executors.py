@@ -36,6 +36,7 @@ import math
 import multiprocessing
 import os
 import signal
+import socket
 import threading
 import time
 import uuid
@@ -368,6 +369,33 @@ def _address_problem(address: str) -> str | None:
     return None
 
 
+def _tcp_problem(address: str, timeout: float) -> str | None:
+    """Why nothing at all can be reached at a ``tcp://`` or ``tls://`` ``address``, or None.
+
+    A refused port is known at once, but ``distributed``'s connect retries it
+    until its timeout and then says only that it timed out; one plain TCP
+    connection tells the user what happened, without the wait.  Whether what
+    listens is a scheduler is :func:`_probe_scheduler`'s question.
+    """
+    from distributed.comm.addressing import get_address_host_port, parse_address
+
+    scheme, _ = parse_address(address)
+    if scheme not in ("tcp", "tls"):
+        return None
+    host, port = get_address_host_port(address)
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except ConnectionRefusedError:
+        return f"connection refused (nothing listens on {host} port {port})"
+    except socket.gaierror as exc:
+        return f"cannot resolve the host {host!r} ({exc.strerror or exc})"
+    except TimeoutError:
+        return None  # a filtered port: the probe's own deadline reports it
+    except OSError as exc:  # unreachable network or host
+        return exc.strerror or str(exc)
+    return None
+
+
 async def _ask_identity(address: str, timeout: float) -> Any:
     """The ``identity`` reply of whatever listens at ``address`` (a scheduler's names its type)."""
     from distributed.comm import connect
@@ -452,6 +480,9 @@ class DaskExecutor(SweepExecutor):
             if why:
                 raise ExecutorError(f"--scheduler {target!r} is not a scheduler address ({why}; "
                                     f"expected e.g. tcp://host:8786)")
+            why = _tcp_problem(target, connect_timeout)
+            if why:
+                raise ExecutorError(f"cannot connect to the Dask scheduler at {target}: {why}")
             why = _probe_scheduler(target, connect_timeout)
             if why:
                 raise ExecutorError(f"cannot connect to the Dask scheduler at {target} within "

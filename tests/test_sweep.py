@@ -693,6 +693,22 @@ def test_unreachable_scheduler_fails_fast(tmp_path: Path, capsys: pytest.Capture
     assert not out.exists()
 
 
+def test_a_refused_scheduler_port_is_named_at_once(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Dask's connect retried a refused port for the whole --connect-timeout and then said only that nothing
+    answered; the refusal is known at once and says what it is."""
+    with socket.socket() as s:  # a port bound and not listening: connections to it are refused
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        t0 = time.monotonic()
+        rc, _, err = _main(["scenario-1", "--scheduler", f"tcp://127.0.0.1:{port}", "--connect-timeout", "30",
+                            "--out", str(tmp_path / "out")], capsys)
+        waited = time.monotonic() - t0
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"tcp://127.0.0.1:{port}: connection refused (nothing listens on 127.0.0.1 port {port})" in err
+    assert waited < 15.0  # not the 30 s timeout
+    assert not (tmp_path / "out").exists()
+
+
 class _NotAScheduler:
     """A TCP port that accepts and then sends ``banner`` (or nothing, as an HTTP port waits for a request)."""
 
