@@ -6,7 +6,7 @@ The urban environment of the thesis (J. Oh, master's thesis, 2021, section
 6 x 6 = 36 intersections) and one box-shaped building in each of the 25
 blocks, of uniformly random height.  Targets are road-bound, move at a
 constant speed and choose forward, left or right at each intersection
-(thesis section 2.2, the target paragraph before eq 8).
+(thesis section 2.2, the target paragraph before eq 7).
 
 Frames: NED metres, ground at ``down = 0``, a building of height ``h``
 occupies ``down`` in ``[-h, 0]``.  Horizontal quantities are ``[north,

@@ -1,4 +1,4 @@
-"""Ground-station fusion and mission metrics (thesis sections 5.2-5.3, Figures 20, 24, 25).
+"""Ground-station fusion and mission metrics (thesis sections 5.1-5.2, Figures 20, 24, 25).
 
 The :class:`Station` fuses the bearings that reach the ground station over
 the lossy radio in its own :class:`~cotrack.estimation.TrackEstimator`,

@@ -280,7 +280,7 @@ def allocate(uav_ne: ArrayLike, centres: ArrayLike, info: ArrayLike) -> NDArray[
     while unassigned.size:
         res = unassigned.size
         # Priority of the clusters for this round: uncertainty shared by the
-        # UAVs already on the cluster (Algorithm 2's Info / N_u^c).
+        # UAVs already on the cluster (eq 53's Info / N_u^c, section 4.5).
         eff = np.where(load > 0, inf / np.maximum(load, 1.0), inf)
         order = _priority(eff)
         if not first and res == 1:

@@ -673,7 +673,7 @@ def detection_messages(
     *,
     camera_id: int = 0,
 ) -> list[Any]:
-    """COTRACK_TARGET_DETECTION messages of one camera frame (thesis eqs 12-18 give the pixels).
+    """COTRACK_TARGET_DETECTION messages of one camera frame (thesis eqs 10-15 give the pixels).
 
     Parameters
     ----------
@@ -934,7 +934,7 @@ def plan_message(
     cluster_id : int
         Assigned cluster, -1 for none.
     w2 : float
-        Communication weight (eq 53).
+        J2 weight (eq 53).
     """
     d = _dialect_of(endpoint_or_mav)
     st = np.asarray(state, dtype=float).reshape(-1)
