@@ -551,7 +551,7 @@ def _fmt(x: Any, spec: str, none: str = "-") -> str:
 
 
 def _path_text(path: Sequence[Any]) -> str:
-    return " > ".join("GS" if p == "station" else str(p) for p in path) if path else "no route"
+    return ">".join("GS" if p == "station" else str(p) for p in path) if path else "no route"
 
 
 def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float | None = None) -> Any:
@@ -560,9 +560,19 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
     Degrees on screen (roll); everything else in the snapshot's SI units.
     ``stale_s``: seconds since the gcs last answered, shown when given.
     """
+    from rich import box
     from rich.console import Group
     from rich.table import Table
     from rich.text import Text
+
+    def table(title: str, columns: Sequence[str], **kw: Any) -> Any:
+        # Light rules and single-space padding: the three tables fit a standard 80-column terminal (with
+        # the default box and padding the links table wrapped there, its paths on two lines).
+        t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, show_edge=False, collapse_padding=True,
+                  **kw)
+        for col in columns:
+            t.add_column(col, justify="right", no_wrap=True)
+        return t
 
     if snap.get("error"):
         return Text(f"gcs{' at ' + source if source else ''}: {snap['error']}", style="bold red")
@@ -581,9 +591,8 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
         head.append(f"   truncated {snap['truncated']}", style="yellow")
 
     thr = snap.get("failure_uncertainty_m")
-    targets = Table(title="targets (station's fused estimate)", title_justify="left", expand=False)
-    for col in ("target", "north m", "east m", "v_n m/s", "v_e m/s", "sigma m", "error m", ""):
-        targets.add_column(col, justify="right")
+    targets = table("targets (station's fused estimate)",
+                    ("target", "north m", "east m", "v_n m/s", "v_e m/s", "sigma m", "error m", ""), expand=False)
     for r in snap.get("targets", []):
         flag = Text("LOST", style="bold red") if r.get("over_threshold") else Text("ok", style="green")
         targets.add_row(f"T{r['id']}", _fmt(r.get("n"), ".1f"), _fmt(r.get("e"), ".1f"), _fmt(r.get("vn"), ".2f"),
@@ -592,9 +601,7 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
     if thr is not None:
         targets.caption = f"sigma: sqrt(lambda_max(P_pos)); LOST above {thr:g} m"
 
-    uavs = Table(title="UAVs", title_justify="left")
-    for col in ("UAV", "north m", "east m", "alt m", "roll deg", "mode", "status", "cluster", "w2"):
-        uavs.add_column(col, justify="right")
+    uavs = table("UAVs", ("UAV", "north m", "east m", "alt m", "roll deg", "mode", "status", "cluster", "w2"))
     for r in snap.get("uavs", []):
         roll = r.get("roll_rad")
         status = r.get("status")
@@ -604,9 +611,8 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
                      "relay" if r.get("cluster") == RELAY_CLUSTER else _fmt(r.get("cluster"), "d"),
                      _fmt(r.get("w2"), ".2f"))
 
-    links = Table(title="links to the ground station", title_justify="left")
-    for col in ("UAV", "P(GS)", "path", "hops", "delivered", "sent", "dropped", "in flight", "ratio"):
-        links.add_column(col, justify="right")
+    links = table("links to the ground station",
+                  ("UAV", "P(GS)", "path", "hops", "delivered", "sent", "dropped", "in flight", "ratio"))
     for r in snap.get("uavs", []):
         links.add_row(f"U{r['id']}", _fmt(r.get("link_p"), ".3f"), _path_text(r.get("path", [])), str(r.get("hops")),
                       str(r.get("delivered")), str(r.get("sent")), str(r.get("dropped")), str(r.get("in_flight")),
@@ -615,7 +621,7 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
     pk = snap.get("packets", {})
     radio = pk.get("radio", {})
     foot = Text(f"radio: {radio.get('delivered', 0)} delivered / {radio.get('sent', 0)} sent, "
-                f"{radio.get('dropped', 0)} dropped, {radio.get('in_flight', 0)} in flight   "
+                f"{radio.get('dropped', 0)} dropped, {radio.get('in_flight', 0)} in flight\n"
                 f"bearings: {pk.get('bearings_fused', 0)} fused / {pk.get('bearings_received', 0)} received   "
                 f"routed to ground stations: {pk.get('forwarded', 0)}", style="dim")
     return Group(head, targets, uavs, links, foot)

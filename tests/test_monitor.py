@@ -455,9 +455,21 @@ def test_live_view_shows_every_uav_and_target(flown):
     for r in snap["uavs"]:
         uav_row = next(ln for ln in lines if f" U{r['id']} " in ln and "GUIDED" in ln)
         assert f"{math.degrees(r['roll_rad']):+.1f}" in uav_row and f"{r['w2']:.2f}" in uav_row
-        path = " > ".join("GS" if p == "station" else str(p) for p in r["path"])
+        path = ">".join("GS" if p == "station" else str(p) for p in r["path"])
         link_row = next(ln for ln in lines if f" U{r['id']} " in ln and path in ln)
         assert f"{r['link_p']:.3f}" in link_row
+
+    # a standard 80-column terminal: nothing wraps (the links table wrapped its paths and cut its headers)
+    con = Console(record=True, width=80)
+    long_path = {**snap, "uavs": [{**r, "path": [r["id"], 2, 3, 4, "station"], "sent": 10 ** 6, "delivered": 10 ** 6,
+                                   "dropped": 10 ** 5, "in_flight": 100} for r in snap["uavs"]]}
+    con.print(mon.render(long_path, source="127.0.0.1:14699"))
+    narrow = con.export_text().splitlines()
+    assert max(len(ln.rstrip()) for ln in narrow) <= 80
+    for r in long_path["uavs"]:
+        assert any(f" U{r['id']} " in ln and f"{r['id']}>2>3>4>GS" in ln and f"{r['link_p']:.3f}" in ln
+                   for ln in narrow)
+    assert any("delivered" in ln and "in flight" in ln and "ratio" in ln for ln in narrow)  # whole headers
 
     # a relay (COTRACK_PLAN.cluster_id = RELAY_CLUSTER) is shown as such, not as a cluster number
     relayed = {**snap, "uavs": [{**snap["uavs"][0], "cluster": codec.RELAY_CLUSTER}, *snap["uavs"][1:]]}
