@@ -608,7 +608,8 @@ def _build(cls: type, data: dict, prefix: str, source: str) -> Any:
     for key, value in data.items():
         path = f"{prefix}.{key}" if prefix else key
         if key not in fields:
-            allowed = ", ".join(sorted(fields))
+            # a file's top level also takes `base` (the preset or file it extends, merged before this)
+            allowed = ", ".join(sorted([*fields, *(["base"] if cls is Scenario else [])]))
             raise ConfigError(f"{source}: {path}: unknown key (allowed: {allowed})")
         kwargs[key] = _coerce(value, hints[key], path, dict(fields[key].metadata), source)
     return cls(**kwargs)

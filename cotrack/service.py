@@ -254,8 +254,10 @@ def parse_hostport(text: str) -> tuple[str, int]:
 
 def _port(text: str) -> int:
     v = int(text)
-    if not 0 <= v <= 65535 - MONITOR_OFFSET:
-        raise argparse.ArgumentTypeError(f"must be in 0..{65535 - MONITOR_OFFSET} (got {text})")
+    # 1, not 0: only the launcher picks a free block (`cotrack sitl --base-port 0`); a lone service cannot
+    # know its peers' (the range said 0.. and 0 was then refused as outside 1..: QA, session 14)
+    if not 1 <= v <= 65535 - MONITOR_OFFSET:
+        raise argparse.ArgumentTypeError(f"must be in 1..{65535 - MONITOR_OFFSET} (got {text})")
     return v
 
 

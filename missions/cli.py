@@ -350,8 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one); sweep: the "
                                       "sweep's name (scenario-1, scenario-2)")
     p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator, sweep)")
-    p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator, planner, sweep); "
-                                                        "mission: repeat and report the fastest")
+    p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator: also caps its q studies' 10, "
+                                                        "planner, sweep); mission: repeat and report the fastest")
     p.add_argument("--duration", type=positive_float, help="simulated seconds (mission, sweep; sitl: per "
                                                            "speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",
@@ -381,8 +381,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("mavlink", help="MAVLink tooling", description="MAVLink tooling.")
     msub = p.add_subparsers(dest="mavlink_command", metavar="ACTION", required=True)
     q = msub.add_parser("install-dialect", help="make mavlogdump.py and MAVProxy decode cotrack messages",
-                        description="Copy the generated cotrack dialect (common.xml + cotrack.xml) into "
-                                    "pymavlink's dialects/v20 folder (or DIR), so `--dialect cotrack` works.")
+                        description="Install the generated cotrack dialect module (cotrack.py) and its "
+                                    "cotrack.xml into pymavlink's dialects/v20 folder (or DIR), with the XMLs "
+                                    "it includes (common.xml, standard.xml, minimal.xml) where the folder "
+                                    "lacks them, so `--dialect cotrack` works in mavlogdump.py and MAVProxy.")
     q.add_argument("--dir", help="destination folder (default: pymavlink's installed dialects/v20)")
     q.set_defaults(func=cmd_install_dialect)
 

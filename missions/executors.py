@@ -470,7 +470,8 @@ class DaskExecutor(SweepExecutor):
         try:
             from distributed import Client
         except ImportError:
-            raise ExecutorError("--scheduler needs dask.distributed (pip install 'cotrack[dist]')") from None
+            raise ExecutorError("--scheduler needs dask.distributed: install the dist extra "
+                                "(pip install \".[dist]\" in the cotrack source tree)") from None
         self.client: Any = None
         self._owns = not isinstance(target, Client)
         self._address = target if isinstance(target, str) else getattr(target, "scheduler_address", "cluster")

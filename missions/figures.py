@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import textwrap
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ from matplotlib.transforms import Affine2D
 
 from cotrack.files import write_atomic
 
-__all__ = ["new_figure", "save_png", "plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all",
+__all__ = ["new_figure", "save_png", "map_view", "plot_map", "plot_uncertainty", "plot_links", "plot_w2", "write_all",
            "mission_title"]
 
 # Never tab:blue (the targets' truth) nor tab:cyan (the ground station's estimates) of the map: UAVs 8
@@ -104,10 +105,34 @@ def _heading_marker(track_ne: np.ndarray) -> MarkerStyle:
     return MarkerStyle(">", transform=Affine2D().rotate_deg(angle))
 
 
+def map_view(size_m: float, *point_sets: np.ndarray | None, pad_frac: float = 0.05,
+             pad_m: float = 20.0) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``((east_min, east_max), (north_min, north_max))`` of a map showing the city and every point given.
+
+    The points are ``(..., 2)`` [north, east] arrays (tracks, estimates, the
+    ground station; non-finite rows are left out); the view is padded by
+    ``pad_frac`` of its span plus ``pad_m``.  Covariance ellipses are not
+    points: a lost target's 3-sigma ellipse, kilometres across, zoomed the
+    map out until the city was a speck in its middle (review, session 14);
+    it is now clipped at the view's edge.
+    """
+    pts = [np.array([[0.0, 0.0], [size_m, size_m]])]
+    for p in point_sets:
+        if p is not None and np.size(p):
+            q = np.asarray(p, dtype=float).reshape(-1, 2)
+            pts.append(q[np.all(np.isfinite(q), axis=1)])
+    allp = np.vstack(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = pad_frac * (hi - lo) + pad_m
+    lo, hi = lo - pad, hi + pad
+    return (float(lo[1]), float(hi[1])), (float(lo[0]), float(hi[0]))
+
+
 def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m: float,
              uav_ne: np.ndarray, target_ne: np.ndarray, est_ne: np.ndarray | None = None,
              est_cov: np.ndarray | None = None, ground_station_ne: np.ndarray | None = None,
-             relay_paths: list[list[int]] | None = None, title: str = "") -> Path:
+             relay_paths: list[list[int]] | None = None, title: str = "",
+             target_ids: Sequence[int] | None = None) -> Path:
     """Top view of the mission.
 
     Parameters
@@ -118,6 +143,8 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
     est_ne, est_cov : (T, 2), (T, 2, 2) final estimates of the ground station
     relay_paths : per UAV, node indices of its best path (0 = ground station,
         u + 1 = UAV u) at the final time
+    target_ids : the targets' ids, in ``est_ne``'s order (labels of the
+        estimates whose ellipse is larger than the map)
     """
     fig = new_figure()
     ax = fig.add_subplot(1, 1, 1)
@@ -160,6 +187,19 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
                     ax.plot(pts[:, 1], pts[:, 0], "--", color="navy", lw=0.8, alpha=0.7,
                             label=None if labelled else "link path to ground station (final)")
                     labelled = True
+    xlim, ylim = map_view(size_m, uav_ne, target_ne, est_ne, ground_station_ne)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    if est_ne is not None and est_cov is not None:  # an ellipse larger than the map is said in the legend
+        view = min(xlim[1] - xlim[0], ylim[1] - ylim[0])
+        for t in range(est_ne.shape[0]):
+            cov = np.asarray(est_cov[t], dtype=float)
+            if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(est_ne[t]))):
+                continue
+            major = 3.0 * math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))
+            if 2.0 * major > view:
+                name = f"T{target_ids[t]}" if target_ids is not None else f"estimate {t + 1}"
+                ax.plot([], [], "x", color="tab:cyan", ms=6, label=f"{name}: 3-sigma {major:.0f} m, beyond the map")
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
@@ -245,7 +285,7 @@ def write_all(out_dir: Path, trace: dict[str, Any]) -> list[Path]:
                  size_m=trace["size_m"], uav_ne=trace["uav_ne"], target_ne=trace["target_ne"],
                  est_ne=trace.get("final_est_ne"), est_cov=trace.get("final_est_cov"),
                  ground_station_ne=trace.get("ground_station_ne"), relay_paths=trace.get("relay_paths"),
-                 title=trace.get("title", "")),
+                 title=trace.get("title", ""), target_ids=trace.get("target_ids")),
         plot_uncertainty(out_dir / "uncertainty.png", trace["t"], trace["uncertainty"],
                          trace["threshold_m"], trace["target_ids"], trace["uncertainty_definition"]),
         plot_links(out_dir / "links.png", trace.get("link_t", trace["t"]), trace["link_p"], trace["uav_ids"],

@@ -47,6 +47,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -71,6 +72,8 @@ __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build
 #: A child died, or a service did not come up in time.
 EXIT_CHILD_FAILED = 1
 _LOG_TAIL_LINES = 25
+#: A log line of a service's at ERROR or CRITICAL (``HH:MM:SS.mmm name LEVEL message``): group 1 the message.
+_LOG_ERROR = re.compile(r"^\S+ \S+ (?:ERROR|CRITICAL) (.*)$")
 #: Free space below which a child's death report says the disk is full.
 _LOW_DISK_BYTES = 64 * 1024
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -139,6 +142,18 @@ class Child:
         if self.proc is not None and self.returncode is None:
             self.returncode = self.proc.poll()
         return self.returncode
+
+    def first_error(self) -> str | None:
+        """The message of the first ERROR (or CRITICAL) line of the child's log: why it stopped, or None."""
+        try:
+            with self.log.open(errors="replace") as f:
+                for line in f:
+                    m = _LOG_ERROR.match(line)
+                    if m:
+                        return m.group(1).strip()
+        except OSError:
+            pass
+        return None
 
     def log_tail(self, n: int = _LOG_TAIL_LINES) -> str:
         try:
@@ -711,8 +726,10 @@ def _exit_text(code: int | None) -> str:
 
 
 def _death_report(c: Child, when: str) -> str:
-    msg = (f"{c.name} exited with {_exit_text(c.returncode)}{' ' + when if when else ''}{_LOG_TAIL_SEP}"
-           f"{c.log}:\n{c.log_tail()}")
+    # the child's own reason on the first line: a full disk was named only inside the log tail (QA, session 14)
+    why = c.first_error()
+    msg = (f"{c.name} exited with {_exit_text(c.returncode)}{' ' + when if when else ''}"
+           f"{f' ({why})' if why else ''}{_LOG_TAIL_SEP}{c.log}:\n{c.log_tail()}")
     try:
         free = shutil.disk_usage(c.out).free
     except OSError:
@@ -827,7 +844,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     except KeyboardInterrupt as exc:
         out = args.out or default_out_dir(args.scenario)
         print(f"{prog}: stopped by {signal.Signals(signal_number(exc)).name}; the summary so far "
-              f"(\"complete\": false) and the logs are in {out}/", file=sys.stderr)
+              f"(sitl.complete false) and the logs are in {out}/", file=sys.stderr)
         return exit_code(exc)
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -593,8 +593,12 @@ def test_full_disk_stops_the_sitl_cleanly_and_keeps_what_was_written(tmp_path):
                             str(base), "--duration", "120", "--speedup", "4", "--no-forward", "--no-figures",
                             "--quiet"], capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert r.returncode == 1
-        # The child's own error line is in its log tail when the log itself still had room for it.
+        # The child's own error line is in its log tail when the log itself still had room for it,
+        # and then also on the report's first line (it was only inside the tail: QA, session 14).
         assert "is full:" in r.stderr and "exited with code" in r.stderr
+        first = next(ln for ln in r.stderr.splitlines() if "exited with code" in ln)
+        if "No space left on device" in r.stderr.split("last lines of", 1)[-1]:
+            assert "No space left on device" in first.split("; last lines of")[0], first
         assert "Traceback" not in r.stderr
         assert not list(out.glob("*.tmp"))  # no half-written JSON left behind
         for tlog in out.glob("*.tlog"):

@@ -654,3 +654,34 @@ def test_the_maps_end_marker_points_along_the_last_step(step_ne, angle):
 
     turned = rotation([[100.0, 200.0], [100.0 + step_ne[0], 200.0 + step_ne[1]]]) - rotation([[0, 0], [0, 0]])
     assert (turned - angle + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_map_shows_the_city_however_large_a_lost_targets_ellipse(tmp_path, monkeypatch):
+    """A lost target's 3-sigma ellipse, kilometres across, zoomed the map out until the city was a speck: the
+    view is the city, the tracks, the estimates and the ground station; such an ellipse is said in words."""
+    import missions.figures as figures
+
+    seen = {}
+    real_save = figures.save_png
+
+    def save(fig, path, **kw):
+        ax = fig.axes[0]
+        seen["xlim"], seen["ylim"] = ax.get_xlim(), ax.get_ylim()
+        seen["texts"] = [t.get_text() for t in ax.get_legend().get_texts()]
+        return real_save(fig, path, **kw)
+
+    monkeypatch.setattr(figures, "save_png", save)
+    uav = np.array([[[100.0, 100.0]], [[120.0, 130.0]]])
+    tgt = np.array([[[200.0, 200.0], [300.0, 300.0]], [[210.0, 200.0], [300.0, 310.0]]])
+    est = np.array([[205.0, 199.0], [250.0, 250.0]])
+    cov = np.array([np.diag([25.0, 16.0]), np.diag([520.0 ** 2, 400.0 ** 2])])  # T8: 3 sigma = 1560 m
+    path = figures.plot_map(tmp_path / "map.png", buildings=np.zeros((0, 5)), road_spacing_m=100.0, size_m=500.0,
+                            uav_ne=uav, target_ne=tgt, est_ne=est, est_cov=cov,
+                            ground_station_ne=np.array([-275.0, 250.0]), target_ids=[7, 8])
+    assert path.stat().st_size > 0
+    (e0, e1), (n0, n1) = seen["xlim"], seen["ylim"]
+    assert -100.0 < e0 < 0.0 and 500.0 < e1 < 600.0  # the city's width and a margin, not the ellipse's
+    assert -400.0 < n0 < -275.0 and 500.0 < n1 < 600.0  # down to the ground station
+    named = [t for t in seen["texts"] if "beyond the map" in t]
+    assert named == ["T8: 3-sigma 1560 m, beyond the map"]  # the small ellipse is drawn, the huge one named
+    assert figures.map_view(500.0, np.array([[np.nan, np.nan]])) == figures.map_view(500.0)

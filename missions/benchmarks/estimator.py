@@ -646,7 +646,9 @@ def run(scenario: str | None = None, runs: int = 100, figures: str | None = None
     q_values : sequence of float, optional
         Run :func:`q_study` on road targets for these ``q`` (None or empty: skip).
     q_runs : int
-        Runs of the q study, and of :func:`road_study` (run with it).
+        Runs of the q study, and of :func:`road_study` (run with it); at most
+        ``runs`` (``cotrack bench estimator --runs 3`` is a quick look, and
+        the studies' 10 runs of 120 s took a minute of it: QA, session 14).
     timing_repeats : int
 
     Returns
@@ -684,6 +686,7 @@ def run(scenario: str | None = None, runs: int = 100, figures: str | None = None
     out["consistency_config_prior"] = mc_cfg
     out["chapter3"] = {"static": _case_summary(c_static), "moving": _case_summary(c_moving)}
     if q_values:
+        q_runs = min(q_runs, runs)
         out["q_study"] = q_study(q_values, runs=q_runs, seed=seed)
         out["road_study"] = road_study(runs=q_runs, seed=seed)
     out["scenario"] = moving.name
