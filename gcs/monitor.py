@@ -550,8 +550,17 @@ def _fmt(x: Any, spec: str, none: str = "-") -> str:
     return none if x is None else format(x, spec)
 
 
+#: Longest relay path shown whole in the live view; a longer one keeps its first hop and its last two.
+PATH_TEXT_MAX = 12
+
+
 def _path_text(path: Sequence[Any]) -> str:
-    return ">".join("GS" if p == "station" else str(p) for p in path) if path else "no route"
+    """``1>3>GS``; past :data:`PATH_TEXT_MAX` characters ``1>…>9>GS`` (the hops column has the count)."""
+    if not path:
+        return "no route"
+    nodes = ["GS" if p == "station" else str(p) for p in path]
+    text = ">".join(nodes)
+    return text if len(text) <= PATH_TEXT_MAX or len(nodes) <= 3 else ">".join([nodes[0], "…", *nodes[-2:]])
 
 
 def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float | None = None) -> Any:
@@ -567,11 +576,12 @@ def render(snap: Mapping[str, Any], *, source: str | None = None, stale_s: float
 
     def table(title: str, columns: Sequence[str], **kw: Any) -> Any:
         # Light rules and single-space padding: the three tables fit a standard 80-column terminal (with
-        # the default box and padding the links table wrapped there, its paths on two lines).
+        # the default box and padding the links table wrapped there, its paths on two lines); a long relay
+        # path is shortened (_path_text), and numbers are never cut ("10000…" misreads: review, session 14).
         t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, show_edge=False, collapse_padding=True,
                   **kw)
         for col in columns:
-            t.add_column(col, justify="right", no_wrap=True)
+            t.add_column(col, justify="right", no_wrap=True, min_width=len(col))
         return t
 
     if snap.get("error"):

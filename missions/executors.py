@@ -369,38 +369,43 @@ def _address_problem(address: str) -> str | None:
     return None
 
 
-def _tcp_problem(address: str, timeout: float) -> str | None:
-    """Why nothing at all can be reached at a ``tcp://`` or ``tls://`` ``address``, or None.
+class _Unreachable(Exception):
+    """Nothing at all listens at the address (its text says what): known at once, not at the deadline."""
+
+
+def _dial(address: str, timeout: float) -> None:
+    """One plain TCP connection to a ``tcp://`` ``address``; raises :class:`_Unreachable` if refused.
 
     A refused port is known at once, but ``distributed``'s connect retries it
-    until its timeout and then says only that it timed out; one plain TCP
-    connection tells the user what happened, without the wait.  Whether what
-    listens is a scheduler is :func:`_probe_scheduler`'s question.
+    until its timeout and then says only that it timed out (session 13); an
+    unknown host likewise.  Not for ``tls://``: the scheduler would log a
+    failed TLS handshake.  A port that drops the packets just waits: the
+    probe's deadline reports it.
     """
     from distributed.comm.addressing import get_address_host_port, parse_address
 
-    scheme, _ = parse_address(address)
-    if scheme not in ("tcp", "tls"):
-        return None
+    if parse_address(address)[0] != "tcp":
+        return
     host, port = get_address_host_port(address)
     try:
         socket.create_connection((host, port), timeout=timeout).close()
     except ConnectionRefusedError:
-        return f"connection refused (nothing listens on {host} port {port})"
+        raise _Unreachable(f"connection refused (nothing listens on {host} port {port})") from None
     except socket.gaierror as exc:
-        return f"cannot resolve the host {host!r} ({exc.strerror or exc})"
+        raise _Unreachable(f"cannot resolve the host {host!r} ({exc.strerror or exc})") from None
     except TimeoutError:
-        return None  # a filtered port: the probe's own deadline reports it
+        raise
     except OSError as exc:  # unreachable network or host
-        return exc.strerror or str(exc)
-    return None
+        raise _Unreachable(exc.strerror or str(exc)) from None
 
 
 async def _ask_identity(address: str, timeout: float) -> Any:
     """The ``identity`` reply of whatever listens at ``address`` (a scheduler's names its type)."""
     from distributed.comm import connect
+    from distributed.security import Security
 
-    comm = await connect(address, timeout=timeout)
+    # the TLS settings of the Dask configuration, as the Client takes them (nothing for tcp://)
+    comm = await connect(address, timeout=timeout, **Security().get_connection_args("client"))
     try:
         await comm.write({"op": "identity"})
         return await comm.read()
@@ -414,6 +419,9 @@ def _identity_problem(reply: Any) -> str | None:
         return "nothing answered as a Dask scheduler"
     if isinstance(reply, OSError):  # refused, unreachable, closed mid-handshake (CommClosedError)
         return str(reply) or type(reply).__name__
+    if isinstance(reply, TypeError) and "ssl_context" in str(reply):  # tls:// with no TLS configuration
+        return ("a tls:// scheduler needs Dask's TLS configuration (distributed.comm.tls in the Dask config: "
+                "CA file, certificate, key)")
     if isinstance(reply, BaseException):  # bytes that are not Dask's protocol, read as frames (a banner)
         return f"what answered does not speak the Dask protocol ({type(reply).__name__})"
     if not (isinstance(reply, dict) and "Scheduler" in str(reply.get("type", ""))):
@@ -422,31 +430,40 @@ def _identity_problem(reply: Any) -> str | None:
     return None
 
 
-def _probe_scheduler(address: str, timeout: float) -> str | None:
-    """Why no Dask scheduler answers at ``address`` within ``timeout`` seconds, or None when one does.
+def _probe_scheduler(address: str, timeout: float) -> tuple[str | None, bool]:
+    """Why no Dask scheduler answers at ``address`` within ``timeout`` seconds (None when one does), and
+    whether that was known at once (a refused port, an unknown host: :func:`_dial`).
 
     ``distributed.Client`` cannot be trusted with this: its handshake read has
     no deadline (a port that accepts and waits, such as the dashboard's HTTP,
     hangs it for ever), a port that sends a banner makes it allocate the banner
     read as a frame length, and a client that fails half-made spends twice its
-    timeout in ``__del__`` printing tracebacks. The exchange runs on a loop of
-    its own in a daemon thread, joined with a deadline, so nothing can hold
-    the command past it.
+    timeout in ``__del__`` printing tracebacks. The dial and the exchange run
+    in a daemon thread (the exchange on a loop of its own) joined with one
+    deadline, so nothing, a slow name lookup included, can hold the command
+    past it.
     """
     import asyncio
 
     outcome: list[Any] = []
+    deadline = time.monotonic() + timeout
 
     def exchange() -> None:
         try:
-            outcome.append(asyncio.run(asyncio.wait_for(_ask_identity(address, timeout), timeout)))
+            _dial(address, timeout)
+            left = max(deadline - time.monotonic(), 0.0)
+            outcome.append(asyncio.run(asyncio.wait_for(_ask_identity(address, left), left)))
         except BaseException as exc:  # reported as the reason, whatever it is (see _identity_problem)
             outcome.append(exc)
 
     th = threading.Thread(target=exchange, name="cotrack-dask-probe", daemon=True)
     th.start()
     th.join(timeout + 1.0)  # the loop's own deadline, plus its tear-down
-    return _identity_problem(outcome[0]) if outcome else "nothing answered as a Dask scheduler"
+    if not outcome:
+        return "nothing answered as a Dask scheduler", False
+    if isinstance(outcome[0], _Unreachable):
+        return str(outcome[0]), True
+    return _identity_problem(outcome[0]), False
 
 
 class DaskExecutor(SweepExecutor):
@@ -481,13 +498,10 @@ class DaskExecutor(SweepExecutor):
             if why:
                 raise ExecutorError(f"--scheduler {target!r} is not a scheduler address ({why}; "
                                     f"expected e.g. tcp://host:8786)")
-            why = _tcp_problem(target, connect_timeout)
+            why, at_once = _probe_scheduler(target, connect_timeout)
             if why:
-                raise ExecutorError(f"cannot connect to the Dask scheduler at {target}: {why}")
-            why = _probe_scheduler(target, connect_timeout)
-            if why:
-                raise ExecutorError(f"cannot connect to the Dask scheduler at {target} within "
-                                    f"{connect_timeout:g} s: {why}")
+                within = "" if at_once else f" within {connect_timeout:g} s"
+                raise ExecutorError(f"cannot connect to the Dask scheduler at {target}{within}: {why}")
         try:
             if isinstance(target, Client):
                 self.client = target

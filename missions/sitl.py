@@ -74,6 +74,8 @@ EXIT_CHILD_FAILED = 1
 _LOG_TAIL_LINES = 25
 #: A log line of a service's at ERROR or CRITICAL (``HH:MM:SS.mmm name LEVEL message``): group 1 the message.
 _LOG_ERROR = re.compile(r"^\S+ \S+ (?:ERROR|CRITICAL) (.*)$")
+#: A service's start-up refusal on stderr (``cotrack.service.run_main``): group 1 the message.
+_USAGE_ERROR = re.compile(r"^\S+: error: (.*)$")
 #: Free space below which a child's death report says the disk is full.
 _LOW_DISK_BYTES = 64 * 1024
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -105,11 +107,14 @@ class Child:
     restarts: list[dict[str, Any]] = field(default_factory=list)
     #: monotonic time at which a dead child is started again (``--restart``)
     restart_at: float | None = None
+    #: size of the log when the latest run started (a restart appends to it)
+    log_start: int = 0
 
     def start(self, env: dict[str, str], *, append: bool = False) -> None:
         """Start (or restart: ``append`` continues the log, tlog and journal) the process."""
         argv = self.argv + (["--append"] if append else [])
         with self.log.open("ab" if append else "wb") as logf:
+            self.log_start = logf.tell()
             # Own session and process group: a terminal's Ctrl-C reaches only the
             # launcher, which stops the children in order, and killpg reaches all.
             self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
@@ -143,17 +148,35 @@ class Child:
             self.returncode = self.proc.poll()
         return self.returncode
 
-    def first_error(self) -> str | None:
-        """The message of the first ERROR (or CRITICAL) line of the child's log: why it stopped, or None."""
+    def exit_reason(self) -> str | None:
+        """Why the latest run of the child stopped, from its log (that run's part), or None.
+
+        In order: its one-line stop (``Service.fail``: ``... ERROR <why>: stopping``),
+        a start-up refusal (``uav_agent: error: ...``, exit 2), the exception of its last
+        traceback, its last ERROR line. The first ERROR line was often not the cause (a
+        planner failure it flew on, the first run of a restarted child: review, session 14).
+        """
         try:
-            with self.log.open(errors="replace") as f:
-                for line in f:
-                    m = _LOG_ERROR.match(line)
-                    if m:
-                        return m.group(1).strip()
+            with self.log.open("rb") as f:
+                f.seek(self.log_start)
+                lines = f.read().decode(errors="replace").splitlines()
         except OSError:
-            pass
-        return None
+            return None
+        stop = usage = last_error = exc = None
+        in_traceback = False
+        for line in lines:
+            m = _LOG_ERROR.match(line)
+            if m:
+                last_error = m.group(1).strip()
+                if last_error.endswith(": stopping"):
+                    stop = last_error[: -len(": stopping")]
+            elif (u := _USAGE_ERROR.match(line)) is not None:
+                usage = u.group(1).strip()
+            if line.startswith("Traceback (most recent call last)"):
+                in_traceback = True
+            elif in_traceback and line and not line[0].isspace():
+                exc, in_traceback = line.strip(), False  # "ValueError: ..." ends the traceback
+        return stop or usage or exc or last_error
 
     def log_tail(self, n: int = _LOG_TAIL_LINES) -> str:
         try:
@@ -726,8 +749,9 @@ def _exit_text(code: int | None) -> str:
 
 
 def _death_report(c: Child, when: str) -> str:
-    # the child's own reason on the first line: a full disk was named only inside the log tail (QA, session 14)
-    why = c.first_error()
+    # the child's own reason on the first line: a full disk was named only inside the log tail (QA, session 14);
+    # not for a signal, which came from outside (an earlier, unrelated ERROR line would be taken for its cause)
+    why = c.exit_reason() if (c.returncode or 0) > 0 else None
     msg = (f"{c.name} exited with {_exit_text(c.returncode)}{' ' + when if when else ''}"
            f"{f' ({why})' if why else ''}{_LOG_TAIL_SEP}{c.log}:\n{c.log_tail()}")
     try:

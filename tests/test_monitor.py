@@ -470,6 +470,18 @@ def test_live_view_shows_every_uav_and_target(flown):
         assert any(f" U{r['id']} " in ln and f"{r['id']}>2>3>4>GS" in ln and f"{r['link_p']:.3f}" in ln
                    for ln in narrow)
     assert any("delivered" in ln and "in flight" in ln and "ratio" in ln for ln in narrow)  # whole headers
+    # a long relay chain keeps its first hop and its last two (the hops column has the count); numbers
+    # are never cut to "10000…"
+    assert mon._path_text([10, 9, 8, 7, 6, 5, "station"]) == "10>…>5>GS"
+    assert mon._path_text([1, 2, 3, 4, "station"]) == "1>2>3>4>GS" and mon._path_text([]) == "no route"
+    chain = {**snap, "uavs": [{**snap["uavs"][0], "path": [9, 8, 7, 6, 5, 4, 3, 2, 1, "station"], "hops": 9,
+                               "sent": 10 ** 7, "delivered": 10 ** 7, "dropped": 10 ** 6, "in_flight": 10 ** 4}]}
+    con = Console(record=True, width=80)
+    con.print(mon.render(chain, source="127.0.0.1:14699"))
+    narrow = con.export_text().splitlines()
+    row = next(ln for ln in narrow if "9>…>1>GS" in ln)
+    assert str(10 ** 7) in row and str(10 ** 6) in row and str(10 ** 4) in row and "…" not in row.replace("9>…>1", "")
+    assert max(len(ln.rstrip()) for ln in narrow) <= 80
 
     # a relay (COTRACK_PLAN.cluster_id = RELAY_CLUSTER) is shown as such, not as a cluster number
     relayed = {**snap, "uavs": [{**snap["uavs"][0], "cluster": codec.RELAY_CLUSTER}, *snap["uavs"][1:]]}

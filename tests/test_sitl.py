@@ -1028,3 +1028,35 @@ def test_failsafe_lines_are_rate_limited_and_the_final_state_is_always_said(monk
     assert [r.getMessage() for r in caplog.records[-2:]] == [
         "vehicle 1: no command for 0.1 s: failsafe orbit at t=30.0 s",
         "vehicle 1: commanded again, failsafe orbit left at t=31.0 s"]
+
+
+def test_a_dead_childs_reason_is_its_latest_runs_stop_not_its_first_error(tmp_path):
+    """The launcher's first line names why the child stopped: its `...: stopping` line, else a start-up
+    refusal, else its traceback's exception, else its last ERROR; from its latest run only (a restart appends
+    to the log), and never for a signal (review, session 14: a planner failure it flew on was named)."""
+    from missions.sitl import Child, _death_report
+
+    c = Child("uav_agent.1", [], tmp_path)
+    c.log.write_text("10:00:00.000 uav_agent.1 ERROR old run: stopping\n")
+    c.log_start = c.log.stat().st_size  # as start(append=True) records it
+    with c.log.open("a") as f:
+        f.write("10:00:01.000 uav_agent.1 ERROR planner failed; flying candidate 0\n"
+                "Traceback (most recent call last):\n  File \"x.py\", line 1, in f\nValueError: boom\n"
+                "10:00:02.000 uav_agent.1 ERROR cannot write /x.tlog: No space left on device: stopping\n"
+                "10:00:02.001 uav_agent.1 ERROR cannot write the statistics /x.stats.json\n")
+    assert c.exit_reason() == "cannot write /x.tlog: No space left on device"
+    c.returncode = 1
+    first = _death_report(c, "").splitlines()[0]
+    assert first.startswith("uav_agent.1 exited with code 1 (cannot write /x.tlog: No space left on device); "
+                            "last lines of ")
+    c.returncode = -9
+    assert "(" not in _death_report(c, "").splitlines()[0].split("; last lines of")[0]  # a signal: no reason
+
+    c.log.write_text("uav_agent: error: UDP port 14601 on 127.0.0.1 is already in use\n")
+    c.log_start = 0
+    assert c.exit_reason() == "UDP port 14601 on 127.0.0.1 is already in use"
+    c.log.write_text("10:00:00.000 uav_agent.1 ERROR uav_agent.1 failed\nTraceback (most recent call last):\n"
+                     "  File \"x.py\", line 1, in f\nKeyError: 'x'\n")
+    assert c.exit_reason() == "KeyError: 'x'"
+    c.log.write_text("10:00:00.000 uav_agent.1 INFO fine\n")
+    assert c.exit_reason() is None
