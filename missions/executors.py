@@ -393,7 +393,7 @@ def _dial(address: str, timeout: float) -> None:
         raise _Unreachable(f"connection refused (nothing listens on {host} port {port})") from None
     except socket.gaierror as exc:
         raise _Unreachable(f"cannot resolve the host {host!r} ({exc.strerror or exc})") from None
-    except TimeoutError:
+    except TimeoutError:  # an OSError too, but no proof that nothing listens: the probe's deadline says it
         raise
     except OSError as exc:  # unreachable network or host
         raise _Unreachable(exc.strerror or str(exc)) from None

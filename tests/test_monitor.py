@@ -480,7 +480,8 @@ def test_live_view_shows_every_uav_and_target(flown):
     con.print(mon.render(chain, source="127.0.0.1:14699"))
     narrow = con.export_text().splitlines()
     row = next(ln for ln in narrow if "9>…>1>GS" in ln)
-    assert str(10 ** 7) in row and str(10 ** 6) in row and str(10 ** 4) in row and "…" not in row.replace("9>…>1", "")
+    assert str(10 ** 7) in row and str(10 ** 6) in row and str(10 ** 4) in row
+    assert "…" not in row.replace("9>…>1", "")
     assert max(len(ln.rstrip()) for ln in narrow) <= 80
 
     # a relay (COTRACK_PLAN.cluster_id = RELAY_CLUSTER) is shown as such, not as a cluster number
