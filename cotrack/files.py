@@ -31,7 +31,8 @@ from typing import Any
 
 __all__ = ["write_atomic", "write_json", "json_default", "naming", "os_error_text", "DISK_FULL_ERRNOS",
            "is_disk_full", "is_special_file", "written_in_place", "file_in_the_way", "folder_in_the_way",
-           "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS", "DirectoryBusy", "DirectoryLock", "claim_output_dir", "LOCK_NAME"]
+           "usable_output_dir", "output_dir_refusal", "RUN_OUTPUTS", "DirectoryBusy", "DirectoryLock",
+           "claim_output_dir", "LOCK_NAME"]
 
 #: The lock file a run holds in its output folder (:func:`claim_output_dir`).
 LOCK_NAME = ".cotrack.lock"

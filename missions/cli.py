@@ -178,7 +178,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_install_dialect(args: argparse.Namespace) -> int:
     from cotrack.files import file_in_the_way
-    from cotrack.mavlink.dialect import install_dialect
+    from cotrack.mavlink.dialect import install_dialect, pymavlink_dialects_dir
 
     if args.dir is not None and not args.dir.strip():  # "" installed into the working directory
         raise UserError("--dir names no folder (leave it out for pymavlink's dialects folder)")
@@ -189,12 +189,11 @@ def cmd_install_dialect(args: argparse.Namespace) -> int:
     except OSError as exc:  # the OSError names a temporary file of the atomic copy: say the directory
         raise UserError(f"cannot install the dialect into {args.dir or 'pymavlink dialects/v20'}: "
                         f"{exc.strerror or exc}") from None
-    from cotrack.mavlink.dialect import pymavlink_dialects_dir
-
-    if path.parent.resolve() == pymavlink_dialects_dir().resolve():
+    home = pymavlink_dialects_dir()
+    if path.parent.resolve() == home.resolve():
         print(f"installed {path}: use `mavlogdump.py --dialect cotrack` and `mavproxy.py --dialect cotrack`")
     else:  # pymavlink's tools import dialects from their own package only
-        print(f"installed {path}; pymavlink's tools load dialects from {pymavlink_dialects_dir()} only: copy "
+        print(f"installed {path}; pymavlink's tools load dialects from {home} only: copy "
               f"{path.name} there (or run this command without --dir) for `mavlogdump.py --dialect cotrack`, "
               f"or import it from {path.parent} in your own code (sys.path)")
     return 0

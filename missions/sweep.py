@@ -58,7 +58,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import errno
 import functools
 import importlib
 import json
@@ -78,7 +77,7 @@ from typing import Any
 import numpy as np
 
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
-from cotrack.files import (LOCK_NAME, claim_output_dir, file_in_the_way, is_disk_full, naming, os_error_text,
+from cotrack.files import (LOCK_NAME, claim_output_dir, is_disk_full, naming, os_error_text,
                            output_dir_refusal, write_atomic)
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
@@ -762,7 +761,8 @@ def aggregate(name: str, rows: Iterable[dict[str, Any]], runs: int, duration: fl
 
 def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
                expected_sha: dict[tuple[str, int], str]) -> tuple[list[dict[str, Any]], list[int]]:
-    """Read-only check of ``out`` against the sweep asked for.
+    """Read-only check of ``out`` (a folder: :func:`run_sweep` refused anything else and claimed it) against
+    the sweep asked for.
 
     Returns
     -------
@@ -777,8 +777,6 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
         Another sweep's directory, runs without ``resume``, a damaged row or ``sweep.json``.
     """
     runs_path, meta_path = out / RUNS_FILE, out / META_FILE
-    if file_in_the_way(out) is not None:  # a file where the folder (or one above it) goes
-        raise SweepError(f"cannot use the output directory {out}: {os.strerror(errno.ENOTDIR)}")
     rows, unreadable = _read_checked(runs_path)
     if rows and not resume:
         raise SweepError(f"{runs_path} already holds {plural(len(rows), 'run')}: pass --resume to complete "

@@ -186,6 +186,12 @@ SLOW_STREAM = ("HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME")
 _MAX_INTERVAL_MSG_ID = 65535
 _MAX_INTERVAL_US = 2**31 - 1
 
+
+def _interval_msg_id(value: float) -> bool:
+    """Whether a (finite) SET/GET_MESSAGE_INTERVAL param1 is a message id MESSAGE_INTERVAL can carry (uint16)."""
+    return float(value).is_integer() and 0 <= value <= _MAX_INTERVAL_MSG_ID
+
+
 # MAV_CMD numbers used here (common.xml).
 _CMD_DO_SET_MODE = 176
 _CMD_GET_HOME_POSITION = 410
@@ -857,7 +863,7 @@ class SimBridgeCore:
             if not _finite(msg.param1):
                 self.rejected["nan"] += 1
                 return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
-            if not (float(msg.param1).is_integer() and 0 <= msg.param1 <= _MAX_INTERVAL_MSG_ID):
+            if not _interval_msg_id(msg.param1):
                 # ACCEPTED with a reply that cannot be encoded left the ground station waiting (review)
                 self.rejected["bad_message_interval"] += 1
                 return [self._ack(i, cmd, d.MAV_RESULT_DENIED, src)]
@@ -887,8 +893,7 @@ class SimBridgeCore:
         if not _finite(msg_id, interval_us):
             self.rejected["nan"] += 1
             return d.MAV_RESULT_DENIED
-        if not (float(msg_id).is_integer() and 0 <= msg_id <= _MAX_INTERVAL_MSG_ID
-                and interval_us <= _MAX_INTERVAL_US):  # beyond what MESSAGE_INTERVAL can say back
+        if not (_interval_msg_id(msg_id) and interval_us <= _MAX_INTERVAL_US):  # beyond what MESSAGE_INTERVAL says
             self.rejected["bad_message_interval"] += 1
             return d.MAV_RESULT_DENIED
         mid, us = int(msg_id), float(interval_us)
