@@ -1285,13 +1285,10 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
     if not args.seconds > 0 or not math.isfinite(args.seconds):
         print(f"{prog}: error: --seconds must be positive and finite (got {args.seconds})", file=sys.stderr)
         return 2
-    if args.signing_key:
-        try:
-            codec.load_signing_key(args.signing_key)
-        except (OSError, ValueError) as exc:
-            print(f"{prog}: error: --signing-key {args.signing_key}: {getattr(exc, 'strerror', None) or exc}",
-                  file=sys.stderr)
-            return 2
+    why = codec.signing_key_problem(args.signing_key) if args.signing_key else None
+    if why:
+        print(f"{prog}: error: --signing-key {args.signing_key}: {why}", file=sys.stderr)
+        return 2
     if args.flood is not None and args.target != "gcs":
         print(f"{prog}: error: --flood goes with the gcs target (got {args.target})", file=sys.stderr)
         return 2

@@ -468,12 +468,11 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         if not signing_key and s.mission.signing_key_file:
             signing_key, key_source = s.mission.signing_key_file, f"{scenario}: mission.signing_key_file"
         if signing_key:
-            from cotrack.mavlink.codec import load_signing_key
+            from cotrack.mavlink.codec import signing_key_problem
 
-            try:
-                load_signing_key(signing_key)
-            except (OSError, ValueError) as exc:
-                raise SitlError(f"{key_source} {signing_key}: {getattr(exc, 'strerror', None) or exc}", 2) from None
+            why = signing_key_problem(signing_key)
+            if why:
+                raise SitlError(f"{key_source} {signing_key}: {why}", 2)
             signing_key = str(Path(signing_key).resolve())
         scen_arg = str(Path(scenario).resolve()) if Path(scenario).is_file() else scenario
         children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,

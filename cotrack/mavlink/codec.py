@@ -73,6 +73,7 @@ __all__ = [
     "Decoder",
     "signing_key_from_passphrase",
     "load_signing_key",
+    "signing_key_problem",
     "signing_timestamp_now",
     "pack_cov4",
     "unpack_cov4",
@@ -202,6 +203,18 @@ def load_signing_key(path: str | Path) -> bytes:
     except ValueError:
         key = b""
     return key if len(key) == 32 else signing_key_from_passphrase(text)
+
+
+def signing_key_problem(path: str | Path) -> str | None:
+    """Why ``path`` cannot be read as a signing key (:func:`load_signing_key`), in a few words, or None.
+
+    For the commands that check a key file before they start their services.
+    """
+    try:
+        load_signing_key(path)
+    except (OSError, ValueError) as exc:
+        return getattr(exc, "strerror", None) or str(exc)
+    return None
 
 
 def write_signing_key(path: str | Path, *, overwrite: bool = False) -> Path:
