@@ -315,8 +315,9 @@ class EstimatorConfig:
                                          "constant-velocity filter (missions/benchmarks/estimator.py road_study)")
     road_iterated_update: bool = _f(True, doc="the road-aware filter re-linearises each update at its "
                                               "posterior (iterated EKF) while that moves the estimate by more "
-                                              "than 1 m: re-acquiring a target after a long gap (large prior) "
-                                              "is far outside the EKF's linear regime")
+                                              "than 1 m and 5 % of its horizontal range to the nearest sensor: "
+                                              "re-acquiring a target after a long gap (large prior) is far "
+                                              "outside the EKF's linear regime")
     road_gate_sigma: float = _f(2.0, lo=0.0, hi=10.0,
                                 doc="k: an intersection branches the estimate only if its speed along "
                                     "the road exceeds k velocity stds and it lies within the road's "

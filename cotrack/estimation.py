@@ -204,7 +204,11 @@ _ROAD_HEADING_TAN: float = math.tan(math.radians(30.0))
 _ROAD_MAX_EVENTS: int = 64
 """Safety bound on intersection and boundary events within one prediction."""
 _ITERATE_MIN_M: float = 1.0
-"""An update moving the mean by more than this is iterated (:meth:`TrackEstimator._iterate_row`) [m]."""
+"""An update moving the mean by at most this is never iterated (:meth:`TrackEstimator._iterate_row`) [m]."""
+_ITERATE_REL: float = 0.05
+"""An update is iterated only if it moves the mean by more than this fraction of the horizontal range
+to the nearest of its sensors: the bearing Jacobian's direction turns by about that many radians
+over the move, so below it one pass is the linearised answer to within a few percent."""
 _ITERATE_MAX: int = 10
 """At most this many re-linearised passes per update."""
 _ROAD_LATERAL_SPEED_SIGMA: float = 0.2
@@ -1472,16 +1476,25 @@ class TrackEstimator:
         A_i (x_i - x0)`` in :func:`_contribution`'s terms) and the closed-form
         update redone from the prior; the step is halved until ``J``
         decreases.  Only when the EKF update moved the mean by more than
-        :data:`_ITERATE_MIN_M` (inside the linear regime one pass is the
-        answer); at most :data:`_ITERATE_MAX` steps, stopping below 1 mm.  The
+        :data:`_ITERATE_MIN_M` and by more than :data:`_ITERATE_REL` of the
+        horizontal range from the posterior to the nearest of the time
+        stamp's sensors: below that the Jacobian turns by under 0.05 rad over
+        the move, and the pass skipped would shift the mean by under a tenth
+        of its std (seeded geometries, ``tests/test_estimation.py``), while
+        with the camera's 5 deg noise most frame-to-frame updates move the
+        mean by metres; at most :data:`_ITERATE_MAX` steps, stopping below 1 mm.  The
         covariance is the update's at the final point (its Laplace
         approximation).  A deterministic function of the time stamp's set of
         bearings, so order and splitting still do not matter.
         """
-        if math.hypot(xn[0] - x0r[0], xn[2] - x0r[2]) <= _ITERATE_MIN_M:
+        moved = math.hypot(xn[0] - x0r[0], xn[2] - x0r[2])
+        if moved <= _ITERATE_MIN_M:
             return xn, Pn
         fs = [f for f in ep.fused if f.row == row and f.alive]
         if not fs:
+            return xn, Pn
+        rho = min(math.hypot(xn[0] - f.p[0], xn[2] - f.p[1]) for f in fs)
+        if moved <= _ITERATE_REL * rho:
             return xn, Pn
         x0a = np.array(x0r)
         P0a = np.array(P0r)

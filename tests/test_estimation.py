@@ -881,6 +881,41 @@ def test_iterated_update_reacquires_a_far_prior():
     assert abs(az_hat - az) < SIGMA and abs(el_hat - el) < SIGMA
 
 
+def test_an_update_small_against_its_range_is_not_iterated_and_loses_little(monkeypatch):
+    """Seeded geometries: an update moving the mean by at most _ITERATE_REL of the nearest sensor's
+    horizontal range is the one-pass EKF's, bit for bit, and the iteration it skips would have moved
+    the mean by under a tenth of its std and changed no position variance by a quarter."""
+    rule = est_mod._ITERATE_REL
+    rng = np.random.default_rng(3)
+    skipped = 0
+    for _ in range(200):
+        p = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), -100.0])
+        truth = np.array([rng.uniform(60, 200), 0.0, rng.uniform(-100, 100), 0.0])
+        s0 = rng.uniform(3, 40)
+        x0 = truth + np.array([rng.normal(0, s0), 0.0, rng.normal(0, s0), 0.0])
+        P0 = np.diag([s0 ** 2, 4.0, s0 ** 2, 4.0])
+        bs = [_bearing(truth, p, rng, 0.0) for _ in range(int(rng.integers(1, 6)))]
+        out = {}
+        for mode, rel in (("rule", rule), ("always", 0.0), ("never", None)):
+            monkeypatch.setattr(est_mod, "_ITERATE_REL", 0.0 if rel is None else rel)
+            est = TrackEstimator(_cfg(), 0.0)
+            est.iterate = rel is not None
+            est.add_target(1, x0, P0, 0.0)
+            est.ingest(bs)
+            out[mode] = est.estimate()[1]
+        x, P = out["rule"]
+        moved = math.hypot(x[0] - x0[0], x[2] - x0[2])
+        if not 1.0 < moved <= rule * math.hypot(x[0] - p[0], x[2] - p[1]):
+            continue
+        skipped += 1
+        assert np.array_equal(x, out["never"][0]) and np.array_equal(P, out["never"][1])
+        xi, Pi = out["always"]
+        assert math.hypot(x[0] - xi[0], x[2] - xi[2]) < 0.1 * math.sqrt(np.linalg.eigvalsh(Pi[::2, ::2]).max())
+        ratio = np.linalg.eigvals(np.linalg.solve(Pi[::2, ::2], P[::2, ::2])).real
+        assert np.all(np.abs(ratio - 1.0) < 0.25), ratio
+    assert skipped >= 40
+
+
 def test_road_filter_is_more_consistent_and_accurate_on_road_targets():
     """Seeded Monte Carlo on RoadTargets truth with observation gaps: road-aware against constant velocity."""
     res = {}
