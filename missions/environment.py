@@ -9,6 +9,9 @@ down another path (measured in docs/architecture.md, "Reproducibility across
 machines"). Sweeps and benchmarks therefore record this description beside
 their figures (``results.json``, ``report.md``, ``cotrack bench --json``), so
 a reader knows which rows must agree bit for bit and which only statistically.
+The code itself is recorded too (:func:`describe_code`: cotrack's version and,
+from a git checkout, its commit and whether the tree had changes), so a
+recorded sweep names the tree that produced it.
 
 Wall-clock figures have a second dependence: the host's single-core speed,
 which on a shared virtual machine varies by 2x from hour to hour (measured
@@ -20,10 +23,12 @@ from __future__ import annotations
 
 import importlib.metadata
 import platform
+import subprocess
 import time
+from pathlib import Path
 from typing import Any
 
-__all__ = ["describe_environment", "environment_line", "reference_loop_s", "REFERENCE_LOOP_N"]
+__all__ = ["describe_code", "describe_environment", "environment_line", "reference_loop_s", "REFERENCE_LOOP_N"]
 
 _PACKAGES = ("numpy", "scipy", "scikit-learn", "networkx", "pymavlink")
 
@@ -62,14 +67,42 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def _git(root: Path, *args: str) -> str | None:
+    """``git -C root args`` stdout, stripped; None when git is missing, fails or takes over 5 s."""
+    try:
+        done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5.0,
+                              check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def describe_code() -> dict[str, Any]:
+    """Which cotrack produced a result: ``version`` and, from a git checkout, ``commit`` and ``modified``.
+
+    ``commit`` is the checkout's HEAD and ``modified`` whether tracked files
+    differed from it (the result then came from uncommitted code); both are
+    None for an installed copy outside a git tree, or without git.
+    """
+    try:
+        version = importlib.metadata.version("cotrack")
+    except importlib.metadata.PackageNotFoundError:
+        version = None
+    root = Path(__file__).resolve().parent.parent  # the tree holding cotrack/ and missions/
+    commit = _git(root, "rev-parse", "HEAD") if (root / ".git").exists() else None
+    status = _git(root, "status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"version": version, "commit": commit, "modified": None if status is None else bool(status)}
+
+
 def describe_environment() -> dict[str, Any]:
-    """Python and library versions, the BLAS libraries with their CPU kernels, and the CPU model.
+    """Python and library versions, the BLAS libraries with their CPU kernels, the CPU model, and the code.
 
     Returns
     -------
     dict
         ``python``, ``packages`` (name -> version), ``blas`` (one entry per
-        loaded BLAS: ``library``, ``version``, ``kernel``), ``cpu``.
+        loaded BLAS: ``library``, ``version``, ``kernel``), ``cpu``, and
+        ``code`` (:func:`describe_code`).
     """
     import numpy  # noqa: F401  (loads numpy's and scipy's BLAS so that threadpoolctl sees them)
     import scipy.linalg  # noqa: F401
@@ -85,7 +118,7 @@ def describe_environment() -> dict[str, Any]:
                    for i in threadpool_info() if i.get("user_api") == "blas"})
     return {"python": platform.python_version(), "packages": packages,
             "blas": [{"library": lib, "version": ver, "kernel": arch} for lib, ver, arch in blas],
-            "cpu": _cpu_model()}
+            "cpu": _cpu_model(), "code": describe_code()}
 
 
 def environment_line(env: dict[str, Any]) -> str:
@@ -93,6 +126,11 @@ def environment_line(env: dict[str, Any]) -> str:
     pk = ", ".join(f"{k} {v}" for k, v in env.get("packages", {}).items() if v)
     blas = ", ".join(f"{b['library']} {b['version']} ({b['kernel']} kernels)" for b in env.get("blas", []))
     line = f"Python {env.get('python')}, {pk}; BLAS {blas or 'n/a'}; CPU {env.get('cpu')}"
+    code = env.get("code") or {}
+    if code.get("version"):
+        line += f"; cotrack {code['version']}"
+        if code.get("commit"):
+            line += f" at commit {code['commit'][:12]}" + (" with uncommitted changes" if code.get("modified") else "")
     ref = env.get("reference_loop_s")
     if ref:
         line += (f"; host speed: a {REFERENCE_LOOP_N:,}-step Python loop took {ref['before']:.3f} s before "

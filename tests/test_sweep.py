@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import functools
 import gc
+import importlib.metadata
 import json
 import multiprocessing
 import os
@@ -331,6 +332,14 @@ def test_reference_sweep_outputs(reference: dict[str, Any]) -> None:
     assert env["packages"]["numpy"] == np.__version__ and env["blas"] and all(b["kernel"] for b in env["blas"])
     assert f"Numerical environment: Python {env['python']}, numpy {np.__version__}" in report
     assert f"({env['blas'][0]['kernel']} kernels)" in report
+    # and the code: cotrack's version, and in a git checkout (CI's clone) the commit the rows came from
+    code = env["code"]
+    assert code["version"] == importlib.metadata.version("cotrack") and f"cotrack {code['version']}" in report
+    head = subprocess.run(["git", "-C", str(Path(sweep.__file__).parent.parent), "rev-parse", "HEAD"],
+                          capture_output=True, text=True).stdout.strip()
+    assert code["commit"] == (head or None)
+    if head:
+        assert f"at commit {head[:12]}" in report
 
 
 def test_worker_count_does_not_change_results(reference: dict[str, Any], tmp_path: Path) -> None:
