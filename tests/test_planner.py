@@ -475,15 +475,55 @@ def test_road_cells_neighbourhood_equals_the_dense_comparison_and_scales_to_a_la
     19 GiB as a dense distance matrix) built as a sparse neighbourhood of a few entries per cell."""
     from uav_agent import planner as P
 
-    c = P._road_cells.__wrapped__(500.0, 100.0, P.SEARCH_CELL_M, 5.0, 2.0, P.SEARCH_WINDOW_M)
+    c = P._road_cells.__wrapped__(500.0, 100.0, P.SEARCH_CELL_M, P.SEARCH_WINDOW_M)
     d = np.hypot(c.pos[:, None, 0] - c.pos[None, :, 0], c.pos[:, None, 1] - c.pos[None, :, 1])
     dense = d <= P.SEARCH_WINDOW_M
     assert np.array_equal(c.near.toarray() != 0, dense) and c.near.has_sorted_indices
-    assert np.allclose(np.asarray(c.T.sum(axis=0)).ravel(), 1.0)
-    big = P._road_cells.__wrapped__(5000.0, 100.0, P.SEARCH_CELL_M, 5.0, 2.0, P.SEARCH_WINDOW_M)
+    assert np.allclose(np.asarray(c.advance.sum(axis=0)).ravel(), 1.0)
+    big = P._road_cells.__wrapped__(5000.0, 100.0, P.SEARCH_CELL_M, P.SEARCH_WINDOW_M)
     n = big.pos.shape[0]
     assert n == 51_000 and big.near.nnz < 20 * n
     assert big.near.diagonal().all() and (big.near != big.near.T).nnz == 0
+
+
+def test_road_search_histogram_spreads_like_road_targets_of_unknown_speed(monkeypatch):
+    """4,000 road targets (cotrack.world.RoadTargets) leave one intersection in random directions at
+    speeds uniform in 2-5 m/s; after 60 s the search histogram started there is their distribution:
+    half the L1 distance of one middle speed class, whose walk spreads by its randomness alone and
+    piles its mass at 3.5 m/s (more mass at the truths than they have: over-confident)."""
+    from scipy.spatial import cKDTree
+
+    from cotrack.estimation import RoadGrid
+    from cotrack.world import RoadTargets, build_city
+    from uav_agent import planner as P
+
+    s = load_scenario("urban-2x3")
+    grid = RoadGrid.from_scenario(s)
+    rng = np.random.default_rng(1)
+    n, start, T = 4000, np.array([300.0, 300.0]), 60.0
+    ways = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]])[rng.integers(0, 4, n)]
+    truth = RoadTargets(build_city(s.map, np.random.default_rng(0)), "roads", np.repeat(start[None], n, 0),
+                        rng.uniform(2.0, 5.0, n), ways)
+    for _ in range(int(T / 0.5)):
+        truth.step(0.5, rng)
+    out = {}
+    for k in (1, P.SEARCH_SPEED_CLASSES):
+        monkeypatch.setattr(P, "SEARCH_SPEED_CLASSES", k)
+        rs = P.RoadSearch(grid, (2.0, 5.0), 2.0)
+        c = rs.cells
+        assert rs.speeds.size == k
+        prob = np.zeros((2 * c.pos.shape[0], k))
+        for i in np.flatnonzero(np.hypot(*(c.pos - start).T) < 6.0):  # the cells at the start, leaving it
+            prob[2 * i + (0 if c.pos[i, c.axis[i]] > start[c.axis[i]] else 1)] = 1.0
+        prob = rs.move(prob / prob.sum(), int(T / 2.0))
+        assert prob.sum() == pytest.approx(1.0)
+        p = prob.reshape(-1, 2, k).sum(axis=(1, 2))
+        at = cKDTree(c.pos).query(truth.pos)[1]
+        q = np.bincount(at, minlength=p.size) / n
+        out[k] = (np.abs(p - q).sum(), (c.near @ p)[at].mean() / (c.near @ q)[at].mean())
+    (l1_one, conf_one), (l1, conf) = out[1], out[P.SEARCH_SPEED_CLASSES]
+    assert l1 < 0.4 and l1 < 0.5 * l1_one, out
+    assert abs(conf - 1.0) < 0.1 < conf_one - 1.0, out
 
 
 # ------------------------------------------------------------ eq 49 weights, eq 47 field of view, eq 51 floor

@@ -160,6 +160,8 @@ _CELL_VAR = SEARCH_CELL_M ** 2 / 12.0   # variance of a position uniform over on
 SEARCH_MAX_STEPS = 200
 #: Distance scale [m] of the search point's discount ``exp(-d / D)`` (0: no discount).
 SEARCH_REACH_M = 150.0
+#: Speed classes of the search histogram (:class:`RoadSearch`): a road target keeps its speed.
+SEARCH_SPEED_CLASSES = 5
 
 
 @dataclass(frozen=True)
@@ -483,7 +485,7 @@ def _prefix_tree(keys: ArrayLike) -> _Tree:
 
 @dataclass(frozen=True, eq=False)
 class _RoadCells:
-    """The road network cut into cells, with the one-period motion of a road target on it.
+    """The road network cut into cells, with where a road target moves next on it.
 
     Attributes
     ----------
@@ -491,26 +493,26 @@ class _RoadCells:
         Cell centres ``[n, e]``.
     axis : ndarray of int, shape (N,)
         0: the cell's road runs north-south (``e`` constant), 1: east-west.
-    T : scipy.sparse matrix, shape (2N, 2N)
-        Column-stochastic transition of one control period over the states
-        ``2 i + k`` (cell ``i``, travelling toward + (``k = 0``) or - (``k = 1``)
-        along its axis): stay with ``1 - a``, advance one cell with ``a =
-        v dt / cell`` (at least one cell per period at most); leaving a cell
-        into an intersection the advance splits evenly over forward, left and
-        right among the ways on the map (:class:`cotrack.world.RoadTargets`).
+    advance : scipy.sparse matrix, shape (2N, 2N)
+        Column-stochastic move by one cell over the states ``2 i + k``
+        (cell ``i``, travelling toward + (``k = 0``) or - (``k = 1``) along
+        its axis): to the next cell, or, leaving a cell into an
+        intersection, evenly over forward, left and right among the ways on
+        the map (:class:`cotrack.world.RoadTargets`).  A period's motion at
+        speed ``v`` is ``(1 - a) I + a advance`` with ``a = v dt / cell``,
+        at most 1 (:meth:`RoadSearch.move`).
     near : scipy.sparse matrix, shape (N, N)
         1 where two cells are within the search window.
     """
 
     pos: NDArray[np.float64]
     axis: NDArray[np.int64]
-    T: sparse.csr_matrix
+    advance: sparse.csr_matrix
     near: sparse.csr_matrix
 
 
 @functools.lru_cache(maxsize=8)
-def _road_cells(size: float, spacing: float, cell: float, speed: float, period: float,
-                window: float) -> _RoadCells:
+def _road_cells(size: float, spacing: float, cell: float, window: float) -> _RoadCells:
     n_lines = int(round(size / spacing)) + 1
     nc = int(round(size / cell))
     per = int(round(spacing / cell))
@@ -518,16 +520,12 @@ def _road_cells(size: float, spacing: float, cell: float, speed: float, period: 
     index = {k: i for i, k in enumerate(keys)}
     pos = np.array([((c + 0.5) * cell, li * spacing) if axis == 0 else (li * spacing, (c + 0.5) * cell)
                     for axis, li, c in keys])
-    a = min(speed * period / cell, 1.0)
     rows: list[int] = []
     cols: list[int] = []
     vals: list[float] = []
     for (axis, li, c), i in index.items():
         for k, d in enumerate((1, -1)):
             st = 2 * i + k
-            rows.append(st)
-            cols.append(st)
-            vals.append(1.0 - a)
             boundary = c + 1 if d > 0 else c            # cell boundary crossed, in cells
             if boundary % per:                          # mid-block: the next cell
                 outs = [2 * index[(axis, li, c + d)] + k]
@@ -542,8 +540,8 @@ def _road_cells(size: float, spacing: float, cell: float, speed: float, period: 
             for o in outs:
                 rows.append(o)
                 cols.append(st)
-                vals.append(a / len(outs))
-    T = sparse.csr_matrix((vals, (rows, cols)), shape=(2 * len(keys), 2 * len(keys)))
+                vals.append(1.0 / len(outs))
+    A = sparse.csr_matrix((vals, (rows, cols)), shape=(2 * len(keys), 2 * len(keys)))
     # Pairs within the window from a k-d tree, not a dense (N, N) distance matrix: a 5 km city has
     # 51,000 cells (19 GiB dense).  On the cells' 5 m lattice a distance equal to the window is exact
     # in both, so the pairs are the dense comparison's.
@@ -555,7 +553,7 @@ def _road_cells(size: float, spacing: float, cell: float, speed: float, period: 
     near.sort_indices()
     ax = np.array([k[0] for k in keys], dtype=np.int64)
     pos.setflags(write=False)
-    return _RoadCells(pos, ax, T, near)
+    return _RoadCells(pos, ax, A, near)
 
 
 class RoadSearch:
@@ -575,14 +573,24 @@ class RoadSearch:
     * when it exceeds it, the histogram starts from the last tracked
       Gaussian (the filter's at the previous period), and when it has just
       shrunk by 20 % while above it (the filter got bearings) from the
-      current one, evaluated on the cells (position, and direction of
-      travel from the velocity estimate);
+      current one, evaluated on the cells (position, and direction and
+      speed of travel from the velocity estimate);
     * otherwise, every control period, the cells this UAV's camera had in
       view during the last period (the pointing it planned, field-of-view
       cone, slant range, line of sight) are multiplied by ``1 -``
       :data:`SEARCH_DETECT_P` (negative information: the target was not
       seen there), and the histogram moves one period with the road targets'
       motion (:func:`_road_cells`).
+
+    A road target keeps one speed, drawn uniformly from
+    ``targets.speed_mps``, so the histogram is a mixture over
+    :data:`SEARCH_SPEED_CLASSES` speeds (the midpoints of equal parts of that
+    range), each moving as ``(1 - a) I + a advance`` with ``a = v dt /
+    cell``.  One class at the middle speed (until session 15) spreads along
+    a road only by the walk's own randomness, ``sqrt(a (1 - a) n)`` cells
+    after ``n`` periods (35 m after 100 s at 3.5 m/s), where targets between
+    2 and 5 m/s are 300 m apart by then: a slow target fell behind the
+    searched mass and was never found.
 
     The planner then plans for a lost target at its *search point*, the cell
     with the most probability within :data:`SEARCH_WINDOW_M`, at rest, with
@@ -593,28 +601,40 @@ class RoadSearch:
     Parameters
     ----------
     grid : RoadGrid
-    speed : float
-        Nominal road-target speed [m/s] (the middle of ``targets.speed_mps``).
+    speed : (float, float)
+        Range of the road targets' speeds [m/s] (``targets.speed_mps``).
     period : float
         Control period [s].
+
+    Attributes
+    ----------
+    speeds : ndarray, shape (K,)
+        The speed classes [m/s] (one when the range is a single speed).
+    prob : dict
+        Per lost target id, the histogram, shape ``(2N, K)``: cell and
+        direction (:class:`_RoadCells`) by speed class, summing to 1.
     """
 
-    def __init__(self, grid: RoadGrid, speed: float, period: float) -> None:
-        self.cells = _road_cells(float(grid.size_m), float(grid.spacing_m), SEARCH_CELL_M, float(speed),
-                                 float(period), SEARCH_WINDOW_M)
-        self.speed = float(speed)
+    def __init__(self, grid: RoadGrid, speed: tuple[float, float], period: float) -> None:
+        self.cells = _road_cells(float(grid.size_m), float(grid.spacing_m), SEARCH_CELL_M, SEARCH_WINDOW_M)
+        lo, hi = sorted(float(v) for v in speed)
+        k = SEARCH_SPEED_CLASSES if hi > lo else 1
+        self.speeds = lo + (np.arange(k) + 0.5) * (hi - lo) / k
         self.period = float(period)
+        #: per speed class, the share of a period's motion that advances one cell (at most one per period)
+        self._advance = np.minimum(self.speeds * self.period / SEARCH_CELL_M, 1.0)
         self.prob: dict[int, _F64] = {}
         self.sigma: dict[int, float] = {}
         self.tracked: dict[int, tuple[_F64, _F64]] = {}
         self.t: float | None = None
 
     def from_gaussian(self, x: _F64, P: _F64) -> _F64:
-        """The filter's Gaussian on the cells and directions, normalised, shape (2N,).
+        """The filter's Gaussian on the cells, directions and speeds, normalised, shape (2N, K).
 
         Position: the density of ``N(x_pos, P_pos + cell^2 / 12 I)`` at the
-        cell centres; direction of travel ``+/-`` along the cell's road: the
-        velocity density ``N(x_vel, P_vel + I)`` at ``+/- v`` along the road.
+        cell centres; direction ``+/-`` along the cell's road and speed class
+        ``v_k`` (equally likely a priori): the velocity density ``N(x_vel,
+        P_vel + I)`` at ``+/- v_k`` along the road.
         """
         c = self.cells
         a, b, d = P[0, 0] + _CELL_VAR, P[0, 2], P[2, 2] + _CELL_VAR
@@ -624,15 +644,23 @@ class RoadSearch:
         w = np.exp(-0.5 * (m - m.min()))
         va, vb, vd = P[1, 1] + 1.0, P[1, 3], P[3, 3] + 1.0
         vdet = va * vd - vb * vb
-        along_n = c.axis == 0
-        out = np.empty(2 * c.pos.shape[0])
+        along_n = (c.axis == 0)[:, None]
+        out = np.empty((2 * c.pos.shape[0], self.speeds.size))
         for k, sgn in enumerate((1.0, -1.0)):
-            un = np.where(along_n, sgn * self.speed, 0.0) - x[1]
-            ue = np.where(along_n, 0.0, sgn * self.speed) - x[3]
+            v = sgn * self.speeds[None, :]
+            un = np.where(along_n, v, 0.0) - x[1]
+            ue = np.where(along_n, 0.0, v) - x[3]
             mv = (vd * un * un - 2.0 * vb * un * ue + va * ue * ue) / vdet
-            out[k::2] = w * np.exp(-0.5 * mv)
+            out[k::2] = w[:, None] * np.exp(-0.5 * mv)
         total = out.sum()
         return out / total if total > 0 and np.isfinite(total) else np.full(out.shape, 1.0 / out.size)
+
+    def move(self, prob: _F64, periods: int = 1) -> _F64:
+        """A histogram ``(2N, K)`` moved on by ``periods`` control periods of road-target motion."""
+        a = self._advance
+        for _ in range(periods):
+            prob = (1.0 - a) * prob + a * (self.cells.advance @ prob)
+        return prob
 
     def visible(self, p_ned: _F64, point_ne: _F64, cos_half_fov: float, range_m: float, city: City) -> NDArray[np.bool_]:
         """Cells in view of a camera at ``p_ned`` pointing at the ground point ``point_ne``, shape (N,)."""
@@ -666,7 +694,8 @@ class RoadSearch:
                 return
         # capped: after a long silence (a clock jump) the walk has long forgotten where it started
         steps = 0 if self.t is None else min(max(int(round((t - self.t) / self.period)), 1), SEARCH_MAX_STEPS)
-        miss = None if seen is None or not seen.any() else np.repeat(np.where(seen, 1.0 - SEARCH_DETECT_P, 1.0), 2)
+        miss = (None if seen is None or not seen.any()
+                else np.repeat(np.where(seen, 1.0 - SEARCH_DETECT_P, 1.0), 2)[:, None])
         keep: dict[int, _F64] = {}
         sig: dict[int, float] = {}
         tracked: dict[int, tuple[_F64, _F64]] = {}
@@ -687,8 +716,7 @@ class RoadSearch:
             else:
                 if miss is not None:
                     pr = pr * miss
-                for _ in range(steps):
-                    pr = self.cells.T @ pr
+                pr = self.move(pr, steps)
                 total = pr.sum()
                 pr = pr / total if total > 1e-300 else self.from_gaussian(x[k], P[k])
             keep[tid] = pr
@@ -704,7 +732,7 @@ class RoadSearch:
         pr = self.prob.get(int(tid))
         if pr is None:
             return None
-        mass = self.cells.near @ (pr[0::2] + pr[1::2])
+        mass = self.cells.near @ (pr[0::2] + pr[1::2]).sum(axis=1)
         if own_ne is not None and SEARCH_REACH_M > 0:
             o = np.asarray(own_ne, dtype=float)
             d = np.hypot(self.cells.pos[:, 0] - o[0], self.cells.pos[:, 1] - o[1])
@@ -790,7 +818,7 @@ class Planner:
         self.search: RoadSearch | None = None
         if self.roads is not None:
             lo, hi = scenario.targets.speed_mps
-            self.search = RoadSearch(self.roads, 0.5 * (lo + hi), self.period)
+            self.search = RoadSearch(self.roads, (lo, hi), self.period)
         self._last_look: tuple[_F64, _F64] | None = None  # (own [n, e] at the last plan, pointing [n, e])
         self.box = scenario.keep_in_box()
         gn, ge = scenario.ground_station.position_m
