@@ -1478,9 +1478,10 @@ class TrackEstimator:
         decreases.  Only when the EKF update moved the mean by more than
         :data:`_ITERATE_MIN_M` and by more than :data:`_ITERATE_REL` of the
         horizontal range from the posterior to the nearest of the time
-        stamp's sensors: below that the Jacobian turns by under 0.05 rad over
-        the move, and the pass skipped would shift the mean by under a tenth
-        of its std (seeded geometries, ``tests/test_estimation.py``), while
+        stamp's sensors: below that the line of sight to the nearest sensor
+        turns by at most asin(0.05) over the move, and the pass skipped
+        would shift the mean by under a tenth of its std (seeded
+        geometries, ``tests/test_estimation.py``), while
         with the camera's 5 deg noise most frame-to-frame updates move the
         mean by metres; at most :data:`_ITERATE_MAX` steps, stopping below 1 mm.  The
         covariance is the update's at the final point (its Laplace

@@ -68,10 +68,13 @@ def _cpu_model() -> str:
 
 
 def _git(root: Path, *args: str) -> str | None:
-    """``git -C root args`` stdout, stripped; None when git is missing, fails or takes over 5 s."""
+    """``git -C root args`` stdout, stripped; None when git is missing, fails or takes over 5 s.
+
+    ``--no-optional-locks``: a status never takes the index lock a user's own git command may want.
+    """
     try:
-        done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5.0,
-                              check=False)
+        done = subprocess.run(["git", "--no-optional-locks", "-C", str(root), *args], capture_output=True,
+                              text=True, timeout=5.0, check=False)
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout.strip() if done.returncode == 0 else None
@@ -81,8 +84,12 @@ def describe_code() -> dict[str, Any]:
     """Which cotrack produced a result: ``version`` and, from a git checkout, ``commit`` and ``modified``.
 
     ``commit`` is the checkout's HEAD and ``modified`` whether tracked files
-    differed from it (the result then came from uncommitted code); both are
-    None for an installed copy outside a git tree, or without git.
+    differed from it (the result then came from uncommitted code; new
+    untracked files are not counted); ``commit`` is None for an installed
+    copy outside a git checkout, or without git, and ``modified`` None when
+    it could not be told.  A sweep takes it before its missions run; the
+    rows a ``--resume`` kept came from earlier invocations, whose code is
+    not recorded (their ``config_sha256`` must match).
     """
     try:
         version = importlib.metadata.version("cotrack")
@@ -121,16 +128,24 @@ def describe_environment() -> dict[str, Any]:
             "cpu": _cpu_model(), "code": describe_code()}
 
 
+def _commit_text(code: dict[str, Any]) -> str:
+    """`` at commit 0123456789ab`` and whether it had changes, or "" without a commit."""
+    if not code.get("commit"):
+        return ""
+    changes = {True: " with uncommitted changes", False: "", None: " (changes unknown)"}[code.get("modified")]
+    return f" at commit {code['commit'][:12]}{changes}"
+
+
 def environment_line(env: dict[str, Any]) -> str:
     """One line for a report: ``Python 3.11.7, numpy 2.4.6, ..., OpenBLAS 0.3.30 (Haswell kernels), CPU``."""
     pk = ", ".join(f"{k} {v}" for k, v in env.get("packages", {}).items() if v)
     blas = ", ".join(f"{b['library']} {b['version']} ({b['kernel']} kernels)" for b in env.get("blas", []))
     line = f"Python {env.get('python')}, {pk}; BLAS {blas or 'n/a'}; CPU {env.get('cpu')}"
-    code = env.get("code") or {}
-    if code.get("version"):
-        line += f"; cotrack {code['version']}"
-        if code.get("commit"):
-            line += f" at commit {code['commit'][:12]}" + (" with uncommitted changes" if code.get("modified") else "")
+    code = env.get("code")
+    if code:
+        line += f"; cotrack {code.get('version') or '(version unknown)'}{_commit_text(code)}"
+    if env.get("code_at_finish"):
+        line += f"; at its end the tree was{_commit_text(env['code_at_finish']) or ' no git checkout'}"
     ref = env.get("reference_loop_s")
     if ref:
         line += (f"; host speed: a {REFERENCE_LOOP_N:,}-step Python loop took {ref['before']:.3f} s before "

@@ -81,7 +81,7 @@ from cotrack.files import (LOCK_NAME, claim_output_dir, is_disk_full, naming, os
                            output_dir_refusal, write_atomic)
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
-from missions.environment import describe_environment, reference_loop_s
+from missions.environment import describe_code, describe_environment, reference_loop_s
 from missions.executors import ExecutorBroken, ExecutorError, SweepExecutor, check_timeout, make_executor
 from missions.interrupts import exit_code, sigterm_as_interrupt, stopped_by
 from missions.text import plural
@@ -984,6 +984,7 @@ def _run_claimed(spec: SweepSpec, out_dir: Path, meta: dict[str, Any], tasks: li
             pending = [dataclasses.replace(t, tmp_root=tmp_root) for t in pending]
             timed = sum(t.scenario.mission.duration_s for t in pending) >= HOST_SPEED_MIN_SIM_S
             before = reference_loop_s() if timed else None
+            code = describe_code()  # the code the missions run: a commit may land before the sweep ends
             result = _execute(executor, pending, out_dir, runner, progress, len(tasks),
                               len(tasks) - len(pending), name)
             host = {"before": before, "after": reference_loop_s()} if timed else None
@@ -994,7 +995,7 @@ def _run_claimed(spec: SweepSpec, out_dir: Path, meta: dict[str, Any], tasks: li
             if tmp_root is not None:  # what a worker killed mid-run left there
                 shutil.rmtree(tmp_root, ignore_errors=True)
         table = _finish(spec, out_dir, runs, duration, cases, len(tasks), result, n_workers, described, host,
-                        figures)
+                        figures, code)
     except KeyboardInterrupt as exc:  # _execute's own interrupt is a SweepInterrupted already
         if not started:
             raise
@@ -1018,11 +1019,19 @@ def _recorded(runs_path: Path, keys: Iterable[tuple[str, int]]) -> int:
 
 def _finish(spec: SweepSpec, out_dir: Path, runs: int, duration: float | None, cases: Sequence[str] | None,
             n_tasks: int, result: dict[str, Any], n_workers: int, described: str,
-            host: dict[str, float] | None, figures: bool) -> dict[str, Any]:
-    """The table of a sweep whose missions are all recorded, written as its final files."""
+            host: dict[str, float] | None, figures: bool, code: dict[str, Any]) -> dict[str, Any]:
+    """The table of a sweep whose missions are all recorded, written as its final files.
+
+    ``code`` is :func:`describe_code` before the missions ran; the tree's
+    state at the end is added as ``code_at_finish`` when it differs.
+    """
     table = aggregate(spec.name, read_rows(out_dir / RUNS_FILE), runs, duration, cases=cases)
     wall = result["wall_s"]
     n_run = result["missions_run"]
+    env = describe_environment()
+    if env["code"] != code:
+        env["code_at_finish"] = env["code"]
+    env["code"] = code
     table.update({
         "wall_s": round(wall, 3), "workers": n_workers, "executor": described,
         "missions": n_tasks, "missions_run": n_run,
@@ -1031,7 +1040,7 @@ def _finish(spec: SweepSpec, out_dir: Path, runs: int, duration: float | None, c
         "mission_wall_s_median": result["mission_wall_s_median"],
         "out_dir": str(out_dir),
         # this process's; a Dask cluster's workers should match it (rows are bit-identical per environment)
-        "environment": {**describe_environment(), **({"reference_loop_s": host} if host else {})},
+        "environment": {**env, **({"reference_loop_s": host} if host else {})},
     })
     from missions.report import write_outputs
 

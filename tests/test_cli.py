@@ -134,6 +134,28 @@ def test_reference_loop_scales_with_its_work_and_is_reported():
     assert "host speed" not in environment_line({"python": "3.11.7", "packages": {}, "blas": [], "cpu": "X"})
 
 
+def test_code_identity_without_git_and_in_the_report_line(monkeypatch):
+    """Without git (or outside a checkout) the commit is None, never an error; the report line
+    names the commit even when the version is unknown, says when changes could not be told, and
+    names the tree at a sweep's end when it differs from the one its missions ran."""
+    from missions import environment
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(environment.subprocess, "run", no_git)
+    code = environment.describe_code()
+    assert code["commit"] is None and code["modified"] is None
+    base = {"python": "3.11.7", "packages": {}, "blas": [], "cpu": "X"}
+    line = environment.environment_line({**base, "code": {"version": None, "commit": "0123456789abcdef",
+                                                          "modified": None}})
+    assert "cotrack (version unknown) at commit 0123456789ab (changes unknown)" in line
+    line = environment.environment_line({**base, "code": {"version": "0.1.0", "commit": "a" * 40, "modified": False},
+                                         "code_at_finish": {"version": "0.1.0", "commit": "b" * 40, "modified": True}})
+    assert line.endswith(f"cotrack 0.1.0 at commit {'a' * 12}; at its end the tree was at commit {'b' * 12} "
+                         "with uncommitted changes")
+
+
 @pytest.mark.parametrize("argv, says", [(["--duration", "-5"], "cotrack run: error: --duration (mission.duration_s): must be >= 0.1"),
                                         (["--seed", "-1"], "cotrack run: error: --seed (mission.seed): must be >= 0")])
 def test_run_names_the_flag_of_a_bad_value(argv, says, capsys, tmp_path):

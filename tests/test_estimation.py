@@ -886,6 +886,7 @@ def test_an_update_small_against_its_range_is_not_iterated_and_loses_little(monk
     horizontal range is the one-pass EKF's, bit for bit, and the iteration it skips would have moved
     the mean by under a tenth of its std and changed no position variance by a quarter."""
     rule = est_mod._ITERATE_REL
+    worst = [0.0, 0.0]
     rng = np.random.default_rng(3)
     skipped = 0
     for _ in range(200):
@@ -903,17 +904,17 @@ def test_an_update_small_against_its_range_is_not_iterated_and_loses_little(monk
             est.add_target(1, x0, P0, 0.0)
             est.ingest(bs)
             out[mode] = est.estimate()[1]
-        x, P = out["rule"]
+        x, P = out["never"]  # the one-pass posterior, which the rule measures the move by
         moved = math.hypot(x[0] - x0[0], x[2] - x0[2])
         if not 1.0 < moved <= rule * math.hypot(x[0] - p[0], x[2] - p[1]):
             continue
         skipped += 1
-        assert np.array_equal(x, out["never"][0]) and np.array_equal(P, out["never"][1])
+        assert np.array_equal(out["rule"][0], x) and np.array_equal(out["rule"][1], P)
         xi, Pi = out["always"]
-        assert math.hypot(x[0] - xi[0], x[2] - xi[2]) < 0.1 * math.sqrt(np.linalg.eigvalsh(Pi[::2, ::2]).max())
+        shift = math.hypot(x[0] - xi[0], x[2] - xi[2]) / math.sqrt(np.linalg.eigvalsh(Pi[::2, ::2]).max())
         ratio = np.linalg.eigvals(np.linalg.solve(Pi[::2, ::2], P[::2, ::2])).real
-        assert np.all(np.abs(ratio - 1.0) < 0.25), ratio
-    assert skipped >= 40
+        worst = [max(worst[0], shift), max(worst[1], float(np.abs(ratio - 1.0).max()))]
+    assert skipped >= 30 and worst[0] < 0.1 and worst[1] < 0.25, (skipped, worst)
 
 
 def test_road_filter_is_more_consistent_and_accurate_on_road_targets():

@@ -335,9 +335,12 @@ def test_reference_sweep_outputs(reference: dict[str, Any]) -> None:
     # and the code: cotrack's version, and in a git checkout (CI's clone) the commit the rows came from
     code = env["code"]
     assert code["version"] == importlib.metadata.version("cotrack") and f"cotrack {code['version']}" in report
-    head = subprocess.run(["git", "-C", str(Path(sweep.__file__).parent.parent), "rev-parse", "HEAD"],
-                          capture_output=True, text=True).stdout.strip()
-    assert code["commit"] == (head or None)
+    root = Path(sweep.__file__).resolve().parent.parent
+    head = None
+    if (root / ".git").exists() and shutil.which("git"):
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                              text=True).stdout.strip() or None
+    assert code["commit"] == head and "code_at_finish" not in env
     if head:
         assert f"at commit {head[:12]}" in report
 

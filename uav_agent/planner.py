@@ -586,9 +586,10 @@ class RoadSearch:
     ``targets.speed_mps``, so the histogram is a mixture over
     :data:`SEARCH_SPEED_CLASSES` speeds (the midpoints of equal parts of that
     range), each moving as ``(1 - a) I + a advance`` with ``a = v dt /
-    cell``.  One class at the middle speed (until session 15) spreads along
+    cell`` (at most one cell per period: classes faster than that move as
+    one).  One class at the middle speed (until session 15) spreads along
     a road only by the walk's own randomness, ``sqrt(a (1 - a) n)`` cells
-    after ``n`` periods (35 m after 100 s at 3.5 m/s), where targets between
+    after ``n`` periods (32 m after 100 s at 3.5 m/s), where targets between
     2 and 5 m/s are 300 m apart by then: a slow target fell behind the
     searched mass and was never found.
 
