@@ -1480,10 +1480,10 @@ class TrackEstimator:
         horizontal range from the posterior to the nearest of the time
         stamp's sensors: below that the line of sight to the nearest sensor
         turns by at most asin(0.05) over the move, and the pass skipped
-        would shift the mean by under a tenth of its std (seeded
-        geometries, ``tests/test_estimation.py``), while
-        with the camera's 5 deg noise most frame-to-frame updates move the
-        mean by metres; at most :data:`_ITERATE_MAX` steps, stopping below 1 mm.  The
+        would shift the mean by under a tenth of its std (seeded geometries,
+        ``tests/test_estimation.py``), while with the camera's 5 deg noise
+        most frame-to-frame updates move the mean by metres.  At most
+        :data:`_ITERATE_MAX` steps, stopping below 1 mm.  The
         covariance is the update's at the final point (its Laplace
         approximation).  A deterministic function of the time stamp's set of
         bearings, so order and splitting still do not matter.
