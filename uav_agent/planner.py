@@ -818,8 +818,7 @@ class Planner:
         self._F_end = np.array([transition(float(t)) for t in (k + 1.0) * self.period])
         self.search: RoadSearch | None = None
         if self.roads is not None:
-            lo, hi = scenario.targets.speed_mps
-            self.search = RoadSearch(self.roads, (lo, hi), self.period)
+            self.search = RoadSearch(self.roads, scenario.targets.speed_mps, self.period)
         self._last_look: tuple[_F64, _F64] | None = None  # (own [n, e] at the last plan, pointing [n, e])
         self.box = scenario.keep_in_box()
         gn, ge = scenario.ground_station.position_m
