@@ -47,6 +47,8 @@ __all__ = [
     "best_paths",
     "dijkstra_dense",
     "path_probability_batch",
+    "link_costs",
+    "path_costs_each_added",
     "hop_probabilities",
     "sample_delivery",
     "sample_deliveries",
@@ -334,6 +336,78 @@ def path_probability_batch(positions: ArrayLike, cfg: ChannelConfig, gs_index: i
     np.negative(cost, out=cost)
     np.exp(cost, out=cost)
     return cost.T.reshape(lead + (n,))
+
+
+def link_costs(a: ArrayLike, b: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:
+    """Edge costs ``-ln P`` (eqs 30, 33) between every point of ``a`` and every point of ``b``.
+
+    Parameters
+    ----------
+    a : array_like, shape (M, 3)
+    b : array_like, shape (N, 3)
+        NED metres.
+    cfg : ChannelConfig
+
+    Returns
+    -------
+    ndarray, shape (M, N)
+        ``k d^alpha`` (0 on a lossless radio); ``exp(-cost)`` is eq 30's probability.
+    """
+    pa, pb = _as_positions(a), _as_positions(b)
+    diff = pa[:, None, :] - pb[None, :, :]
+    return _sq_dist_to_cost_(np.einsum("mnk,mnk->mn", diff, diff), cfg)
+
+
+def path_costs_each_added(base_cost: ArrayLike, added_cost: ArrayLike, gs_index: int = 0,
+                          rows: slice | None = None) -> NDArray[np.float64]:
+    """Best-path costs to the ground station of a graph with each of many candidate nodes added in turn (eq 33).
+
+    Column ``g`` is what a shortest-path search (``best_paths``,
+    ``path_probability_batch``) gives the base nodes, as ``-ln P``, on the
+    base graph plus candidate ``g``, without a search per candidate: a best
+    path visits the added node ``x`` at most once (every hop has ``P <= 1``),
+    so it is either a best path of the base graph or ``i ~> k -> x -> l ~>
+    gs`` with base best paths around the two hops::
+
+        min( D[i, gs],  min_k (D[i, k] + w(k, x)) + min_l (w(x, l) + D[l, gs]) )
+
+    with ``D`` the all-pairs min-plus closure (Floyd-Warshall) of the base
+    costs: ``O(G N^2)`` for ``G`` candidates, against a search of ``O(N^3)``
+    each (the relay placement scores every point of its grid this way).
+
+    Parameters
+    ----------
+    base_cost : array_like, shape (N, N)
+        Edge costs ``-ln P`` among the base nodes (symmetric, zero diagonal:
+        :func:`link_costs` of the nodes with themselves).
+    added_cost : array_like, shape (N, G)
+        Edge costs from each base node to each candidate (candidates last:
+        the reductions then run over short axes of long rows, ~5x faster).
+    gs_index : int
+        The ground station's base node.
+    rows : slice, optional
+        The base nodes whose costs are wanted (default all).
+
+    Returns
+    -------
+    ndarray, shape (len(rows), G)
+        Equal to the search's costs to rounding (the sums are taken in
+        another order); ``exp(-cost)`` is the delivery probability (eq 31).
+    """
+    d = np.array(base_cost, dtype=float)
+    wx = np.asarray(added_cost, dtype=float)
+    n = d.shape[0]
+    if d.shape != (n, n) or wx.ndim != 2 or wx.shape[0] != n:
+        raise ValueError(f"base_cost must be (N, N) and added_cost (N, G), got {d.shape} and {wx.shape}")
+    if not 0 <= gs_index < n:
+        raise ValueError(f"gs_index {gs_index} out of range for {n} nodes")
+    for m in range(n):  # Floyd-Warshall, min-plus
+        np.minimum(d, d[:, m, None] + d[None, m, :], out=d)
+    sel = slice(None) if rows is None else rows
+    to_gs = d[:, gs_index]
+    x_to_gs = (wx + to_gs[:, None]).min(axis=0)                   # (G,): the candidate's own best path
+    via_x = (d[sel, :, None] + wx[None, :, :]).min(axis=1)        # (R, G): min_k D[i, k] + w(k, x)
+    return np.minimum(to_gs[sel, None], via_x + x_to_gs[None, :])
 
 
 def hop_probabilities(path: Sequence[int], positions: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:

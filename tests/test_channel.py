@@ -11,8 +11,10 @@ import pytest
 from cotrack.channel import (
     best_paths,
     hop_probabilities,
+    link_costs,
     link_matrix,
     link_probability,
+    path_costs_each_added,
     path_probability_batch,
     plot_link_curve,
     sample_deliveries,
@@ -211,6 +213,36 @@ def test_batch_needs_every_round():
     assert paths[n - 1] == list(range(n - 1, -1, -1))
     np.testing.assert_allclose(path_probability_batch(p, CFG), prob, rtol=1e-12)
     np.testing.assert_allclose(prob[n - 1], link_probability(250.0, CFG) ** (n - 1), rtol=1e-12)
+
+
+@pytest.mark.parametrize("span,rtol", [(1500.0, 1e-12), (10000.0, 1e-9)])
+def test_each_added_node_equals_a_search_with_that_node(span: float, rtol: float):
+    """path_costs_each_added (closure of the base graph, one node added at a time) against the batch router
+    on the base plus each candidate: the same probabilities, zeros where they are zero, the argmax the same;
+    a chain that needs the added node in its middle (two hops of 375 m instead of one of 750 m) included."""
+    rng = np.random.default_rng(5)
+    for n in (2, 4, 7, 10):
+        for gs in {0, n - 1}:
+            base = _random_nodes(rng, n, span)
+            base[[0, gs]] = base[[gs, 0]]
+            extra = _random_nodes(rng, 41, span)[1:]
+            ref = path_probability_batch(np.concatenate([np.broadcast_to(base, (40, n, 3)), extra[:, None]], 1),
+                                         CFG, gs_index=gs)[:, :n]
+            got = np.exp(-path_costs_each_added(link_costs(base, base, CFG), link_costs(base, extra, CFG), gs))
+            assert got.shape == (n, 40)
+            np.testing.assert_allclose(got.T, ref, rtol=rtol, atol=0)
+            np.testing.assert_array_equal(got.T == 0.0, ref == 0.0)
+            rows = path_costs_each_added(link_costs(base, base, CFG), link_costs(base, extra, CFG), gs,
+                                         rows=slice(1, n))
+            np.testing.assert_array_equal(np.argmax(np.exp(-rows).sum(0)), np.argmax(ref[:, 1:].sum(1)))
+    base = np.array([[0.0, 0.0, 0.0], [750.0, 0.0, 0.0]])
+    mid = np.array([[375.0, 0.0, 0.0], [375.0, 300.0, 0.0]])
+    got = np.exp(-path_costs_each_added(link_costs(base, base, CFG), link_costs(base, mid, CFG)))
+    np.testing.assert_allclose(got[1], [link_probability(375.0, CFG) ** 2,
+                                        link_probability(float(np.hypot(375.0, 300.0)), CFG) ** 2], rtol=1e-12)
+    assert got[1, 0] > link_probability(750.0, CFG) and np.all(got[0] == 1.0)
+    with pytest.raises(ValueError, match="added_cost"):
+        path_costs_each_added(np.zeros((3, 3)), np.zeros((2, 5)))
 
 
 # ----------------------------------------------------------------- sampling

@@ -55,7 +55,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
 from cotrack.aircraft import turn_radius
-from cotrack.channel import path_probability_batch
+from cotrack.channel import link_costs, path_costs_each_added, path_probability_batch
 from cotrack.config import ChannelConfig, Scenario
 from cotrack.worldgen import uav_altitudes
 
@@ -110,6 +110,11 @@ class RelayContext:
     def grid_ned(self) -> _F64:
         """``grid_ne`` at the link model's altitude, NED metres, shape (G, 3) (built once)."""
         return _at_altitude(self.grid_ne, self.alt_m)
+
+    @functools.cached_property
+    def grid_cost(self) -> _F64:
+        """Link costs ``-ln P`` between every two grid points, shape (G, G) (built once; at most 8 MB)."""
+        return link_costs(self.grid_ned, self.grid_ned, self.channel)
 
 
 def _at_altitude(points_ne: _F64, alt_m: float) -> _F64:
@@ -203,11 +208,19 @@ def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
     """
     trk = np.asarray(trackers_ned, dtype=float).reshape(-1, 3)
     grid = ctx.grid_ned
-    g = grid.shape[0]
+    k = trk.shape[0]
+    # costs among the ground station and the trackers, and from every grid point to them (once per call)
+    fixed = np.concatenate([ctx.gs_ned[None], trk])
+    fixed_cost = link_costs(fixed, fixed, ctx.channel)
+    fixed_grid = link_costs(fixed, grid, ctx.channel)                   # (1 + K, G)
 
     def values_with(others: list[int]) -> _F64:
-        sets = np.concatenate([np.broadcast_to(grid[others], (g, len(others), 3)), grid[:, None]], axis=1)
-        return _delivering(trk, sets, ctx)
+        """The trackers' summed probability with the relays ``others`` and each grid point added."""
+        rg = ctx.grid_cost[others]                                       # (R, G): the relays to the grid
+        to_relays = fixed_grid[:, others]                                # (1 + K, R)
+        base = np.block([[fixed_cost, to_relays], [to_relays.T, rg[:, others]]])
+        cost = path_costs_each_added(base, np.concatenate([fixed_grid, rg]), rows=slice(1, k + 1))
+        return np.exp(-cost).sum(axis=0)
 
     s = None if start is None else np.asarray(start, dtype=float).reshape(-1, 2)
     if s is not None and s.shape[0] == n_relays:
