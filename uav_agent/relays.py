@@ -217,9 +217,13 @@ def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
     def values_with(others: list[int]) -> _F64:
         """The trackers' summed probability with the relays ``others`` and each grid point added."""
         rg = ctx.grid_cost[others]                                       # (R, G): the relays to the grid
-        to_relays = fixed_grid[:, others]                                # (1 + K, R)
-        base = np.block([[fixed_cost, to_relays], [to_relays.T, rg[:, others]]])
-        cost = path_costs_each_added(base, np.concatenate([fixed_grid, rg]), rows=slice(1, k + 1))
+        f = k + 1
+        base = np.empty((f + len(others),) * 2)                         # [gs, trackers, relays]
+        base[:f, :f] = fixed_cost
+        base[:f, f:] = fixed_grid[:, others]
+        base[f:, :f] = base[:f, f:].T
+        base[f:, f:] = rg[:, others]
+        cost = path_costs_each_added(base, np.concatenate([fixed_grid, rg]), rows=slice(1, f))
         return np.exp(-cost).sum(axis=0)
 
     s = None if start is None else np.asarray(start, dtype=float).reshape(-1, 2)
