@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive_float", "positive_int"]
+__all__ = ["positive_float", "positive_int", "path_arg"]
 
 
 def positive_float(text: str) -> float:
@@ -28,3 +28,15 @@ def positive_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1 (got {text})")
     return v
+
+
+def path_arg(text: str) -> str:
+    """A file or folder path that names something: the empty string is refused.
+
+    ``--out ""`` (typically an unset shell variable, ``--out "$OUT"``) would
+    otherwise stand for the working directory or the default folder and
+    write over what is there.
+    """
+    if text == "":
+        raise argparse.ArgumentTypeError("an empty path names no file or folder")
+    return text

@@ -97,7 +97,7 @@ from typing import Any
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
-from cotrack.argtypes import positive_float
+from cotrack.argtypes import path_arg, positive_float
 from cotrack.config import ConfigError, Scenario, config_sha256, load_scenario
 from cotrack.files import output_dir_refusal, usable_output_dir, write_json, written_in_place  # write_json re-exported
 from cotrack.mavlink import codec
@@ -284,11 +284,11 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
     p.add_argument("--duration", type=positive_float, help="mission length in simulated seconds (default: the "
                                                       "scenario's)")
-    p.add_argument("--tlog", metavar="FILE", help="write every MAVLink frame sent and received to FILE "
+    p.add_argument("--tlog", metavar="FILE", type=path_arg, help="write every MAVLink frame sent and received to FILE "
                                                   "(MAVProxy .tlog format, readable by mavlogdump.py)")
-    p.add_argument("--stats", metavar="FILE", help="write this process's statistics (packets, drops, CPU, "
+    p.add_argument("--stats", metavar="FILE", type=path_arg, help="write this process's statistics (packets, drops, CPU, "
                                                    "peak memory) as JSON to FILE on exit")
-    p.add_argument("--status", metavar="FILE", help="keep a small JSON status (state, simulated time, "
+    p.add_argument("--status", metavar="FILE", type=path_arg, help="keep a small JSON status (state, simulated time, "
                                                     "peers) in FILE, rewritten about 4 times a second")
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default INFO)")

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.argtypes import path_arg
 from cotrack.config import Scenario, config_sha256
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import LineWriter, MavLink
@@ -525,7 +526,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward", default="%s:%d" % svc.DEFAULT_FORWARD, metavar="HOST:PORT",
                    help="udpout target for the telemetry forward (default %(default)s)")
     p.add_argument("--no-forward", action="store_true", help="do not forward telemetry")
-    p.add_argument("--out", metavar="DIR", help="write summary.json, the filter record and figures into DIR")
+    p.add_argument("--out", metavar="DIR", type=path_arg, help="write summary.json, the filter record and figures into DIR")
     p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
                    help="write the PNG figures into --out (default on)")
     p.add_argument("--drain", type=float, default=0.5, metavar="S",
@@ -535,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "sim_bridge's --lockstep: the in-process order of events)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="wall seconds a lockstep tick waits for silent agents (default 5)")
-    p.add_argument("--journal", metavar="FILE",
+    p.add_argument("--journal", metavar="FILE", type=path_arg,
                    help="append the station's 1 Hz estimates to FILE as CSV lines (a record a crash keeps; "
                         "with --append a restarted gcs continues it)")
     return p

@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from cotrack.argtypes import positive_float, positive_int
+from cotrack.argtypes import path_arg, positive_float, positive_int
 from cotrack.config import ConfigError
 from cotrack.files import is_disk_full, json_default, os_error_text
 
@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the embedded default mission (2 UAVs, 3 targets, lossy radio)",
                        description="Run the embedded default scenario in-process and write its summary, "
                                    "trace and figures (default out/demo/).")
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/demo)")
+    p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory (default out/demo)")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_demo)
@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "write DIR/summary.json, DIR/trace.csv, the filter record and figures.")
     p.add_argument("scenario", help="preset name or path of a scenario .toml file")
     _add_run_options(p)
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/<scenario>)")
+    p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory (default out/<scenario>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, print nothing on success")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -336,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="re-run the ground station's filter from a run's record",
                        description="Re-run the ground station's filter from the bearings recorded in DIR "
                                    "and check it reproduces the recorded estimates (exit 1 if not).")
-    p.add_argument("dir", help="output directory of `cotrack run` or `cotrack sitl`")
+    p.add_argument("dir", type=path_arg, help="output directory of `cotrack run` or `cotrack sitl`")
     p.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
     p.set_defaults(func=cmd_replay)
 
@@ -348,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one); sweep: the "
                                       "sweep's name (scenario-1, scenario-2)")
-    p.add_argument("--figures", metavar="DIR", help="also write figures into DIR (estimator, sweep)")
+    p.add_argument("--figures", metavar="DIR", type=path_arg, help="also write figures into DIR (estimator, sweep)")
     p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator: also caps its q studies' 10, "
                                                         "planner, sweep); mission: repeat and report the fastest")
     p.add_argument("--duration", type=positive_float, help="simulated seconds (mission, sweep; sitl: per "

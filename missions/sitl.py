@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from cotrack import service as svc
+from cotrack.argtypes import path_arg
 from cotrack.files import RUN_OUTPUTS, claim_output_dir, folder_in_the_way, os_error_text, output_dir_refusal
 from cotrack.nodes import merge_rejections
 from missions.interrupts import exit_code, signal_number
@@ -786,7 +787,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--duration", type=float, help="mission length in simulated seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/<scenario>-sitl)")
+    p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory (default out/<scenario>-sitl)")
     p.add_argument("--base-port", type=int, default=svc.DEFAULT_BASE_PORT, metavar="B",
                    help=f"base UDP port (default {svc.DEFAULT_BASE_PORT}): gcs radio B, vehicle N at B+N, "
                         f"monitor B+{svc.MONITOR_OFFSET}; 0 picks a free block")

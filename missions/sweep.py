@@ -76,6 +76,7 @@ from typing import Any
 
 import numpy as np
 
+from cotrack.argtypes import path_arg
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
 from cotrack.files import (LOCK_NAME, claim_output_dir, is_disk_full, naming, os_error_text,
                            output_dir_refusal, write_atomic)
@@ -864,8 +865,8 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
     scheduler : str, optional
         Dask scheduler address; the sweep then runs on that cluster.
     out : path, optional
-        Output directory (default ``out/sweep-NAME``, also for an empty
-        string, as ``cotrack run --out ""`` takes its default).
+        Output directory (default ``out/sweep-NAME``; an empty string is
+        refused, as on every command line).
     resume : bool
         Keep the runs already in ``out/runs.jsonl`` and run only the missing
         ones (and those recorded as errors).
@@ -915,8 +916,9 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         connect_timeout = check_timeout(connect_timeout)
     except ExecutorError as exc:
         raise SweepError(str(exc)) from None
-    # An empty --out names no folder (Path("") is the working directory): the default, as `cotrack run` does.
-    out_dir = Path(out) if out is not None and out != "" else Path("out") / f"sweep-{name}"
+    if out is not None and str(out) == "":  # Path("") is the working directory: an unset "$OUT" would write there
+        raise SweepError("--out: an empty path names nothing (leave the option out for out/sweep-NAME)")
+    out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
     scen = _case_scenarios(spec, duration)
     tasks = plan_sweep(name, runs, duration, cases=cases,
                        keep_root=(out_dir / "runs") if keep_runs else None)
@@ -1116,7 +1118,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run on an existing Dask distributed cluster, e.g. tcp://host:8786")
     p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
                    help="seconds allowed to reach the scheduler (default 5)")
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/sweep-NAME)")
+    p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory (default out/sweep-NAME)")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs in DIR/runs.jsonl and run only the missing ones (and errors)")
     p.add_argument("--json", action="store_true", help="print the aggregated table as one JSON object")

@@ -272,12 +272,23 @@ def test_sitl_refuses_restart_settings_it_cannot_keep(flag, value, says, capsys,
 @pytest.mark.parametrize("argv, says", [
     (["keygen", ""], "cotrack keygen: error: no key file named"),
     (["mavlink", "install-dialect", "--dir", ""], "cotrack mavlink install-dialect: error: --dir names no folder"),
+    *[(argv, f"cotrack {argv[0]}: error: argument {flag}: an empty path names no file or folder")
+      for argv, flag in ((["run", "demo", "--out", ""], "--out"), (["demo", "--out", ""], "--out"),
+                         (["replay", ""], "dir"), (["sweep", "scenario-1", "--out", ""], "--out"),
+                         (["sitl", "urban-2x3", "--out", ""], "--out"), (["bench", "world", "--figures", ""],
+                                                                         "--figures"))],
 ])
 def test_an_empty_file_or_folder_name_is_refused(argv, says, capsys, tmp_path, monkeypatch):
-    """keygen "" said ': exists'; install-dialect --dir "" installed into the working directory."""
+    """keygen "" said ': exists'; install-dialect --dir "" installed into the working directory; run, demo,
+    sweep and sitl --out "" (an unset "$OUT") wrote into their default folders, replay "" read the working one."""
     monkeypatch.chdir(tmp_path)
-    assert main(argv) == 2
-    assert capsys.readouterr().err.startswith(says) and not list(tmp_path.iterdir())
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's own refusal
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert says in err and not list(tmp_path.iterdir()), err
 
 
 def test_install_dialect_into_a_file_says_not_a_directory(capsys, tmp_path):

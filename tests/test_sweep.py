@@ -588,14 +588,13 @@ def test_a_dead_pool_worker_stops_the_sweep_and_keeps_the_finished_runs(
     assert table["missions_run"] == 2 and table["complete"] and table["errors"] == 0
 
 
-def test_an_empty_out_is_the_default_folder_as_for_run(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """--out "" names no folder: the default out/sweep-NAME (as `cotrack run --out ""`), not the working one."""
+def test_an_empty_out_is_refused_not_taken_for_a_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """--out "" (an unset "$OUT") names nothing: refused with nothing written, not the working or default folder."""
     monkeypatch.chdir(tmp_path)
-    table = sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=ReversedSerialExecutor(),
-                            runner=quick_summary, out="", cases=["range300-j1"], figures=False)
-    assert Path(table["out_dir"]) == Path("out") / "sweep-scenario-1"
-    assert (tmp_path / "out" / "sweep-scenario-1" / "report.md").is_file()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    with pytest.raises(sweep.SweepError, match="empty path"):
+        sweep.run_sweep("scenario-1", runs=1, duration=4.0, executor=ReversedSerialExecutor(),
+                        runner=quick_summary, out="", cases=["range300-j1"], figures=False)
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
