@@ -63,6 +63,7 @@ from cotrack.config import Scenario, config_sha256
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import LineWriter, MavLink
 from cotrack.nodes import parse_address
+from gcs.core import is_truth_position
 from gcs.monitor import MonitorServer, VehicleTap, monitor_snapshot
 from gcs.station import mission_summary_head
 from cotrack import service as svc
@@ -260,7 +261,7 @@ class GcsService(svc.Service):
         return False
 
     def _record_truth(self, msg: Any, mtype: str, src: int) -> None:
-        if mtype == "LOCAL_POSITION_NED" and src in self.uav_ids:
+        if src in self.uav_ids and is_truth_position(msg):  # not the vehicle's telemetry copy (forwarded)
             t = svc.sim_stamp(msg)
             self._uav_pos[src] = (float(msg.x), float(msg.y))
             if len(self._uav_pos) == len(self.uav_ids) and t is not None:

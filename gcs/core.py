@@ -11,8 +11,10 @@ What it does with each message (``handle``):
 from                                   action
 =====================================  =======================================
 vehicle ``n`` (system id 1..N),        the truth feed: the radio's position of
-LOCAL_POSITION_NED                     UAV ``n`` (thesis eq 30's distances)
+component ``codec.SIM_COMPID`` (25),   UAV ``n`` (thesis eq 30's distances),
+LOCAL_POSITION_NED                     never forwarded
 vehicle ``n``, other telemetry         forwarded to ``ground`` unchanged
+(its own LOCAL_POSITION_NED too)
 COTRACK_TARGET_TRUTH from the          the station's truth (metrics only); from
 simulator (``codec.SIM_SYSID``, 210)   any other system refused
                                        (``truth_from_unknown_source``)
@@ -36,6 +38,14 @@ receivers see who sent it.
 every new truth-feed time, and sends ``ground`` (the monitor) one
 COTRACK_LINK_STATUS per UAV and the station's COTRACK_TARGET_ESTIMATE per
 target at 1 Hz, stamped with the ground station's ids.
+
+The truth feed and the vehicle's LOCAL_POSITION_NED telemetry are the same
+message from the same system: the component tells them apart
+(:func:`is_truth_position`). The telemetry copy is forwarded like the
+vehicle's other telemetry and never places the radio: at the telemetry rate
+and under a ground station's SET_MESSAGE_INTERVAL it would change the
+radio's link sampling, which follows the truth feed (the camera rate, as
+in-process). A non-finite position is refused whichever copy it is.
 """
 
 from __future__ import annotations
@@ -54,7 +64,7 @@ from cotrack.nodes import Outgoing
 from .radio import STATION, Radio
 from .station import Station
 
-__all__ = ["GcsCore", "STATUS_PERIOD_S", "TAPPED_TYPES"]
+__all__ = ["GcsCore", "STATUS_PERIOD_S", "TAPPED_TYPES", "is_truth_position"]
 
 #: Period of the COTRACK_LINK_STATUS and station estimate reports to ``ground`` [s].
 STATUS_PERIOD_S = 1.0
@@ -63,6 +73,16 @@ STATUS_PERIOD_S = 1.0
 TAPPED_TYPES = frozenset({"COTRACK_TARGET_ESTIMATE", "COTRACK_PLAN"})
 
 _ESTIMATE_FLAGS = 1 | 8  # COTRACK_ESTIMATE_FLAGS_INITIALISED | _GROUND_STATION
+
+
+def is_truth_position(msg: Any) -> bool:
+    """Whether ``msg`` is the truth feed's position of a vehicle, not the vehicle's own telemetry.
+
+    Both are LOCAL_POSITION_NED from the vehicle's system id; the simulator
+    stamps the truth feed with its own component (``codec.SIM_COMPID``), the
+    telemetry with the autopilot's (``codec.VEHICLE_COMPID``).
+    """
+    return msg.get_type() == "LOCAL_POSITION_NED" and int(msg.get_srcComponent()) == codec.SIM_COMPID
 
 
 class GcsCore:
@@ -153,8 +173,9 @@ class GcsCore:
             if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
                 self.rejected["bad_position"] += 1
                 return []
-            self.radio.update_positions(now, {n: p})
-            return []
+            if is_truth_position(msg):
+                self.radio.update_positions(now, {n: p})
+                return []
         self.forwarded += 1
         return [Outgoing(nodes.GROUND, msg)]
 

@@ -9,12 +9,13 @@ The runner around :class:`sim_bridge.core.SimBridgeCore`:
 * one udpout socket to the gcs's radio port ``B``: the truth feed (``gcs``)
   and the vehicle telemetry and replies for external ground stations
   (``ground``), which the gcs forwards. ``ground`` also goes to the
-  vehicle's own port (stations connected there); the telemetry copy of
-  LOCAL_POSITION_NED is not sent to the gcs, which takes vehicles'
-  LOCAL_POSITION_NED as the truth feed (addressed to it, at the camera
-  rate) and never forwards it. The gcs relays its ground stations'
-  commands to a vehicle port from its radio port, which therefore never
-  becomes a peer of the vehicle port: it gets everything on this socket.
+  vehicle's own port (stations connected there). The truth feed's
+  LOCAL_POSITION_NED (component ``codec.SIM_COMPID``) and the vehicle's
+  own (its autopilot component) both go to the gcs: it places its radio by
+  the first and forwards the second, like the rest of the telemetry. The
+  gcs relays its ground stations' commands to a vehicle port from its
+  radio port, which therefore never becomes a peer of the vehicle port: it
+  gets everything on this socket.
 
 The tlog holds each frame once, however many sockets it went to.
 
@@ -193,9 +194,11 @@ class SimService(svc.Service):
 
         A message the core sends to both ``agent:N`` and ``ground`` (one
         object) therefore goes once to vehicle port ``N``'s peers and once to
-        the gcs. The telemetry copy of LOCAL_POSITION_NED is not sent to the
-        gcs: it takes vehicles' LOCAL_POSITION_NED as the truth feed (which it
-        gets addressed to it at the camera rate) and never forwards it.
+        the gcs, LOCAL_POSITION_NED included: the gcs tells it from its truth
+        feed by the component (:func:`gcs.core.is_truth_position`). Before,
+        it was kept from the gcs, so no station behind the forward ever got a
+        LOCAL_POSITION_NED while SET_MESSAGE_INTERVAL and REQUEST_MESSAGE for
+        it were ACCEPTED (QA).
         """
         if out.dest != "ground":
             return self.destinations(out.dest)
@@ -203,8 +206,7 @@ class SimService(svc.Service):
         link = self.vehicle_links.get(int(out.msg.get_srcSystem()))
         if link is not None:
             targets.append((link, None))
-        if out.msg.get_type() != "LOCAL_POSITION_NED":
-            targets.append((self.gcs_link, None))
+        targets.append((self.gcs_link, None))
         return targets
 
     def heartbeat_links(self) -> list[tuple[MavLink, Any]]:

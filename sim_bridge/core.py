@@ -22,13 +22,19 @@ LOCAL_POSITION_NED (truth feed),   camera.rate_hz  ``gcs`` (radio placement, met
 COTRACK_TARGET_TRUTH
 =================================  ==============  ==================================
 
+The truth feed's LOCAL_POSITION_NED of vehicle ``N`` comes from component
+``codec.SIM_COMPID`` (25) of system ``N``, the vehicle's telemetry from its
+autopilot component: the gcs gets both (it forwards the telemetry to the
+external ground stations) and takes only the truth feed for its radio.
+
 Rates are realised on the physics grid: an event is sent at the first step
 at or after its due time, at most once per step.  Every message is stamped
 (:func:`cotrack.nodes.stamp`) with the vehicle's
-system id ``N`` and ``MAV_COMP_ID_AUTOPILOT1``; COTRACK_TARGET_TRUTH comes
-from ``codec.SIM_SYSID`` (210) / ``codec.SIM_COMPID`` (25), which is not a
-vehicle.  Every time field is simulated time since mission start
-(``time_boot_ms``, ``time_usec``).  The local frame of LOCAL_POSITION_NED
+system id ``N`` and ``MAV_COMP_ID_AUTOPILOT1`` but the truth feed:
+COTRACK_TARGET_TRUTH comes from ``codec.SIM_SYSID`` (210) /
+``codec.SIM_COMPID`` (25), which is not a vehicle, and the truth feed's
+LOCAL_POSITION_NED from system ``N`` / ``codec.SIM_COMPID``.  Every time
+field is simulated time since mission start (``time_boot_ms``, ``time_usec``).  The local frame of LOCAL_POSITION_NED
 and of the cotrack messages is the scenario's NED frame, whose geodetic
 origin (ground level, ``down = 0``) is ``scenario.origin``;
 GLOBAL_POSITION_INT converts with :func:`pymap3d.ned2geodetic`'s algorithm
@@ -647,13 +653,20 @@ class SimBridgeCore:
         return out
 
     def _truth_feed(self, t: float) -> list[Outgoing]:
-        """Truth to the ground-station process: UAV positions (radio) and targets (metrics)."""
+        """Truth to the ground-station process: UAV positions (radio) and targets (metrics).
+
+        A UAV's position is stamped with its system id and ``codec.SIM_COMPID``, not its autopilot's
+        component: the gcs also gets the vehicle's own LOCAL_POSITION_NED telemetry (to forward it at
+        the telemetry rate and under SET_MESSAGE_INTERVAL), and the component tells the two apart, so
+        its radio is placed at the camera rate only, as in-process.
+        """
         st = self.uav
         ms = _ms(t)
         v = self.s.uavs.speed_mps
-        out = [Outgoing(GCS, self._vehicle(i, self.d.MAVLink_local_position_ned_message(
+        out = [Outgoing(GCS, stamp(self.d.MAVLink_local_position_ned_message(
             ms, float(st.n[i]), float(st.e[i]), float(-st.alt[i]),
-            float(v * math.cos(st.chi[i])), float(v * math.sin(st.chi[i])), 0.0)))
+            float(v * math.cos(st.chi[i])), float(v * math.sin(st.chi[i])), 0.0),
+            int(self.uav_ids[i]), codec.SIM_COMPID))
             for i in range(len(self.uav_ids))]
         for m in codec.truth_messages(self.d, _us(t), self.target_ids, self.targets.pos, self.targets.vel):
             out.append(Outgoing(GCS, stamp(m, codec.SIM_SYSID, codec.SIM_COMPID)))

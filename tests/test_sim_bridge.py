@@ -436,6 +436,9 @@ def test_telemetry_content_rates_and_stamps():
         m = o.msg
         if m.get_type() == "COTRACK_TARGET_TRUTH":
             assert (m.get_srcSystem(), m.get_srcComponent()) == (codec.SIM_SYSID, codec.SIM_COMPID)
+        elif o.dest == "gcs":  # the truth feed's positions: the vehicle's system, the simulator's component
+            assert m.get_type() == "LOCAL_POSITION_NED"
+            assert m.get_srcSystem() in (1, 2) and m.get_srcComponent() == codec.SIM_COMPID
         else:
             assert m.get_srcSystem() in (1, 2) and m.get_srcComponent() == codec.VEHICLE_COMPID
             if o.dest.startswith("agent:"):

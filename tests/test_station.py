@@ -17,6 +17,7 @@ from cotrack.geometry import los_az_el
 from cotrack.mavlink import codec
 from cotrack.mavlink.dialect import load_dialect
 from gcs.core import GcsCore
+from sim_bridge.__main__ import SimService
 from gcs.radio import STATION
 from gcs.station import (
     FIM_DEFINITION,
@@ -87,10 +88,11 @@ def _truth_msg(initial, t: float):
     return [nodes.stamp(m, codec.SIM_SYSID, codec.SIM_COMPID) for m in msgs]
 
 
-def _position_msg(u: int, t: float):
+def _position_msg(u: int, t: float, compid: int = codec.SIM_COMPID):
+    """UAV ``u``'s position at ``t``: the truth feed's (the simulator's component), or its telemetry (``compid`` 1)."""
     p = _uav_pos(u, t)
     m = D.MAVLink_local_position_ned_message(int(t * 1000), p[0], p[1], p[2], 0.0, 0.0, 0.0)
-    return nodes.stamp(m, codec.VEHICLE_SYSID(u), codec.VEHICLE_COMPID)
+    return nodes.stamp(m, codec.VEHICLE_SYSID(u), compid)
 
 
 def _assert_same_estimates(a: dict, b: dict, t: float) -> None:
@@ -340,7 +342,7 @@ def test_core_lossy_radio_drops_far_uav_packets_at_the_path_rate():
     far = {1: np.array([480.0, 250.0, -100.0]), 2: np.array([490.0, 400.0, -110.0])}
     for u, p in far.items():
         m = D.MAVLink_local_position_ned_message(0, *p, 0.0, 0.0, 0.0)
-        core.handle(nodes.stamp(m, u, codec.VEHICLE_COMPID), 0.0)
+        core.handle(nodes.stamp(m, u, codec.SIM_COMPID), 0.0)
     frame = _frames(initial, 0.1, np.random.default_rng(11), uavs=(1,))[0]
     n = 1500
     for k in range(n):
@@ -407,8 +409,90 @@ def test_core_forwards_vehicle_telemetry_to_ground_but_not_the_truth_feed():
     s, initial, core = _core()
     att = nodes.stamp(D.MAVLink_attitude_message(0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0), 1, 1)
     assert [o.dest for o in core.handle(att, 0.0)] == [nodes.GROUND]
+    # The vehicle's own LOCAL_POSITION_NED (its autopilot's component) is telemetry like ATTITUDE: forwarded,
+    # and it places no radio (QA: it never reached a station behind the forward).
+    telemetry = _position_msg(1, 0.0, compid=codec.VEHICLE_COMPID)
+    assert [(o.dest, o.msg) for o in core.handle(telemetry, 0.0)] == [(nodes.GROUND, telemetry)]
+    assert core.radio.position(1) is None and core.radio.positions_time is None
+    # The truth feed (the simulator's component of the vehicle) places it and goes nowhere.
     assert core.handle(_position_msg(1, 0.0), 0.0) == []
     assert core.radio.position(1) is not None
+    assert core.forwarded == 2 and not core.rejected
+
+
+class _SimRoutes:
+    """The sim_bridge runner's routing rule (``SimService.targets_for``) without its sockets: links by name."""
+
+    destinations = SimService.destinations
+    targets_for = SimService.targets_for
+
+    def __init__(self, uav_ids) -> None:
+        self.vehicle_links = {int(u): f"vehicle{int(u)}" for u in uav_ids}
+        self.gcs_link = "gcs"
+
+
+def test_the_forward_carries_local_position_ned_at_its_rate_and_interval_and_the_radio_the_truth_feed():
+    """Everything the simulator's runner sends the gcs, through the gcs core (no sockets): the vehicles'
+    LOCAL_POSITION_NED reaches ``ground`` (the forward) at the telemetry rate like ATTITUDE, under a ground
+    station's SET_MESSAGE_INTERVAL and REQUEST_MESSAGE; the truth feed is never forwarded, and the radio's
+    link samples stay at the truth feed's times (camera 5 Hz here, telemetry 10 Hz: the telemetry copy
+    would have doubled them), equal to those of a gcs fed the truth feed alone."""
+    from sim_bridge.core import SimBridgeCore
+
+    s = _scenario(**{"channel.lossless": True, "camera.rate_hz": 5.0, "mission.telemetry_hz": 10.0})
+    initial = worldgen.initial_conditions(s)
+    sim = SimBridgeCore(s, initial)
+    routes = _SimRoutes(initial.uav_ids)
+    gcs, truth_only = (GcsCore(s, initial, np.random.default_rng(8)) for _ in range(2))
+
+    def command(n, cmd, *params):  # from a ground station behind the forward, relayed to vehicle port n
+        m = D.MAVLink_command_long_message(n, 1, cmd, 0, *params, *[0.0] * (7 - len(params)))
+        return nodes.stamp(m, 255, 190)
+
+    ground = []
+
+    def to_gcs(outgoing, t):
+        sent = set()
+        for o in outgoing:
+            if id(o.msg) in sent or "gcs" not in [link for link, _ in routes.targets_for(o)]:
+                continue
+            sent.add(id(o.msg))  # route() sends a message once per link
+            ground.extend(x.msg for x in gcs.handle(o.msg, t) if x.dest == nodes.GROUND)
+            if o.dest == nodes.GCS:
+                truth_only.handle(o.msg, t)
+
+    t_end, n_steps = 6.0, 60
+    for k in range(n_steps + 1):
+        t = k * 0.1
+        to_gcs(sim.tick(t), t)
+        if k == 10:  # t = 1 s: vehicle 1's position at 2 Hz to the ground stations; vehicle 2's asked for now
+            replies = sim.handle(command(1, 511, 32, 500_000), t, vehicle=1)
+            replies += sim.handle(command(2, 512, 32), t, vehicle=2)
+            assert [(r.msg.get_type(), getattr(r.msg, "result", None)) for r in replies] == [
+                ("COMMAND_ACK", D.MAV_RESULT_ACCEPTED), ("COMMAND_ACK", D.MAV_RESULT_ACCEPTED),
+                ("LOCAL_POSITION_NED", None)]
+            to_gcs(replies, t)
+        for core in (gcs, truth_only):
+            core.tick(t)
+
+    def of(kind, n):
+        return [m for m in ground if m.get_type() == kind and m.get_srcSystem() == n]
+
+    per_s = s.mission.telemetry_hz
+    assert len(of("ATTITUDE", 2)) == len(of("ATTITUDE", 1)) == n_steps + 1
+    assert len(of("LOCAL_POSITION_NED", 2)) == n_steps + 1 + 1  # the stream and the one asked for
+    assert len(of("LOCAL_POSITION_NED", 1)) == 1.0 * per_s + (t_end - 1.0) * 2 + 1  # 10 Hz, then 2 Hz
+    assert len(of("COMMAND_ACK", 1)) == len(of("COMMAND_ACK", 2)) == 1
+    # what the forward carries is the vehicles' own (autopilot component), never the truth feed
+    assert all(m.get_srcComponent() == codec.VEHICLE_COMPID for m in ground if m.get_srcSystem() in (1, 2))
+    # The radio follows the truth feed only: the same link samples, at the camera rate, and positions.
+    a, b = gcs.station.time_series(), truth_only.station.time_series()
+    np.testing.assert_array_equal(a["link_t"], b["link_t"])
+    np.testing.assert_array_equal(a["link_probability"], b["link_probability"])
+    assert np.allclose(np.diff(a["link_t"]), 1.0 / s.camera.rate_hz) and len(a["link_t"]) == 31
+    for u in (1, 2):
+        np.testing.assert_array_equal(gcs.radio.position(u), truth_only.radio.position(u))
+    assert not gcs.rejected and gcs.forwarded == len([m for m in ground if m.get_srcSystem() in (1, 2)])
 
 
 def test_core_taps_agent_plans_and_estimates():
