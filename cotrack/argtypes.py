@@ -15,7 +15,7 @@ def positive_float(text: str) -> float:
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number (got {text})") from None
     if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number (got {text})")
+        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
     return v
 
 

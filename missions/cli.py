@@ -60,7 +60,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
     p.add_argument("--objective", choices=("j1", "j1+j2"), help="planner objective (default: the scenario's)")
     p.add_argument("--comm-aware", dest="comm_aware", action=argparse.BooleanOptionalAction, default=None,
-                   help="communication awareness (beta, thesis eq 47) on or off (default: the scenario's)")
+                   help="communication awareness on or off (default: the scenario's): the planner weighs "
+                        "information by beta (thesis eq 47) and, on a lossy radio, spare UAVs may take relay "
+                        "roles (planner.relays_max, not in the thesis; 0 leaves beta alone)")
     p.add_argument("--duration", type=float, help="mission length in simulated seconds, a whole number of "
                                                   "camera frames (default: the scenario's)")
 
@@ -349,8 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="scenario preset or file (where the benchmark takes one); sweep: the "
                                       "sweep's name (scenario-1, scenario-2)")
     p.add_argument("--figures", metavar="DIR", type=path_arg, help="also write figures into DIR (estimator, sweep)")
-    p.add_argument("--runs", type=positive_int, help="Monte Carlo runs (estimator: also caps its q studies' 10, "
-                                                        "planner, sweep); mission: repeat and report the fastest")
+    p.add_argument("--runs", type=positive_int, help="estimator, planner, sweep: Monte Carlo runs (the estimator's "
+                                                        "q studies take at most 10); mission: repeats, the "
+                                                        "fastest reported")
     p.add_argument("--duration", type=positive_float, help="simulated seconds (mission, sweep; sitl: per "
                                                            "speedup)")
     p.add_argument("--speedups", type=_speedup_list, metavar="S,S,...",

@@ -267,6 +267,9 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
         (and the line of a CSV file) and what is wrong.
     """
     d = Path(run_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: {'not a folder' if d.exists() else 'no such folder'} (replay reads the "
+                                f"output directory of `cotrack run` or `cotrack sitl`)")
     for name in ("estimator.json", "priors.csv", "bearings.csv", "estimates.csv"):
         if not (d / name).is_file():
             raise FileNotFoundError(f"{d / name}: missing (is {d} the output directory of `cotrack run` or "

@@ -37,7 +37,7 @@ from missions.figures import new_figure, save_png
 from missions.text import plural
 
 __all__ = ["THESIS", "CSV_COLUMNS", "results_csv", "plot_success_rate", "link_legend_label",
-           "plot_link_probability", "plot_fim", "report_markdown", "write_outputs"]
+           "plot_link_probability", "plot_fim", "report_markdown", "write_outputs", "figure_file"]
 
 #: What the thesis reports (J. Oh, 2021): section 5.1 / Figure 16 and section 5.2 / Figures 24-25, conclusion.
 THESIS: dict[str, Any] = {
@@ -230,6 +230,11 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
 _PLOTS = {"success": ("fig16_success_rate.png", plot_success_rate),
           "links": ("fig24_link_probability.png", plot_link_probability),
           "fim": ("fig25_fim.png", plot_fim)}
+
+
+def figure_file(key: str) -> str:
+    """The file name of a report figure (``"success"``, ``"links"``, ``"fim"``)."""
+    return _PLOTS[key][0]
 
 
 # ------------------------------------------------------------------ report.md

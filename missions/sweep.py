@@ -78,7 +78,7 @@ import numpy as np
 
 from cotrack.argtypes import path_arg
 from cotrack.config import ConfigError, Scenario, config_sha256, flag_message, load_scenario
-from cotrack.files import (LOCK_NAME, claim_output_dir, is_disk_full, naming, os_error_text,
+from cotrack.files import (LOCK_NAME, claim_output_dir, file_in_the_way, is_disk_full, naming, os_error_text,
                            output_dir_refusal, write_atomic)
 from cotrack.mavlink.transport import LineWriter
 from missions import stats
@@ -92,6 +92,10 @@ __all__ = ["SWEEPS", "SweepSpec", "Case", "RunTask", "SweepError", "SweepInterru
            "register", "add_arguments", "cmd_sweep", "main", "RUNS_FILE", "META_FILE"]
 
 RUNS_FILE = "runs.jsonl"
+#: Environments per case when --runs is not given (the thesis' 70).
+DEFAULT_RUNS = 70
+#: Seconds between the progress lines of a sweep whose stderr is no terminal (a log, a CI job).
+PROGRESS_LOG_S = 60.0
 META_FILE = "sweep.json"
 #: Files of a finished sweep; removed when a sweep (re)starts, written when it ends.
 FINAL_FILES = ("results.csv", "results.json", "report.md", "fig16_success_rate.png",
@@ -251,8 +255,11 @@ def plan_sweep(name: str, runs: int = 70, duration: float | None = None, *,
     ----------
     name : str
         A key of :data:`SWEEPS`.
-    runs : int
-        Environments per case (seeds ``0 .. runs - 1``).
+    runs : int, optional
+        Environments per case (seeds ``0 .. runs - 1``); default
+        :data:`DEFAULT_RUNS`, and with ``resume`` the count the sweep in
+        ``out`` was started with (its ``sweep.json``), so completing an
+        interrupted sweep needs no ``--runs``.
     duration : float, optional
         Mission length in simulated seconds (default: the preset's).
     cases : sequence of str, optional
@@ -496,13 +503,22 @@ def _shown(v: Any) -> str:
     return json.dumps(v)[:40]
 
 
-#: Keys every completed row has (:func:`aggregate` indexes them).
-_OK_ROW_REQUIRED = ("success", "link_probability")
+def _non_negative(v: Any) -> bool:
+    return _is_number(v) and math.isfinite(v) and v >= 0
+
+
+def _probability(v: Any) -> bool:
+    return _is_number(v) and 0.0 <= v <= 1.0
+
+
+#: Keys every completed row has (:func:`aggregate` indexes them; :func:`run_one` writes them all, a null
+#: where the mission had no value: a row without one was cut or edited and would shift a mean unseen).
+_OK_ROW_REQUIRED = ("success", "link_probability", "fim_trace_cumulative")
 #: Keys of a completed row that :func:`aggregate` reads, and what each may hold.
 _OK_ROW_KEYS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "success": ("true or false", lambda v: isinstance(v, bool)),
-    "failure_time_s": ("a number or null", lambda v: v is None or _is_number(v)),
-    "fim_trace_cumulative": ("a number or null", lambda v: v is None or _is_number(v)),
+    "failure_time_s": ("a number >= 0 or null", lambda v: v is None or _non_negative(v)),
+    "fim_trace_cumulative": ("a number >= 0 or null", lambda v: v is None or _non_negative(v)),
     "agents_success": ("true, false or null", lambda v: v is None or isinstance(v, bool)),
     "uncertainty_definition": ("a string or null", lambda v: v is None or isinstance(v, str)),
 }
@@ -538,14 +554,14 @@ def _row_problem(row: Any) -> str | None:
     if not isinstance(lp, dict):
         return f"link_probability: expected an object of UAV ids, got {_shown(lp)}"
     for u, v in lp.items():
-        if not u.isdigit() or not (v is None or _is_number(v)):
-            return f"link_probability: expected UAV ids with a number or null, got {_shown({u: v})}"
+        if not u.isdigit() or not (v is None or _probability(v)):
+            return f"link_probability: expected UAV ids with a probability or null, got {_shown({u: v})}"
     if "fim_t" in row:
         t, f = row["fim_t"], row.get("fim")
-        if not (isinstance(t, list) and all(_is_number(v) for v in t)):
-            return f"fim_t: expected a list of numbers, got {_shown(t)}"
-        if not (isinstance(f, list) and len(f) == len(t) and all(v is None or _is_number(v) for v in f)):
-            return f"fim: expected {len(t)} numbers or nulls (as fim_t), got {_shown(f)}"
+        if not (isinstance(t, list) and all(_non_negative(v) for v in t)):
+            return f"fim_t: expected a list of times >= 0, got {_shown(t)}"
+        if not (isinstance(f, list) and len(f) == len(t) and all(v is None or _non_negative(v) for v in f)):
+            return f"fim: expected {len(t)} numbers >= 0 or nulls (as fim_t), got {_shown(f)}"
     return None
 
 
@@ -582,8 +598,10 @@ def _latest_by_key(rows: Iterable[dict[str, Any]]) -> dict[tuple[str, int], dict
     return out
 
 
-def _meta(spec: SweepSpec, scen: dict[str, Scenario], duration: float | None) -> dict[str, Any]:
-    return {"format": _META_FORMAT, "sweep": spec.name, "preset": spec.preset,
+def _meta(spec: SweepSpec, scen: dict[str, Scenario], duration: float | None, runs: int) -> dict[str, Any]:
+    # "runs" is what --resume completes without --runs; it is not checked on resume (a larger --runs
+    # extends a sweep, a smaller one reports part of it)
+    return {"format": _META_FORMAT, "sweep": spec.name, "preset": spec.preset, "runs": runs,
             "duration_s": next(iter(scen.values())).mission.duration_s,
             "cases": {c.case_id: c.overrides for c in spec.cases},
             "config_sha256_seed0": {cid: config_sha256(s) for cid, s in scen.items()}}
@@ -807,6 +825,23 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
     return rows, unreadable
 
 
+def _outside_rows(rows: list[dict[str, Any]], spec: SweepSpec, runs: int) -> str | None:
+    """What of ``rows`` this sweep leaves out of its table, in one line, or None.
+
+    A case the sweep does not have (an edited or foreign line) and seeds at or beyond ``runs`` (a sweep
+    resumed with a smaller ``--runs``) are kept in ``runs.jsonl`` but not counted; cases left out by
+    ``--cases`` are not reported (asked for).
+    """
+    known = {c.case_id for c in spec.cases}
+    keys = _latest_by_key(rows)
+    foreign = sorted({k[0] for k in keys if k[0] not in known})
+    beyond = sum(1 for case, seed in keys if case in known and seed >= runs)
+    parts = ([f"{plural(len(foreign), 'case')} this sweep does not have ({', '.join(foreign[:3])}"
+              f"{', ...' if len(foreign) > 3 else ''})"] if foreign else []) + \
+            ([f"{plural(beyond, 'run')} of seeds {runs} and above (this table has {runs} per case)"] if beyond else [])
+    return f"rows of {' and '.join(parts)} are kept but left out of the table" if parts else None
+
+
 def _unreadable_warning(runs_path: Path, lines: list[int]) -> str:
     """The one-line warning about lines of ``runs.jsonl`` that are no JSON (their runs count as missing)."""
     shown = ", ".join(str(n) for n in lines[:5]) + (", ..." if len(lines) > 5 else "")
@@ -815,9 +850,21 @@ def _unreadable_warning(runs_path: Path, lines: list[int]) -> str:
 
 
 def _remove_final_files(out: Path) -> None:
-    """Remove a sweep's final files (:data:`FINAL_FILES`): no table may look complete before one is."""
+    """Remove a sweep's final files (:data:`FINAL_FILES`): no table may look complete before one is.
+
+    A folder standing at one of the names is not the sweep's (:func:`run_sweep` refused it where the sweep
+    writes that file) and is left.
+    """
     for name in FINAL_FILES:
-        (out / name).unlink(missing_ok=True)
+        if not (out / name).is_dir():
+            (out / name).unlink(missing_ok=True)
+
+
+def _written_files(spec: SweepSpec, figures: bool) -> tuple[str, ...]:
+    """The final files this sweep writes (:func:`missions.report.write_outputs`)."""
+    from missions.report import figure_file
+
+    return ("results.csv", "results.json", "report.md", *(figure_file(k) for k in (spec.figures if figures else ())))
 
 
 def _init_dir(out: Path, meta: dict[str, Any]) -> None:
@@ -847,19 +894,31 @@ def _worker_fn(runner: Runner | None) -> Callable[[RunTask], dict[str, Any]]:
     return fn if runner is None else functools.partial(fn, runner=runner)
 
 
-def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, scheduler: str | None = None,
+def _recorded_runs(out_dir: Path) -> int | None:
+    """The runs per case ``out_dir``'s sweep was started with (its ``sweep.json``), or None (no such record)."""
+    try:
+        runs = json.loads((out_dir / META_FILE).read_bytes()).get("runs")
+    except (OSError, ValueError, AttributeError):  # none, unreadable, or no object: _check_dir says so later
+        return None
+    return runs if isinstance(runs, int) and not isinstance(runs, bool) and runs >= 1 else None
+
+
+def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None, scheduler: str | None = None,
               out: str | Path | None = None, resume: bool = False, duration: float | None = None,
               progress: bool = False, executor: SweepExecutor | None = None, runner: Runner | None = None,
               keep_runs: bool = False, connect_timeout: float = 5.0, figures: bool = True,
-              cases: Sequence[str] | None = None) -> dict[str, Any]:
+              cases: Sequence[str] | None = None, log_every_s: float | None = None) -> dict[str, Any]:
     """Run (or complete, with ``resume``) a sweep and write its results into ``out``.
 
     Parameters
     ----------
     name : str
         ``scenario-1`` or ``scenario-2`` (:data:`SWEEPS`).
-    runs : int
-        Environments per case (seeds ``0 .. runs - 1``).
+    runs : int, optional
+        Environments per case (seeds ``0 .. runs - 1``); default
+        :data:`DEFAULT_RUNS`, and with ``resume`` the count the sweep in
+        ``out`` was started with (its ``sweep.json``), so completing an
+        interrupted sweep needs no ``--runs``.
     workers : int, optional
         Local worker processes (default: the core count).
     scheduler : str, optional
@@ -874,6 +933,9 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         Mission length in simulated seconds (default: the preset's).
     progress : bool
         A rich progress bar with the time left, on stderr.
+    log_every_s : float, optional
+        Without the bar: a progress line on stderr at most this often
+        (``cotrack sweep`` when stderr is no terminal: every 60 s).
     executor : SweepExecutor, optional
         Use this executor (not closed here) instead of building one.
     runner : callable, optional
@@ -907,6 +969,11 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         A worker process died: the finished runs stay; no table is written.
     """
     spec = _spec(name)
+    if out is not None and str(out) == "":  # Path("") is the working directory: an unset "$OUT" would write there
+        raise SweepError("--out: an empty path names nothing (leave the option out for out/sweep-NAME)")
+    out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
+    if runs is None:
+        runs = (_recorded_runs(out_dir) if resume else None) or DEFAULT_RUNS
     _check_count(runs, "--runs")
     if workers is not None and executor is None and not scheduler:
         _check_count(workers, "--workers")
@@ -916,18 +983,21 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
         connect_timeout = check_timeout(connect_timeout)
     except ExecutorError as exc:
         raise SweepError(str(exc)) from None
-    if out is not None and str(out) == "":  # Path("") is the working directory: an unset "$OUT" would write there
-        raise SweepError("--out: an empty path names nothing (leave the option out for out/sweep-NAME)")
-    out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
     scen = _case_scenarios(spec, duration)
     tasks = plan_sweep(name, runs, duration, cases=cases,
                        keep_root=(out_dir / "runs") if keep_runs else None)
     expected = {t.key: config_sha256(t.scenario) for t in tasks}
-    meta = _meta(spec, scen, duration)
+    meta = _meta(spec, scen, duration, runs)
     missing = [p for p in (out_dir, *out_dir.parents) if not p.exists()]  # what the claim below creates
-    why = output_dir_refusal(out_dir)  # a place no file can be made in: refused like a bad option
+    # a place no file can be made in, or a folder where a final file goes: refused like a bad option
+    why = output_dir_refusal(out_dir, files=_written_files(spec, figures))
     if why:
         raise SweepError(why)
+    if keep_runs:  # a file where a run's folder goes would fail every mission, each after its work
+        in_way = next((p for p in (file_in_the_way(t.keep_dir) for t in tasks if t.keep_dir) if p), None)
+        if in_way is not None:
+            raise SweepError(f"--keep-runs: cannot keep the runs under {out_dir / 'runs'}: {in_way} is not a "
+                             f"folder")
     try:  # before its rows are read: a second sweep into the folder would interleave its rows with this
         # one's, and one finishing meanwhile made a --resume run again what it had done (review, session 13)
         lock = claim_output_dir(out_dir, "cotrack sweep")
@@ -938,7 +1008,7 @@ def run_sweep(name: str, *, runs: int = 70, workers: int | None = None, schedule
             return _run_claimed(spec, out_dir, meta, tasks, expected, runs=runs, duration=duration, cases=cases,
                                 resume=resume, workers=workers, scheduler=scheduler,
                                 connect_timeout=connect_timeout, executor=executor, runner=runner,
-                                progress=progress, figures=figures)
+                                progress=progress, figures=figures, log_every_s=log_every_s)
         except BaseException:
             # refused before its first row (no scheduler): leaves no folder; while still holding it, so
             # no other sweep's claim can come in between and lose its folder (review, session 13)
@@ -960,12 +1030,15 @@ def _run_claimed(spec: SweepSpec, out_dir: Path, meta: dict[str, Any], tasks: li
                  expected: dict[tuple[str, int], str], *, runs: int, duration: float | None,
                  cases: Sequence[str] | None, resume: bool, workers: int | None, scheduler: str | None,
                  connect_timeout: float, executor: SweepExecutor | None, runner: Runner | None,
-                 progress: bool, figures: bool) -> dict[str, Any]:
+                 progress: bool, figures: bool, log_every_s: float | None) -> dict[str, Any]:
     """:func:`run_sweep` in its output folder, which this process holds (:func:`claim_output_dir`)."""
     name = spec.name
     rows, unreadable = _check_dir(out_dir, meta, resume, expected)
     if unreadable:
         print(_unreadable_warning(out_dir / RUNS_FILE, unreadable), file=sys.stderr)
+    outside = _outside_rows(rows, spec, runs)
+    if outside:
+        print(f"cotrack sweep: warning: {out_dir / RUNS_FILE}: {outside}", file=sys.stderr)
 
     own_executor = executor is None
     if own_executor:
@@ -988,7 +1061,7 @@ def _run_claimed(spec: SweepSpec, out_dir: Path, meta: dict[str, Any], tasks: li
             before = reference_loop_s() if timed else None
             code = describe_code()  # the code the missions run: a commit may land before the sweep ends
             result = _execute(executor, pending, out_dir, runner, progress, len(tasks),
-                              len(tasks) - len(pending), name)
+                              len(tasks) - len(pending), name, log_every_s)
             host = {"before": before, "after": reference_loop_s()} if timed else None
             n_workers, described = executor.workers, executor.describe()
         finally:
@@ -1037,7 +1110,8 @@ def _finish(spec: SweepSpec, out_dir: Path, runs: int, duration: float | None, c
     table.update({
         "wall_s": round(wall, 3), "workers": n_workers, "executor": described,
         "missions": n_tasks, "missions_run": n_run,
-        "runs_per_min_per_worker": round(n_run / (wall / 60.0) / n_workers, 4) if wall > 0 and n_run
+        # per worker that had a mission to run (a pool larger than the missions left idles the rest)
+        "runs_per_min_per_worker": round(n_run / (wall / 60.0) / min(n_workers, n_run), 4) if wall > 0 and n_run
         else None,
         "mission_wall_s_median": result["mission_wall_s_median"],
         "out_dir": str(out_dir),
@@ -1050,10 +1124,20 @@ def _finish(spec: SweepSpec, out_dir: Path, runs: int, duration: float | None, c
     return table
 
 
+def _progress_line(name: str, done: int, total: int, n: int, pending: int, elapsed_s: float) -> str:
+    """One progress line for a log (no terminal for a bar): runs recorded, elapsed, and the time left."""
+    left = elapsed_s / n * (pending - n) if n else None
+    return (f"cotrack sweep: {name}: {done}/{total} runs recorded, {elapsed_s / 60:.1f} min elapsed"
+            + (f", about {left / 60:.1f} min left" if left is not None else ""))
+
+
 def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, runner: Runner | None,
-             progress: bool, total: int, already: int, name: str) -> dict[str, Any]:
+             progress: bool, total: int, already: int, name: str,
+             log_every_s: float | None = None) -> dict[str, Any]:
     """Run the pending tasks, appending each row as it arrives.
 
+    Without the progress bar, ``log_every_s`` prints a progress line to
+    stderr at most that often (a sweep in a log or a CI job says where it is).
     Ctrl-C raises :class:`SweepInterrupted`, a dead worker :class:`SweepBroken`.
     """
     runs_path = out_dir / RUNS_FILE
@@ -1063,7 +1147,7 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
         bar, task_id = _progress_bar(total, already, f"{name} ({plural(executor.workers, 'worker')})")
     walls: list[float] = []
     n = 0
-    t0 = time.perf_counter()
+    t0 = last_log = time.perf_counter()
     try:
         for outcome in executor.run_unordered(_worker_fn(runner), pending):
             task = pending[outcome.index]
@@ -1079,6 +1163,10 @@ def _execute(executor: SweepExecutor, pending: list[RunTask], out_dir: Path, run
                 walls.append(float(row.get("wall_s", 0.0)))
             if bar is not None:
                 bar.update(task_id, advance=1)
+            elif log_every_s is not None and time.perf_counter() - last_log >= log_every_s:
+                last_log = time.perf_counter()
+                print(_progress_line(name, already + n, total, n, len(pending), last_log - t0), file=sys.stderr,
+                      flush=True)
     except KeyboardInterrupt as exc:
         executor.cancel()
         raise SweepInterrupted(already + n, total, runs_path, exc) from None
@@ -1110,8 +1198,9 @@ def _int(text: str) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``sweep`` options (shared by ``cotrack sweep`` and ``python -m missions.sweep``)."""
     p.add_argument("name", metavar="NAME", help=f"which sweep: {', '.join(sweep_names())}")
-    p.add_argument("--runs", type=_int, default=70, metavar="N",
-                   help="random environments per case, seeds 0..N-1, shared by every case (default 70)")
+    p.add_argument("--runs", type=_int, default=None, metavar="N",
+                   help=f"random environments per case, seeds 0..N-1, shared by every case (default "
+                        f"{DEFAULT_RUNS}; with --resume the sweep's own count)")
     p.add_argument("--workers", type=_int, default=None, metavar="K",
                    help="local worker processes (default: the core count; ignored with --scheduler)")
     p.add_argument("--scheduler", metavar="ADDRESS",
@@ -1124,7 +1213,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the aggregated table as one JSON object")
     p.add_argument("--duration", type=float, metavar="S", help="mission length in simulated seconds "
                                                                 "(default: the preset's)")
-    p.add_argument("--cases", metavar="ID[,ID...]", type=lambda v: [c for c in v.split(",") if c],
+    p.add_argument("--cases", metavar="ID[,ID...]", type=lambda v: [c.strip() for c in v.split(",") if c.strip()],
                    help="run only these cases (ids as in runs.jsonl, e.g. range150-j1,range150-j1+j2)")
     p.add_argument("--keep-runs", action="store_true",
                    help="keep every run's directory (summary, trace, filter record) under DIR/runs/")
@@ -1172,6 +1261,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             table = run_sweep(args.name, runs=args.runs, workers=args.workers, scheduler=args.scheduler,
                               out=args.out, resume=args.resume, duration=args.duration,
                               progress=sys.stderr.isatty(), keep_runs=args.keep_runs,
+                              log_every_s=None if sys.stderr.isatty() else PROGRESS_LOG_S,
                               connect_timeout=args.connect_timeout, figures=not args.no_figures,
                               cases=args.cases)
     except (SweepError, ConfigError) as exc:
@@ -1224,8 +1314,9 @@ _DESCRIPTION = """\
 Monte Carlo sweep over N random environments (mission.seed = 0..N-1, the same in every case).
   scenario-1  urban-2x3, sensing range 150/200/250/300 m x objective j1 / j1+j2: success rate
               with 95 % Wilson intervals (thesis Figure 16)
-  scenario-2  urban-5x9, comm-aware off / on: link probability to the ground station per UAV
-              and cumulative Fisher information at the ground station (thesis Figures 24, 25)
+  scenario-2  urban-5x9, comm-off / comm-on (beta alone, the thesis' method) / comm-on-relays
+              (beta and relay roles): link probability to the ground station per UAV and
+              cumulative Fisher information at the ground station (thesis Figures 24, 25)
 Each run is appended to DIR/runs.jsonl as it finishes; --resume completes an interrupted sweep.
 DIR/results.csv, results.json, report.md and figures are written when the sweep finishes."""
 

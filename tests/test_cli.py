@@ -308,3 +308,12 @@ def test_ctrl_c_while_the_commands_load_is_an_interrupt_not_a_traceback(capsys, 
     monkeypatch.setattr(cli, "build_parser", interrupted)
     assert cli.main(["run", "demo"]) == 130
     assert capsys.readouterr().err == "cotrack: interrupted\n"
+
+
+def test_replay_of_a_folder_that_is_not_there_says_so(capsys, tmp_path):
+    """It named DIR/estimator.json as missing, as if DIR were a run's folder short of its record (QA)."""
+    (tmp_path / "f").write_text("x")
+    for d, why in ((tmp_path / "nope", "no such folder"), (tmp_path / "f", "not a folder")):
+        assert main(["replay", str(d)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"cotrack replay: error: {d}: {why} (replay reads the output directory"), err

@@ -797,6 +797,15 @@ _DAMAGED = {  # what is damaged, the file and line the message names, words it h
                             f"{sweep.RUNS_FILE}: line 1:", "missing key 'success'"),
     "meta-a-list": (lambda out: (out / sweep.META_FILE).write_text("[]\n"), f"{sweep.META_FILE}:",
                     "expected a JSON object"),
+    # a row cut or edited: its FIM would have left the case's mean unseen, a huge negative one overflowed it
+    "row-without-fim": (lambda out: _edit_line(out / sweep.RUNS_FILE, 1, lambda r: r.__delitem__("fim_trace_cumulative")),
+                        f"{sweep.RUNS_FILE}: line 1:", "missing key 'fim_trace_cumulative'"),
+    "fim-negative": (lambda out: _edit_line(out / sweep.RUNS_FILE, 2,
+                                            lambda r: r.update(fim_trace_cumulative=-1e308)),
+                     f"{sweep.RUNS_FILE}: line 2: fim_trace_cumulative", "a number >= 0 or null"),
+    "link-above-one": (lambda out: _edit_line(out / sweep.RUNS_FILE, 1,
+                                              lambda r: r.update(link_probability={"1": 1.5})),
+                       f"{sweep.RUNS_FILE}: line 1: link_probability", "probability"),
 }
 
 
@@ -828,6 +837,75 @@ def test_resume_warns_of_an_unreadable_line_and_runs_its_mission_again(
     assert len(warnings) == 1 and f"{runs}: 1 unreadable line ignored (line 1)" in warnings[0], err
     assert "1 run in" in stdout  # the mission of the damaged line ran again
     assert sorted(r["seed"] for r in sweep.read_rows(runs)) == [0, 1]
+
+
+def test_resume_without_runs_completes_the_sweep_it_finds(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """--resume without --runs takes the count sweep.json recorded (it grew a 2-run sweep to the default 70);
+    a smaller --runs reports part of it, saying what it leaves out; rows of a case the sweep lacks are named."""
+    quick_sweep(monkeypatch)
+    rc, stdout, err = _main(["scenario-1", "--runs", "3", "--duration", "4", "--cases", "range300-j1", "--out",
+                             str(tmp_path)], capsys)
+    assert rc == 0 and json.loads((tmp_path / sweep.META_FILE).read_text())["runs"] == 3, err
+    rows = tmp_path / sweep.RUNS_FILE
+    rows.write_text("".join(rows.read_text().splitlines(keepends=True)[:2]))  # as if killed after 2 of 3
+    rc, stdout, err = _main(["scenario-1", "--duration", "4", "--cases", "range300-j1", "--out", str(tmp_path),
+                             "--resume", "--json"], capsys)
+    assert rc == 0 and json.loads(stdout)["runs_per_case"] == 3 and "1 run in" in err, err
+    assert sorted(r["seed"] for r in sweep.read_rows(rows)) == [0, 1, 2]
+    with rows.open("a") as f:
+        f.write(json.dumps({**sweep.read_rows(rows)[0], "case": "range999-j9"}) + "\n")
+    rc, stdout, err = _main(["scenario-1", "--runs", "2", "--duration", "4", "--cases", "range300-j1", "--out",
+                             str(tmp_path), "--resume", "--json"], capsys)
+    warnings = [ln for ln in err.splitlines() if "warning" in ln]
+    assert rc == 0 and json.loads(stdout)["runs_per_case"] == 2, err
+    assert len(warnings) == 1 and "1 case this sweep does not have (range999-j9)" in warnings[0] \
+        and "1 run of seeds 2 and above (this table has 2 per case)" in warnings[0], err
+
+
+def test_folders_in_the_way_are_refused_before_any_mission(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """A folder where results.csv goes, or a file where --keep-runs puts a run's folder: exit 2 before any
+    mission (results.csv exited 1; --keep-runs failed all 560 missions, each after its work). A folder at a
+    figure's name does not block --no-figures and is left."""
+    ran: list[int] = []
+
+    def counting(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
+        ran.append(scenario.mission.seed)
+        return quick_summary(scenario, out_dir, **kw)
+
+    quick_sweep(monkeypatch, runner=counting)
+    base = ["scenario-1", "--runs", "2", "--duration", "4", "--cases", "range300-j1"]
+    (tmp_path / "a" / "results.csv").mkdir(parents=True)
+    rc, _, err = _main([*base, "--out", str(tmp_path / "a")], capsys)
+    assert rc == 2 and err.strip() == f"cotrack sweep: error: cannot write {tmp_path / 'a' / 'results.csv'}: " \
+                                      "Is a directory", err
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "runs").write_text("x\n")
+    rc, _, err = _main([*base, "--keep-runs", "--out", str(tmp_path / "b")], capsys)
+    assert rc == 2 and err.strip() == f"cotrack sweep: error: --keep-runs: cannot keep the runs under " \
+                                      f"{tmp_path / 'b' / 'runs'}: {tmp_path / 'b' / 'runs'} is not a folder", err
+    assert ran == []
+    (tmp_path / "c" / "fig16_success_rate.png").mkdir(parents=True)
+    rc, _, err = _main([*base, "--no-figures", "--out", str(tmp_path / "c")], capsys)
+    assert rc == 0 and sorted(ran) == [0, 1] and (tmp_path / "c" / "fig16_success_rate.png").is_dir(), err
+
+
+def test_cases_may_be_listed_with_spaces_and_a_log_gets_progress_lines(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`--cases "a, b"` (it said "unknown case(s)  b"); without a terminal the sweep says where it is."""
+    p = argparse.ArgumentParser()
+    sweep.add_arguments(p)
+    assert p.parse_args(["scenario-1", "--cases", "range150-j1, range200-j1 ,"]).cases == ["range150-j1",
+                                                                                          "range200-j1"]
+    monkeypatch.setattr(sweep, "PROGRESS_LOG_S", 0.0)
+    quick_sweep(monkeypatch)
+    rc, _, err = _main(["scenario-1", "--runs", "3", "--duration", "4", "--cases", "range300-j1", "--out",
+                        str(tmp_path)], capsys)
+    lines = [ln for ln in err.splitlines() if ln.startswith("cotrack sweep: scenario-1: ")]
+    assert rc == 0 and [ln.split(": ")[2].split(",")[0] for ln in lines] == \
+        ["1/3 runs recorded", "2/3 runs recorded", "3/3 runs recorded"], err
+    assert "min left" in lines[0]
 
 
 def test_bench_sweep_refuses_what_it_cannot_time_with_one_line(tmp_path: Path,
