@@ -452,6 +452,12 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         except OSError as exc:
             raise SitlError(str(exc), 2) from None
     plan = svc.PortPlan(base_port, tuple(range(1, n + 1)), forward=forward)
+    if forward is not None and forward[1] in plan.bound_ports() and forward[0] in (plan.host, "localhost"):
+        # the gcs would send its forward into its own radio, a vehicle's or the monitor's port (QA: a vehicle
+        # counted 988 unexpected messages and nothing said why)
+        raise SitlError(f"--forward {forward[0]}:{forward[1]} is a port of this SITL (base {base_port}: "
+                        f"{plan.radio}, {plan.vehicle(1)}-{plan.vehicle(n)} and {plan.monitor} are bound); "
+                        f"forward to a ground station's port, e.g. 14550", 2)
     for p in plan.bound_ports():
         if not port_is_free(p, plan.host):
             raise SitlError(f"UDP port {p} on {plan.host} is already in use (port plan base {base_port}; "

@@ -317,3 +317,14 @@ def test_replay_of_a_folder_that_is_not_there_says_so(capsys, tmp_path):
         assert main(["replay", str(d)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"cotrack replay: error: {d}: {why} (replay reads the output directory"), err
+
+
+def test_sitl_refuses_a_forward_into_its_own_port_plan(capsys, tmp_path):
+    """--forward 127.0.0.1:B+1 sent vehicle telemetry into vehicle 1's port, silently (QA)."""
+    for port in (23001, 23000, 23099):
+        assert main(["sitl", "urban-2x3", "--base-port", "23000", "--forward", f"127.0.0.1:{port}", "--out",
+                     str(tmp_path / "s")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"cotrack sitl: error: --forward 127.0.0.1:{port} is a port of this SITL (base "
+                              f"23000: 23000, 23001-23002 and 23099 are bound)"), err
+    assert not (tmp_path / "s").exists()
