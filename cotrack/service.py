@@ -53,7 +53,12 @@ Failures
 * A lost simulator: MAV_STATE_CRITICAL after ``--peer-timeout`` (a log
   line), and with ``--sim-timeout S`` a clean exit (statistics written, tlog
   closed, exit code :data:`EXIT_PEER_LOST`) once it has been silent for
-  ``S`` wall seconds; without it the service waits for it.
+  ``S`` wall seconds; without it the service waits for it. A simulator
+  never heard is silent since the service started: after
+  ``--peer-timeout`` the service logs once "waiting for the simulator
+  (nothing heard yet ...)", stays MAV_STATE_BOOT (not CRITICAL, which the
+  simulator would take for ready) and with ``--sim-timeout S`` exits the
+  same way ``S`` wall seconds after its start (:meth:`Service.watch_simulator`).
 * An output that cannot be written (full disk, read-only place): at start
   one line on stderr and exit code 2, for every output path of the command
   line (``--tlog``, ``--stats``, ``--status`` and the service's own:
@@ -112,7 +117,7 @@ __all__ = [
     "HEARTBEAT_PERIOD_S", "MISSION_COMPLETE", "EXIT_OK", "EXIT_ERROR", "EXIT_USAGE",
     "PortPlan", "free_base_port", "parse_hostport", "service_parser", "scenario_from_args", "setup_logging",
     "READY_STATES", "sim_stamp", "is_sim_source", "is_mission_complete", "Series", "StampClock", "Service", "run_main",
-    "write_json", "SUMMARY_SCHEMA", "EXIT_PEER_LOST", "Deadline", "PROCESS_STAT_KEYS",
+    "write_json", "SUMMARY_SCHEMA", "EXIT_PEER_LOST", "SIM_LOST", "Deadline", "PROCESS_STAT_KEYS",
     "OutputRefused", "OutputPath", "output_refusal", "refuse_outputs", "OUTPUT_DIR", "OUTPUT_WHOLE", "OUTPUT_RECORD",
 ]
 
@@ -308,8 +313,9 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                        help=f"continue the {records} instead of replacing {'them' if prog == 'gcs' else 'it'}: "
                             "a restarted service resumes its record (a torn last record is cut first)")
         p.add_argument("--sim-timeout", type=positive_float, metavar="S",
-                       help="exit cleanly (code 3) when the simulator has been silent for S wall seconds "
-                            "(default: report it, MAV_STATE_CRITICAL, and wait for it)")
+                       help="exit cleanly (code 3) when the simulator has been silent for S wall seconds, "
+                            "counted from the start while it was never heard (default: report it, "
+                            "MAV_STATE_CRITICAL, and wait for it)")
     return p
 
 
@@ -420,6 +426,8 @@ def is_sim_source(sysid: int, uav_ids: Iterable[int]) -> bool:
 CONFIG_ANNOUNCE = "cotrack config "
 #: ``stop_reason`` of an agent or gcs whose configuration is not the simulator's.
 CONFIG_MISMATCH = "configuration differs from the simulator's"
+#: ``stop_reason`` of an agent or gcs that stopped at ``--sim-timeout`` (exit code :data:`EXIT_PEER_LOST`).
+SIM_LOST = "simulator lost"
 
 
 def config_id(s: Scenario) -> str:
@@ -647,6 +655,7 @@ class Service:
         self._next_parent_check = 0.0
         self._stats_written = False
         self._silence_deferred: set[str] = set()  # peers whose silence verdict waited for a backlog (peer_silent)
+        self._said_waiting = False  # "waiting for the simulator (nothing heard yet)" logged (watch_simulator)
         self._kernel_drops: tuple[float, dict[str, int]] | None = None  # (monotonic time read, table): link_drops
         #: Why the service stopped with an error (an output it could not write), or None.
         self.fatal: str | None = None
@@ -883,6 +892,41 @@ class Service:
             if self.poller.wait(0.0):
                 return False
         return True
+
+    def watch_simulator(self, heard: float | None, lost: bool, now: float, where: str) -> None:
+        """Say that the simulator was never heard, and stop at ``--sim-timeout`` (:data:`SIM_LOST`).
+
+        Parameters
+        ----------
+        heard : float or None
+            Wall time (``time.monotonic``) the simulator was last heard; None: never.
+        lost : bool
+            The service has reported it silent (MAV_STATE_CRITICAL after ``--peer-timeout``).
+        now : float
+            Wall time now.
+        where : str
+            Where this service listens for it, for the log line ("on the radio port 127.0.0.1:14600").
+
+        Never heard counts as silence since this service started: a gcs or an
+        agent without a simulator said nothing and never left, ``--sim-timeout``
+        or not (``peer_silent`` has no verdict on a peer never heard; QA). Once
+        heard, the time-out needs the loss reported first (``lost``), as before.
+        """
+        limit = self.args.sim_timeout
+        if heard is None and not self._said_waiting and now - self.t_start > self.args.peer_timeout:
+            self._said_waiting = True
+            self.log.info("waiting for the simulator (nothing heard yet %s)%s", where,
+                          f": stopping {limit:g} s after the start (--sim-timeout)" if limit is not None else "")
+        if limit is None or self.stop_reason is not None:
+            return
+        if heard is None:
+            if self.peer_silent("simulator at start", self.t_start, limit, now):
+                self.log.warning("nothing heard from the simulator %s in %.1f s (wall, --sim-timeout): stopping",
+                                 where, limit)
+                self.stop_reason = SIM_LOST
+        elif lost and now - heard > limit:
+            self.log.warning("simulator silent %s for %.1f s (wall, --sim-timeout): stopping", where, limit)
+            self.stop_reason = SIM_LOST
 
     def fail(self, reason: str) -> None:
         """Stop with an error (exit code 1): logged once, one line."""

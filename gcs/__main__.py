@@ -41,7 +41,11 @@ second sender impersonating a live one is not.
 ``session`` is the process id), written in whole lines every second, so a
 killed gcs leaves a readable record; with ``--append`` a restarted gcs adds
 its session to it. ``--sim-timeout S``: exit cleanly (code 3) after ``S``
-wall seconds without the simulator.
+wall seconds without the simulator, counted from the start when it was
+never heard (:meth:`cotrack.service.Service.watch_simulator`); a simulator
+not heard within ``--peer-timeout`` of the start is said once ("waiting for
+the simulator (nothing heard yet ...)"), the HEARTBEAT staying
+MAV_STATE_BOOT.
 """
 
 from __future__ import annotations
@@ -339,10 +343,7 @@ class GcsService(svc.Service):
                 self.log.info("simulator heard again")
             if ready:
                 self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
-        limit = self.args.sim_timeout
-        if self.lost and limit is not None and self.heard_sim is not None and t - self.heard_sim > limit:
-            self.log.warning("simulator silent for %.1f s (wall, --sim-timeout): stopping", limit)
-            self.stop_reason = "simulator lost"
+        self.watch_simulator(self.heard_sim, self.lost, t, f"on the radio port {self.plan.host}:{self.plan.radio}")
         for n, heard in self.agent_heard.items():
             if self.peer_silent(f"agent{n}", heard, self.args.peer_timeout, t):
                 self.counts[f"agent_silent:{n}"] += 1  # housekeeping rounds it was silent in
@@ -383,7 +384,7 @@ class GcsService(svc.Service):
             self.write_status("done", force=True)
         if self.stop_reason == svc.CONFIG_MISMATCH:
             return svc.EXIT_USAGE
-        return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
+        return svc.EXIT_PEER_LOST if self.stop_reason == svc.SIM_LOST else svc.EXIT_OK
 
     def status_extra(self) -> dict[str, Any]:
         return {"rejected": dict(self.core.rejected), "agents_heard": sorted(self.agent_addr),

@@ -24,8 +24,10 @@ commands on time, and the tick that starts it flies the result (the same plan
 as inline, bit for bit; see ``AgentCore(plan_executor=...)``).
 
 Failures: with ``--sim-timeout S`` the agent exits cleanly (code 3) when its
-vehicle has been silent for ``S`` wall seconds (default: it reports the
-loss and waits). It logs every peer whose plans stop (``PeerTable``
+vehicle has been silent for ``S`` wall seconds, counted from the start when
+it was never heard (default: it reports the loss and waits); a vehicle not
+heard within ``--peer-timeout`` of the start is said once ("waiting for the
+simulator (nothing heard yet ...)"), the HEARTBEAT staying MAV_STATE_BOOT. It logs every peer whose plans stop (``PeerTable``
 inactive after ``planner.plan_timeout_periods`` periods) or resume, and
 every change of the team allocation it plans with; the status file shows
 the active peers and the allocation (``peers_active``, ``allocation``).
@@ -236,10 +238,8 @@ class AgentService(svc.Service):
                 self.lost = False
                 self.log.info("vehicle %d heard again", self.n)
             self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
-        limit = self.args.sim_timeout
-        if self.lost and limit is not None and self.heard_vehicle is not None and t - self.heard_vehicle > limit:
-            self.log.warning("vehicle %d silent for %.1f s (wall, --sim-timeout): stopping", self.n, limit)
-            self.stop_reason = "simulator lost"
+        self.watch_simulator(self.heard_vehicle, self.lost, t,
+                             f"on the link to vehicle {self.n}, {self.plan.host}:{self.plan.vehicle(self.n)}")
         self.send_heartbeat(now_wall=t)
         state = "running" if self.clock.seen else ("ready" if self.heard_vehicle else "waiting")
         self.write_status(state, sim_t=round(self.clock.now, 3),
@@ -292,7 +292,7 @@ class AgentService(svc.Service):
         self.write_stats(self._extra_stats())
         if self.stop_reason == svc.CONFIG_MISMATCH:
             return svc.EXIT_USAGE
-        return svc.EXIT_PEER_LOST if self.stop_reason == "simulator lost" else svc.EXIT_OK
+        return svc.EXIT_PEER_LOST if self.stop_reason == svc.SIM_LOST else svc.EXIT_OK
 
     def _extra_stats(self) -> dict[str, Any]:
         core = self.core.stats()

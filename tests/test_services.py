@@ -1,0 +1,104 @@
+"""The services' command lines and their watch of the simulator (cotrack/service.py and the three runners).
+
+Without a SITL: the shared :class:`cotrack.service.Service` driven with made-up wall times, the parsers
+themselves, and single services started alone (no simulator anywhere) on free ports of 24000-24999.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cotrack import service as svc
+from cotrack.config import load_scenario
+
+SCENARIO = "urban-2x3"
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _agent_args(*extra: str):
+    from uav_agent.__main__ import build_parser
+
+    return build_parser().parse_args([SCENARIO, "--id", "1", *extra])
+
+
+@pytest.fixture
+def service(request):
+    """A bare Service (no socket bound) with the agent's command line plus ``request.param``."""
+    s = svc.Service("probe", _agent_args(*getattr(request, "param", ())), load_scenario(SCENARIO), sysid=101,
+                    compid=191, mav_type=svc.MAV_TYPE_ONBOARD_CONTROLLER)
+    yield s
+    s.close()
+
+
+def _lines(caplog, text: str) -> list[str]:
+    return [r.getMessage() for r in caplog.records if text in r.getMessage()]
+
+
+# ------------------------------------------------------------------ a simulator never heard
+
+
+@pytest.mark.parametrize("service", [("--sim-timeout", "5")], indirect=True)
+def test_a_simulator_never_heard_is_silent_since_the_start(service, caplog):
+    """Nothing heard counts from the service's start (QA: a gcs or agent without a simulator said nothing
+    and never left): said once after --peer-timeout (3 s), stopped at --sim-timeout (5 s), still BOOT."""
+    caplog.set_level(logging.INFO)
+    t0 = service.t_start
+    service.watch_simulator(None, False, t0 + 2.9, "on the radio port")
+    assert not _lines(caplog, "waiting for the simulator") and service.stop_reason is None
+    for dt in (3.1, 3.5, 4.9):
+        service.watch_simulator(None, False, t0 + dt, "on the radio port")
+    said = _lines(caplog, "waiting for the simulator")
+    assert said == ["waiting for the simulator (nothing heard yet on the radio port): stopping 5 s after the "
+                    "start (--sim-timeout)"]
+    assert service.stop_reason is None
+    service.watch_simulator(None, False, t0 + 5.1, "on the radio port")
+    assert service.stop_reason == svc.SIM_LOST
+    assert _lines(caplog, "nothing heard from the simulator on the radio port in 5.0 s")
+    assert service.mav_state == svc.MAV_STATE_BOOT  # not CRITICAL: the simulator counts that as ready
+    assert svc.MAV_STATE_BOOT not in svc.READY_STATES
+
+
+def test_without_sim_timeout_a_service_waits_for_the_simulator(service, caplog):
+    """The default (no --sim-timeout) is to wait for ever: said once, never stopped."""
+    caplog.set_level(logging.INFO)
+    for dt in (3.5, 60.0, 3600.0):
+        service.watch_simulator(None, False, service.t_start + dt, "on the radio port")
+    assert _lines(caplog, "waiting for the simulator") == [
+        "waiting for the simulator (nothing heard yet on the radio port)"]
+    assert service.stop_reason is None
+
+
+@pytest.mark.parametrize("service", [("--sim-timeout", "5")], indirect=True)
+def test_a_simulator_heard_then_silent_stops_the_service_once_its_loss_was_reported(service, caplog):
+    caplog.set_level(logging.INFO)
+    heard = service.t_start + 10.0
+    service.watch_simulator(heard, False, heard + 6.0, "on the radio port")  # loss not reported yet
+    assert service.stop_reason is None
+    service.watch_simulator(heard, True, heard + 4.9, "on the radio port")
+    assert service.stop_reason is None
+    service.watch_simulator(heard, True, heard + 5.1, "on the radio port")
+    assert service.stop_reason == svc.SIM_LOST
+    assert not _lines(caplog, "waiting for the simulator")  # it was heard
+
+
+@pytest.mark.parametrize("module, extra", [("gcs", ["--no-forward"]), ("uav_agent", ["--id", "1"])])
+def test_a_service_started_without_a_simulator_says_so_and_leaves_at_sim_timeout(tmp_path, module, extra):
+    """The QA repro: `python -m uav_agent urban-2x3 --id 1 --sim-timeout 3` (or the gcs) ran until killed,
+    without a word. Now: one line after --peer-timeout, exit code 3 after --sim-timeout, the statistics
+    written with the reason, the HEARTBEAT's MAV_STATE still BOOT."""
+    base = svc.free_base_port(2, lo=24000, hi=25000)
+    stats, status = tmp_path / "stats.json", tmp_path / "status.json"
+    r = subprocess.run([sys.executable, "-m", module, SCENARIO, "--base-port", str(base), "--peer-timeout", "1",
+                        "--sim-timeout", "2", "--stats", str(stats), "--status", str(status), *extra],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == svc.EXIT_PEER_LOST, r.stderr
+    assert len([ln for ln in r.stderr.splitlines() if "waiting for the simulator (nothing heard yet" in ln]) == 1
+    assert "--sim-timeout): stopping" in r.stderr
+    assert json.loads(stats.read_text())["exit_reason"] == svc.SIM_LOST
+    assert json.loads(status.read_text())["mav_state"] == svc.MAV_STATE_BOOT
