@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive_float", "positive_int", "path_arg"]
+__all__ = ["positive_float", "non_negative_float", "positive_int", "path_arg"]
 
 
 def positive_float(text: str) -> float:
@@ -16,6 +16,21 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number (got {text})") from None
     if not (v > 0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
+    return v
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number of at least 0 (a wait where 0 means none), or argparse's one-line error.
+
+    ``inf`` and ``nan`` are refused: a wait of either never ends (``--drain inf``
+    kept a gcs from ever leaving after the mission; QA).
+    """
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number (got {text})") from None
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a finite number of at least 0 (got {text})")
     return v
 
 

@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
-from cotrack.argtypes import path_arg
+from cotrack.argtypes import non_negative_float, path_arg, positive_float
 from cotrack.config import Scenario, config_sha256
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import LineWriter, MavLink
@@ -531,12 +531,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", type=path_arg, help="write summary.json, the filter record and figures into DIR")
     p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
                    help="write the PNG figures into --out (default on)")
-    p.add_argument("--drain", type=float, default=0.5, metavar="S",
+    p.add_argument("--drain", type=non_negative_float, default=0.5, metavar="S",
                    help="wall seconds to keep receiving after the mission ends (default 0.5)")
     p.add_argument("--lockstep", action="store_true",
                    help="tick each frame only after every agent has reported ticking it (with the "
                         "sim_bridge's --lockstep: the in-process order of events)")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+    p.add_argument("--lockstep-timeout", type=positive_float, default=5.0, metavar="S",
                    help="wall seconds a lockstep tick waits for silent agents (default 5)")
     p.add_argument("--journal", metavar="FILE", type=path_arg,
                    help="append the station's 1 Hz estimates to FILE as CSV lines (a record a crash keeps; "

@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.argtypes import path_arg, positive_float
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import LineWriter, MavLink
@@ -606,9 +607,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="hold each frame until every agent and the gcs have reported ticking the previous one "
                         "(the same mission whatever the machine's speed; --speedup becomes a maximum)")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+    p.add_argument("--lockstep-timeout", type=positive_float, default=5.0, metavar="S",
                    help="wall seconds a lockstep frame waits for a silent service before going on (default 5)")
-    p.add_argument("--trace", metavar="FILE", help="write the truth of every frame (UAV states, roll commands, "
+    p.add_argument("--trace", metavar="FILE", type=path_arg, help="write the truth of every frame (UAV states, roll commands, "
                                                    "failsafe, targets) as CSV")
     return p
 

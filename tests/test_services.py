@@ -102,3 +102,58 @@ def test_a_service_started_without_a_simulator_says_so_and_leaves_at_sim_timeout
     assert "--sim-timeout): stopping" in r.stderr
     assert json.loads(stats.read_text())["exit_reason"] == svc.SIM_LOST
     assert json.loads(status.read_text())["mav_state"] == svc.MAV_STATE_BOOT
+
+
+# ------------------------------------------------------------------ command lines
+
+
+def _parser(module: str):
+    import importlib
+
+    return importlib.import_module(f"{module}.__main__").build_parser()
+
+
+_REQUIRED = {"sim_bridge": [], "gcs": [], "uav_agent": ["--id", "1"]}
+
+
+@pytest.mark.parametrize("module, option, value", [
+    ("gcs", "--drain", "inf"),               # never left after the mission (QA)
+    ("gcs", "--drain", "nan"),
+    ("gcs", "--drain", "-1"),
+    ("uav_agent", "--drain", "-5"),          # accepted before (QA)
+    ("uav_agent", "--drain", "inf"),
+    ("uav_agent", "--drain", "soon"),
+    ("sim_bridge", "--lockstep-timeout", "0"),
+    ("sim_bridge", "--lockstep-timeout", "nan"),   # a lockstep wait that never timed out
+    ("sim_bridge", "--lockstep-timeout", "-2"),
+    ("gcs", "--lockstep-timeout", "0"),
+    ("gcs", "--lockstep-timeout", "inf"),
+    ("sim_bridge", "--trace", ""),
+])
+def test_the_parsers_refuse_bad_values_naming_the_option_and_the_value(module, option, value, capsys):
+    with pytest.raises(SystemExit) as exc:
+        _parser(module).parse_args([SCENARIO, *_REQUIRED[module], option, value])
+    assert exc.value.code == svc.EXIT_USAGE
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"{module}: error: argument {option}: ") and (value in line or value == ""), line
+
+
+@pytest.mark.parametrize("module, option, value, expected", [
+    ("gcs", "--drain", "0", 0.0),            # 0 is meaningful: no drain at all
+    ("uav_agent", "--drain", "2.5", 2.5),
+    ("sim_bridge", "--lockstep-timeout", "0.5", 0.5),
+])
+def test_the_parsers_take_good_values(module, option, value, expected):
+    args = _parser(module).parse_args([SCENARIO, *_REQUIRED[module], option, value])
+    assert getattr(args, option.lstrip("-").replace("-", "_")) == expected
+
+
+def test_non_negative_float():
+    import argparse
+
+    from cotrack.argtypes import non_negative_float
+
+    assert non_negative_float("0") == 0.0 and non_negative_float("1e3") == 1000.0
+    for bad in ("-0.1", "inf", "-inf", "nan", "", "x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            non_negative_float(bad)

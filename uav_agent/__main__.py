@@ -47,6 +47,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import cotrack.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+from cotrack.argtypes import non_negative_float
 from cotrack.config import Scenario
 from cotrack.mavlink import codec
 from cotrack.mavlink.transport import MavLink
@@ -325,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Run the agent of one UAV (estimation, allocation, planning) as a SITL process over MAVLink 2 / UDP.",
         epilog="Starts with the other services (see `cotrack sitl`); its clock is the simulator's stamps.")
     p.add_argument("--id", type=int, required=True, metavar="N", help="UAV number N (1-based, system id 100+N)")
-    p.add_argument("--drain", type=float, default=0.5, metavar="S",
+    p.add_argument("--drain", type=non_negative_float, default=0.5, metavar="S",
                    help="wall seconds to keep receiving after the mission ends (default 0.5)")
     p.add_argument("--plan-inline", action="store_true",
                    help="compute each plan inside the tick that is due, as the in-process runner does "
