@@ -245,11 +245,16 @@ def parse_hostport(text: str) -> tuple[str, int]:
     if not 1 <= p <= 65535:
         raise ValueError(f"port must be in 1..65535 (got {p})")
     host = host or DEFAULT_HOST
+    _resolve(host, p)
+    return host, p
+
+
+def _resolve(host: str, port: int = 0) -> None:
+    """ValueError naming ``host`` unless it resolves to an IPv4 address (every socket here is IPv4)."""
     try:
-        socket.getaddrinfo(host, p, socket.AF_INET, socket.SOCK_DGRAM)
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
     except (OSError, UnicodeError) as exc:
         raise ValueError(f"cannot resolve the host {host!r} ({getattr(exc, 'strerror', None) or exc})") from None
-    return host, p
 
 
 # --------------------------------------------------------------------------
@@ -264,6 +269,21 @@ def _port(text: str) -> int:
     if not 1 <= v <= 65535 - MONITOR_OFFSET:
         raise argparse.ArgumentTypeError(f"must be in 1..{65535 - MONITOR_OFFSET} (got {text})")
     return v
+
+
+def _host(text: str) -> str:
+    """``--host``: an address that resolves, or argparse's one-line error naming it.
+
+    Checked while parsing: ``999.1.1.1`` failed later, when the first socket
+    was bound, as ``error: [Errno -2] Name or service not known``, naming
+    neither the option nor the value (QA); an agent, which binds nothing
+    there, would have sent into the void for the whole mission.
+    """
+    try:
+        _resolve(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def service_parser(prog: str, description: str, *, epilog: str | None = None) -> argparse.ArgumentParser:
@@ -285,7 +305,8 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
     p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, metavar="B",
                    help=f"base UDP port of the port plan (default {DEFAULT_BASE_PORT}): gcs radio B, "
                         f"vehicle N at B+N, monitor B+{MONITOR_OFFSET}")
-    p.add_argument("--host", default=DEFAULT_HOST, help="address of the SITL's sockets (default loopback)")
+    p.add_argument("--host", default=DEFAULT_HOST, type=_host,
+                   help="address of the SITL's sockets (default loopback)")
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
     p.add_argument("--duration", type=positive_float, help="mission length in simulated seconds (default: the "
                                                       "scenario's)")
@@ -676,8 +697,16 @@ class Service:
 
     def listen(self, name: str, port: int, *, never_peers: Iterable[tuple[str, int]] = ()) -> MavLink:
         # Only senders of valid (with signing: correctly signed) frames become peers (never ``never_peers``).
-        link = MavLink(UdpListener(port, self.plan.host, peers_on_valid=True, never_peers=never_peers), self.pool,
-                       name, tlog=self.tlog, signing_key=self.signing_key, logger=self.log)
+        try:
+            sock = UdpListener(port, self.plan.host, peers_on_valid=True, never_peers=never_peers)
+        except PortInUseError:
+            raise
+        except OSError as exc:  # a --host that resolves but is none of this machine's addresses
+            if exc.errno != errno.EADDRNOTAVAIL:
+                raise
+            raise ValueError(f"--host {self.plan.host}: cannot bind UDP port {port} there: "
+                             f"{exc.strerror} (not an address of this machine)") from None
+        link = MavLink(sock, self.pool, name, tlog=self.tlog, signing_key=self.signing_key, logger=self.log)
         self.links[name] = link
         self.poller.register(link)
         return link

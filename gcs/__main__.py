@@ -86,7 +86,10 @@ class GcsService(svc.Service):
     """Radio and ground station behind UDP (see the module docstring)."""
 
     def __init__(self, args: argparse.Namespace, scenario: Scenario) -> None:
-        args.forward_addr = None if args.no_forward else svc.parse_hostport(args.forward)
+        try:
+            args.forward_addr = None if args.no_forward else svc.parse_hostport(args.forward)
+        except ValueError as exc:  # name the option: "cannot resolve the host" alone did not say which
+            raise ValueError(f"--forward {args.forward}: {exc}") from None
         super().__init__("gcs", args, scenario, sysid=codec.GCS_SYSID, compid=codec.GCS_COMPID,
                          mav_type=svc.MAV_TYPE_GCS)
         from cotrack.worldgen import initial_conditions, rng_streams

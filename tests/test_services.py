@@ -128,6 +128,9 @@ _REQUIRED = {"sim_bridge": [], "gcs": [], "uav_agent": ["--id", "1"]}
     ("sim_bridge", "--lockstep-timeout", "-2"),
     ("gcs", "--lockstep-timeout", "0"),
     ("gcs", "--lockstep-timeout", "inf"),
+    ("sim_bridge", "--host", "999.1.1.1"),   # "error: [Errno -2] Name or service not known" (QA)
+    ("gcs", "--host", "nosuchhost.invalid"),
+    ("uav_agent", "--host", "999.1.1.1"),    # an agent binds nothing there: it sent into the void
     ("sim_bridge", "--trace", ""),
 ])
 def test_the_parsers_refuse_bad_values_naming_the_option_and_the_value(module, option, value, capsys):
@@ -142,6 +145,8 @@ def test_the_parsers_refuse_bad_values_naming_the_option_and_the_value(module, o
     ("gcs", "--drain", "0", 0.0),            # 0 is meaningful: no drain at all
     ("uav_agent", "--drain", "2.5", 2.5),
     ("sim_bridge", "--lockstep-timeout", "0.5", 0.5),
+    ("gcs", "--host", "localhost", "localhost"),
+    ("sim_bridge", "--host", "127.0.0.1", "127.0.0.1"),
 ])
 def test_the_parsers_take_good_values(module, option, value, expected):
     args = _parser(module).parse_args([SCENARIO, *_REQUIRED[module], option, value])
@@ -157,3 +162,18 @@ def test_non_negative_float():
     for bad in ("-0.1", "inf", "-inf", "nan", "", "x"):
         with pytest.raises(argparse.ArgumentTypeError):
             non_negative_float(bad)
+
+
+@pytest.mark.parametrize("argv, expected", [
+    # resolves, but no interface has it: the bind failed with "[Errno 99] Cannot assign requested address"
+    (["sim_bridge", "--host", "192.0.2.1"], "sim_bridge: error: --host 192.0.2.1: cannot bind UDP port"),
+    (["gcs", "--forward", "999.1.1.1:5"], "gcs: error: --forward 999.1.1.1:5: cannot resolve the host '999.1.1.1'"),
+])
+def test_a_host_no_socket_can_use_is_one_line_naming_the_option(argv, expected):
+    base = svc.free_base_port(2, lo=24000, hi=25000)
+    module, *rest = argv
+    r = subprocess.run([sys.executable, "-m", module, SCENARIO, "--base-port", str(base), *rest],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == svc.EXIT_USAGE, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(errors) == 1 and errors[0].startswith(expected), r.stderr
