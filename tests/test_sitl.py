@@ -123,7 +123,7 @@ def mission(tmp_path_factory):
     monitor = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base + svc.MONITOR_OFFSET}", dialect="common",
                                          source_system=CLIENT_SYSID + 2)
     seen: dict[str, list] = {"hb": [], "pos": [], "att": [], "param": [], "fwd_hb": [], "fwd_param": [],
-                             "fwd_ack": [], "fwd_home": [], "fwd_att": [], "monitor": []}
+                             "fwd_ack": [], "fwd_home": [], "fwd_att": [], "fwd_pos": [], "monitor": []}
     launcher = _launch(out, base, "--duration", str(DURATION), "--speedup", str(SPEEDUP), "--seed", str(SEED),
                        "--lockstep", "--forward", f"127.0.0.1:{fwd_port}", "--quiet")
     asked = False
@@ -171,6 +171,8 @@ def mission(tmp_path_factory):
                     seen["fwd_home"].append(src)
                 elif m.get_type() == "ATTITUDE":
                     seen["fwd_att"].append((src, m.time_boot_ms))
+                elif m.get_type() == "LOCAL_POSITION_NED":
+                    seen["fwd_pos"].append((src, m.get_srcComponent(), m.time_boot_ms))
             while (m := monitor.recv_match(blocking=False)) is not None:
                 # pymavlink leaves the header of an unknown message empty: read the frame's system id.
                 seen["monitor"].append((m.get_msgbuf()[5], m.get_type()))
@@ -290,6 +292,12 @@ def test_forwarded_commands_are_answered_once_and_no_vehicle_port_streams_to_the
     assert seen["fwd_ack"] == [(2, 410, 0)]  # GET_HOME_POSITION: MAV_RESULT_ACCEPTED, once
     assert seen["fwd_home"] == [2]
     assert seen["fwd_att"] and len(set(seen["fwd_att"])) == len(seen["fwd_att"])
+    # Every vehicle's LOCAL_POSITION_NED too, once each, with its ATTITUDE (QA: none reached the forward),
+    # from the autopilot component: the truth feed (the simulator's component) is never forwarded.
+    assert {comp for _src, comp, _t in seen["fwd_pos"]} == {1}
+    assert len(set(seen["fwd_pos"])) == len(seen["fwd_pos"])
+    for n in range(1, N_UAV + 1):
+        assert {t for src, _c, t in seen["fwd_pos"] if src == n} == {t for src, t in seen["fwd_att"] if src == n}, n
     assert stats["gcs"]["events"]["relayed_commands"] == 2
     # Each vehicle port streams to its agent and the test's client only (not to a relay socket of the gcs).
     for n in range(1, N_UAV + 1):
