@@ -337,6 +337,10 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                        help="exit cleanly (code 3) when the simulator has been silent for S wall seconds, "
                             "counted from the start while it was never heard (default: report it, "
                             "MAV_STATE_CRITICAL, and wait for it)")
+        p.add_argument("--sim-start-timeout", type=positive_float, metavar="T",
+                       help="with --sim-timeout: while the simulator was never heard, leave T wall seconds "
+                            "after the start instead of S (cotrack sitl passes its --startup-timeout: the "
+                            "simulator starts beside this service and may take seconds to answer)")
     return p
 
 
@@ -942,16 +946,18 @@ class Service:
         heard, the time-out needs the loss reported first (``lost``), as before.
         """
         limit = self.args.sim_timeout
+        start_limit = getattr(self.args, "sim_start_timeout", None) or limit
+        flag = "--sim-start-timeout" if start_limit is not limit else "--sim-timeout"
         if heard is None and not self._said_waiting and now - self.t_start > self.args.peer_timeout:
             self._said_waiting = True
             self.log.info("waiting for the simulator (nothing heard yet %s)%s", where,
-                          f": stopping {limit:g} s after the start (--sim-timeout)" if limit is not None else "")
+                          f": stopping {start_limit:g} s after the start ({flag})" if limit is not None else "")
         if limit is None or self.stop_reason is not None:
             return
         if heard is None:
-            if self.peer_silent("simulator at start", self.t_start, limit, now):
-                self.log.warning("nothing heard from the simulator %s in %.1f s (wall, --sim-timeout): stopping",
-                                 where, limit)
+            if self.peer_silent("simulator at start", self.t_start, start_limit, now):
+                self.log.warning("nothing heard from the simulator %s in %.1f s (wall, %s): stopping",
+                                 where, start_limit, flag)
                 self.stop_reason = SIM_LOST
         elif lost and now - heard > limit:
             self.log.warning("simulator silent %s for %.1f s (wall, --sim-timeout): stopping", where, limit)

@@ -197,7 +197,7 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
                   duration: float | None, forward: tuple[str, int] | None, log_level: str,
                   signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
                   sim_timeout: float | None = None, external_agents: Sequence[int] = (),
-                  plan_inline: bool = False) -> list[Child]:
+                  plan_inline: bool = False, startup_timeout: float | None = None) -> list[Child]:
     """The command lines of the SITL's processes: sim_bridge, gcs, then the agents (but ``external_agents``)."""
     common = ["--base-port", str(base_port), "--speedup", repr(float(speedup)), "--log-level", log_level]
     if seed is not None:
@@ -214,7 +214,11 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
         gcs_extra.append("--lockstep")
     if not figures:
         gcs_extra.append("--no-figures")
-    lost = ["--sim-timeout", repr(float(sim_timeout))] if sim_timeout is not None else []
+    # the children start beside the simulator: until they first hear it they wait the launcher's start-up
+    # time, not S (with a short S they left before a loaded machine had started the simulator)
+    lost = (["--sim-timeout", repr(float(sim_timeout))]
+            + (["--sim-start-timeout", repr(float(max(startup_timeout, sim_timeout)))] if startup_timeout else [])
+            if sim_timeout is not None else [])
     children.append(Child("gcs", _child_argv("gcs", scenario, common, gcs_extra + lost, out, "gcs"), out))
     for n in range(1, n_uavs + 1):
         if n in external_agents:
@@ -485,7 +489,8 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         children = plan_children(scen_arg, n, out_dir, base_port=base_port, speedup=speedup, seed=seed,
                                  duration=duration, forward=forward, log_level=log_level, signing_key=signing_key,
                                  figures=figures, lockstep=lockstep, sim_timeout=sim_timeout,
-                                 external_agents=tuple(int(u) for u in external_agents), plan_inline=plan_inline)
+                                 external_agents=tuple(int(u) for u in external_agents), plan_inline=plan_inline,
+                                 startup_timeout=startup_timeout)
         # A folder where one of the launcher's or the children's files goes failed with a traceback
         # (unlinking it) or in a child's start: refused now, naming it (review, session 13).
         own = tuple(p.name for c in children for p in (c.log, c.tlog, c.status_path, c.stats))

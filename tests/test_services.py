@@ -64,6 +64,37 @@ def test_a_simulator_never_heard_is_silent_since_the_start(service, caplog):
     assert svc.MAV_STATE_BOOT not in svc.READY_STATES
 
 
+@pytest.mark.parametrize("service", [("--sim-timeout", "2", "--sim-start-timeout", "30")], indirect=True)
+def test_a_start_timeout_gives_a_simulator_starting_beside_it_longer(service, caplog):
+    """cotrack sitl starts every service beside the simulator: never heard, they wait --sim-start-timeout
+    (its --startup-timeout), not S (with a short S they left before a loaded machine had started it);
+    once heard, S."""
+    caplog.set_level(logging.INFO)
+    t0 = service.t_start
+    for dt in (3.5, 10.0, 29.9):
+        service.watch_simulator(None, False, t0 + dt, "on the radio port")
+    assert service.stop_reason is None
+    assert _lines(caplog, "waiting for the simulator") == [
+        "waiting for the simulator (nothing heard yet on the radio port): stopping 30 s after the start "
+        "(--sim-start-timeout)"]
+    service.watch_simulator(t0 + 20.0, True, t0 + 22.1, "on the radio port")
+    assert service.stop_reason == svc.SIM_LOST
+
+
+def test_the_launcher_gives_its_services_its_start_up_time_before_the_simulator_is_heard(tmp_path):
+    from missions.sitl import plan_children
+
+    kids = plan_children(SCENARIO, 2, tmp_path, base_port=24000, speedup=1.0, seed=None, duration=None,
+                         forward=None, log_level="INFO", sim_timeout=2.0, startup_timeout=60.0)
+    for c in kids[1:]:  # the gcs and the agents
+        argv = " ".join(c.argv)
+        assert "--sim-timeout 2.0 --sim-start-timeout 60.0" in argv, argv
+    assert "--sim-timeout" not in " ".join(kids[0].argv)  # the simulator itself
+    kids = plan_children(SCENARIO, 2, tmp_path, base_port=24000, speedup=1.0, seed=None, duration=None,
+                         forward=None, log_level="INFO", startup_timeout=60.0)
+    assert not any("--sim-start-timeout" in " ".join(c.argv) for c in kids)
+
+
 def test_without_sim_timeout_a_service_waits_for_the_simulator(service, caplog):
     """The default (no --sim-timeout) is to wait for ever: said once, never stopped."""
     caplog.set_level(logging.INFO)
