@@ -58,7 +58,9 @@ Failures
   ``--peer-timeout`` the service logs once "waiting for the simulator
   (nothing heard yet ...)", stays MAV_STATE_BOOT (not CRITICAL, which the
   simulator would take for ready) and with ``--sim-timeout S`` exits the
-  same way ``S`` wall seconds after its start (:meth:`Service.watch_simulator`).
+  same way ``S`` wall seconds after its start, or ``--sim-start-timeout T``
+  seconds (``cotrack sitl`` passes its start-up time-out)
+  (:meth:`Service.watch_simulator`).
 * An output that cannot be written (full disk, read-only place): at start
   one line on stderr and exit code 2, for every output path of the command
   line (``--tlog``, ``--stats``, ``--status`` and the service's own:
@@ -946,8 +948,8 @@ class Service:
         heard, the time-out needs the loss reported first (``lost``), as before.
         """
         limit = self.args.sim_timeout
-        start_limit = getattr(self.args, "sim_start_timeout", None) or limit
-        flag = "--sim-start-timeout" if start_limit is not limit else "--sim-timeout"
+        given = getattr(self.args, "sim_start_timeout", None)  # before the simulator is first heard
+        start_limit, flag = (given, "--sim-start-timeout") if given is not None else (limit, "--sim-timeout")
         if heard is None and not self._said_waiting and now - self.t_start > self.args.peer_timeout:
             self._said_waiting = True
             self.log.info("waiting for the simulator (nothing heard yet %s)%s", where,
