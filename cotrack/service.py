@@ -312,12 +312,14 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
     p.add_argument("--seed", type=int, help="mission seed (default: the scenario's)")
     p.add_argument("--duration", type=positive_float, help="mission length in simulated seconds (default: the "
                                                       "scenario's)")
-    p.add_argument("--tlog", metavar="FILE", type=path_arg, help="write every MAVLink frame sent and received to FILE "
-                                                  "(MAVProxy .tlog format, readable by mavlogdump.py)")
-    p.add_argument("--stats", metavar="FILE", type=path_arg, help="write this process's statistics (packets, drops, CPU, "
-                                                   "peak memory) as JSON to FILE on exit")
-    p.add_argument("--status", metavar="FILE", type=path_arg, help="keep a small JSON status (state, simulated time, "
-                                                    "peers) in FILE, rewritten about 4 times a second")
+    p.add_argument("--tlog", metavar="FILE", type=path_arg,
+                   help="write every MAVLink frame sent and received to FILE (MAVProxy .tlog format, readable "
+                        "by mavlogdump.py)")
+    p.add_argument("--stats", metavar="FILE", type=path_arg,
+                   help="write this process's statistics (packets, drops, CPU, peak memory) as JSON to FILE on exit")
+    p.add_argument("--status", metavar="FILE", type=path_arg,
+                   help="keep a small JSON status (state, simulated time, peers) in FILE, rewritten about 4 times "
+                        "a second")
     p.add_argument("--log-level", default="INFO", type=str.upper,
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default INFO)")
     p.add_argument("--peer-timeout", type=positive_float, default=PEER_TIMEOUT_S, metavar="S",

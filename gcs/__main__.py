@@ -531,7 +531,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward", default="%s:%d" % svc.DEFAULT_FORWARD, metavar="HOST:PORT",
                    help="udpout target for the telemetry forward (default %(default)s)")
     p.add_argument("--no-forward", action="store_true", help="do not forward telemetry")
-    p.add_argument("--out", metavar="DIR", type=path_arg, help="write summary.json, the filter record and figures into DIR")
+    p.add_argument("--out", metavar="DIR", type=path_arg,
+                   help="write summary.json, the filter record and figures into DIR")
     p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
                    help="write the PNG figures into --out (default on)")
     p.add_argument("--drain", type=non_negative_float, default=0.5, metavar="S",

@@ -1273,7 +1273,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", type=int, metavar="B", help="fuzz a SITL already running at base port B")
     p.add_argument("--sitl-dir", metavar="DIR", help="with --connect: that SITL's output directory (its status "
                                                      "files give the drop and deadline counters)")
-    p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory of the SITL the fuzzer starts (default: temporary)")
+    p.add_argument("--out", metavar="DIR", type=path_arg,
+                   help="output directory of the SITL the fuzzer starts (default: temporary)")
     p.add_argument("--flood", type=float, metavar="FACTOR",
                    help="gcs only: flood its radio port at FACTOR times the normal datagram rate (measured on the "
                         "running mission), every agent real, and report whether any agent missed a control period")

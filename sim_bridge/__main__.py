@@ -609,8 +609,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(the same mission whatever the machine's speed; --speedup becomes a maximum)")
     p.add_argument("--lockstep-timeout", type=positive_float, default=5.0, metavar="S",
                    help="wall seconds a lockstep frame waits for a silent service before going on (default 5)")
-    p.add_argument("--trace", metavar="FILE", type=path_arg, help="write the truth of every frame (UAV states, roll commands, "
-                                                   "failsafe, targets) as CSV")
+    p.add_argument("--trace", metavar="FILE", type=path_arg,
+                   help="write the truth of every frame (UAV states, roll commands, failsafe, targets) as CSV")
     return p
 
 

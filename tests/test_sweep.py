@@ -798,7 +798,8 @@ _DAMAGED = {  # what is damaged, the file and line the message names, words it h
     "meta-a-list": (lambda out: (out / sweep.META_FILE).write_text("[]\n"), f"{sweep.META_FILE}:",
                     "expected a JSON object"),
     # a row cut or edited: its FIM would have left the case's mean unseen, a huge negative one overflowed it
-    "row-without-fim": (lambda out: _edit_line(out / sweep.RUNS_FILE, 1, lambda r: r.__delitem__("fim_trace_cumulative")),
+    "row-without-fim": (lambda out: _edit_line(out / sweep.RUNS_FILE, 1,
+                                               lambda r: r.__delitem__("fim_trace_cumulative")),
                         f"{sweep.RUNS_FILE}: line 1:", "missing key 'fim_trace_cumulative'"),
     "fim-negative": (lambda out: _edit_line(out / sweep.RUNS_FILE, 2,
                                             lambda r: r.update(fim_trace_cumulative=-1e308)),

@@ -27,8 +27,9 @@ Failures: with ``--sim-timeout S`` the agent exits cleanly (code 3) when its
 vehicle has been silent for ``S`` wall seconds, counted from the start when
 it was never heard (default: it reports the loss and waits); a vehicle not
 heard within ``--peer-timeout`` of the start is said once ("waiting for the
-simulator (nothing heard yet ...)"), the HEARTBEAT staying MAV_STATE_BOOT. It logs every peer whose plans stop (``PeerTable``
-inactive after ``planner.plan_timeout_periods`` periods) or resume, and
+simulator (nothing heard yet ...)"), the HEARTBEAT staying MAV_STATE_BOOT. It
+logs every peer whose plans stop (``PeerTable`` inactive after
+``planner.plan_timeout_periods`` periods) or resume, and
 every change of the team allocation it plans with; the status file shows
 the active peers and the allocation (``peers_active``, ``allocation``).
 Both links read only the datagrams of their own peer (the simulator's
