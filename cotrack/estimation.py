@@ -346,7 +346,7 @@ _J_POS90 = _rotation_jacobian(_ROT_POS90)
 _J_NEG90 = _rotation_jacobian(_ROT_NEG90)
 
 
-def _road_gate(x: _F64, P: _F64, a: int, g: RoadGrid) -> int | None:
+def _road_gate(x: Sequence[float], P: Sequence[Sequence[float]], a: int, g: RoadGrid) -> int | None:
     """Road index across the motion if the estimate is confidently on a road moving along it, else None.
 
     At the moment the mean reaches a road line across its direction of motion
@@ -362,9 +362,10 @@ def _road_gate(x: _F64, P: _F64, a: int, g: RoadGrid) -> int | None:
     k = g.gate_sigma
     if not abs(vb) <= _ROAD_HEADING_TAN * abs(va):
         return None
-    if not abs(va) >= k * math.sqrt(max(P[2 * a + 1, 2 * a + 1], 0.0)):
+    # P[i][j]: lists (the update's posteriors, converted to nothing) or arrays (the prediction's) alike
+    if not abs(va) >= k * math.sqrt(max(P[2 * a + 1][2 * a + 1], 0.0)):
         return None
-    sb = math.sqrt(max(P[2 * b, 2 * b], 0.0))
+    sb = math.sqrt(max(P[2 * b][2 * b], 0.0))
     j = min(max(round(x[2 * b] / g.spacing_m), 0), g.n_blocks)
     off = abs(x[2 * b] - j * g.spacing_m)
     if not (off <= g.half_width_m + k * sb and k * sb < 0.5 * g.spacing_m):
@@ -422,9 +423,7 @@ def road_constrain(x: Sequence[float], P: Sequence[Sequence[float]],
     P = [[float(v) for v in row] for row in P]
     a = 0 if abs(x[1]) >= abs(x[3]) else 1
     b = 1 - a
-    xa = np.array(x)
-    Pa = np.array(P)
-    j = _road_gate(xa, Pa, a, grid)
+    j = _road_gate(x, P, a, grid)
     if j is None:
         return x, P
     k = grid.gate_sigma
@@ -526,11 +525,10 @@ def road_posterior_crossing(x0: Sequence[float], x: Sequence[float], P: Sequence
     # it (a target seen again after a gap) is on the forward road, the turns are excluded by the bearings
     if not abs(s1 - line) <= grid.half_width_m + grid.gate_sigma * math.sqrt(max(P[2 * a][2 * a], 0.0)):
         return x, P
-    xa, Pa = np.array(x), np.array(P)
-    j = _road_gate(xa, Pa, a, grid)
+    j = _road_gate(x, P, a, grid)
     if j is None:
         return x, P
-    xb, Pb = _branch_at_intersection(xa, Pa, a, line, j, grid)
+    xb, Pb = _branch_at_intersection(np.array(x), np.array(P), a, line, j, grid)
     return xb.tolist(), Pb.tolist()
 
 

@@ -39,8 +39,9 @@ def urban_runs(tmp_path_factory):
 
 
 @pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): RMSE 9.6-17.7 m on seeds 1-3, 20.5 m on seed 4 "
-                                       "and 23.2 m on seed 0 (a target unseen from about 65 s to the end); on "
-                                       "seeds 10-19 the median is 24.8 m and 2 of 10 are under 20 m (session 15)")
+                                       "and 23.2 m on seed 0 (one UAV holds two targets: one goes unseen 20-45 s, "
+                                       "another 55-88 s, errors up to 83 m); on seeds 10-19 the median is 24.8 m "
+                                       "and 2 of 10 are under 20 m (sessions 15-16)")
 def test_urban_2x3_tracks_all_targets_on_five_seeds(urban_runs):
     for seed, (summary, _) in urban_runs.items():
         assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
