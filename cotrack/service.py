@@ -145,7 +145,7 @@ SUMMARY_SCHEMA = ("scenario", "seed", "success", "failure_time_s", "uncertainty_
                   "objective", "comm_aware", "failsafe_entries", "component_s", "rejected")
 
 # MAV_STATE and MAV_TYPE literals (common.xml), so building a heartbeat needs no lookup.
-MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 1, 3, 4, 5
+MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_POWEROFF = 1, 3, 4, 5, 7
 MAV_TYPE_FIXED_WING, MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER = 1, 6, 18
 MAV_AUTOPILOT_GENERIC, MAV_AUTOPILOT_INVALID = 0, 8
 READY_STATES = frozenset({MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL})
@@ -685,6 +685,8 @@ class Service:
         self._stats_written = False
         self._silence_deferred: set[str] = set()  # peers whose silence verdict waited for a backlog (peer_silent)
         self._said_waiting = False  # "waiting for the simulator (nothing heard yet)" logged (watch_simulator)
+        #: The simulator announced this service's own configuration (:meth:`check_sim_config`).
+        self.config_confirmed = False
         self._kernel_drops: tuple[float, dict[str, int]] | None = None  # (monotonic time read, table): link_drops
         #: Why the service stopped with an error (an output it could not write), or None.
         self.fatal: str | None = None
@@ -794,15 +796,24 @@ class Service:
         the simulator's would fly a different mission silently: on the first
         announcement that differs from this service's own :func:`config_id`
         the service logs it and stops (:data:`CONFIG_MISMATCH`, exit code 2).
+        One that matches sets :attr:`config_confirmed`: the agents and the gcs
+        report ready (MAV_STATE_STANDBY) only then, so the simulator never
+        starts its clock with a service that is about to refuse its mission
+        (QA: it started, and the refusing agent's vehicle flew the failsafe
+        orbit in a mission reported a success).
         """
         cid = announced_config(msg)
         if cid is None:
             return False
         mine = config_id(self.s)
-        if cid != mine and self.stop_reason is None:
+        if cid == mine:
+            self.config_confirmed = True
+        elif self.stop_reason is None:
             self.log.error("the simulator runs another configuration (config %s, this service's %s): every "
                            "service of one SITL needs the same scenario, seed and duration; stopping", cid, mine)
-            self.set_mav_state(MAV_STATE_CRITICAL)
+            # POWEROFF (shutting down), not CRITICAL: the simulator counts CRITICAL as ready (a service that
+            # lost a peer mid-mission) and started its clock on this heartbeat (QA)
+            self.set_mav_state(MAV_STATE_POWEROFF)
             self.stop_reason = CONFIG_MISMATCH
         return True
 

@@ -344,7 +344,7 @@ class GcsService(svc.Service):
             if self.lost:
                 self.lost = False
                 self.log.info("simulator heard again")
-            if ready:
+            if ready and (self.clock.seen or self.config_confirmed):  # the simulator's mission is ours
                 self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
         self.watch_simulator(self.heard_sim, self.lost, t, f"on the radio port {self.plan.host}:{self.plan.radio}")
         for n, heard in self.agent_heard.items():

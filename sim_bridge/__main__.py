@@ -337,6 +337,7 @@ class SimService(svc.Service):
         if src == codec.GCS_SYSID:
             if self.gcs_heard is None:
                 self.log.info("gcs heard")
+                self._next_config_announce = 0.0  # it reports ready once it has seen the configuration
             self.gcs_state, self.gcs_heard = int(msg.system_status), t
             return
         n = src - 100
@@ -345,6 +346,7 @@ class SimService(svc.Service):
             return
         if n not in self.agent_heard:
             self.log.info("agent %d heard", n)
+            self._next_config_announce = 0.0  # it reports ready once it has seen the configuration
             if not self.clock_started:
                 self._vehicle_heartbeats()  # answer at once: the agent becomes ready sooner
         self.agent_state[n], self.agent_heard[n] = int(msg.system_status), t

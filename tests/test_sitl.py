@@ -850,6 +850,29 @@ def test_an_agent_started_with_another_seed_than_the_simulator_stops_saying_so(t
     assert f"this service's {svc.config_id(load_scenario(SCENARIO, {'mission.duration_s': 5.0, 'mission.seed': 8}))}" in line
 
 
+def test_the_clock_does_not_start_with_a_service_that_refuses_the_simulators_configuration(tmp_path):
+    """Every service of one SITL but agent 2 (another seed): the simulator used to start its clock as soon as
+    agent 2 heartbeated STANDBY, agent 2 then left, and its vehicle flew the failsafe orbit in a mission the
+    gcs called a success (QA). A service reports ready only once the announced configuration is its own."""
+    base = svc.free_base_port(N_UAV, start=os.getpid() * 7919 + 109)
+    common = ["--base-port", str(base), "--duration", "5", "--log-level", "INFO"]
+    procs = {name: subprocess.Popen([sys.executable, "-m", module, SCENARIO, *common, *extra],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for name, module, extra in (("sim", "sim_bridge", []), ("gcs", "gcs", ["--no-forward"]),
+                                         ("agent1", "uav_agent", ["--id", "1"]),
+                                         ("agent2", "uav_agent", ["--id", "2", "--seed", "5"]))}
+    try:
+        assert procs["agent2"].wait(timeout=60) == 2
+        time.sleep(2.0)  # what the simulator does once agent 2 has gone
+    finally:
+        for p in procs.values():
+            p.terminate()
+        logs = {name: p.communicate(timeout=30)[1] for name, p in procs.items()}
+    assert "another configuration" in logs["agent2"], logs["agent2"]
+    assert "all peers ready" not in logs["sim"] and "INFO mission clock started" not in logs["sim"], logs["sim"]
+    assert "before the mission clock started" in logs["sim"]
+
+
 # ------------------------------------------------------------------ pure helpers
 
 

@@ -239,7 +239,8 @@ class AgentService(svc.Service):
             if self.lost:
                 self.lost = False
                 self.log.info("vehicle %d heard again", self.n)
-            self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
+            if self.clock.seen or self.config_confirmed:  # ready once the simulator's mission is ours
+                self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
         self.watch_simulator(self.heard_vehicle, self.lost, t,
                              f"on the link to vehicle {self.n}, {self.plan.host}:{self.plan.vehicle(self.n)}")
         self.send_heartbeat(now_wall=t)
