@@ -338,6 +338,10 @@ def path_probability_batch(positions: ArrayLike, cfg: ChannelConfig, gs_index: i
     return cost.T.reshape(lead + (n,))
 
 
+#: Point pairs per block of :func:`link_costs` (its temporary differences: 3 floats a pair).
+_LINK_COST_BLOCK = 65536
+
+
 def link_costs(a: ArrayLike, b: ArrayLike, cfg: ChannelConfig) -> NDArray[np.float64]:
     """Edge costs ``-ln P`` (eqs 30, 33) between every point of ``a`` and every point of ``b``.
 
@@ -354,8 +358,12 @@ def link_costs(a: ArrayLike, b: ArrayLike, cfg: ChannelConfig) -> NDArray[np.flo
         ``k d^alpha`` (0 on a lossless radio); ``exp(-cost)`` is eq 30's probability.
     """
     pa, pb = _as_positions(a), _as_positions(b)
-    diff = pa[:, None, :] - pb[None, :, :]
-    return _sq_dist_to_cost_(np.einsum("mnk,mnk->mn", diff, diff), cfg)
+    out = np.empty((pa.shape[0], pb.shape[0]))
+    rows = max(1, _LINK_COST_BLOCK // max(pb.shape[0], 1))
+    for i in range(0, pa.shape[0], rows):  # in blocks: the (M, N, 3) differences of 1,000 points are 24 MB
+        diff = pa[i:i + rows, None, :] - pb[None, :, :]
+        out[i:i + rows] = np.einsum("mnk,mnk->mn", diff, diff)
+    return _sq_dist_to_cost_(out, cfg)
 
 
 def path_costs_each_added(base_cost: ArrayLike, added_cost: ArrayLike, gs_index: int = 0,

@@ -327,7 +327,7 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                          f"reported lost (default {PEER_TIMEOUT_S:g})" if is_sim else
                          f"wall seconds without the simulator (or, for the gcs, an agent) before it is "
                          f"reported lost and MAV_STATE_CRITICAL (default {PEER_TIMEOUT_S:g})"))
-    p.add_argument("--signing-key", metavar="FILE",
+    p.add_argument("--signing-key", type=path_arg, metavar="FILE",
                    help="MAVLink 2 signing key file (64 hex digits or a passphrase); every service of "
                         "the SITL must use the same one (default: the scenario's mission.signing_key_file)")
     p.add_argument("--exit-with-parent", action="store_true",
@@ -342,9 +342,9 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
                             "counted from the start while it was never heard (default: report it, "
                             "MAV_STATE_CRITICAL, and wait for it)")
         p.add_argument("--sim-start-timeout", type=positive_float, metavar="T",
-                       help="with --sim-timeout: while the simulator was never heard, leave T wall seconds "
-                            "after the start instead of S (cotrack sitl passes its --startup-timeout: the "
-                            "simulator starts beside this service and may take seconds to answer)")
+                       help="while the simulator was never heard, exit cleanly (code 3) T wall seconds after "
+                            "the start (default: --sim-timeout's S; cotrack sitl passes its --startup-timeout, "
+                            "as the simulator starts beside this service and may take seconds to answer)")
     return p
 
 
@@ -961,20 +961,21 @@ class Service:
         heard, the time-out needs the loss reported first (``lost``), as before.
         """
         limit = self.args.sim_timeout
-        given = getattr(self.args, "sim_start_timeout", None)  # before the simulator is first heard
+        given = getattr(self.args, "sim_start_timeout", None)  # before the simulator is first heard; alone too
         start_limit, flag = (given, "--sim-start-timeout") if given is not None else (limit, "--sim-timeout")
         if heard is None and not self._said_waiting and now - self.t_start > self.args.peer_timeout:
             self._said_waiting = True
             self.log.info("waiting for the simulator (nothing heard yet %s)%s", where,
-                          f": stopping {start_limit:g} s after the start ({flag})" if limit is not None else "")
-        if limit is None or self.stop_reason is not None:
+                          f": stopping {start_limit:g} s after the start ({flag})" if start_limit is not None
+                          else "")
+        if self.stop_reason is not None:
             return
         if heard is None:
-            if self.peer_silent("simulator at start", self.t_start, start_limit, now):
+            if start_limit is not None and self.peer_silent("simulator at start", self.t_start, start_limit, now):
                 self.log.warning("nothing heard from the simulator %s in %.1f s (wall, %s): stopping",
                                  where, start_limit, flag)
                 self.stop_reason = SIM_LOST
-        elif lost and now - heard > limit:
+        elif limit is not None and lost and now - heard > limit:
             self.log.warning("simulator silent %s for %.1f s (wall, --sim-timeout): stopping", where, limit)
             self.stop_reason = SIM_LOST
 

@@ -339,12 +339,13 @@ class GcsService(svc.Service):
                 self.lost = True
                 self.log.warning("no message from the simulator for %.1f s (wall): MAV_STATE_CRITICAL",
                                  self.args.peer_timeout)
-                self.set_mav_state(svc.MAV_STATE_CRITICAL)
+                if self.config_confirmed:  # every ready state waits for it: the simulator counts CRITICAL too
+                    self.set_mav_state(svc.MAV_STATE_CRITICAL)
         else:
             if self.lost:
                 self.lost = False
                 self.log.info("simulator heard again")
-            if ready and (self.clock.seen or self.config_confirmed):  # the simulator's mission is ours
+            if ready and self.config_confirmed:  # the simulator's mission is known to be ours
                 self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
         self.watch_simulator(self.heard_sim, self.lost, t, f"on the radio port {self.plan.host}:{self.plan.radio}")
         for n, heard in self.agent_heard.items():

@@ -1263,7 +1263,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                                                    "ports, or `cores` in-process")
     p.add_argument("--seconds", type=float, required=True, metavar="S", help="wall seconds of fuzzing")
     p.add_argument("--seed", type=int, default=0, help="seed of the fuzzer's random generator (default 0)")
-    p.add_argument("--signing-key", metavar="FILE", help="sign the SITL and the fuzzer's valid frames with this key")
+    p.add_argument("--signing-key", type=path_arg, metavar="FILE",
+                   help="sign the SITL and the fuzzer's valid frames with this key")
     p.add_argument("--scenario", default="urban-2x3", help="scenario preset or file (default urban-2x3)")
     p.add_argument("--rate", type=float, default=400.0, metavar="HZ",
                    help="datagrams per second against a service (default 400; floods burst above it)")
@@ -1271,8 +1272,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-packets", type=int, metavar="N", help="stop after N datagrams")
     p.add_argument("--per-frame", type=int, default=40, metavar="N", help="cores: fuzz cases per frame (default 40)")
     p.add_argument("--connect", type=int, metavar="B", help="fuzz a SITL already running at base port B")
-    p.add_argument("--sitl-dir", metavar="DIR", help="with --connect: that SITL's output directory (its status "
-                                                     "files give the drop and deadline counters)")
+    p.add_argument("--sitl-dir", type=path_arg, metavar="DIR",
+                   help="with --connect: that SITL's output directory (its status files give the drop and "
+                        "deadline counters)")
     p.add_argument("--out", metavar="DIR", type=path_arg,
                    help="output directory of the SITL the fuzzer starts (default: temporary)")
     p.add_argument("--flood", type=float, metavar="FACTOR",

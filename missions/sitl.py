@@ -193,6 +193,22 @@ def _child_argv(module: str, scenario: str, common: list[str], extra: list[str],
             "--status", str(c_out / f"{name}.status.json"), "--exit-with-parent", *extra]
 
 
+def _same_host(a: str, b: str) -> bool:
+    """Whether a datagram to host ``a`` reaches a socket bound to host ``b`` (both resolvable IPv4 names).
+
+    The same address, or ``a`` unspecified (0.0.0.0 is this machine), or both on the loopback network
+    (127.1 and localhost are 127.0.0.1's; the check compared the strings and let them through: review).
+    """
+    import ipaddress
+    import socket
+
+    try:
+        ia, ib = (ipaddress.ip_address(socket.gethostbyname(h)) for h in (a, b))
+    except (OSError, ValueError):
+        return False
+    return ia == ib or ia.is_unspecified or (ia.is_loopback and ib.is_loopback)
+
+
 def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, speedup: float, seed: int | None,
                   duration: float | None, forward: tuple[str, int] | None, log_level: str,
                   signing_key: str | None = None, figures: bool = True, lockstep: bool = False,
@@ -456,7 +472,7 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         except OSError as exc:
             raise SitlError(str(exc), 2) from None
     plan = svc.PortPlan(base_port, tuple(range(1, n + 1)), forward=forward)
-    if forward is not None and forward[1] in plan.bound_ports() and forward[0] in (plan.host, "localhost"):
+    if forward is not None and forward[1] in plan.bound_ports() and _same_host(forward[0], plan.host):
         # the gcs would send its forward into its own radio, a vehicle's or the monitor's port (QA: a vehicle
         # counted 988 unexpected messages and nothing said why)
         raise SitlError(f"--forward {forward[0]}:{forward[1]} is a port of this SITL (base {base_port}: "
@@ -703,7 +719,12 @@ def _supervise(children: list[Child], policy: _RestartPolicy | None, env: dict[s
         return False
     changed = False
     now = time.monotonic()
-    sim_t = (children[0].status() or {}).get("sim_t")
+    sim_status = children[0].status() or {}
+    sim_t = sim_status.get("sim_t")
+    if sim_status.get("state") == "done":
+        # the mission is over: a service started now would wait for a simulator that is leaving (and exit 3
+        # at its start time-out, reported as a death; review); its exit is the end's to report
+        return False
     for c in children:
         if c.name == "sim_bridge":
             continue
@@ -806,7 +827,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where the gcs forwards vehicle telemetry (default %(default)s; MAVProxy: "
                         "mavproxy.py --master udpin:127.0.0.1:14550)")
     p.add_argument("--no-forward", action="store_true", help="no telemetry forward")
-    p.add_argument("--signing-key", metavar="FILE", help="sign every link with this MAVLink 2 key file "
+    p.add_argument("--signing-key", type=path_arg, metavar="FILE", help="sign every link with this MAVLink 2 key file "
                    "(default: the scenario's mission.signing_key_file; none: unsigned)")
     p.add_argument("--lockstep", action="store_true",
                    help="hold each simulator frame until every service has ticked the previous one: the same "

@@ -825,7 +825,8 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
     return rows, unreadable
 
 
-def _outside_rows(rows: list[dict[str, Any]], spec: SweepSpec, runs: int) -> str | None:
+def _outside_rows(rows: list[dict[str, Any]], spec: SweepSpec, runs: int,
+                  cases: Sequence[str] | None = None) -> str | None:
     """What of ``rows`` this sweep leaves out of its table, in one line, or None.
 
     A case the sweep does not have (an edited or foreign line) and seeds at or beyond ``runs`` (a sweep
@@ -833,9 +834,10 @@ def _outside_rows(rows: list[dict[str, Any]], spec: SweepSpec, runs: int) -> str
     ``--cases`` are not reported (asked for).
     """
     known = {c.case_id for c in spec.cases}
+    chosen = known if cases is None else known & set(cases)
     keys = _latest_by_key(rows)
     foreign = sorted({k[0] for k in keys if k[0] not in known})
-    beyond = sum(1 for case, seed in keys if case in known and seed >= runs)
+    beyond = sum(1 for case, seed in keys if case in chosen and seed >= runs)
     parts = ([f"{plural(len(foreign), 'case')} this sweep does not have ({', '.join(foreign[:3])}"
               f"{', ...' if len(foreign) > 3 else ''})"] if foreign else []) + \
             ([f"{plural(beyond, 'run')} of seeds {runs} and above (this table has {runs} per case)"] if beyond else [])
@@ -861,10 +863,11 @@ def _remove_final_files(out: Path) -> None:
 
 
 def _written_files(spec: SweepSpec, figures: bool) -> tuple[str, ...]:
-    """The final files this sweep writes (:func:`missions.report.write_outputs`)."""
+    """The files this sweep writes: its record and its final files (:func:`missions.report.write_outputs`)."""
     from missions.report import figure_file
 
-    return ("results.csv", "results.json", "report.md", *(figure_file(k) for k in (spec.figures if figures else ())))
+    return (RUNS_FILE, META_FILE, "results.csv", "results.json", "report.md",
+            *(figure_file(k) for k in (spec.figures if figures else ())))
 
 
 def _init_dir(out: Path, meta: dict[str, Any]) -> None:
@@ -895,12 +898,25 @@ def _worker_fn(runner: Runner | None) -> Callable[[RunTask], dict[str, Any]]:
 
 
 def _recorded_runs(out_dir: Path) -> int | None:
-    """The runs per case ``out_dir``'s sweep was started with (its ``sweep.json``), or None (no such record)."""
+    """The runs per case of the sweep in ``out_dir``, or None (nothing there).
+
+    Its ``sweep.json``'s ``runs``; for a record written before that key
+    existed, the highest seed in ``runs.jsonl`` plus one (a plain
+    ``--resume`` of such a folder took the default 70). Read-only and never
+    raising: a damaged record is :func:`_check_dir`'s to report.
+    """
     try:
         runs = json.loads((out_dir / META_FILE).read_bytes()).get("runs")
-    except (OSError, ValueError, AttributeError):  # none, unreadable, or no object: _check_dir says so later
+    except (OSError, ValueError, AttributeError):  # none, unreadable, or no object
+        runs = None
+    if isinstance(runs, int) and not isinstance(runs, bool) and runs >= 1:
+        return runs
+    try:
+        seeds = [r.get("seed") for r in read_rows(out_dir / RUNS_FILE) if isinstance(r, dict)]
+    except (OSError, ValueError):
         return None
-    return runs if isinstance(runs, int) and not isinstance(runs, bool) and runs >= 1 else None
+    seeds = [v for v in seeds if isinstance(v, int) and not isinstance(v, bool) and v >= 0]
+    return max(seeds) + 1 if seeds else None
 
 
 def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None, scheduler: str | None = None,
@@ -972,8 +988,9 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     if out is not None and str(out) == "":  # Path("") is the working directory: an unset "$OUT" would write there
         raise SweepError("--out: an empty path names nothing (leave the option out for out/sweep-NAME)")
     out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
+    recorded = _recorded_runs(out_dir) if resume else None
     if runs is None:
-        runs = (_recorded_runs(out_dir) if resume else None) or DEFAULT_RUNS
+        runs = recorded or DEFAULT_RUNS
     _check_count(runs, "--runs")
     if workers is not None and executor is None and not scheduler:
         _check_count(workers, "--workers")
@@ -987,7 +1004,9 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     tasks = plan_sweep(name, runs, duration, cases=cases,
                        keep_root=(out_dir / "runs") if keep_runs else None)
     expected = {t.key: config_sha256(t.scenario) for t in tasks}
-    meta = _meta(spec, scen, duration, runs)
+    # the record keeps the largest count asked for: a resume with a smaller --runs reports part of the
+    # sweep and must not shrink what a later plain --resume completes (review)
+    meta = _meta(spec, scen, duration, max(runs, recorded or 0))
     missing = [p for p in (out_dir, *out_dir.parents) if not p.exists()]  # what the claim below creates
     # a place no file can be made in, or a folder where a final file goes: refused like a bad option
     why = output_dir_refusal(out_dir, files=_written_files(spec, figures))
@@ -1036,7 +1055,7 @@ def _run_claimed(spec: SweepSpec, out_dir: Path, meta: dict[str, Any], tasks: li
     rows, unreadable = _check_dir(out_dir, meta, resume, expected)
     if unreadable:
         print(_unreadable_warning(out_dir / RUNS_FILE, unreadable), file=sys.stderr)
-    outside = _outside_rows(rows, spec, runs)
+    outside = _outside_rows(rows, spec, runs, cases)
     if outside:
         print(f"cotrack sweep: warning: {out_dir / RUNS_FILE}: {outside}", file=sys.stderr)
 

@@ -276,7 +276,10 @@ def test_sitl_refuses_restart_settings_it_cannot_keep(flag, value, says, capsys,
       for argv, flag in ((["run", "demo", "--out", ""], "--out"), (["demo", "--out", ""], "--out"),
                          (["replay", ""], "dir"), (["sweep", "scenario-1", "--out", ""], "--out"),
                          (["sitl", "urban-2x3", "--out", ""], "--out"), (["bench", "world", "--figures", ""],
-                                                                         "--figures"))],
+                                                                         "--figures"),
+                         # an unset "$KEY" ran the SITL unsigned, silently (review)
+                         (["sitl", "urban-2x3", "--signing-key", ""], "--signing-key"),
+                         (["fuzz", "cores", "--signing-key", ""], "--signing-key"))],
 ])
 def test_an_empty_file_or_folder_name_is_refused(argv, says, capsys, tmp_path, monkeypatch):
     """keygen "" said ': exists'; install-dialect --dir "" installed into the working directory; run, demo,
@@ -321,10 +324,11 @@ def test_replay_of_a_folder_that_is_not_there_says_so(capsys, tmp_path):
 
 def test_sitl_refuses_a_forward_into_its_own_port_plan(capsys, tmp_path):
     """--forward 127.0.0.1:B+1 sent vehicle telemetry into vehicle 1's port, silently (QA)."""
-    for port in (23001, 23000, 23099):
-        assert main(["sitl", "urban-2x3", "--base-port", "23000", "--forward", f"127.0.0.1:{port}", "--out",
+    for host, port in (("127.0.0.1", 23001), ("127.0.0.1", 23000), ("127.0.0.1", 23099), ("0.0.0.0", 23001),
+                       ("127.1", 23002), ("localhost", 23001)):
+        assert main(["sitl", "urban-2x3", "--base-port", "23000", "--forward", f"{host}:{port}", "--out",
                      str(tmp_path / "s")]) == 2
         err = capsys.readouterr().err.strip()
-        assert err.startswith(f"cotrack sitl: error: --forward 127.0.0.1:{port} is a port of this SITL (base "
+        assert err.startswith(f"cotrack sitl: error: --forward {host}:{port} is a port of this SITL (base "
                               f"23000: 23000, 23001-23002 and 23099 are bound)"), err
     assert not (tmp_path / "s").exists()

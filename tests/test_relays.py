@@ -12,7 +12,7 @@ from cotrack.mavlink.codec import RELAY_CLUSTER
 from cotrack.world import build_city
 from uav_agent.allocation import assign_team
 from uav_agent.planner import OwnState, Planner, TargetBelief
-from uav_agent.relays import place_relays, plan_relays, relay_context
+from uav_agent.relays import _delivering, _grid_scorer, place_relays, plan_relays, relay_context
 
 SC = load_scenario("urban-5x9")
 CTX = relay_context(SC)
@@ -43,6 +43,29 @@ def test_context_only_with_comm_awareness_j2_and_a_lossy_radio():
     g = CTX.grid_ne
     assert g[:, 0].min() >= n0 + r_turn - 1e-9 and g[:, 0].max() <= n1 - r_turn + 1e-9
     assert g[:, 1].min() >= e0 + r_turn - 1e-9 and g[:, 1].max() <= e1 - r_turn + 1e-9
+
+
+@pytest.mark.parametrize("gs_north", [-275.0, -3000.0])
+def test_the_grid_scores_equal_a_search_per_candidate(gs_north):
+    """Each relay's candidates scored from the base graph's closure (_grid_scorer) against the search per
+    candidate it replaced (_delivering of the relays plus each grid point), with 0-3 relays already placed,
+    near and far ground stations: every score to 1e-12 (a base graph assembled wrongly, e.g. the relays'
+    links among themselves left out, changed 43 of 270 placements and passed the other tests; review)."""
+    sc = SC.replace(**{"ground_station.position_m": (gs_north, 250.0)})
+    ctx = relay_context(sc)
+    rng = np.random.default_rng(3)
+    grid = ctx.grid_ned
+    for _ in range(12):
+        k = int(rng.integers(1, 8))
+        trk = _ned(rng.uniform([-100.0, 0.0], [600.0, 500.0], (k, 2)), ctx.alt_m)
+        score = _grid_scorer(trk, ctx)
+        for r in range(4):
+            others = [int(i) for i in rng.choice(grid.shape[0], r, replace=False)]
+            sets = np.concatenate([np.broadcast_to(grid[others], (grid.shape[0], r, 3)), grid[:, None]], axis=1)
+            ref = _delivering(trk, sets, ctx)
+            got = score(others)
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-300)
+            assert np.argmax(got) == np.argmax(ref) or np.isclose(got[np.argmax(ref)], got.max(), rtol=1e-12)
 
 
 def test_one_relay_is_the_best_grid_point_between_tracker_and_ground_station():
@@ -227,6 +250,6 @@ def test_a_distant_ground_station_coarsens_the_relay_grid_instead_of_growing_it(
                                       "ground_station.position_m": [1e5, 1e5]})
     grid = relay_context(far).grid_ne
     n0, n1, e0, e1 = far.keep_in_box()
-    assert GRID_MAX_POINTS <= len(grid) <= 1.1 * GRID_MAX_POINTS
+    assert 0.9 * GRID_MAX_POINTS <= len(grid) <= GRID_MAX_POINTS  # at most: it had 1,035-2,208 (review)
     assert grid[:, 0].max() - grid[:, 0].min() > 0.9 * (n1 - n0)
     assert grid[:, 1].max() - grid[:, 1].min() > 0.9 * (e1 - e0)

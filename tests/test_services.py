@@ -81,6 +81,21 @@ def test_a_start_timeout_gives_a_simulator_starting_beside_it_longer(service, ca
     assert service.stop_reason == svc.SIM_LOST
 
 
+@pytest.mark.parametrize("service", [("--sim-start-timeout", "4")], indirect=True)
+def test_a_start_timeout_alone_bounds_the_wait_for_a_simulator_never_heard(service, caplog):
+    """--sim-start-timeout without --sim-timeout was accepted and did nothing (review): it bounds the wait
+    at the start; a simulator heard and then silent is waited for, as without --sim-timeout."""
+    caplog.set_level(logging.INFO)
+    t0 = service.t_start
+    service.watch_simulator(None, False, t0 + 3.9, "on the radio port")
+    assert service.stop_reason is None
+    service.watch_simulator(None, False, t0 + 4.1, "on the radio port")
+    assert service.stop_reason == svc.SIM_LOST
+    service.stop_reason = None
+    service.watch_simulator(t0 + 5.0, True, t0 + 600.0, "on the radio port")
+    assert service.stop_reason is None
+
+
 def test_the_launcher_gives_its_services_its_start_up_time_before_the_simulator_is_heard(tmp_path):
     from missions.sitl import plan_children
 

@@ -862,6 +862,14 @@ def test_resume_without_runs_completes_the_sweep_it_finds(monkeypatch: pytest.Mo
     assert rc == 0 and json.loads(stdout)["runs_per_case"] == 2, err
     assert len(warnings) == 1 and "1 case this sweep does not have (range999-j9)" in warnings[0] \
         and "1 run of seeds 2 and above (this table has 2 per case)" in warnings[0], err
+    # reporting part of it did not shrink the record; a record from before "runs" was kept: the rows tell
+    meta = json.loads((tmp_path / sweep.META_FILE).read_text())
+    assert meta["runs"] == 3
+    del meta["runs"]
+    (tmp_path / sweep.META_FILE).write_text(json.dumps(meta))
+    rc, stdout, err = _main(["scenario-1", "--duration", "4", "--cases", "range300-j1", "--out", str(tmp_path),
+                             "--resume", "--json"], capsys)
+    assert rc == 0 and json.loads(stdout)["runs_per_case"] == 3 and "nothing left to run" in err, err
 
 
 def test_folders_in_the_way_are_refused_before_any_mission(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,

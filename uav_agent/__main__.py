@@ -234,12 +234,13 @@ class AgentService(svc.Service):
                 self.lost = True
                 self.log.warning("no message from vehicle %d for %.1f s (wall): MAV_STATE_CRITICAL",
                                  self.n, self.args.peer_timeout)
-                self.set_mav_state(svc.MAV_STATE_CRITICAL)
+                if self.config_confirmed:  # every ready state waits for it: the simulator counts CRITICAL too
+                    self.set_mav_state(svc.MAV_STATE_CRITICAL)
         elif self.heard_vehicle is not None:
             if self.lost:
                 self.lost = False
                 self.log.info("vehicle %d heard again", self.n)
-            if self.clock.seen or self.config_confirmed:  # ready once the simulator's mission is ours
+            if self.config_confirmed:  # ready once the simulator's mission is known to be ours
                 self.set_mav_state(svc.MAV_STATE_ACTIVE if self.clock.seen else svc.MAV_STATE_STANDBY)
         self.watch_simulator(self.heard_vehicle, self.lost, t,
                              f"on the link to vehicle {self.n}, {self.plan.host}:{self.plan.vehicle(self.n)}")

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,7 +114,8 @@ class RelayContext:
 
     @functools.cached_property
     def grid_cost(self) -> _F64:
-        """Link costs ``-ln P`` between every two grid points, shape (G, G) (built once; at most 8 MB)."""
+        """Link costs ``-ln P`` between every two grid points, shape (G, G) (built once; at most 8 MB:
+        ``G <= GRID_MAX_POINTS``)."""
         return link_costs(self.grid_ned, self.grid_ned, self.channel)
 
 
@@ -154,9 +156,15 @@ def relay_context(scenario: Scenario) -> RelayContext | None:
     r_turn = float(turn_radius(uc.speed_mps, uc.roll_limit_rad))
     n0, n1, e0, e1 = scenario.keep_in_box()
     step = float(pc.relay_grid_m)
-    area = max(n1 - n0 - 2 * r_turn, 0.0) * max(e1 - e0 - 2 * r_turn, 0.0)
-    if area / (step * step) > GRID_MAX_POINTS:  # coarser, so the search stays a fraction of a period
-        step = math.sqrt(area / GRID_MAX_POINTS)
+    ln, le = max(n1 - n0 - 2 * r_turn, 0.0), max(e1 - e0 - 2 * r_turn, 0.0)
+
+    def points(h: float) -> int:
+        return (math.floor(ln / h + 1e-9) + 1) * (math.floor(le / h + 1e-9) + 1)
+
+    if points(step) > GRID_MAX_POINTS:  # coarser, so the search stays a fraction of a period
+        step = max(math.sqrt(ln * le / GRID_MAX_POINTS), step)
+        while points(step) > GRID_MAX_POINTS:  # the area's count misses the edge rows (review)
+            step *= 1.02
     ns = np.arange(n0 + r_turn, n1 - r_turn + 1e-9, step)
     es = np.arange(e0 + r_turn, e1 - r_turn + 1e-9, step)
     if ns.size == 0 or es.size == 0:
@@ -180,6 +188,33 @@ def _delivering(trackers_ned: _F64, relays_ned: _F64, ctx: RelayContext) -> _F64
     nodes[:, 1:k + 1] = trackers_ned[None]
     nodes[:, k + 1:] = relays_ned
     return path_probability_batch(nodes, ctx.channel, gs_index=0)[:, 1:k + 1].sum(axis=1)
+
+
+def _grid_scorer(trk: _F64, ctx: RelayContext) -> Callable[[list[int]], _F64]:
+    """``values(others)``: the trackers' summed best-path probability with relays at the grid points
+    ``others`` and each grid point added (shape (G,)), as :func:`_delivering` of every such set.
+
+    Costs among the ground station and the trackers and from every grid point to them are computed once
+    here; each call closes the base graph [ground station, trackers, relays] and adds the grid points one
+    at a time (:func:`cotrack.channel.path_costs_each_added`).
+    """
+    k = trk.shape[0]
+    f = k + 1
+    fixed = np.concatenate([ctx.gs_ned[None], trk])
+    fixed_cost = link_costs(fixed, fixed, ctx.channel)
+    fixed_grid = link_costs(fixed, ctx.grid_ned, ctx.channel)              # (1 + K, G)
+
+    def values(others: list[int]) -> _F64:
+        rg = ctx.grid_cost[others]                                         # (R, G): the relays to the grid
+        base = np.empty((f + len(others),) * 2)                           # [gs, trackers, relays]
+        base[:f, :f] = fixed_cost
+        base[:f, f:] = fixed_grid[:, others]
+        base[f:, :f] = base[:f, f:].T
+        base[f:, f:] = rg[:, others]
+        cost = path_costs_each_added(base, np.concatenate([fixed_grid, rg]), rows=slice(1, f))
+        return np.exp(-cost).sum(axis=0)
+
+    return values
 
 
 def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
@@ -208,23 +243,7 @@ def place_relays(trackers_ned: ArrayLike, n_relays: int, ctx: RelayContext,
     """
     trk = np.asarray(trackers_ned, dtype=float).reshape(-1, 3)
     grid = ctx.grid_ned
-    k = trk.shape[0]
-    # costs among the ground station and the trackers, and from every grid point to them (once per call)
-    fixed = np.concatenate([ctx.gs_ned[None], trk])
-    fixed_cost = link_costs(fixed, fixed, ctx.channel)
-    fixed_grid = link_costs(fixed, grid, ctx.channel)                   # (1 + K, G)
-
-    def values_with(others: list[int]) -> _F64:
-        """The trackers' summed probability with the relays ``others`` and each grid point added."""
-        rg = ctx.grid_cost[others]                                       # (R, G): the relays to the grid
-        f = k + 1
-        base = np.empty((f + len(others),) * 2)                         # [gs, trackers, relays]
-        base[:f, :f] = fixed_cost
-        base[:f, f:] = fixed_grid[:, others]
-        base[f:, :f] = base[:f, f:].T
-        base[f:, f:] = rg[:, others]
-        cost = path_costs_each_added(base, np.concatenate([fixed_grid, rg]), rows=slice(1, f))
-        return np.exp(-cost).sum(axis=0)
+    values_with = _grid_scorer(trk, ctx)
 
     s = None if start is None else np.asarray(start, dtype=float).reshape(-1, 2)
     if s is not None and s.shape[0] == n_relays:
