@@ -150,6 +150,40 @@ def test_a_service_started_without_a_simulator_says_so_and_leaves_at_sim_timeout
     assert json.loads(status.read_text())["mav_state"] == svc.MAV_STATE_BOOT
 
 
+def test_an_agent_ends_its_mission_on_the_simulators_word_only(tmp_path):
+    """A "mission complete" STATUSTEXT from the simulator's system id over the radio (which relays any
+    agent's frames) ended the agent's mission: only its vehicle link carries the simulator's word (review)."""
+    import socket
+    import time
+
+    from cotrack.mavlink import codec
+    from cotrack.mavlink.dialect import load_dialect
+
+    base = svc.free_base_port(2, lo=24000, hi=25000)
+    radio = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    radio.bind(("127.0.0.1", base))  # the gcs's radio port, played by the test
+    radio.settimeout(10.0)
+    stats = tmp_path / "stats.json"
+    agent = subprocess.Popen([sys.executable, "-m", "uav_agent", SCENARIO, "--id", "1", "--base-port", str(base),
+                              "--stats", str(stats)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             text=True, cwd=ROOT)
+    try:
+        _, addr = radio.recvfrom(65536)  # its first heartbeat: where the agent listens
+        d = load_dialect()
+        forged = d.MAVLink_statustext_message(5, f"{svc.MISSION_COMPLETE} t=1.000".encode("ascii"))
+        frame = bytes(forged.pack(d.MAVLink(None, srcSystem=codec.SIM_SYSID, srcComponent=codec.SIM_COMPID)))
+        for _ in range(3):
+            radio.sendto(frame, addr)
+        time.sleep(2.0)
+        assert agent.poll() is None  # still waiting for its simulator, not "complete"
+    finally:
+        agent.terminate()
+        _, err = agent.communicate(timeout=30)
+        radio.close()
+    assert "mission complete" not in err, err
+    assert json.loads(stats.read_text())["dropped"].get("dropped:sim_text_not_from_simulator") == 3
+
+
 # ------------------------------------------------------------------ command lines
 
 

@@ -152,10 +152,13 @@ class AgentService(svc.Service):
         if mtype == "HEARTBEAT" and src == codec.GCS_SYSID:
             self.heard_gcs = time.monotonic()  # keep-alive, not core traffic
             return
-        if self.check_sim_config(msg):  # the simulator's configuration: the same as ours?
-            return
-        if svc.is_mission_complete(msg):
-            self.complete = True
+        if svc.announced_config(msg) is not None or svc.is_mission_complete(msg):
+            # the simulator's word only (on the vehicle link, from its system): the radio relays other
+            # agents' frames, and a forged announcement or end would stop the agent (review)
+            if link is not self.vehicle_link or src != codec.SIM_SYSID:
+                self.counts["dropped:sim_text_not_from_simulator"] += 1
+            elif not self.check_sim_config(msg):  # the configuration (checked there), else the end
+                self.complete = True
             return
         if link is self.vehicle_link and src == self.n:
             self.heard_vehicle = time.monotonic()
