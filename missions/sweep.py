@@ -244,7 +244,7 @@ def _case_scenarios(spec: SweepSpec, duration: float | None) -> dict[str, Scenar
     return out
 
 
-def plan_sweep(name: str, runs: int = 70, duration: float | None = None, *,
+def plan_sweep(name: str, runs: int = DEFAULT_RUNS, duration: float | None = None, *,
                cases: Sequence[str] | None = None, keep_root: str | Path | None = None) -> list[RunTask]:
     """Every task of a sweep, seed-major (environment 0 in every case, then 1, ...).
 
@@ -255,11 +255,8 @@ def plan_sweep(name: str, runs: int = 70, duration: float | None = None, *,
     ----------
     name : str
         A key of :data:`SWEEPS`.
-    runs : int, optional
-        Environments per case (seeds ``0 .. runs - 1``); default
-        :data:`DEFAULT_RUNS`, and with ``resume`` the count the sweep in
-        ``out`` was started with (its ``sweep.json``), so completing an
-        interrupted sweep needs no ``--runs``.
+    runs : int
+        Environments per case (seeds ``0 .. runs - 1``).
     duration : float, optional
         Mission length in simulated seconds (default: the preset's).
     cases : sequence of str, optional
@@ -838,9 +835,12 @@ def _outside_rows(rows: list[dict[str, Any]], spec: SweepSpec, runs: int,
     keys = _latest_by_key(rows)
     foreign = sorted({k[0] for k in keys if k[0] not in known})
     beyond = sum(1 for case, seed in keys if case in chosen and seed >= runs)
-    parts = ([f"{plural(len(foreign), 'case')} this sweep does not have ({', '.join(foreign[:3])}"
-              f"{', ...' if len(foreign) > 3 else ''})"] if foreign else []) + \
-            ([f"{plural(beyond, 'run')} of seeds {runs} and above (this table has {runs} per case)"] if beyond else [])
+    parts = []
+    if foreign:
+        parts.append(f"{plural(len(foreign), 'case')} this sweep does not have ({', '.join(foreign[:3])}"
+                     f"{', ...' if len(foreign) > 3 else ''})")
+    if beyond:
+        parts.append(f"{plural(beyond, 'run')} of seeds {runs} and above (this table has {runs} per case)")
     return f"rows of {' and '.join(parts)} are kept but left out of the table" if parts else None
 
 
