@@ -44,12 +44,14 @@ CLI; ``python -m missions.sitl`` runs it standalone.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import math
 import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -199,9 +201,6 @@ def _same_host(a: str, b: str) -> bool:
     The same address, or ``a`` unspecified (0.0.0.0 is this machine), or both on the loopback network
     (127.1 and localhost are 127.0.0.1's; the check compared the strings and let them through: review).
     """
-    import ipaddress
-    import socket
-
     try:
         ia, ib = (ipaddress.ip_address(socket.gethostbyname(h)) for h in (a, b))
     except (OSError, ValueError):
@@ -232,9 +231,11 @@ def plan_children(scenario: str, n_uavs: int, out: Path, *, base_port: int, spee
         gcs_extra.append("--no-figures")
     # the children start beside the simulator: until they first hear it they wait the launcher's start-up
     # time, not S (with a short S they left before a loaded machine had started the simulator)
-    lost = (["--sim-timeout", repr(float(sim_timeout))]
-            + (["--sim-start-timeout", repr(float(max(startup_timeout, sim_timeout)))] if startup_timeout else [])
-            if sim_timeout is not None else [])
+    lost: list[str] = []
+    if sim_timeout is not None:
+        lost += ["--sim-timeout", repr(float(sim_timeout))]
+        if startup_timeout:
+            lost += ["--sim-start-timeout", repr(float(max(startup_timeout, sim_timeout)))]
     children.append(Child("gcs", _child_argv("gcs", scenario, common, gcs_extra + lost, out, "gcs"), out))
     for n in range(1, n_uavs + 1):
         if n in external_agents:

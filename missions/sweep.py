@@ -97,9 +97,10 @@ DEFAULT_RUNS = 70
 #: Seconds between the progress lines of a sweep whose stderr is no terminal (a log, a CI job).
 PROGRESS_LOG_S = 60.0
 META_FILE = "sweep.json"
+#: The table files of a finished sweep (:func:`missions.report.write_outputs`), figures aside.
+_TABLE_FILES = ("results.csv", "results.json", "report.md")
 #: Files of a finished sweep; removed when a sweep (re)starts, written when it ends.
-FINAL_FILES = ("results.csv", "results.json", "report.md", "fig16_success_rate.png",
-               "fig24_link_probability.png", "fig25_fim.png")
+FINAL_FILES = (*_TABLE_FILES, "fig16_success_rate.png", "fig24_link_probability.png", "fig25_fim.png")
 _META_FORMAT = 1
 #: Simulated seconds of pending missions from which a sweep's wall time is a performance figure:
 #: only then is the host's speed timed before and after (``environment.reference_loop_s``, ~1 s each).
@@ -866,8 +867,7 @@ def _written_files(spec: SweepSpec, figures: bool) -> tuple[str, ...]:
     """The files this sweep writes: its record and its final files (:func:`missions.report.write_outputs`)."""
     from missions.report import figure_file
 
-    return (RUNS_FILE, META_FILE, "results.csv", "results.json", "report.md",
-            *(figure_file(k) for k in (spec.figures if figures else ())))
+    return (RUNS_FILE, META_FILE, *_TABLE_FILES, *(figure_file(k) for k in (spec.figures if figures else ())))
 
 
 def _init_dir(out: Path, meta: dict[str, Any]) -> None:
