@@ -33,7 +33,12 @@ el = 70 deg and by 21 % at 80 deg.  The filter uses the whitened product ``R^-1/
 whose azimuth row is ``[-sin az, 0, cos az, 0] / (r sigma)`` (``cos(el) / rho
 = 1 / r``): it stays finite at nadir, so the filter needs no cap.  Only the
 explicit ``R`` of :func:`bearing_noise_cov` caps ``cos(el)`` at
-:data:`COS_EL_MIN` to stay finite.
+:data:`COS_EL_MIN` to stay finite.  Nor is the innovation the azimuth and
+elevation differences, whose chart is singular at nadir (biased
+there, and turning a bearing from almost overhead the wrong way), but the
+rotation from the predicted ray to the measured one in the predicted
+ray's tangent plane (:func:`_innovation`): the same to first order, with
+``W`` its Jacobian, and isotropic with std ``sigma`` at any elevation.
 
 The position block of one bearing's Fisher information is
 ``(I_2 - u_h u_h^T) / (sigma r)^2`` where ``u_h`` is the horizontal part of the
@@ -407,7 +412,13 @@ def road_constrain(x: Sequence[float], P: Sequence[Sequence[float]],
     (at least 1 m).  Otherwise the state is returned unchanged.  Applied to
     every posterior (after the bearings of a time stamp), never in the
     prediction, so empty time stamps change nothing and the late-bearing
-    re-run stays exact.
+    re-run stays exact.  Each application fuses the two facts again as if
+    new, so over many time stamps on one road the constraint hardens: the
+    across-road position std falls from ``w / sqrt(3)`` towards 0 (measured
+    on a 5 m half width: 2.08, 0.87 and 0.29 m after 1, 10 and 100
+    applications), i.e. the target is held to the centre line, which is
+    where the simulated targets drive; a target driving off the centre
+    line would be estimated over-confidently across the road.
 
     Parameters
     ----------
@@ -779,14 +790,14 @@ def _line_of_sight(xn: float, xe: float,
     return lN, lE, lD, math.sqrt(rho2), math.sqrt(r2)
 
 
-def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float,
+def _contribution(xn: float, xe: float, p: Sequence[float], u: Sequence[float],
                   sigma: float) -> tuple[float, float, float, float, float] | None:
     """One bearing's information contribution at the linearisation point (eqs 39-40).
 
     Returns ``(A_nn, A_ne, A_ee, a_n, a_e)`` with ``A = W^T W`` and
     ``a = W^T nu_w`` on the position components, where ``W = R^-1/2 H`` and
-    ``nu_w = R^-1/2 (z - h(x))`` (azimuth innovation wrapped to [-pi, pi];
-    the two ends are the same angle).
+    ``nu_w`` the whitened innovation of :func:`_innovation` (the rotation
+    from the predicted unit line of sight to the measured one, ``u``).
     ``None`` when the geometry is degenerate (observer on the target).
 
     Scalar ``math`` on purpose: one bearing costs ~2 us this way, ~15 us as
@@ -796,37 +807,69 @@ def _contribution(xn: float, xe: float, p: Sequence[float], az: float, el: float
     if los is None:
         return None
     lN, lE, lD, rho, r = los
-    if rho > 0.0:
-        ca, sa = lN / rho, lE / rho
-    else:  # exactly at nadir: the atan2(0, 0) = 0 convention; the azimuth
-        ca, sa = 1.0, 0.0  # innovation gets weight cos(el) = 0, the information stays I / (r sigma)^2
-    az_hat = math.atan2(lE, lN)
-    el_hat = math.atan2(lD, rho)
+    ca, sa, se, ce = _los_angles(lN, lE, lD, rho, r)
     inv = 1.0 / (r * sigma)
-    se = lD / r
     # whitened Jacobian rows (position columns): az row (1/(r s))[-sa, ca]; el row -(se/(r s))[ca, sa]
     w00, w01 = -sa * inv, ca * inv
     w10, w11 = -se * ca * inv, -se * sa * inv
-    d_az = math.remainder(az - az_hat, 2.0 * math.pi)  # wrap to [-pi, pi]
-    nu0 = d_az * (rho / r) / sigma  # cos(el_hat) / sigma
-    nu1 = (el - el_hat) / sigma
+    nu0, nu1 = _innovation(u, ca, sa, se, ce, sigma)
     return (w00 * w00 + w10 * w10, w00 * w01 + w10 * w11, w01 * w01 + w11 * w11,
             w00 * nu0 + w10 * nu1, w01 * nu0 + w11 * nu1)
 
 
-def _residual2(xn: float, xe: float, p: Sequence[float], az: float, el: float, sigma: float) -> float | None:
-    """``|R^-1/2 (z - h(x))|^2`` of one bearing at the target position ``(xn, xe)`` (eqs 18, 42-43).
+def _los_angles(lN: float, lE: float, lD: float, rho: float, r: float) -> tuple[float, float, float, float]:
+    """``(cos az, sin az, sin el, cos el)`` of the line of sight ``(lN, lE, lD)``.
 
-    The same whitening as :func:`_contribution` (azimuth innovation wrapped,
-    weighted by ``cos(el_hat) / sigma``); None when the geometry is degenerate.
+    Exactly at nadir (``rho = 0``) the azimuth takes the ``atan2(0, 0) = 0``
+    convention: any orthonormal tangent basis serves, the information stays
+    ``I / (r sigma)^2``.
+    """
+    if rho > 0.0:
+        return lN / rho, lE / rho, lD / r, rho / r
+    return 1.0, 0.0, lD / r, rho / r
+
+
+def _innovation(u: Sequence[float], ca: float, sa: float, se: float, ce: float,
+                sigma: float) -> tuple[float, float]:
+    """Whitened innovation of a bearing: the measured unit line of sight ``u`` seen from the predicted one.
+
+    The rotation from the predicted line of sight ``u_hat`` to ``u`` in the
+    tangent basis ``e_az = (-sin az, cos az, 0)``, ``e_el = (-sin el cos az,
+    -sin el sin az, cos el)`` at the predicted azimuth and elevation: the
+    angle ``theta`` between the two rays along the direction of ``[u . e_az,
+    u . e_el]`` (whose length is ``sin theta``), over ``sigma``.  The
+    camera's two perpendicular errors of ``sigma`` are exactly such
+    rotations, isotropic and zero mean whatever the elevation.  To first
+    order this is the azimuth/elevation innovation ``R^-1/2 (z - h(x))`` of
+    eqs 42-43 (``[cos(el) wrap(az - az_hat), el - el_hat] / sigma``), whose
+    chart is singular at nadir: there the elevation error is biased (its
+    mean -0.27 sigma at 80 deg, -0.55 sigma at 85 deg) and a bearing from
+    almost overhead moved the estimate the wrong way.  ``W`` (the Jacobian
+    of eq 44, whitened) is the Jacobian of this residual too, so the
+    information ``A`` is unchanged.  The angle, not its sine, so a far
+    prior (rays tens of degrees apart) is pulled as far as by the angle
+    differences, not less.
+    """
+    un, ue, ud = u
+    t0 = ca * ue - sa * un
+    t1 = ce * ud - se * (ca * un + sa * ue)
+    s = math.sqrt(t0 * t0 + t1 * t1)  # sin(theta)
+    if s < 1e-12:
+        return t0 / sigma, t1 / sigma  # theta ~ sin(theta) (or the rays opposite: no direction to turn)
+    k = math.atan2(s, ce * (ca * un + sa * ue) + se * ud) / (s * sigma)  # theta / sin(theta) / sigma
+    return t0 * k, t1 * k
+
+
+def _residual2(xn: float, xe: float, p: Sequence[float], u: Sequence[float], sigma: float) -> float | None:
+    """``|nu_w|^2`` of one bearing at the target position ``(xn, xe)`` (eqs 18, 42-43).
+
+    The innovation of :func:`_contribution` (:func:`_innovation`); None when
+    the geometry is degenerate.
     """
     los = _line_of_sight(xn, xe, p)
     if los is None:
         return None
-    lN, lE, lD, rho, r = los
-    d_az = math.remainder(az - math.atan2(lE, lN), 2.0 * math.pi)
-    nu0 = d_az * (rho / r) / sigma
-    nu1 = (el - math.atan2(lD, rho)) / sigma
+    nu0, nu1 = _innovation(u, *_los_angles(*los), sigma)
     return nu0 * nu0 + nu1 * nu1
 
 
@@ -931,7 +974,7 @@ class _Fused:
     that accepted it has returned (a later removal then un-counts it);
     ``c`` caches its information contribution at the current linearisation.
     """
-    __slots__ = ("row", "b", "t", "p", "az", "el", "sigma", "alive", "committed", "c")
+    __slots__ = ("row", "b", "t", "p", "az", "el", "u", "sigma", "alive", "committed", "c")
 
     def __init__(self, row: int, b: Bearing, t: float, p: tuple[float, float, float],
                  az: float, el: float, sigma: float) -> None:
@@ -941,6 +984,8 @@ class _Fused:
         self.p = p
         self.az = az
         self.el = el
+        ce = math.cos(el)
+        self.u = (ce * math.cos(az), ce * math.sin(az), math.sin(el))  # unit line of sight, NED
         self.sigma = sigma
         self.alive = True
         self.committed = False
@@ -1422,7 +1467,7 @@ class TrackEstimator:
             xr = x0l.get(row)
             if xr is None:
                 xr = x0l[row] = ep.x0[row].tolist()
-            c = _contribution(xr[0], xr[2], f.p, f.az, f.el, f.sigma)
+            c = _contribution(xr[0], xr[2], f.p, f.u, f.sigma)
             if c is None:
                 self._reject_fused(f, "degenerate")
                 continue
@@ -1506,7 +1551,7 @@ class TrackEstimator:
             d = x - x0a
             total = float(d @ Y0 @ d)
             for f in fs:
-                r2 = _residual2(x[0], x[2], f.p, f.az, f.el, f.sigma)
+                r2 = _residual2(x[0], x[2], f.p, f.u, f.sigma)
                 if r2 is None:
                     return math.inf
                 total += r2
@@ -1516,7 +1561,7 @@ class TrackEstimator:
             dn, de = x[0] - x0r[0], x[2] - x0r[2]
             acc = [0.0] * 5
             for f in fs:
-                c = _contribution(x[0], x[2], f.p, f.az, f.el, f.sigma)
+                c = _contribution(x[0], x[2], f.p, f.u, f.sigma)
                 if c is None:
                     return None
                 acc[0] += c[0]
@@ -1646,7 +1691,11 @@ class TrackEstimator:
         return {i: (x[k], P[k]) for k, i in enumerate(ids)}
 
     def information(self, t: float | None = None) -> dict[int, _F64]:
-        """``{target_id: Y (4, 4)}``, the Fisher information ``P^-1`` at ``t`` (thesis eq 45)."""
+        """``{target_id: Y (4, 4)}``, the filter's information matrix ``P^-1`` at ``t``.
+
+        The EKF's stand-in for the Fisher information (thesis eq 45 bounds
+        it: ``P^-1 <= Y``, with equality for a linear-Gaussian model).
+        """
         ids, _, P = self.estimate_arrays(t)
         if not ids:
             return {}
@@ -1798,6 +1847,9 @@ def pcrlb(x_true_seq: ArrayLike, p_uav_seq: ArrayLike, meas_mask: ArrayLike, dt:
     information recursion is ``J_k = (Q + F J_{k-1}^-1 F^T)^-1 + sum_u
     m_ku H^T R^-1 H`` with the measurement information evaluated at the
     *true* states (:func:`position_information`), independent of any filter.
+    This is the bound along the one given trajectory (the information
+    conditioned on it), not Tichavsky's expectation over trajectories; for
+    the process noise averaged out, average the bounds of many runs.
 
     Parameters
     ----------

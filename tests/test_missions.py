@@ -38,10 +38,9 @@ def urban_runs(tmp_path_factory):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): RMSE 9.6-17.7 m on seeds 1-3, 20.5 m on seed 4 "
-                                       "and 23.2 m on seed 0 (one UAV holds two targets: one goes unseen 20-45 s, "
-                                       "another 55-88 s, errors up to 83 m); on seeds 10-19 the median is 24.8 m "
-                                       "and 2 of 10 are under 20 m (sessions 15-16)")
+@pytest.mark.xfail(strict=True, reason="not reached yet (issue 5): RMSE 10.1-17.9 m on seeds 1-4 and 49.9 m on "
+                                       "seed 0 (two UAVs for three targets: target 2 is off by more than 30 m "
+                                       "from 7 to 75 s, target 3 from 30 to 64 s, up to 177 m) (session 17)")
 def test_urban_2x3_tracks_all_targets_on_five_seeds(urban_runs):
     for seed, (summary, _) in urban_runs.items():
         assert summary["success"], f"seed {seed} failed at {summary['failure_time_s']} s"
@@ -220,24 +219,33 @@ def test_j2_single_j1_circles_j1_j2_reaches_the_target(tmp_path):
 
 
 def test_relay_2x1_comm_awareness_raises_link_probability_and_fim():
-    """Thesis Scenario II cases 1-2 (Figures 17-20): the thesis' beta alone, then with the relay roles."""
-    out = {}
-    for case, over in (("off", {"planner.comm_aware": False}),
-                       ("beta", {"planner.comm_aware": True, "planner.relays_max": 0}),
-                       ("relays", {"planner.comm_aware": True})):
-        s = load_scenario("relay-2x1", {**over, "mission.duration_s": 120.0})
-        m = Mission(s)
-        relayed = False
-        for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
-            m.step(k * m.dt)
-            relayed |= any(a.assignment.relay_point(u) is not None for u, a in m.agents.items())
-        out[case] = (m.gcs.station.summary(), relayed)
-    mean = {c: np.mean(list(v[0]["link_probability"].values())) for c, v in out.items()}
-    fim = {c: v[0]["fim_trace_cumulative"] for c, v in out.items()}
-    assert mean["beta"] > mean["off"] + 0.1 and fim["beta"] > fim["off"]
-    # one UAV of two relays for the other, far from the ground station: the link rises further
-    assert out["relays"][1] and not out["beta"][1] and not out["off"][1]
-    assert mean["relays"] > mean["beta"] + 0.05 and fim["relays"] > fim["off"]
+    """Thesis Scenario II cases 1-2 (Figures 17-20): the thesis' beta alone, then with the relay roles.
+
+    Means over three seeds (the camera noise and the radio's draws): on one
+    seed the gain of the relay role over beta alone ranged from 0.01 to 0.35.
+    """
+    link: dict[str, list[float]] = {"off": [], "beta": [], "relays": []}
+    fim: dict[str, list[float]] = {c: [] for c in link}
+    for seed in (1, 2, 3):
+        for case, over in (("off", {"planner.comm_aware": False}),
+                           ("beta", {"planner.comm_aware": True, "planner.relays_max": 0}),
+                           ("relays", {"planner.comm_aware": True})):
+            s = load_scenario("relay-2x1", {**over, "mission.duration_s": 120.0, "mission.seed": seed})
+            m = Mission(s)
+            relayed = False
+            for k in range(int(round(s.mission.duration_s / m.dt)) + 1):
+                m.step(k * m.dt)
+                relayed |= any(a.assignment.relay_point(u) is not None for u, a in m.agents.items())
+            # one UAV of two relays for the other, far from the ground station, only where the role is on
+            assert relayed == (case == "relays"), (seed, case)
+            summary = m.gcs.station.summary()
+            link[case].append(float(np.mean(list(summary["link_probability"].values()))))
+            fim[case].append(summary["fim_trace_cumulative"])
+    mean = {c: np.mean(v) for c, v in link.items()}
+    fim_mean = {c: np.mean(v) for c, v in fim.items()}
+    assert mean["beta"] > mean["off"] + 0.1 and fim_mean["beta"] > fim_mean["off"]
+    # the relay raises the link further (measured: 0.24, 0.47 and 0.60 for off, beta and relays)
+    assert mean["relays"] > mean["beta"] + 0.05 and fim_mean["relays"] > fim_mean["off"]
 
 
 def test_cli_run_and_bad_scenario(tmp_path):

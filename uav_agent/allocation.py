@@ -84,7 +84,9 @@ def cluster_targets(pos_ne: ArrayLike, eps_m: float) -> NDArray[np.int64]:
     eps_m : float
         Neighbourhood radius (``PlannerConfig.dbscan_eps_m``, one city
         block): two targets at most this far apart share a cluster, and clusters
-        chain through such pairs (``min_samples = 1``).
+        chain through such pairs (``min_samples = 1``).  That is
+        scikit-learn's ``<= eps``; the thesis says "less than one block",
+        which differs only for estimates exactly one block apart.
 
     Returns
     -------

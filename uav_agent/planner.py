@@ -14,8 +14,11 @@ point of the thesis):
   targets after step ``k`` relative to the total now.  ``-1`` means "no
   better than now" (prediction alone makes it a little worse), ``0`` would
   be perfect knowledge.  The step-to-step recursion is eq 46: predict with
-  the filter's model (:func:`cotrack.estimation.transition`,
-  :func:`cotrack.estimation.process_noise` over one period), then add the
+  the filter's constant-velocity model (:func:`cotrack.estimation.transition`,
+  :func:`cotrack.estimation.process_noise` over one period; on a road grid
+  with the road model's process noise and the means snapped to the roads,
+  but without the filter's branching at intersections, so the covariance of
+  a target about to turn grows more slowly here than in the filter), then add the
   predicted information of eq 47 from this UAV and the active peers, each
   term multiplied by the visibility ``alpha`` and the ground-station
   delivery probability ``beta``.
@@ -804,7 +807,7 @@ class Planner:
         self.sigma = float(cam.bearing_sigma_rad)  # floored: a noiseless camera's information is finite
         # each geometry sample stands for this many camera frames
         self.frames_per_sample = float(cam.rate_hz) * self.period / self.S
-        # road targets on the known map: the filter's road model and its process noise
+        # road targets on the known map: the road model's process noise (its branching is not modelled here)
         self.roads: RoadGrid | None = road_grid(scenario)
         q = scenario.estimator.process_noise_q if self.roads is None else scenario.estimator.road_process_noise_q
         self.F = transition(self.period)
