@@ -711,8 +711,12 @@ def _check_cross(s: Scenario, source: str) -> None:
     if s.gimbal.el_limits_deg[0] >= s.gimbal.el_limits_deg[1]:
         fail("gimbal.el_limits_deg", "min must be below max")
     if s.planner.lead_frames / s.camera.rate_hz >= s.planner.period_s:
-        fail("planner.lead_frames", f"must plan less than a control period ahead ({s.planner.period_s:g} s = "
-                                    f"{s.planner.period_s * s.camera.rate_hz:g} camera frames)")
+        # the three keys named: the one to change may be any (QA: a camera.rate_hz of 0.5 was blamed on
+        # planner.lead_frames alone, a key the user never set)
+        fail("planner.lead_frames", f"{s.planner.lead_frames} camera frame(s) at camera.rate_hz "
+                                    f"{s.camera.rate_hz:g} is {s.planner.lead_frames / s.camera.rate_hz:g} s, "
+                                    f"not less than the control period planner.period_s {s.planner.period_s:g} s: "
+                                    f"raise camera.rate_hz or planner.period_s, or lower planner.lead_frames")
 
 
 def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:

@@ -325,8 +325,9 @@ def service_parser(prog: str, description: str, *, epilog: str | None = None) ->
     p.add_argument("--peer-timeout", type=positive_float, default=PEER_TIMEOUT_S, metavar="S",
                    help=(f"wall seconds without a HEARTBEAT from an agent or the gcs before that peer is "
                          f"reported lost (default {PEER_TIMEOUT_S:g})" if is_sim else
-                         f"wall seconds without the simulator (or, for the gcs, an agent) before it is "
-                         f"reported lost and MAV_STATE_CRITICAL (default {PEER_TIMEOUT_S:g})"))
+                         f"wall seconds without the simulator{' or an agent' if prog == 'gcs' else ''} before "
+                         f"{'that peer is' if prog == 'gcs' else 'it is'} reported lost and MAV_STATE_CRITICAL "
+                         f"(default {PEER_TIMEOUT_S:g})"))
     p.add_argument("--signing-key", type=path_arg, metavar="FILE",
                    help="MAVLink 2 signing key file (64 hex digits or a passphrase); every service of "
                         "the SITL must use the same one (default: the scenario's mission.signing_key_file)")

@@ -65,7 +65,8 @@ __all__ = [
 
 #: The station's figures that open every mission summary (``cotrack run``, ``cotrack sitl``), in order.
 SUMMARY_FIELDS = ("success", "failure_time_s", "uncertainty_definition", "max_uncertainty_m", "per_target",
-                  "rmse_m", "nees_mean", "agents", "link_probability", "delivery_ratio", "fim_trace_cumulative")
+                  "rmse_m", "nees_mean", "bearings_fused", "agents", "link_probability", "delivery_ratio",
+                  "fim_trace_cumulative")
 
 
 def mission_summary_head(scenario: Any, station_summary: dict[str, Any]) -> dict[str, Any]:

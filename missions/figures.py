@@ -161,10 +161,15 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
         ax.plot(uav_ne[0, u, 1], uav_ne[0, u, 0], "o", color=c, ms=4)
         ax.plot(uav_ne[-1, u, 1], uav_ne[-1, u, 0], marker=_heading_marker(uav_ne[:, u]), color=c, ms=7,
                 ls="none")
+    names = [f"T{i}" for i in target_ids] if target_ids is not None else [f"T{t + 1}" for t in range(target_ne.shape[1])]
+    label_kw = {"textcoords": "offset points", "fontsize": 7, "clip_on": True}
     for t in range(target_ne.shape[1]):
         ax.plot(target_ne[:, t, 1], target_ne[:, t, 0], color="tab:blue", lw=1.2,
-                label="targets (truth)" if t == 0 else None)
+                label="targets (truth), Tn = target n" if t == 0 else None)
         ax.plot(target_ne[-1, t, 1], target_ne[-1, t, 0], "s", color="tab:blue", ms=4)
+        # the id, so the map's targets match the uncertainty figure's lines (QA: all alike, no id)
+        ax.annotate(names[t], (target_ne[-1, t, 1], target_ne[-1, t, 0]), xytext=(4, 3), color="tab:blue",
+                    **label_kw)
     if uav_ne.shape[1]:  # what the markers mean (UAV tracks start at the dot and end at the arrow)
         ax.plot([], [], "o", color="0.4", ms=4, label="UAV start")
         ax.plot([], [], ">", color="0.4", ms=6, label="UAV at the end, heading")
@@ -174,6 +179,8 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
         for t in range(est_ne.shape[0]):
             ax.plot(est_ne[t, 1], est_ne[t, 0], "x", color="tab:cyan", ms=6,
                     label="ground-station estimate, 3-sigma" if t == 0 else None)
+            if t < len(names) and np.all(np.isfinite(est_ne[t])):
+                ax.annotate(names[t], (est_ne[t, 1], est_ne[t, 0]), xytext=(4, -9), color="tab:cyan", **label_kw)
             if est_cov is not None:
                 _ellipse(ax, est_ne[t], est_cov[t], color="tab:cyan", lw=1.0)
     if ground_station_ne is not None:
@@ -273,6 +280,8 @@ def plot_w2(path: Path, per_uav: dict[int, tuple[np.ndarray, np.ndarray]]) -> Pa
     ax.set_ylim(-0.02, 1.0)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("w2")
+    ax.set_title("Weight of J2 per UAV at each plan (eq 53): 0 plans on information (J1) alone; up to 0.9\n"
+                 "drives to the most uncertain target of its cluster", fontsize=8, pad=20)  # above the legend
     _legend_above(ax, len(per_uav))  # the weights sit at 0 and at the top: no free corner
     return save_png(fig, path, tight_bbox=True)
 

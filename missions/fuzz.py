@@ -1120,7 +1120,8 @@ def fuzz_service(target: str, scenario: str = "urban-2x3", *, seconds: float = 5
             alive[f"process:{name}"] = pid_alive(int(pid))
         report.update({"fuzz_wall_s": round(fuzz_wall, 3), "rate_hz": round(tried / max(fuzz_wall, 1e-9), 1),
                        "normal_radio_rate_hz": None if normal_rate is None else round(normal_rate, 1),
-                       "speedup": speedup, "played_agent": own, "packets": {
+                       # a SITL it connected to runs at its own speedup, which the fuzzer does not know
+                       "speedup": speedup if connect is None else None, "played_agent": own, "packets": {
             "tried": tried, "valid": valid, "valid_share": round(valid / tried, 4) if tried else None,
             "by_kind": dict(sorted(packets.items())), "by_port": dict(sorted(by_port.items()))},
             "alive": alive, "telemetry": {"attitude_samples": attitude["samples"],
@@ -1265,10 +1266,14 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the fuzzer's random generator (default 0)")
     p.add_argument("--signing-key", type=path_arg, metavar="FILE",
                    help="sign the SITL and the fuzzer's valid frames with this key")
-    p.add_argument("--scenario", default="urban-2x3", help="scenario preset or file (default urban-2x3)")
+    p.add_argument("--scenario", default="urban-2x3",
+                   help="scenario preset or file (default urban-2x3); with --connect it must be the running "
+                        "SITL's (its vehicles and ports)")
     p.add_argument("--rate", type=float, default=400.0, metavar="HZ",
                    help="datagrams per second against a service (default 400; floods burst above it)")
-    p.add_argument("--speedup", type=float, default=2.0, help="speedup of the SITL the fuzzer starts (default 2)")
+    p.add_argument("--speedup", type=float, default=2.0,
+                   help="speedup of the SITL the fuzzer starts (default 2; not used with --connect, and the "
+                        "report's speedup is then null)")
     p.add_argument("--max-packets", type=int, metavar="N", help="stop after N datagrams")
     p.add_argument("--per-frame", type=int, default=40, metavar="N", help="cores: fuzz cases per frame (default 40)")
     p.add_argument("--connect", type=int, metavar="B", help="fuzz a SITL already running at base port B")

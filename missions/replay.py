@@ -272,8 +272,7 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
                                 f"output directory of `cotrack run` or `cotrack sitl`)")
     for name in ("estimator.json", "priors.csv", "bearings.csv", "estimates.csv"):
         if not (d / name).is_file():
-            raise FileNotFoundError(f"{d / name}: missing (is {d} the output directory of `cotrack run` or "
-                                    f"`cotrack sitl`?)")
+            raise FileNotFoundError(f"{d / name}: missing ({_why_no_record(d)})")
     start = _read_start(d / "estimator.json")
     cfg = start.cfg
     records: list[Any] = [start, *_read_priors(d / "priors.csv", cfg)]
@@ -300,6 +299,20 @@ def replay_dir(run_dir: str | Path) -> dict[str, Any]:
             "missing_in_replay": in_record, "missing_in_record": in_replay, "missing": in_record + in_replay,
             "max_abs_diff_x": dx, "max_abs_diff_P": dP,
             "match": in_record == 0 and in_replay == 0 and dx < 1e-9 and dP < 1e-9}
+
+
+def _why_no_record(d: Path) -> str:
+    """Why ``d`` has no filter record, as far as its ``summary.json`` tells."""
+    try:
+        summary = json.loads((d / "summary.json").read_bytes())
+    except (OSError, ValueError):
+        summary = None
+    sitl = summary.get("sitl") if isinstance(summary, dict) else None
+    if isinstance(sitl, dict) and sitl.get("complete") is False:
+        # the gcs writes the record as it stops; a SITL run stopped before that has the station's journal
+        return (f"{d} is a SITL run stopped before the ground station wrote its filter record "
+                f"(summary.json: sitl.complete false); {d / 'station_journal.csv'} holds what the station had")
+    return f"is {d} the output directory of `cotrack run` or `cotrack sitl`?"
 
 
 def replay_line(run_dir: str | Path, result: dict[str, Any]) -> str:

@@ -136,12 +136,14 @@ def plot_success_rate(path: Path, table: dict[str, Any]) -> Path:
     objectives = [o for o in ("j1", "j1+j2") if any(c["objective"] == o for c in table["cases"])]
     for j, obj in enumerate(objectives):
         cs = sorted((c for c in table["cases"] if c["objective"] == obj), key=lambda c: c["sensing_range_m"])
-        x = np.array([c["sensing_range_m"] for c in cs]) + (j - 0.5) * 4.0  # side by side, bars readable
+        x = np.array([c["sensing_range_m"] for c in cs]) + (j - 0.5) * 8.0  # side by side, bars readable
         y = np.array([_nan(c["success_rate"]) for c in cs]) * 100
         lo = np.array([_nan(c["success_ci"][0]) for c in cs]) * 100
         hi = np.array([_nan(c["success_ci"][1]) for c in cs]) * 100
         label = {"j1": "$J_1$", "j1+j2": "$J_1 + J_2$ (proposed)"}[obj]
-        ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=4, color=_COLOUR[obj], label=label)
+        # J1 open squares, J1 + J2 filled dots: equal rates stay two markers (QA: J1 was hidden behind J1 + J2)
+        ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="s" if obj == "j1" else "o", capsize=4, color=_COLOUR[obj],
+                    mfc="white" if obj == "j1" else _COLOUR[obj], label=label)
     ax.set_xlabel("sensing range [m]")
     ax.set_ylabel("mission success rate [%]")
     ax.set_ylim(-2, 102)
@@ -211,8 +213,11 @@ def plot_fim(path: Path, table: dict[str, Any]) -> Path:
         mean = np.array([_nan(v) for v in series["mean"]])
         lo = np.array([_nan(v) for v in series["p10"]])
         hi = np.array([_nan(v) for v in series["p90"]])
-        ax.fill_between(t, lo, hi, color=colour, alpha=0.15, linewidth=0)
-        ax.plot(t, mean, color=colour, label=f"{_s2_label(c)}: mean, 10-90 % band")
+        band = int(c.get("runs") or 0) >= 2  # one environment has no spread: no band, and the legend says so
+        if band:
+            ax.fill_between(t, lo, hi, color=colour, alpha=0.15, linewidth=0)
+        ax.plot(t, mean, color=colour,
+                label=f"{_s2_label(c)}: " + ("mean, 10-90 % band" if band else "one environment, no band"))
     ax.set_xlabel("time [s]")
     ax.set_ylabel(r"cumulative $\sum$ trace of position FIM [1/m$^2$]")
     ax.grid(True, alpha=0.3)

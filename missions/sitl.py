@@ -531,7 +531,10 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         def on_signal(signum: int, frame: Any) -> None:
             raise _Stop(signum)
 
-        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        # a signal ignored at start stays ignored, as for `cotrack run` (a script's `cotrack sitl ... &` job
+        # has SIGINT ignored, so a Ctrl-C meant for the script's foreground command does not stop it)
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)
+               if signal.getsignal(sig) is not signal.SIG_IGN}
         wall0 = time.monotonic()
         bar = None
         try:
@@ -840,10 +843,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--restart", action="store_true",
                    help="start a dead uav_agent or gcs again (appending to its log, tlog and journal) instead of "
                         "stopping the mission; the simulator owns the clock and is never restarted")
-    p.add_argument("--max-restarts", type=int, default=3, metavar="N",
-                   help="restarts allowed per process with --restart (default 3)")
-    p.add_argument("--restart-delay", type=float, default=0.0, metavar="S",
-                   help="wall seconds between a death and the restart (default 0)")
+    p.add_argument("--max-restarts", type=int, default=None, metavar="N",
+                   help="with --restart: restarts allowed per process (default 3)")
+    p.add_argument("--restart-delay", type=float, default=None, metavar="S",
+                   help="with --restart: wall seconds between a death and the restart (default 0)")
     p.add_argument("--external-agent", type=int, action="append", default=[], metavar="N",
                    help="do not start UAV N's agent: another process plays it (repeatable)")
     p.add_argument("--plan-inline", action="store_true",
@@ -873,6 +876,14 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and value > 0):
             print(f"{prog}: error: {flag} must be positive and finite (got {value})", file=sys.stderr)
             return svc.EXIT_USAGE
+    if not args.restart and (args.max_restarts is not None or args.restart_delay is not None):
+        # without --restart they change nothing: a forgotten --restart would go unnoticed (QA)
+        given = " and ".join(f for f, v in (("--max-restarts", args.max_restarts),
+                                             ("--restart-delay", args.restart_delay)) if v is not None)
+        print(f"{prog}: error: {given} go{'es' if ' and ' not in given else ''} with --restart", file=sys.stderr)
+        return svc.EXIT_USAGE
+    args.max_restarts = 3 if args.max_restarts is None else args.max_restarts
+    args.restart_delay = 0.0 if args.restart_delay is None else args.restart_delay
     if args.max_restarts < 0:
         print(f"{prog}: error: --max-restarts must not be negative (got {args.max_restarts})", file=sys.stderr)
         return svc.EXIT_USAGE
@@ -924,8 +935,13 @@ def _print_summary(summary: dict[str, Any], out: str | Path | None, figures: boo
         print(f"  max uncertainty {summary['max_uncertainty_m']:.1f} m, RMSE {summary['rmse_m']:.1f} m, "
               f"NEES {summary['nees_mean']:.2f}")
     sitl = summary.get("sitl", {})
-    print(f"  {summary['sim_s']:g} s simulated in {summary['wall_s']:.1f} s wall "
-          f"(achieved {sitl.get('achieved_speedup')}x), failsafe entries {summary.get('failsafe_entries')}")
+    achieved = sitl.get("achieved_speedup")
+    # the mission clock's own wall time beside the whole run's: start-up and shutdown are in the latter
+    # (QA: "30 s simulated in 11.9 s wall (achieved 4.996x)" read as 2.5x)
+    clock = (f"{summary['sim_s'] / achieved:.1f} s on the mission clock, "
+             if isinstance(achieved, (int, float)) and achieved > 0 else "")
+    print(f"  {summary['sim_s']:g} s simulated at {achieved}x ({clock}{summary['wall_s']:.1f} s wall with "
+          f"start-up and shutdown), failsafe entries {summary.get('failsafe_entries')}")
     late = sitl.get("deadline") or {}
     if late.get("frames_missed") or late.get("stalls"):  # the mission did not run on its schedule
         print(f"  frames started late: {late.get('frames_missed')} of {late.get('frames')}"

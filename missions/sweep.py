@@ -897,6 +897,22 @@ def _worker_fn(runner: Runner | None) -> Callable[[RunTask], dict[str, Any]]:
     return fn if runner is None else functools.partial(fn, runner=runner)
 
 
+def _recorded_meta(out_dir: Path) -> dict[str, Any]:
+    """``out_dir``'s ``sweep.json`` as an object, or {} (none, unreadable, or no object: :func:`_check_dir`'s
+    to report)."""
+    try:
+        meta = json.loads((out_dir / META_FILE).read_bytes())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def _recorded_duration(out_dir: Path) -> float | None:
+    """The mission length the sweep in ``out_dir`` was started with (its ``sweep.json``), or None."""
+    d = _recorded_meta(out_dir).get("duration_s")
+    return float(d) if isinstance(d, (int, float)) and not isinstance(d, bool) and 0 < d < math.inf else None
+
+
 def _recorded_runs(out_dir: Path) -> int | None:
     """The runs per case of the sweep in ``out_dir``, or None (nothing there).
 
@@ -905,10 +921,7 @@ def _recorded_runs(out_dir: Path) -> int | None:
     ``--resume`` of such a folder took the default 70). Read-only and never
     raising: a damaged record is :func:`_check_dir`'s to report.
     """
-    try:
-        runs = json.loads((out_dir / META_FILE).read_bytes()).get("runs")
-    except (OSError, ValueError, AttributeError):  # none, unreadable, or no object
-        runs = None
+    runs = _recorded_meta(out_dir).get("runs")
     if isinstance(runs, int) and not isinstance(runs, bool) and runs >= 1:
         return runs
     try:
@@ -944,9 +957,11 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
         refused, as on every command line).
     resume : bool
         Keep the runs already in ``out/runs.jsonl`` and run only the missing
-        ones (and those recorded as errors).
+        ones (and those recorded as errors); refused where ``out`` holds no
+        sweep (neither ``runs.jsonl`` nor ``sweep.json``).
     duration : float, optional
-        Mission length in simulated seconds (default: the preset's).
+        Mission length in simulated seconds (default: the preset's; with
+        ``resume`` the length the sweep in ``out`` was started with).
     progress : bool
         A rich progress bar with the time left, on stderr.
     log_every_s : float, optional
@@ -988,9 +1003,15 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     if out is not None and str(out) == "":  # Path("") is the working directory: an unset "$OUT" would write there
         raise SweepError("--out: an empty path names nothing (leave the option out for out/sweep-NAME)")
     out_dir = Path(out) if out is not None else Path("out") / f"sweep-{name}"
+    if resume and not any((out_dir / f).exists() for f in (RUNS_FILE, META_FILE)):
+        # a mistyped --out would start a whole sweep (560 missions of 180 s for scenario-1) in silence
+        raise SweepError(f"--resume: {out_dir} holds no sweep to resume (no {RUNS_FILE} or {META_FILE}); "
+                         f"leave out --resume to start one there")
     recorded = _recorded_runs(out_dir) if resume else None
     if runs is None:
         runs = recorded or DEFAULT_RUNS
+    if resume and duration is None:  # like the count: completing a sweep needs only --resume and --out
+        duration = _recorded_duration(out_dir)
     _check_count(runs, "--runs")
     if workers is not None and executor is None and not scheduler:
         _check_count(workers, "--workers")
@@ -1228,10 +1249,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds allowed to reach the scheduler (default 5)")
     p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory (default out/sweep-NAME)")
     p.add_argument("--resume", action="store_true",
-                   help="keep the runs in DIR/runs.jsonl and run only the missing ones (and errors)")
+                   help="keep the runs in DIR/runs.jsonl and run only the missing ones (and errors), with "
+                        "the sweep's own --runs and --duration unless given; DIR must hold a sweep")
     p.add_argument("--json", action="store_true", help="print the aggregated table as one JSON object")
     p.add_argument("--duration", type=float, metavar="S", help="mission length in simulated seconds "
-                                                                "(default: the preset's)")
+                                                                "(default: the preset's; with --resume the "
+                                                                "sweep's own)")
     p.add_argument("--cases", metavar="ID[,ID...]", type=lambda v: [c.strip() for c in v.split(",") if c.strip()],
                    help="run only these cases (ids as in runs.jsonl, e.g. range150-j1,range150-j1+j2)")
     p.add_argument("--keep-runs", action="store_true",

@@ -269,6 +269,16 @@ def test_sitl_refuses_restart_settings_it_cannot_keep(flag, value, says, capsys,
     assert not (tmp_path / "s").exists()
 
 
+def test_sitl_refuses_restart_settings_without_restart(capsys, tmp_path):
+    """--max-restarts or --restart-delay alone changed nothing: a forgotten --restart went unnoticed (QA)."""
+    for extra, says in ((["--max-restarts", "5"], "--max-restarts goes with --restart"),
+                        (["--restart-delay", "2", "--max-restarts", "1"], "--max-restarts and --restart-delay go "
+                                                                         "with --restart")):
+        assert main(["sitl", "urban-2x3", *extra, "--out", str(tmp_path / "s")]) == 2
+        assert capsys.readouterr().err.strip() == f"cotrack sitl: error: {says}"
+    assert not (tmp_path / "s").exists()
+
+
 @pytest.mark.parametrize("argv, says", [
     (["keygen", ""], "cotrack keygen: error: no key file named"),
     (["mavlink", "install-dialect", "--dir", ""], "cotrack mavlink install-dialect: error: --dir names no folder"),
@@ -320,6 +330,16 @@ def test_replay_of_a_folder_that_is_not_there_says_so(capsys, tmp_path):
         assert main(["replay", str(d)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"cotrack replay: error: {d}: {why} (replay reads the output directory"), err
+
+
+def test_replay_of_a_stopped_sitl_run_says_why_it_has_no_record(capsys, tmp_path):
+    """A SITL run stopped by Ctrl-C has a summary but no filter record: said so, not "is DIR a run's folder?" (QA)."""
+    d = tmp_path / "sitl"
+    d.mkdir()
+    (d / "summary.json").write_text(json.dumps({"success": None, "sitl": {"complete": False}}))
+    assert main(["replay", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "stopped before the ground station wrote its filter record" in err and "station_journal.csv" in err, err
 
 
 def test_sitl_refuses_a_forward_into_its_own_port_plan(capsys, tmp_path):

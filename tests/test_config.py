@@ -194,8 +194,12 @@ def test_cli_lists_presets():
 
 def test_plan_lead_must_be_shorter_than_a_period():
     assert load_scenario("urban-2x3", {"planner.lead_frames": 19}).planner.lead_frames == 19
-    with pytest.raises(ConfigError, match=r"planner.lead_frames: must plan less than a control period ahead"):
+    with pytest.raises(ConfigError, match=r"planner.lead_frames: 20 camera frame\(s\) at camera.rate_hz 10 is 2 s, "
+                                          r"not less than the control period planner.period_s 2 s"):
         load_scenario("urban-2x3", {"planner.lead_frames": 20})
+    # a slow camera alone: the message names its key too
+    with pytest.raises(ConfigError, match=r"camera.rate_hz 0.5 is 2 s.*raise camera.rate_hz"):
+        load_scenario("urban-2x3", {"camera.rate_hz": 0.5})
 
 
 @pytest.mark.parametrize("name", ["städte", "東京 テスト", "A\u00a0B", "東京\u3000区", "\u0645\u06cc\u200c\u0634\u0648\u062f",

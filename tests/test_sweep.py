@@ -872,6 +872,32 @@ def test_resume_without_runs_completes_the_sweep_it_finds(monkeypatch: pytest.Mo
     assert rc == 0 and json.loads(stdout)["runs_per_case"] == 3 and "nothing left to run" in err, err
 
 
+def test_resume_needs_a_sweep_and_takes_its_duration(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """--resume into a folder with no sweep is refused, nothing run (a mistyped --out started all 560
+    missions); without --duration it completes the sweep at its own length (QA: the advice printed after
+    Ctrl-C, "run it again with --resume", failed with "a different sweep (duration_s ...)")."""
+    ran: list[int] = []
+
+    def counted(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
+        ran.append(scenario.mission.seed)
+        return quick_summary(scenario, out_dir, **kw)
+
+    quick_sweep(monkeypatch, runner=counted)
+    rc, _, err = _main(["scenario-1", "--resume", "--out", str(tmp_path / "typo")], capsys)
+    assert rc == 2 and "holds no sweep to resume" in err and not (tmp_path / "typo").exists(), err
+    assert not ran
+    rc, _, err = _main(["scenario-1", "--runs", "2", "--duration", "4", "--cases", "range300-j1", "--out",
+                        str(tmp_path / "s")], capsys)
+    assert rc == 0, err
+    rows = tmp_path / "s" / sweep.RUNS_FILE
+    rows.write_text(rows.read_text().splitlines(keepends=True)[0])  # as if killed after 1 of 2
+    rc, stdout, err = _main(["scenario-1", "--cases", "range300-j1", "--out", str(tmp_path / "s"), "--resume",
+                             "--json"], capsys)
+    assert rc == 0 and "1 run in" in err, err
+    assert {r["sim_s"] for r in sweep.read_rows(rows)} == {4.0}
+
+
 def test_folders_in_the_way_are_refused_before_any_mission(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """A folder where results.csv goes, or a file where --keep-runs puts a run's folder: exit 2 before any
