@@ -38,7 +38,8 @@ elevation differences, whose chart is singular at nadir (biased
 there, and turning a bearing from almost overhead the wrong way), but the
 rotation from the predicted ray to the measured one in the predicted
 ray's tangent plane (:func:`_innovation`): the same to first order, with
-``W`` its Jacobian, and isotropic with std ``sigma`` at any elevation.
+``W`` its Jacobian at zero innovation (up to sign), and isotropic with std
+``sigma`` at any elevation.
 
 The position block of one bearing's Fisher information is
 ``(I_2 - u_h u_h^T) / (sigma r)^2`` where ``u_h`` is the horizontal part of the
@@ -844,8 +845,11 @@ def _innovation(u: Sequence[float], ca: float, sa: float, se: float, ce: float,
     eqs 42-43 (``[cos(el) wrap(az - az_hat), el - el_hat] / sigma``), whose
     chart is singular at nadir: there the elevation error is biased (its
     mean -0.27 sigma at 80 deg, -0.55 sigma at 85 deg) and a bearing from
-    almost overhead moved the estimate the wrong way.  ``W`` (the Jacobian
-    of eq 44, whitened) is the Jacobian of this residual too, so the
+    almost overhead moved the estimate the wrong way.  ``-W`` (``W`` the
+    Jacobian of eq 44, whitened) is this residual's Jacobian at zero
+    innovation, and everywhere ``W^T nu = -grad |nu|^2 / 2`` exactly (the
+    tangent basis turning with the predicted ray moves ``nu`` only across
+    itself), so the update is a Gauss-Newton step on ``|nu|^2`` and the
     information ``A`` is unchanged.  The angle, not its sine, so a far
     prior (rays tens of degrees apart) is pulled as far as by the angle
     differences, not less.
@@ -1507,7 +1511,8 @@ class TrackEstimator:
         """Iterated EKF update of one row: the MAP estimate by damped Gauss-Newton.
 
         The EKF update is one Gauss-Newton step on the MAP cost ``J(x) =
-        (x - x0)^T P0^-1 (x - x0) + sum_b |R^-1/2 (z_b - h(x))|^2`` from the
+        (x - x0)^T P0^-1 (x - x0) + sum_b |nu_b(x)|^2`` (``nu_b`` the whitened
+        innovation of :func:`_innovation`, evaluated at ``x``) from the
         prior mean (Bell and Cathey, IEEE TAC 1993).  Re-acquiring a target
         after a long gap (a prior of tens of metres, bearings from a UAV
         almost overhead) is far outside the linear regime, and the plain

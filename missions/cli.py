@@ -225,8 +225,9 @@ def _print_summary(summary: dict[str, Any], out: str | None, no_figures: bool = 
     print(f"  max uncertainty {summary['max_uncertainty_m']:.1f} m, RMSE {summary['rmse_m']:.1f} m, "
           f"NEES {summary['nees_mean']:.2f}" if summary["rmse_m"] is not None else "  no estimate scored")
     if summary.get("bearings_fused") == 0 and summary["rmse_m"] is not None:
-        # the scores are those of the priors alone (QA: "RMSE 0.0 m" read as perfect tracking)
-        print("  no bearing reached the ground station's filter: its estimates are the targets' priors")
+        from missions.text import PRIORS_ONLY
+
+        print(PRIORS_ONLY)
     lp = summary["link_probability"]
     if lp:
         print("  link probability to the ground station: "

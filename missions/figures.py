@@ -143,8 +143,9 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
     est_ne, est_cov : (T, 2), (T, 2, 2) final estimates of the ground station
     relay_paths : per UAV, node indices of its best path (0 = ground station,
         u + 1 = UAV u) at the final time
-    target_ids : the targets' ids, in ``est_ne``'s order (labels of the
-        estimates whose ellipse is larger than the map)
+    target_ids : the targets' ids, in ``target_ne``'s and ``est_ne``'s order:
+        each truth track and estimate is labelled ``T<id>`` (default: 1, 2, ...),
+        as are the estimates whose ellipse is larger than the map
     """
     fig = new_figure()
     ax = fig.add_subplot(1, 1, 1)
@@ -205,8 +206,7 @@ def plot_map(path: Path, *, buildings: np.ndarray, road_spacing_m: float, size_m
                 continue
             major = 3.0 * math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))
             if 2.0 * major > view:
-                name = f"T{target_ids[t]}" if target_ids is not None else f"estimate {t + 1}"
-                ax.plot([], [], "x", color="tab:cyan", ms=6, label=f"{name}: 3-sigma {major:.0f} m, beyond the map")
+                ax.plot([], [], "x", color="tab:cyan", ms=6, label=f"{names[t]}: 3-sigma {major:.0f} m, beyond the map")
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")

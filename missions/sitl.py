@@ -67,7 +67,7 @@ from cotrack.argtypes import path_arg
 from cotrack.files import RUN_OUTPUTS, claim_output_dir, folder_in_the_way, os_error_text, output_dir_refusal
 from cotrack.nodes import merge_rejections
 from missions.interrupts import exit_code, signal_number
-from missions.text import plural, simulated_time_bar
+from missions.text import PRIORS_ONLY, plural, simulated_time_bar
 
 __all__ = ["SitlError", "Child", "run_sitl", "merge_summary", "register", "build_parser", "main", "benchmark",
            "BENCH_SPEEDUPS", "EXIT_CHILD_FAILED", "pid_alive"]
@@ -531,10 +531,11 @@ def run_sitl(scenario: str, *, speedup: float = 1.0, duration: float | None = No
         def on_signal(signum: int, frame: Any) -> None:
             raise _Stop(signum)
 
-        # a signal ignored at start stays ignored, as for `cotrack run` (a script's `cotrack sitl ... &` job
-        # has SIGINT ignored, so a Ctrl-C meant for the script's foreground command does not stop it)
+        # SIGINT ignored at start stays ignored, as for `cotrack run` (a script's `cotrack sitl ... &` job
+        # has SIGINT ignored, so a Ctrl-C meant for the script's foreground command does not stop it);
+        # SIGTERM always stops it cleanly, as it stops `cotrack run`
         old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)
-               if signal.getsignal(sig) is not signal.SIG_IGN}
+               if sig == signal.SIGTERM or signal.getsignal(sig) is not signal.SIG_IGN}
         wall0 = time.monotonic()
         bar = None
         try:
@@ -934,13 +935,15 @@ def _print_summary(summary: dict[str, Any], out: str | Path | None, figures: boo
     if summary.get("rmse_m") is not None:
         print(f"  max uncertainty {summary['max_uncertainty_m']:.1f} m, RMSE {summary['rmse_m']:.1f} m, "
               f"NEES {summary['nees_mean']:.2f}")
+        if summary.get("bearings_fused") == 0:
+            print(PRIORS_ONLY)
     sitl = summary.get("sitl", {})
     achieved = sitl.get("achieved_speedup")
     # the mission clock's own wall time beside the whole run's: start-up and shutdown are in the latter
     # (QA: "30 s simulated in 11.9 s wall (achieved 4.996x)" read as 2.5x)
-    clock = (f"{summary['sim_s'] / achieved:.1f} s on the mission clock, "
-             if isinstance(achieved, (int, float)) and achieved > 0 else "")
-    print(f"  {summary['sim_s']:g} s simulated at {achieved}x ({clock}{summary['wall_s']:.1f} s wall with "
+    timed = isinstance(achieved, (int, float)) and achieved > 0
+    clock = f"at {achieved}x ({summary['sim_s'] / achieved:.1f} s on the mission clock, " if timed else "("
+    print(f"  {summary['sim_s']:g} s simulated {clock}{summary['wall_s']:.1f} s wall with "
           f"start-up and shutdown), failsafe entries {summary.get('failsafe_entries')}")
     late = sitl.get("deadline") or {}
     if late.get("frames_missed") or late.get("stalls"):  # the mission did not run on its schedule

@@ -596,10 +596,13 @@ def _latest_by_key(rows: Iterable[dict[str, Any]]) -> dict[tuple[str, int], dict
     return out
 
 
-def _meta(spec: SweepSpec, scen: dict[str, Scenario], duration: float | None, runs: int) -> dict[str, Any]:
-    # "runs" is what --resume completes without --runs; it is not checked on resume (a larger --runs
-    # extends a sweep, a smaller one reports part of it)
+def _meta(spec: SweepSpec, scen: dict[str, Scenario], duration: float | None, runs: int,
+          cases_asked: list[str] | None = None) -> dict[str, Any]:
+    # "runs" and "cases_asked" (None: every case) are what --resume completes without --runs and --cases;
+    # neither is checked on resume (a larger --runs or another case extends a sweep, a smaller one reports
+    # part of it)
     return {"format": _META_FORMAT, "sweep": spec.name, "preset": spec.preset, "runs": runs,
+            "cases_asked": cases_asked,
             "duration_s": next(iter(scen.values())).mission.duration_s,
             "cases": {c.case_id: c.overrides for c in spec.cases},
             "config_sha256_seed0": {cid: config_sha256(s) for cid, s in scen.items()}}
@@ -798,7 +801,9 @@ def _check_dir(out: Path, meta: dict[str, Any], resume: bool,
     if rows and not resume:
         raise SweepError(f"{runs_path} already holds {plural(len(rows), 'run')}: pass --resume to complete "
                          f"that sweep, or choose another --out")
-    if not rows:
+    # a resume checks the record even before the first row (a sweep stopped in its first minutes): another
+    # sweep's record was taken over, its count and length with it (review)
+    if not rows and not (resume and meta_path.exists()):
         return rows, unreadable
     if not meta_path.exists():
         raise SweepError(f"{runs_path} has runs but no {META_FILE}; cannot tell which sweep they belong to")
@@ -913,6 +918,22 @@ def _recorded_duration(out_dir: Path) -> float | None:
     return float(d) if isinstance(d, (int, float)) and not isinstance(d, bool) and 0 < d < math.inf else None
 
 
+def _recorded_cases(meta: dict[str, Any]) -> list[str] | None:
+    """The case ids a recorded sweep was asked for (its ``sweep.json``'s ``cases_asked``), None for all."""
+    cases = meta.get("cases_asked")
+    return list(cases) if isinstance(cases, list) and cases and all(isinstance(c, str) for c in cases) else None
+
+
+def _merged_cases(before: list[str] | None, asked: Sequence[str] | None, known: bool) -> list[str] | None:
+    """The cases a sweep's record keeps: those asked now and before (None, every case, absorbs the rest).
+
+    ``known``: the record said what it was asked for (one written before ``cases_asked`` existed did not).
+    """
+    if asked is None or (known and before is None):
+        return None
+    return [*(before or []), *(c for c in asked if c not in (before or []))]
+
+
 def _recorded_runs(out_dir: Path) -> int | None:
     """The runs per case of the sweep in ``out_dir``, or None (nothing there).
 
@@ -958,7 +979,9 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     resume : bool
         Keep the runs already in ``out/runs.jsonl`` and run only the missing
         ones (and those recorded as errors); refused where ``out`` holds no
-        sweep (neither ``runs.jsonl`` nor ``sweep.json``).
+        sweep (neither ``runs.jsonl`` nor ``sweep.json``) or another sweep.
+        ``runs``, ``duration`` and ``cases`` not given are the recorded
+        sweep's.
     duration : float, optional
         Mission length in simulated seconds (default: the preset's; with
         ``resume`` the length the sweep in ``out`` was started with).
@@ -1007,11 +1030,18 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
         # a mistyped --out would start a whole sweep (560 missions of 180 s for scenario-1) in silence
         raise SweepError(f"--resume: {out_dir} holds no sweep to resume (no {RUNS_FILE} or {META_FILE}); "
                          f"leave out --resume to start one there")
-    recorded = _recorded_runs(out_dir) if resume else None
+    rec = _recorded_meta(out_dir) if resume else {}
+    if (rec.get("sweep"), rec.get("preset")) != (spec.name, spec.preset):
+        rec = {}  # none, or another sweep's record (which _check_dir refuses): nothing of it is taken
+    recorded = _recorded_runs(out_dir) if rec else None
     if runs is None:
         runs = recorded or DEFAULT_RUNS
-    if resume and duration is None:  # like the count: completing a sweep needs only --resume and --out
+    # like the count, the mission length and the cases asked: completing a sweep needs only --resume and --out
+    if rec and duration is None:
         duration = _recorded_duration(out_dir)
+    asked_before = _recorded_cases(rec)
+    if rec and cases is None:
+        cases = asked_before
     _check_count(runs, "--runs")
     if workers is not None and executor is None and not scheduler:
         _check_count(workers, "--workers")
@@ -1027,7 +1057,8 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     expected = {t.key: config_sha256(t.scenario) for t in tasks}
     # the record keeps the largest count asked for: a resume with a smaller --runs reports part of the
     # sweep and must not shrink what a later plain --resume completes (review)
-    meta = _meta(spec, scen, duration, max(runs, recorded or 0))
+    meta = _meta(spec, scen, duration, max(runs, recorded or 0),
+                 _merged_cases(asked_before if rec else None, cases, known="cases_asked" in rec))
     missing = [p for p in (out_dir, *out_dir.parents) if not p.exists()]  # what the claim below creates
     # a place no file can be made in, or a folder where a final file goes: refused like a bad option
     why = output_dir_refusal(out_dir, files=_written_files(spec, figures))
@@ -1250,7 +1281,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", type=path_arg, help="output directory (default out/sweep-NAME)")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs in DIR/runs.jsonl and run only the missing ones (and errors), with "
-                        "the sweep's own --runs and --duration unless given; DIR must hold a sweep")
+                        "the sweep's own --runs, --duration and --cases unless given; DIR must hold a sweep")
     p.add_argument("--json", action="store_true", help="print the aggregated table as one JSON object")
     p.add_argument("--duration", type=float, metavar="S", help="mission length in simulated seconds "
                                                                 "(default: the preset's; with --resume the "

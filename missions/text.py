@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["plural", "simulated_time_bar"]
+__all__ = ["PRIORS_ONLY", "plural", "simulated_time_bar"]
+
+#: The summary line of a run whose ground station fused no bearing: its scores are the priors' (QA: an
+#: "RMSE 0.0 m" of a never-seen target whose prior sat on the truth read as perfect tracking).
+PRIORS_ONLY = "  no bearing reached the ground station's filter: its estimates are the targets' priors"
 
 
 def plural(n: int, noun: str, plural_noun: str | None = None) -> str:

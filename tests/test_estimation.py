@@ -207,8 +207,9 @@ def _cov_form_ekf(x: np.ndarray, P: np.ndarray, bearings: list[Bearing]) -> tupl
         R[2 * i:2 * i + 2, 2 * i:2 * i + 2] = b.sigma ** 2 * np.eye(2)
         u_hat = az_el_to_unit(az, el)
         tangent = np.array([u @ e_az, u @ e_el])
-        theta = math.acos(float(np.clip(u @ u_hat, -1.0, 1.0)))
-        nu[2 * i:2 * i + 2] = tangent * theta / np.linalg.norm(tangent)
+        theta = math.atan2(float(np.linalg.norm(np.cross(u, u_hat))), float(u @ u_hat))
+        norm = float(np.linalg.norm(tangent))
+        nu[2 * i:2 * i + 2] = tangent * theta / norm if norm > 1e-15 else tangent
     S = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S)
     return x + K @ nu, P - K @ S @ K.T
@@ -590,6 +591,36 @@ def test_nees_inside_chi_square_band(mc):
     assert np.mean((nees >= lo95) & (nees <= hi95)) >= 0.85
 
 
+def test_innovation_is_the_angle_between_rays_and_descends_its_cost():
+    """``|nu| sigma`` is the angle between the predicted and the measured ray; to first order it is the
+    azimuth/elevation difference (eqs 42-43); and ``W^T nu = -grad |nu|^2 / 2`` (finite differences), so an
+    update and the iterated update's cost agree, also near nadir."""
+    from cotrack.estimation import _contribution, _innovation, _line_of_sight, _los_angles, _residual2
+
+    rng = np.random.default_rng(17)
+    for k in range(300):
+        p = [float(v) for v in rng.uniform(-200, 200, 2)] + [-float(rng.uniform(50, 150))]
+        # targets anywhere, a third of them within 5 m of the nadir point
+        xn, xe = (np.array(p[:2]) + (rng.uniform(-5, 5, 2) if k % 3 == 0 else rng.uniform(-300, 300, 2))).tolist()
+        los = np.array([xn - p[0], xe - p[1], -p[2]])
+        u_hat = los / np.linalg.norm(los)
+        u = camera.noisy_los(u_hat, 0.1, rng)
+        nu = np.array(_innovation(u.tolist(), *_los_angles(*_line_of_sight(xn, xe, p)), SIGMA))
+        assert np.linalg.norm(nu) * SIGMA == pytest.approx(math.acos(min(1.0, float(u @ u_hat))), abs=1e-7)
+        # first order: a 1e-5 rad error is the az/el difference, azimuth weighted by cos(el)
+        az0, el0 = los_az_el(np.array(p), np.array([xn, xe, 0.0]))
+        small = az_el_to_unit(az0 + 1e-5, el0 - 2e-5)
+        ref = np.array([math.cos(el0) * 1e-5, -2e-5]) / SIGMA
+        got = np.array(_innovation(small.tolist(), *_los_angles(*_line_of_sight(xn, xe, p)), SIGMA))
+        assert np.allclose(got, ref, rtol=1e-3, atol=1e-8)  # second-order terms ~ (2e-5)^2 / sigma
+        # W^T nu (the contribution's a) against the gradient of |nu|^2 in (n, e)
+        c = _contribution(xn, xe, p, u.tolist(), SIGMA)
+        h = 1e-4
+        grad = [(_residual2(xn + h, xe, p, u.tolist(), SIGMA) - _residual2(xn - h, xe, p, u.tolist(), SIGMA)) / (2 * h),
+                (_residual2(xn, xe + h, p, u.tolist(), SIGMA) - _residual2(xn, xe - h, p, u.tolist(), SIGMA)) / (2 * h)]
+        assert np.allclose(c[3:], -0.5 * np.array(grad), rtol=1e-5, atol=1e-6), (k, c[3:], grad)
+
+
 def test_a_bearing_from_almost_overhead_moves_the_estimate_towards_the_target():
     """Prior under the UAV, target 8 m east, 100 m below: the update goes east (the az/el chart went north)."""
     est = TrackEstimator(_cfg(), 0.0)
@@ -605,10 +636,11 @@ def test_nees_inside_chi_square_band_near_nadir():
     """A static target seen from 79-84 deg of elevation (a 10-20 m circle at 100 m): still consistent.
 
     The azimuth/elevation innovation is biased there (mean elevation error
-    -0.55 sigma at 85 deg) and gave a position NEES of 6.7 at 84 deg; the
-    tangent-plane innovation is isotropic at any elevation.
+    -0.55 sigma at 85 deg): its position NEES on the 10 m circle (84 deg)
+    was 19.5 against a bound of 3.2; the 20 m circle (79 deg) passed with
+    it too (2.1).  The rotation between rays is isotropic at any elevation.
     """
-    runs, steps = 24, 300
+    runs, steps = 48, 300
     P0 = np.diag([25.0, 1e-6, 25.0, 1e-6])
     cfg = _cfg(process_noise_q=1e-9)
     for radius in (10.0, 20.0):

@@ -875,8 +875,9 @@ def test_resume_without_runs_completes_the_sweep_it_finds(monkeypatch: pytest.Mo
 def test_resume_needs_a_sweep_and_takes_its_duration(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """--resume into a folder with no sweep is refused, nothing run (a mistyped --out started all 560
-    missions); without --duration it completes the sweep at its own length (QA: the advice printed after
-    Ctrl-C, "run it again with --resume", failed with "a different sweep (duration_s ...)")."""
+    missions); without --duration and --cases it completes the sweep at its own length and cases (QA: the
+    advice printed after Ctrl-C, "run it again with --resume", failed with "a different sweep (duration_s
+    ...)", and after a --cases sweep ran every case); another sweep's record is refused, not taken over."""
     ran: list[int] = []
 
     def counted(scenario: Any, out_dir: Any, **kw: Any) -> dict[str, Any]:
@@ -892,10 +893,22 @@ def test_resume_needs_a_sweep_and_takes_its_duration(monkeypatch: pytest.MonkeyP
     assert rc == 0, err
     rows = tmp_path / "s" / sweep.RUNS_FILE
     rows.write_text(rows.read_text().splitlines(keepends=True)[0])  # as if killed after 1 of 2
-    rc, stdout, err = _main(["scenario-1", "--cases", "range300-j1", "--out", str(tmp_path / "s"), "--resume",
-                             "--json"], capsys)
+    ran.clear()
+    rc, stdout, err = _main(["scenario-1", "--out", str(tmp_path / "s"), "--resume", "--json"], capsys)
     assert rc == 0 and "1 run in" in err, err
-    assert {r["sim_s"] for r in sweep.read_rows(rows)} == {4.0}
+    # its length and its one case (a plain resume ran all 8 cases), and no more
+    assert {r["sim_s"] for r in sweep.read_rows(rows)} == {4.0} and len(ran) == 1
+    assert sorted(r["seed"] for r in sweep.read_rows(rows)) == [0, 1]
+    assert json.loads(stdout)["runs_per_case"] == 2 and [c["case"] for c in json.loads(stdout)["cases"]] == \
+        ["range300-j1"]
+    # another sweep's record, stopped before its first row, is not taken over by a resume
+    (tmp_path / "s" / sweep.RUNS_FILE).unlink()
+    meta = json.loads((tmp_path / "s" / sweep.META_FILE).read_text())
+    (tmp_path / "s" / sweep.META_FILE).write_text(json.dumps({**meta, "sweep": "scenario-2",
+                                                              "preset": "urban-5x9"}))
+    ran.clear()
+    rc, _, err = _main(["scenario-1", "--out", str(tmp_path / "s"), "--resume"], capsys)
+    assert rc == 2 and "holds a different sweep" in err and not ran, err
 
 
 def test_folders_in_the_way_are_refused_before_any_mission(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
