@@ -544,8 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-timeout", type=positive_float, default=5.0, metavar="S",
                    help="wall seconds a lockstep tick waits for silent agents (default 5)")
     p.add_argument("--journal", metavar="FILE", type=path_arg,
-                   help="write the station's 1 Hz estimates to FILE as CSV lines, each flushed as it is "
-                        "written (a record a crash keeps); replaced at start, continued with --append")
+                   help="write the station's 1 Hz estimates to FILE as whole CSV lines, flushed every second "
+                        "(a record a crash keeps); replaced at start, continued with --append")
     return p
 
 
