@@ -912,9 +912,9 @@ def _recorded_meta(out_dir: Path) -> dict[str, Any]:
     return meta if isinstance(meta, dict) else {}
 
 
-def _recorded_duration(out_dir: Path) -> float | None:
-    """The mission length the sweep in ``out_dir`` was started with (its ``sweep.json``), or None."""
-    d = _recorded_meta(out_dir).get("duration_s")
+def _recorded_duration(meta: dict[str, Any]) -> float | None:
+    """The mission length a recorded sweep was started with (its ``sweep.json``'s ``duration_s``), or None."""
+    d = meta.get("duration_s")
     return float(d) if isinstance(d, (int, float)) and not isinstance(d, bool) and 0 < d < math.inf else None
 
 
@@ -934,15 +934,15 @@ def _merged_cases(before: list[str] | None, asked: Sequence[str] | None, known: 
     return [*(before or []), *(c for c in asked if c not in (before or []))]
 
 
-def _recorded_runs(out_dir: Path) -> int | None:
-    """The runs per case of the sweep in ``out_dir``, or None (nothing there).
+def _recorded_runs(out_dir: Path, meta: dict[str, Any]) -> int | None:
+    """The runs per case of the sweep in ``out_dir`` whose ``sweep.json`` is ``meta``, or None (nothing there).
 
     Its ``sweep.json``'s ``runs``; for a record written before that key
     existed, the highest seed in ``runs.jsonl`` plus one (a plain
     ``--resume`` of such a folder took the default 70). Read-only and never
     raising: a damaged record is :func:`_check_dir`'s to report.
     """
-    runs = _recorded_meta(out_dir).get("runs")
+    runs = meta.get("runs")
     if isinstance(runs, int) and not isinstance(runs, bool) and runs >= 1:
         return runs
     try:
@@ -1033,12 +1033,12 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     rec = _recorded_meta(out_dir) if resume else {}
     if (rec.get("sweep"), rec.get("preset")) != (spec.name, spec.preset):
         rec = {}  # none, or another sweep's record (which _check_dir refuses): nothing of it is taken
-    recorded = _recorded_runs(out_dir) if rec else None
+    recorded = _recorded_runs(out_dir, rec) if rec else None
     if runs is None:
         runs = recorded or DEFAULT_RUNS
     # like the count, the mission length and the cases asked: completing a sweep needs only --resume and --out
     if rec and duration is None:
-        duration = _recorded_duration(out_dir)
+        duration = _recorded_duration(rec)
     asked_before = _recorded_cases(rec)
     if rec and cases is None:
         cases = asked_before
@@ -1058,7 +1058,7 @@ def run_sweep(name: str, *, runs: int | None = None, workers: int | None = None,
     # the record keeps the largest count asked for: a resume with a smaller --runs reports part of the
     # sweep and must not shrink what a later plain --resume completes (review)
     meta = _meta(spec, scen, duration, max(runs, recorded or 0),
-                 _merged_cases(asked_before if rec else None, cases, known="cases_asked" in rec))
+                 _merged_cases(asked_before, cases, known="cases_asked" in rec))
     missing = [p for p in (out_dir, *out_dir.parents) if not p.exists()]  # what the claim below creates
     # a place no file can be made in, or a folder where a final file goes: refused like a bad option
     why = output_dir_refusal(out_dir, files=_written_files(spec, figures))

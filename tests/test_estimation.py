@@ -195,12 +195,12 @@ def _cov_form_ekf(x: np.ndarray, P: np.ndarray, bearings: list[Bearing]) -> tupl
     prediction is 0, the Jacobian ``diag(cos el, 1) H`` (eq 44's rows
     scaled), the noise ``sigma^2 I``.
     """
-    H = np.concatenate([np.diag([math.cos(bearing_model(x, b.p_uav_ned)[1]), 1.0]) @ bearing_jacobian(x, b.p_uav_ned)
-                        for b in bearings])
+    H = np.zeros((2 * len(bearings), 4))
     R = np.zeros((2 * len(bearings),) * 2)
     nu = np.zeros(2 * len(bearings))
     for i, b in enumerate(bearings):
         az, el = bearing_model(x, b.p_uav_ned)
+        H[2 * i:2 * i + 2] = np.diag([math.cos(el), 1.0]) @ bearing_jacobian(x, b.p_uav_ned)
         e_az = np.array([-math.sin(az), math.cos(az), 0.0])
         e_el = np.array([-math.sin(el) * math.cos(az), -math.sin(el) * math.sin(az), math.cos(el)])
         u = az_el_to_unit(b.az, b.el)
